@@ -1,0 +1,84 @@
+"""Pinhole camera of ``SCENE.md``: world -> view -> homogeneous pixel coordinates.
+
+Conventions (float64 here; the kernels get the products as float32):
+
+- view basis: ``f`` = unit(target - eye), ``r`` = unit(f x up), ``u`` = r x f.
+  A point p has view coordinates x = (p - eye).r, y = (p - eye).u and
+  depth w = (p - eye).f (w > 0 in front of the eye).
+- pixels: column x_pix = W/2 + fpix * x / w, row y_pix = H/2 - fpix * y / w with
+  fpix = (H/2) / tan(fov_y/2); pixel (r, c) has its centre at (c + 0.5, r + 0.5).
+- homogeneous pixel coordinates V = K (x, y, w) = (x_pix * w, y_pix * w, w). The
+  rasterizer works on V directly (2D homogeneous rasterization, Olano and Greer
+  1997), so triangles that cross the plane w = 0 need no geometric clipping: the
+  near plane is a per-sample test w >= near, which is clipping done exactly.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+#: near-plane distance as a fraction of the mesh's bounding-sphere radius. The
+#: contract allows up to 1 %; depth is compared as float32 w itself (relative
+#: precision at every distance), so a smaller near plane costs no depth precision.
+NEAR_FRACTION = 1e-3
+
+
+def view_basis(eye, target, up) -> np.ndarray:
+    """Rows r, u, f of the view rotation, (3, 3) float64."""
+    eye, target, up = (np.asarray(a, dtype=np.float64) for a in (eye, target, up))
+    f = target - eye
+    f /= np.linalg.norm(f)
+    r = np.cross(f, up)
+    r /= np.linalg.norm(r)
+    u = np.cross(r, f)
+    return np.stack([r, u, f])
+
+
+def focal_pixels(fov_y: float, height: int) -> float:
+    """Focal length in pixels for a vertical field of view in degrees."""
+    return (height / 2.0) / math.tan(math.radians(fov_y) / 2.0)
+
+
+def intrinsics(fov_y: float, width: int, height: int) -> np.ndarray:
+    """K, (3, 3) float64: view (x, y, w) -> homogeneous pixel coordinates."""
+    fp = focal_pixels(fov_y, height)
+    return np.array([[fp, 0.0, width / 2.0], [0.0, -fp, height / 2.0], [0.0, 0.0, 1.0]])
+
+
+def pixel_projection(camera, origin=(0.0, 0.0, 0.0)) -> np.ndarray:
+    """(3, 4) float64 matrix taking points relative to ``origin`` to V.
+
+    Parameters
+    ----------
+    camera : clbump.scene.Camera
+    origin : (3,) array_like
+        Where local coordinates are measured from (the mesh centre): the kernels
+        get positions relative to it, so far-off meshes keep float32 precision.
+    """
+    R = view_basis(camera.eye, camera.target, camera.up)
+    K = intrinsics(camera.fov_y, camera.width, camera.height)
+    KR = K @ R
+    t = KR @ (np.asarray(origin, dtype=np.float64) - np.asarray(camera.eye, dtype=np.float64))
+    return np.hstack([KR, t[:, None]])
+
+
+def frame_sphere(centre, radius: float, fov_y: float, width: int, height: int, direction=(0.0, 0.0, 1.0)):
+    """Eye and target that frame a bounding sphere, with 5 % margin.
+
+    The eye looks at ``centre`` from ``direction``, far enough that the sphere
+    fits the narrower of the two fields of view.
+
+    Returns
+    -------
+    eye, target : tuple of 3 floats
+    """
+    half_v = math.radians(fov_y) / 2.0
+    half_h = math.atan(math.tan(half_v) * width / height)
+    half = min(half_v, half_h)
+    dist = max(radius, 1e-30) / math.sin(half) * 1.05
+    d = np.asarray(direction, dtype=np.float64)
+    d = d / np.linalg.norm(d)
+    c = np.asarray(centre, dtype=np.float64)
+    return tuple(c + dist * d), tuple(c)

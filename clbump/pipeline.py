@@ -1,0 +1,196 @@
+"""The OpenCL pipeline: a few composable stages with array contracts.
+
+::
+
+    upload_mesh   Mesh -> DeviceMesh          once per mesh (positions relative to its centre)
+    transform     DeviceMesh, camera -> V     (nv, 4) float32 homogeneous pixel coords
+    setup         V -> edges, bbox, counts    (3 nf, 4), (nf, 4) float32; 3 int32
+    rasterize     edges, bbox -> vis          (H W,) uint64 keys: depth bits << 32 | triangle
+    shade_*       vis -> image / accumulation (H W,) float32, in image space
+
+Every method reuses transform/setup/rasterize; only the image-space passes
+differ. Supersampling (``samples = k``) runs rasterize and the passes once per
+sample offset and adds the k^2 sub-images into an accumulation buffer.
+Nothing goes back to the host inside a frame but the final image and the
+three counters, read together at the end.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .camera import NEAR_FRACTION, pixel_projection
+from .geometry import triangle_derivatives
+from .mesh import Mesh
+from .runtime import Runtime, event_ms, get_runtime
+
+
+@dataclass
+class DeviceMesh:
+    """A mesh in device memory. Positions are relative to ``centre`` (float32
+    keeps its precision for meshes far from the origin)."""
+
+    mesh: Mesh
+    centre: np.ndarray
+    radius: float
+    pos: object
+    normals: object
+    uvs: object
+    faces: object
+    tri_pu: object | None = None  # (nf, 4): P_u, w = 1 on UV-degenerate triangles
+    tri_pv: object | None = None  # (nf, 4): P_v, w = |P_u x P_v|
+    degenerate_uv: int = 0
+    extras: dict = field(default_factory=dict)  # per-method data, built on first use
+
+    @property
+    def n_vertices(self):
+        return self.mesh.n_vertices
+
+    @property
+    def n_faces(self):
+        return self.mesh.n_faces
+
+
+def _f4(a3: np.ndarray, w=0.0) -> np.ndarray:
+    out = np.empty((len(a3), 4), dtype=np.float32)
+    out[:, :3] = a3
+    out[:, 3] = w
+    return out
+
+
+def upload_mesh(rt: Runtime, mesh: Mesh, need_derivatives: bool) -> DeviceMesh:
+    """Copy a mesh to the device; with ``need_derivatives`` also P_u, P_v per triangle."""
+    centre, radius = mesh.bounding_sphere()
+    local = mesh.positions - centre
+    faces4 = np.zeros((mesh.n_faces, 4), dtype=np.int32)
+    faces4[:, :3] = mesh.faces
+    dm = DeviceMesh(
+        mesh, centre, radius,
+        pos=rt.buffer(_f4(local), write=False),
+        normals=rt.buffer(_f4(mesh.normals), write=False),
+        uvs=rt.buffer(mesh.uvs.astype(np.float32), write=False),
+        faces=rt.buffer(faces4, write=False),
+    )
+    pu, pv, degenerate = triangle_derivatives(mesh.positions, mesh.uvs, mesh.faces)
+    dm.degenerate_uv = int(degenerate.sum())
+    if need_derivatives:
+        dm.tri_pu = rt.buffer(_f4(pu, degenerate.astype(np.float32)), write=False)
+        dm.tri_pv = rt.buffer(_f4(pv, np.linalg.norm(np.cross(pu, pv), axis=1)), write=False)
+    return dm
+
+
+class Frame:
+    """Per-image-size working buffers, reused across frames of the same size."""
+
+    def __init__(self, rt: Runtime, n_vertices: int, n_faces: int, width: int, height: int):
+        self.width, self.height = width, height
+        n = width * height
+        self.V = rt.buffer(16 * n_vertices)
+        self.edges = rt.buffer(3 * 16 * n_faces)
+        self.bbox = rt.buffer(16 * n_faces)
+        self.counts = rt.buffer(12)
+        self.vis = rt.buffer(8 * n)
+        self.image = rt.buffer(4 * n)
+        self.buffers = {}  # method-specific: accumulation buffers, built when a pass needs them
+
+    def get(self, rt: Runtime, name: str, nbytes: int):
+        buf = self.buffers.get(name)
+        if buf is None:
+            buf = self.buffers[name] = rt.buffer(nbytes)
+        return buf
+
+
+def sample_offsets(k: int):
+    """The k x k sample positions inside a pixel, (dx, dy) in [0, 1) (SCENE.md)."""
+    return [((i + 0.5) / k, (j + 0.5) / k) for j in range(k) for i in range(k)]
+
+
+class Events:
+    """Profiling events grouped by stage; summed into milliseconds at the end."""
+
+    def __init__(self):
+        self.by_stage: dict[str, list] = {}
+
+    def add(self, stage: str, event):
+        self.by_stage.setdefault(stage, []).append(event)
+        return event
+
+    def milliseconds(self) -> dict[str, float]:
+        return {k: sum(event_ms(e) for e in v) for k, v in self.by_stage.items()}
+
+
+def transform(rt: Runtime, dm: DeviceMesh, camera, frame: Frame, ev: Events):
+    """Stage 1: positions -> homogeneous pixel coordinates V, (nv, 4) float32."""
+    M = pixel_projection(camera, dm.centre).astype(np.float32)
+    k = rt.kernel("raster.cl", "transform_vertices")
+    ev.add("transform", rt.launch(k, dm.n_vertices, dm.pos, np.int32(dm.n_vertices),
+                                  M[0], M[1], M[2], frame.V))
+
+
+def near_plane(dm: DeviceMesh) -> float:
+    return float(NEAR_FRACTION * max(dm.radius, 1e-30))
+
+
+def setup(rt: Runtime, dm: DeviceMesh, frame: Frame, ev: Events):
+    """Stage 2: edge functions, bounding boxes, facing; drawn/clipped/culled counts."""
+    rt.cl.enqueue_fill_buffer(rt.queue, frame.counts, np.int32(0), 0, 12)
+    k = rt.kernel("raster.cl", "setup_triangles")
+    ev.add("setup", rt.launch(k, dm.n_faces, dm.faces, frame.V, np.int32(dm.n_faces), np.float32(near_plane(dm)),
+                              np.int32(frame.width), np.int32(frame.height), frame.edges, frame.bbox, frame.counts))
+
+
+def rasterize(rt: Runtime, dm: DeviceMesh, frame: Frame, offset, ev: Events):
+    """Stage 3: visibility buffer for samples at (c + dx, r + dy)."""
+    n = frame.width * frame.height
+    ev.add("rasterize", rt.launch(rt.kernel("raster.cl", "clear_visibility"), n, frame.vis, np.int32(n)))
+    k = rt.kernel("raster.cl", "rasterize")
+    ev.add("rasterize", rt.launch(k, dm.n_faces, frame.edges, frame.bbox, np.int32(dm.n_faces),
+                                  np.int32(frame.width), np.int32(frame.height), np.float32(offset[0]),
+                                  np.float32(offset[1]), np.float32(near_plane(dm)), frame.vis))
+
+
+def light_vector(scene, dm: DeviceMesh) -> np.ndarray:
+    """float4 for the kernels: unit direction to the light, or its position relative
+    to the mesh centre (w = 1 for a point light)."""
+    L = scene.light
+    if L.type == "point":
+        return np.array([*(np.asarray(L.position) - dm.centre), 1.0], dtype=np.float32)
+    d = np.asarray(L.to_light, dtype=np.float64)
+    return np.array([*(d / np.linalg.norm(d)), 0.0], dtype=np.float32)
+
+
+def common_defines(scene) -> dict:
+    return {
+        "LIGHT_POINT": scene.light.type == "point",
+        "WRAP_CLAMP": scene.bump is not None and scene.bump.wrap == "clamp",
+        "OUT_ACCUM": scene.samples > 1,
+    }
+
+
+class HeightTexture:
+    """A height map on the device: (H, W) float32, row 0 = top (v = 1)."""
+
+    def __init__(self, rt: Runtime, h: np.ndarray):
+        self.height, self.width = h.shape
+        self.data = h
+        self.buf = rt.buffer(np.ascontiguousarray(h, dtype=np.float32), write=False)
+
+
+def shade_blinn(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: Frame, offset, out, weight, ev):
+    """Blinn pass: perturbed normal per pixel from the visibility buffer."""
+    defines = common_defines(scene)
+    defines["HAS_BUMP"] = tex is not None
+    k = rt.kernel("shade.cl", "shade_blinn", defines)
+    dummy = frame.get(rt, "dummy", 16)
+    n = frame.width * frame.height
+    ev.add("shade", rt.launch(
+        k, n, frame.vis, frame.edges, dm.faces, dm.pos, dm.normals, dm.uvs,
+        dm.tri_pu or dummy, dm.tri_pv or dummy, tex.buf if tex else dummy,
+        np.int32(tex.width if tex else 1), np.int32(tex.height if tex else 1),
+        np.float32(scene.bump.scale if tex else 0.0),
+        np.int32(frame.width), np.int32(frame.height), np.float32(offset[0]), np.float32(offset[1]),
+        light_vector(scene, dm), np.float32(scene.albedo), np.float32(scene.ambient),
+        np.float32(scene.light.intensity), np.float32(scene.background), np.float32(weight), out))

@@ -1,0 +1,237 @@
+"""``render(scene)``: the public entry point, and the report every render returns."""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import pipeline as P
+from .errors import InputError
+from .mesh import Mesh, load_mesh
+from .runtime import Runtime, get_runtime
+from .scene import Scene
+from .textures import load_height_map
+
+
+@dataclass
+class RenderReport:
+    """What a render did (``SCENE.md``, "What a renderer reports").
+
+    Attributes
+    ----------
+    method : str
+    passes : list of str
+        Image-space passes run per sample, in order.
+    stage_ms : dict of str to float
+        Device time per pipeline stage from profiling events (``transform``,
+        ``setup``, ``rasterize``, the passes, ``readback``) and host time of the
+        host-side stages (``load`` of files and upload, ``build`` of kernels), ms.
+    wall_ms : float
+        Host wall time of the frame, from the first launch to the image in
+        numpy (kernel builds excluded).
+    triangles : int
+        Triangles in the mesh.
+    drawn, clipped, culled : int
+        Triangles fully in front of the near plane and on screen; crossing the
+        near plane (partly drawn); not drawn at all (zero area on screen, wholly
+        before the near plane, or off-screen). drawn + clipped + culled = triangles.
+    degenerate_uv : int
+        Triangles with (near) zero UV area, shaded without bump.
+    frameless_vertices : int or None
+        Vertices left with no tangent (emboss/normalmap), given a valid frame.
+    width, height, samples : int
+    device : str
+    """
+
+    method: str
+    passes: list
+    stage_ms: dict
+    triangles: int
+    drawn: int
+    clipped: int
+    culled: int
+    degenerate_uv: int
+    frameless_vertices: int | None
+    width: int
+    height: int
+    samples: int
+    device: str
+    wall_ms: float = 0.0
+    notes: list = field(default_factory=list)
+
+    @property
+    def frame_ms(self) -> float:
+        """Device time of the per-frame stages, the readback included."""
+        return sum(v for k, v in self.stage_ms.items() if k not in ("load", "build"))
+
+    def summary(self) -> str:
+        lines = [
+            f"method {self.method}, {self.width}x{self.height}, samples {self.samples}, passes: {', '.join(self.passes)}",
+            f"triangles {self.triangles}: drawn {self.drawn}, clipped {self.clipped}, culled {self.culled}; "
+            f"degenerate-UV {self.degenerate_uv}"
+            + ("" if self.frameless_vertices is None else f"; frameless vertices {self.frameless_vertices}"),
+            "stages (ms): " + ", ".join(f"{k} {v:.2f}" for k, v in self.stage_ms.items()),
+            f"frame: {self.frame_ms:.2f} ms of kernels and readback, {self.wall_ms:.2f} ms wall, on {self.device}",
+        ]
+        return "\n".join(lines + self.notes)
+
+
+class Renderer:
+    """Holds device state across renders: meshes, textures, frames, kernels.
+
+    A second render of the same mesh at the same size uploads nothing but the
+    light and camera (kernel arguments) and allocates nothing.
+    """
+
+    def __init__(self, runtime: Runtime | None = None):
+        self.rt = runtime or get_runtime()
+        self._meshes: dict = {}
+        self._textures: dict = {}
+        self._frames: dict = {}
+
+    # -- inputs -------------------------------------------------------------
+    def mesh_for(self, scene: Scene, need_derivatives: bool) -> P.DeviceMesh:
+        key = (scene.mesh_path, _mtime(scene.mesh_path), scene.transform)
+        dm = self._meshes.get(key)
+        if dm is None or (need_derivatives and dm.tri_pu is None):
+            mesh = dm.mesh if dm is not None else load_mesh(scene.mesh_path)
+            if scene.transform is not None and dm is None:
+                mesh = mesh.transformed(np.array(scene.transform))
+            dm = self._meshes[key] = P.upload_mesh(self.rt, mesh, need_derivatives)
+        return dm
+
+    def device_mesh(self, mesh: Mesh, need_derivatives: bool = True) -> P.DeviceMesh:
+        """Upload (once) a Mesh given as arrays."""
+        key = ("<array>", id(mesh))
+        dm = self._meshes.get(key)
+        if dm is None or dm.mesh is not mesh or (need_derivatives and dm.tri_pu is None):
+            dm = self._meshes[key] = P.upload_mesh(self.rt, mesh, need_derivatives)
+        return dm
+
+    def texture_for(self, path: str) -> P.HeightTexture:
+        key = (path, _mtime(path))
+        tex = self._textures.get(key)
+        if tex is None:
+            tex = self._textures[key] = P.HeightTexture(self.rt, load_height_map(path))
+        return tex
+
+    def frame_for(self, dm: P.DeviceMesh, width: int, height: int) -> P.Frame:
+        key = (id(dm), width, height)
+        fr = self._frames.get(key)
+        if fr is None:
+            if len(self._frames) > 8:
+                self._frames.clear()
+            fr = self._frames[key] = P.Frame(self.rt, dm.n_vertices, dm.n_faces, width, height)
+        return fr
+
+    # -- the render ---------------------------------------------------------
+    def render(self, scene: Scene, mesh: Mesh | None = None, height_map: np.ndarray | None = None):
+        """Render a scene; see :func:`clbump.render`."""
+        host = {}
+        t0 = time.perf_counter()
+        bumped = scene.bump is not None or height_map is not None
+        dm = self.device_mesh(mesh, bumped) if mesh is not None else self.mesh_for(scene, bumped)
+        tex = None
+        if height_map is not None:
+            tex = P.HeightTexture(self.rt, np.asarray(height_map, dtype=np.float32))
+        elif scene.bump is not None:
+            tex = self.texture_for(scene.bump.path)
+        if tex is not None and scene.bump is None:
+            raise ValueError("a height_map needs scene.bump (its scale and wrap)")
+        if tex is not None and dm.n_faces and dm.degenerate_uv == dm.n_faces and scene.bump.scale != 0:
+            raise InputError(dm.mesh.source, f"all {dm.n_faces} triangles have zero UV area; "
+                                             "bump mapping needs a UV parameterization")
+        host["load"] = (time.perf_counter() - t0) * 1e3
+
+        build0 = self.rt.build_seconds
+        t_frame = time.perf_counter()
+        frame = self.frame_for(dm, scene.camera.width, scene.camera.height)
+        ev = P.Events()
+        image_buf, passes, frameless = self._run_frame(scene, dm, tex, frame, ev)
+        image = np.empty((frame.height, frame.width), dtype=np.float32)
+        counts = np.empty(3, dtype=np.int32)
+        cl = self.rt.cl
+        ev.add("readback", cl.enqueue_copy(self.rt.queue, counts, frame.counts, is_blocking=False))
+        ev.add("readback", cl.enqueue_copy(self.rt.queue, image, image_buf, is_blocking=False)).wait()
+        wall_ms = (time.perf_counter() - t_frame) * 1e3
+        stage_ms = ev.milliseconds()
+        build = (self.rt.build_seconds - build0) * 1e3
+        if build > 0:
+            host["build"] = build
+        stage_ms.update(host)
+        report = RenderReport(
+            method=scene.method, passes=passes, stage_ms=stage_ms, triangles=dm.n_faces,
+            drawn=int(counts[0]), clipped=int(counts[1]), culled=int(counts[2]),
+            degenerate_uv=dm.degenerate_uv, frameless_vertices=frameless,
+            width=frame.width, height=frame.height, samples=scene.samples, device=self.rt.describe(),
+            wall_ms=wall_ms - build, notes=list(dm.mesh.notes),
+        )
+        return image, report
+
+    def _run_frame(self, scene, dm, tex, frame, ev):
+        rt = self.rt
+        P.transform(rt, dm, scene.camera, frame, ev)
+        P.setup(rt, dm, frame, ev)
+        k = scene.samples
+        n = frame.width * frame.height
+        if k > 1:
+            out = frame.get(rt, "supersample", 4 * n)
+            ev.add("accum", rt.launch(rt.kernel("accum.cl", "accum_clear"), n, out, np.int32(n)))
+        else:
+            out = frame.image
+        passes, frameless = [], None
+        for offset in P.sample_offsets(k):
+            P.rasterize(rt, dm, frame, offset, ev)
+            if scene.method == "blinn":
+                P.shade_blinn(rt, scene, dm, tex, frame, offset, out, 1.0 / (k * k), ev)
+                passes = ["blinn"]
+            else:
+                raise NotImplementedError(f"method {scene.method!r} is not implemented yet")
+        return out, passes, frameless
+
+
+def _mtime(path: str):
+    try:
+        return os.stat(path).st_mtime_ns
+    except OSError:
+        return None
+
+
+_default_renderer: Renderer | None = None
+
+
+def default_renderer() -> Renderer:
+    global _default_renderer
+    if _default_renderer is None:
+        _default_renderer = Renderer()
+    return _default_renderer
+
+
+def render(scene: Scene, mesh: Mesh | None = None, height_map: np.ndarray | None = None):
+    """Render a scene with its method.
+
+    Parameters
+    ----------
+    scene : Scene
+        From :func:`clbump.load_scene` (or :func:`clbump.scene_from_dict`).
+    mesh : Mesh, optional
+        Use these arrays instead of loading ``scene.mesh_path``.
+    height_map : (H, W) array_like, optional
+        Use these heights in [0, 1] instead of loading ``scene.bump.path``
+        (``scene.bump`` still gives scale and wrap).
+
+    Returns
+    -------
+    image : (height, width) float32
+        Values in [0, 1] (``SCENE.md``, "Image"), row 0 at the top.
+    report : RenderReport
+
+    Raises
+    ------
+    InputError
+        A file named by the scene is missing or bad.
+    """
+    return default_renderer().render(scene, mesh, height_map)

@@ -1,0 +1,131 @@
+"""The OpenCL runtime: one context and queue per process, kernels built once.
+
+Device choice: ``PYOPENCL_CTX`` if set (pyopencl's own convention), else the
+first PoCL CPU device (pip's ``pocl-binary-distribution`` when present), else
+any device. Programs are cached per (source file, build options): a scene that
+needs another kernel variant builds it once and keeps it.
+
+Kernel sources live in the ``kernels/`` folder of the source tree, installed
+as the ``clbump.kernels`` package, and include the shared header
+``clbump.h`` by a plain ``#include "clbump.h"`` that is expanded here (no
+``-I`` path, so install locations with spaces work and PoCL's cache keys on
+the full text).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from functools import lru_cache
+from importlib import resources
+
+import numpy as np
+
+LOCAL_SIZE = 64  # one fixed work-group size: each new size costs PoCL a compile (POCL-NOTES)
+
+
+def kernel_source(name: str) -> str:
+    """Text of ``kernels/<name>`` with the shared header expanded."""
+    base = resources.files("clbump.kernels")
+    text = (base / name).read_text()
+    header = (base / "clbump.h").read_text()
+    return text.replace('#include "clbump.h"', header)
+
+
+class Runtime:
+    """Context, profiling queue and the program cache.
+
+    Attributes
+    ----------
+    ctx : pyopencl.Context
+    queue : pyopencl.CommandQueue
+        In-order, with profiling on (stage times come from event timestamps).
+    device : pyopencl.Device
+    build_seconds : float
+        Total time spent building programs in this process.
+    """
+
+    def __init__(self):
+        import pyopencl as cl
+
+        self.cl = cl
+        if os.environ.get("PYOPENCL_CTX"):
+            self.ctx = cl.create_some_context(interactive=False)
+        else:
+            self.ctx = cl.Context([_pick_device(cl)])
+        self.device = self.ctx.devices[0]
+        self.queue = cl.CommandQueue(self.ctx, properties=cl.command_queue_properties.PROFILING_ENABLE)
+        self._programs: dict[tuple[str, tuple[str, ...]], object] = {}
+        self._kernels: dict[tuple[int, str], object] = {}
+        self.build_seconds = 0.0
+        self.checker = "oclgrind" in self.device.platform.name.lower()
+
+    def describe(self) -> str:
+        d = self.device
+        return f"{d.platform.name} {d.platform.version.strip()} / {d.name.strip()} ({d.max_compute_units} compute units)"
+
+    def program(self, name: str, defines: dict | None = None):
+        """The built program ``kernels/<name>`` for these ``-D`` defines (cached)."""
+        opts = tuple(sorted(f"-D{k}" if v is True else f"-D{k}={v}" for k, v in (defines or {}).items() if v is not False))
+        if self.checker:
+            opts = opts + ("-DCHECKER",)
+        key = (name, opts)
+        prog = self._programs.get(key)
+        if prog is None:
+            t0 = time.perf_counter()
+            prog = self.cl.Program(self.ctx, kernel_source(name)).build(options=list(opts) + ["-cl-std=CL1.2"])
+            self.build_seconds += time.perf_counter() - t0
+            self._programs[key] = prog
+        return prog
+
+    def kernel(self, name: str, entry: str, defines: dict | None = None):
+        """A ``cl.Kernel`` object, one per (program, entry), kept for reuse."""
+        prog = self.program(name, defines)
+        k = self._kernels.get((id(prog), entry))
+        if k is None:
+            k = self._kernels[id(prog), entry] = self.cl.Kernel(prog, entry)
+        return k
+
+    def buffer(self, array_or_nbytes, write: bool = True):
+        """A device buffer: from a numpy array (copied) or of a byte size."""
+        mf = self.cl.mem_flags
+        flags = mf.READ_WRITE if write else mf.READ_ONLY
+        if isinstance(array_or_nbytes, np.ndarray):
+            a = np.ascontiguousarray(array_or_nbytes)
+            return self.cl.Buffer(self.ctx, flags | mf.COPY_HOST_PTR, hostbuf=a if a.nbytes else np.zeros(1, a.dtype))
+        return self.cl.Buffer(self.ctx, flags, max(int(array_or_nbytes), 4))
+
+    def launch(self, kernel, n_items: int, *args):
+        """Enqueue a 1-D kernel over ``n_items`` (padded to the work-group size)."""
+        kernel.set_args(*args)
+        gsize = max(LOCAL_SIZE, -(-int(n_items) // LOCAL_SIZE) * LOCAL_SIZE)
+        return self.cl.enqueue_nd_range_kernel(self.queue, kernel, (gsize,), (LOCAL_SIZE,))
+
+
+def _pick_device(cl):
+    devices = []
+    for p in cl.get_platforms():
+        try:
+            devices += [(p, d) for d in p.get_devices()]
+        except cl.Error:
+            continue
+    if not devices:
+        raise RuntimeError("no OpenCL device found: install pocl-binary-distribution (pip install pyopencl[pocl])")
+
+    def rank(pd):
+        p, d = pd
+        pocl = "portable computing language" in p.name.lower() or "pocl" in p.version.lower()
+        return (not pocl, d.type != cl.device_type.CPU)
+
+    return sorted(devices, key=rank)[0][1]
+
+
+@lru_cache(maxsize=1)
+def get_runtime() -> Runtime:
+    """The process-wide runtime (created on first use)."""
+    return Runtime()
+
+
+def event_ms(event) -> float:
+    """Device time of a finished event, in milliseconds."""
+    return (event.profile.end - event.profile.start) * 1e-6

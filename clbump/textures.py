@@ -1,0 +1,69 @@
+"""Height maps: image files -> float arrays h in [0, 1] (``SCENE.md``, "Scene file").
+
+Grayscale 8- or 16-bit images are read as they are; RGB(A) and palette
+images become Rec.709 luminance of their RGB (alpha ignored). Row 0 of the
+array is the top of the image, which is v = 1.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+from .errors import InputError
+
+REC709 = np.array([0.2126, 0.7152, 0.0722])
+
+
+def image_to_height(img) -> np.ndarray:
+    """A Pillow image as heights in [0, 1], (H, W) float64."""
+    mode = img.mode
+    if mode in ("I;16", "I;16B", "I;16L", "I;16N"):
+        return np.asarray(img, dtype=np.uint16).astype(np.float64) / 65535.0
+    if mode == "I":  # Pillow opens 16-bit grayscale PNGs as 32-bit "I"
+        a = np.asarray(img, dtype=np.int64)
+        return np.clip(a, 0, 65535).astype(np.float64) / 65535.0
+    if mode == "F":
+        return np.clip(np.asarray(img, dtype=np.float64), 0.0, 1.0)
+    if mode in ("L", "1"):
+        return np.asarray(img.convert("L"), dtype=np.float64) / 255.0
+    if mode == "LA":
+        return np.asarray(img, dtype=np.float64)[..., 0] / 255.0
+    rgb = np.asarray(img.convert("RGB"), dtype=np.float64) / 255.0
+    return rgb @ REC709
+
+
+def load_height_map(path: str) -> np.ndarray:
+    """Read a height map.
+
+    Parameters
+    ----------
+    path : str
+        Any image Pillow reads (PNG 8/16-bit, JPEG, ...).
+
+    Returns
+    -------
+    (H, W) float32
+        Heights in [0, 1].
+
+    Raises
+    ------
+    InputError
+        Missing, unreadable or empty image.
+    """
+    from PIL import Image, UnidentifiedImageError
+
+    if not os.path.exists(path):
+        raise InputError(path, "no such file (height map)")
+    try:
+        with Image.open(path) as img:
+            img.load()
+            h = image_to_height(img)
+    except (UnidentifiedImageError, OSError, ValueError, SyntaxError) as exc:
+        raise InputError(path, f"cannot be read as an image ({exc})") from None
+    if h.ndim != 2 or h.size == 0:
+        raise InputError(path, "height map is empty")
+    if not np.all(np.isfinite(h)):
+        raise InputError(path, "height map holds NaN or Inf")
+    return np.ascontiguousarray(h, dtype=np.float32)

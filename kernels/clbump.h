@@ -1,0 +1,149 @@
+/* clbump.h: helpers shared by every kernel source (expanded by clbump/runtime.py).
+ *
+ * PoCL from pip does not inline its math builtins on this CPU (POCL-NOTES.md):
+ * fma, sqrt, floor, min, max, clamp, dot, normalize each become a call and stop
+ * PoCL from vectorising across work-items. So the hot helpers are written out
+ * by hand here. __builtin_sqrtf / __builtin_floorf do inline; a checker build
+ * (Oclgrind, -DCHECKER) rejects them and gets the standard names instead.
+ *
+ * No FP contraction: the rasterizer relies on a*b + c being rounded twice, the
+ * same way for both triangles of a shared edge (see raster.cl).
+ */
+#pragma OPENCL FP_CONTRACT OFF
+#pragma OPENCL EXTENSION cl_khr_int64_base_atomics : enable
+#pragma OPENCL EXTENSION cl_khr_int64_extended_atomics : enable
+
+#ifdef CHECKER
+#define SQRT(x) sqrt(x)
+#define FLOOR(x) floor(x)
+#else
+#define SQRT(x) __builtin_sqrtf(x)
+#define FLOOR(x) __builtin_floorf(x)
+#endif
+
+#define MINF(a, b) ((a) < (b) ? (a) : (b))
+#define MAXF(a, b) ((a) > (b) ? (a) : (b))
+#define CLAMPF(x, lo, hi) MINF(MAXF((x), (lo)), (hi))
+
+#define NO_TRIANGLE 0xffffffffffffffffUL /* empty visibility-buffer key */
+
+inline float dot3(float3 a, float3 b) { return a.x * b.x + a.y * b.y + a.z * b.z; }
+
+inline float3 cross3(float3 a, float3 b) {
+    return (float3)(a.y * b.z - a.z * b.y, a.z * b.x - a.x * b.z, a.x * b.y - a.y * b.x);
+}
+
+/* Unit vector; a zero vector stays zero (callers fall back before it matters). */
+inline float3 unit3(float3 a) {
+    float len2 = dot3(a, a);
+    return len2 > 0.0f ? a * (1.0f / SQRT(len2)) : a;
+}
+
+/* ---- accumulation buffer (glAccum's operations, see accum.cl) ------------- */
+
+/* acc[i] += v with a compare-and-swap loop: PoCL has no float atomics
+ * (no cl_ext_float_atomics). The old value is read with an atomic too, so a
+ * checker sees no race. Each pass adds into a pixel once, passes run in
+ * order, so the sum's order, and every bit of it, is fixed. */
+inline void accum_add(volatile __global float *acc, int i, float v) {
+    volatile __global int *p = (volatile __global int *)(acc + i);
+    int old = atomic_or(p, 0);
+    for (;;) {
+        int prev = atomic_cmpxchg(p, old, as_int(as_float(old) + v));
+        if (prev == old) break;
+        old = prev;
+    }
+}
+
+/* ---- height map ----------------------------------------------------------- */
+
+/* Texel index with the scene's wrap mode (-DWRAP_CLAMP, else repeat). */
+inline int wrap_texel(int i, int n) {
+#ifdef WRAP_CLAMP
+    return i < 0 ? 0 : (i >= n ? n - 1 : i);
+#else
+    int m = i % n;
+    return m < 0 ? m + n : m;
+#endif
+}
+
+/* Texel-space position of (u, v): x = u W - 0.5, y = (1 - v) H - 0.5 (SCENE.md).
+ * For repeat, u and v are first reduced to [0, 1): float32 u * W keeps its
+ * fraction only while |u W| << 2^24, and far-off UVs (u = 1e4) would lose it. */
+inline float2 texel_position(float2 uv, int W, int H) {
+#ifndef WRAP_CLAMP
+    uv = uv - (float2)(FLOOR(uv.x), FLOOR(uv.y));
+#endif
+    return (float2)(uv.x * (float)W - 0.5f, (1.0f - uv.y) * (float)H - 0.5f);
+}
+
+inline float texel(__global const float *h, int W, int H, int x, int y) {
+    return h[wrap_texel(y, H) * W + wrap_texel(x, W)];
+}
+
+/* Bilinear height at (u, v). */
+inline float height_at(__global const float *h, int W, int H, float2 uv) {
+    float2 t = texel_position(uv, W, H);
+    float x0f = FLOOR(t.x), y0f = FLOOR(t.y);
+    float fx = t.x - x0f, fy = t.y - y0f;
+    int x0 = (int)x0f, y0 = (int)y0f;
+    float top = texel(h, W, H, x0, y0) * (1.0f - fx) + texel(h, W, H, x0 + 1, y0) * fx;
+    float bot = texel(h, W, H, x0, y0 + 1) * (1.0f - fx) + texel(h, W, H, x0 + 1, y0 + 1) * fx;
+    return top * (1.0f - fy) + bot * fy;
+}
+
+/* (dh/du, dh/dv): central differences one texel apart on the bilinear height,
+ * dh/du = (h(u + 1/W) - h(u - 1/W)) W / 2, dh/dv likewise (SCENE.md). A step
+ * of one texel in u is x +- 1 at the same fraction fx; a step up in v is y - 1.
+ * Twelve texels (a 4x4 block without corners) serve both differences.
+ * float32 is enough: h is 16-bit at most, and the differences of texels one
+ * apart lose nothing beyond that. */
+inline float2 height_gradient(__global const float *h, int W, int H, float2 uv) {
+    float2 t = texel_position(uv, W, H);
+    float x0f = FLOOR(t.x), y0f = FLOOR(t.y);
+    float fx = t.x - x0f, fy = t.y - y0f;
+    int x = (int)x0f, y = (int)y0f;
+    float gx = 1.0f - fx, gy = 1.0f - fy;
+    /* h(x + 1) - h(x - 1) on rows y and y + 1 */
+    float du0 = (texel(h, W, H, x + 1, y) * gx + texel(h, W, H, x + 2, y) * fx)
+              - (texel(h, W, H, x - 1, y) * gx + texel(h, W, H, x, y) * fx);
+    float du1 = (texel(h, W, H, x + 1, y + 1) * gx + texel(h, W, H, x + 2, y + 1) * fx)
+              - (texel(h, W, H, x - 1, y + 1) * gx + texel(h, W, H, x, y + 1) * fx);
+    /* h(y - 1) - h(y + 1) on columns x and x + 1 (up in v is up the image) */
+    float dv0 = (texel(h, W, H, x, y - 1) * gy + texel(h, W, H, x, y) * fy)
+              - (texel(h, W, H, x, y + 1) * gy + texel(h, W, H, x, y + 2) * fy);
+    float dv1 = (texel(h, W, H, x + 1, y - 1) * gy + texel(h, W, H, x + 1, y) * fy)
+              - (texel(h, W, H, x + 1, y + 1) * gy + texel(h, W, H, x + 1, y + 2) * fy);
+    return (float2)((du0 * gy + du1 * fy) * (0.5f * (float)W), (dv0 * gx + dv1 * fx) * (0.5f * (float)H));
+}
+
+/* ---- visibility buffer -> barycentrics ------------------------------------ */
+
+/* Edge values of triangle t at sample point (px, py): E_i = e_i . (px, py, 1).
+ * The e_i are the sign-normalised homogeneous edge functions from setup. */
+inline float3 edge_values(__global const float4 *edges, uint t, float px, float py) {
+    float4 e0 = edges[3 * t], e1 = edges[3 * t + 1], e2 = edges[3 * t + 2];
+    return (float3)(e0.x * px + e0.y * py + e0.z, e1.x * px + e1.y * py + e1.z, e2.x * px + e2.y * py + e2.z);
+}
+
+/* Perspective-correct barycentrics: in homogeneous rasterization E_i / sum E
+ * already is the barycentric of the 3D point hit, no 1/w interpolation needed. */
+inline float3 barycentrics(float3 E) {
+    float inv = 1.0f / (E.x + E.y + E.z);
+    return E * inv;
+}
+
+/* Shading value of the contract: albedo (ambient + intensity max(0, n.L)), in [0, 1]. */
+inline float shade_value(float ndotl, float albedo, float ambient, float intensity) {
+    return CLAMPF(albedo * (ambient + intensity * MAXF(0.0f, ndotl)), 0.0f, 1.0f);
+}
+
+/* Write a pixel's value: straight into the image, or (-DOUT_ACCUM) into the
+ * supersampling accumulation buffer with weight 1/k^2. */
+inline void put_pixel(__global float *out, int i, float value, float weight) {
+#ifdef OUT_ACCUM
+    accum_add((volatile __global float *)out, i, value * weight);
+#else
+    out[i] = value;
+#endif
+}
