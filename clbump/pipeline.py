@@ -90,6 +90,7 @@ class Frame:
         n = width * height
         self.V = rt.buffer(16 * n_vertices)
         self.edges = rt.buffer(3 * 16 * n_faces)
+        self.local_edges = rt.buffer(3 * 16 * n_faces)
         self.bbox = rt.buffer(16 * n_faces)
         self.counts = rt.buffer(12)
         self.vis = rt.buffer(8 * n)
@@ -139,7 +140,8 @@ def setup(rt: Runtime, dm: DeviceMesh, frame: Frame, ev: Events):
     rt.cl.enqueue_fill_buffer(rt.queue, frame.counts, np.int32(0), 0, 12)
     k = rt.kernel("raster.cl", "setup_triangles")
     ev.add("setup", rt.launch(k, dm.n_faces, dm.faces, frame.V, np.int32(dm.n_faces), np.float32(near_plane(dm)),
-                              np.int32(frame.width), np.int32(frame.height), frame.edges, frame.bbox, frame.counts))
+                              np.int32(frame.width), np.int32(frame.height), frame.edges, frame.local_edges,
+                              frame.bbox, frame.counts))
 
 
 def rasterize(rt: Runtime, dm: DeviceMesh, frame: Frame, offset, ev: Events):
@@ -187,7 +189,7 @@ def shade_blinn(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: Fra
     dummy = frame.get(rt, "dummy", 16)
     n = frame.width * frame.height
     ev.add("shade", rt.launch(
-        k, n, frame.vis, frame.edges, dm.faces, dm.pos, dm.normals, dm.uvs,
+        k, n, frame.vis, frame.edges, frame.local_edges, dm.faces, dm.pos, dm.normals, dm.uvs,
         dm.tri_pu or dummy, dm.tri_pv or dummy, tex.buf if tex else dummy,
         np.int32(tex.width if tex else 1), np.int32(tex.height if tex else 1),
         np.float32(scene.bump.scale if tex else 0.0),

@@ -171,6 +171,24 @@ class Renderer:
         )
         return image, report
 
+    def triangle_ids(self, scene: Scene, mesh: Mesh | None = None) -> np.ndarray:
+        """Visible triangle per pixel centre, (H, W) int64, -1 for background.
+
+        Runs the transform, setup and rasterize stages only: what the shading
+        passes see, for tests and debugging.
+        """
+        dm = self.device_mesh(mesh, False) if mesh is not None else self.mesh_for(scene, False)
+        frame = self.frame_for(dm, scene.camera.width, scene.camera.height)
+        ev = P.Events()
+        P.transform(self.rt, dm, scene.camera, frame, ev)
+        P.setup(self.rt, dm, frame, ev)
+        P.rasterize(self.rt, dm, frame, (0.5, 0.5), ev)
+        keys = np.empty(frame.width * frame.height, dtype=np.uint64)
+        self.rt.cl.enqueue_copy(self.rt.queue, keys, frame.vis, is_blocking=True)
+        ids = (keys & np.uint64(0xFFFFFFFF)).astype(np.int64)
+        ids[keys == np.uint64(0xFFFFFFFFFFFFFFFF)] = -1
+        return ids.reshape(frame.height, frame.width)
+
     def _run_frame(self, scene, dm, tex, frame, ev):
         rt = self.rt
         P.transform(rt, dm, scene.camera, frame, ev)

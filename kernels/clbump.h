@@ -119,10 +119,13 @@ inline float2 height_gradient(__global const float *h, int W, int H, float2 uv) 
 
 /* ---- visibility buffer -> barycentrics ------------------------------------ */
 
-/* Edge values of triangle t at sample point (px, py): E_i = e_i . (px, py, 1).
- * The e_i are the sign-normalised homogeneous edge functions from setup. */
-inline float3 edge_values(__global const float4 *edges, uint t, float px, float py) {
-    float4 e0 = edges[3 * t], e1 = edges[3 * t + 1], e2 = edges[3 * t + 2];
+/* Edge values of triangle t at sample point (px, py), from setup's local edges:
+ * E_i = e_i . (px - o.x, py - o.y, 1), the sign-normalised homogeneous edge
+ * functions measured from the triangle's own origin o (precision: raster.cl). */
+inline float3 edge_values(__global const float4 *local_edges, uint t, float px, float py) {
+    float4 e0 = local_edges[3 * t], e1 = local_edges[3 * t + 1], e2 = local_edges[3 * t + 2];
+    px -= e0.w;
+    py -= e1.w;
     return (float3)(e0.x * px + e0.y * py + e0.z, e1.x * px + e1.y * py + e1.z, e2.x * px + e2.y * py + e2.z);
 }
 

@@ -36,15 +36,21 @@ __kernel void transform_vertices(__global const float4 *pos, int nv, float4 m0, 
 
 /* Per triangle: edge functions, screen bounding box, facing, and counts.
  *   edges[3t + i] = (sign(det) (V_j x V_k), .w): e0.w = +1 front / -1 back face,
- *                   e1.w = |det|.
+ *                   e1.w = |det|. Image-wide coordinates: watertight coverage.
+ *   local_edges[3t + i] = the same functions with pixel coordinates measured from
+ *                   an origin o on the triangle (o.x in .w of the first, o.y of the
+ *                   second). For barycentrics: in image-wide coordinates E is a
+ *                   small difference of terms ~ |p| |e| (cancellation, ~1e-3 relative
+ *                   error for a few-pixel triangle 50 pixels from the corner); from
+ *                   o the terms are the size of the triangle and E keeps ~1e-6.
  *   bbox[t] = (xmin, ymin, xmax, ymax) in pixels, clamped to the image; xmin > xmax
  *             marks a culled triangle.
  *   counts[0..2] += drawn, clipped (crosses the near plane, partly drawn), culled
  *                   (zero area on screen, wholly before the near plane, or off-screen).
  */
 __kernel void setup_triangles(__global const int4 *faces, __global const float4 *V, int nf, float near,
-                              int width, int height, __global float4 *edges, __global float4 *bbox,
-                              __global int *counts) {
+                              int width, int height, __global float4 *edges, __global float4 *local_edges,
+                              __global float4 *bbox, __global int *counts) {
     __local int local_counts[3];
     int t = get_global_id(0), lid = get_local_id(0);
     if (lid < 3) local_counts[lid] = 0;
@@ -95,6 +101,15 @@ __kernel void setup_triangles(__global const int4 *faces, __global const float4 
         edges[3 * t + 1] = (float4)(s * e1, s * det);
         edges[3 * t + 2] = (float4)(s * e2, 0.0f);
         bbox[t] = box;
+        /* local origin: vertex 0 on screen when it is in front, else the box centre */
+        float2 o = v[0].z >= near ? (float2)(v[0].x / v[0].z, v[0].y / v[0].z)
+                                  : (float2)(0.5f * (box.x + box.z), 0.5f * (box.y + box.w));
+        if (!isfinite(o.x) || !isfinite(o.y)) o = (float2)(0.0f, 0.0f);
+        float3 u[3];
+        for (int a = 0; a < 3; ++a) u[a] = (float3)(v[a].x - o.x * v[a].z, v[a].y - o.y * v[a].z, v[a].z);
+        local_edges[3 * t] = (float4)(s * cross3(u[1], u[2]), o.x);
+        local_edges[3 * t + 1] = (float4)(s * cross3(u[2], u[0]), o.y);
+        local_edges[3 * t + 2] = (float4)(s * cross3(u[0], u[1]), 0.0f);
         atomic_inc(&local_counts[status]);
     }
     barrier(CLK_LOCAL_MEM_FENCE);

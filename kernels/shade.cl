@@ -30,7 +30,8 @@ inline float3 light_vector(float4 light, float3 P) {
 #endif
 }
 
-__kernel void shade_blinn(__global const ulong *vis, __global const float4 *edges, __global const int4 *faces,
+__kernel void shade_blinn(__global const ulong *vis, __global const float4 *edges,
+                          __global const float4 *local_edges, __global const int4 *faces,
                           __global const float4 *pos, __global const float4 *normals, __global const float2 *uvs,
                           __global const float4 *tri_pu, __global const float4 *tri_pv, __global const float *hmap,
                           int hw, int hh, float bump_scale, int width, int height, float ox, float oy,
@@ -45,7 +46,7 @@ __kernel void shade_blinn(__global const ulong *vis, __global const float4 *edge
     }
     uint t = (uint)key;
     int4 f = faces[t];
-    float3 b = barycentrics(edge_values(edges, t, (float)(i % width) + ox, (float)(i / width) + oy));
+    float3 b = barycentrics(edge_values(local_edges, t, (float)(i % width) + ox, (float)(i / width) + oy));
     float3 N = shading_normal(b, normals[f.x].xyz, normals[f.y].xyz, normals[f.z].xyz, pos, f);
     float3 P = pos[f.x].xyz * b.x + pos[f.y].xyz * b.y + pos[f.z].xyz * b.z;
     float3 n = N;
