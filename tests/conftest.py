@@ -1,0 +1,63 @@
+"""Shared fixtures: the project's meshes, ../shared when present, and scene builders."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+
+import clbump
+from clbump import reference
+from clbump.render import Renderer
+
+MESHES = os.path.dirname(clbump.default_scene_path())
+SHARED = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..", "shared"))
+
+
+def mesh_file(name: str) -> str:
+    return os.path.join(MESHES, name)
+
+
+@pytest.fixture(scope="session")
+def renderer() -> Renderer:
+    return Renderer()
+
+
+@pytest.fixture(scope="session")
+def shared_dir() -> str:
+    if not os.path.isdir(os.path.join(SHARED, "meshes")):
+        pytest.skip(f"the shared test data ({SHARED}) is absent: these tests need ../shared/meshes")
+    return SHARED
+
+
+def make_scene(mesh_name="cylinder.obj", bump_map="bricks.png", size=(64, 64), method="blinn", **tables):
+    """A Scene from the contract's tables; mesh and bump name files in meshes/ (or absolute)."""
+    data = {"mesh": {"path": mesh_file(mesh_name)}, "camera": {"width": size[0], "height": size[1]},
+            "render": {"method": method}}
+    if bump_map is not None:
+        data["bump"] = {"path": mesh_file(bump_map)}
+    for table, values in tables.items():
+        data.setdefault(table, {}).update(values)
+    return clbump.scene_from_dict(data, path=os.path.join(MESHES, "<test scene>"))
+
+
+def compare_with_reference(renderer, scene, mesh=None, h=None):
+    """OpenCL vs float64 reference: (max |diff| on same-triangle pixels, coverage-differ fraction)."""
+    img, report = renderer.render(scene, mesh=mesh, height_map=h)
+    m = mesh if mesh is not None else clbump.load_mesh(scene.mesh_path)
+    if scene.transform is not None and mesh is None:
+        m = m.transformed(np.array(scene.transform))
+    if h is None and scene.bump is not None:
+        h = clbump.load_height_map(scene.bump.path)
+    ref, tri, _ = reference.render_blinn(scene, m, h, return_hits=True)
+    ids = renderer.triangle_ids(scene, mesh=mesh)
+    centre = tri[len(tri) // 2] if scene.samples == 1 else None
+    assert np.all(np.isfinite(img))
+    if centre is None:
+        return img, ref, report, None, None
+    same = (ids == centre) & (ids >= 0)
+    covered = (ids >= 0) | (centre >= 0)
+    differ = float((covered & (ids != centre)).sum()) / max(1, int(covered.sum()))
+    max_diff = float(np.abs(img - ref)[same].max()) if same.any() else 0.0
+    return img, ref, report, max_diff, differ

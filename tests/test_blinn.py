@@ -1,0 +1,173 @@
+"""Blinn end to end: the OpenCL pipeline against the float64 reference and closed forms."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import clbump
+from clbump import camera, heightmaps, shapes
+from conftest import compare_with_reference, make_scene
+
+# Scenes of the suite: (mesh, bump, extra tables). Small images; the reference is O(pixels x triangles).
+SUITE = {
+    "cylinder-bricks": ("cylinder.obj", "bricks.png", {}),
+    "cylinder-from-above-point-light": ("cylinder.obj", "bricks.png",
+                                        {"camera": {"eye": [0.5, 3.0, 2.5]},
+                                         "light": {"type": "point", "position": [2.0, 3.0, 1.0]}}),
+    "sphere-dimples": ("sphere.obj", "dimples.png", {"camera": {"eye": [1.0, 2.0, 3.0]}}),
+    "torus-bricks-clamp": ("torus.obj", "bricks.png", {"camera": {"eye": [0.0, 3.0, 3.0]},
+                                                       "bump": {"wrap": "clamp", "scale": 0.05}}),
+    "plane16-ramp": ("plane16.obj", "ramp_u.png", {"camera": {"eye": [0.3, 0.2, 3.0]}}),
+    "plane-back-face": ("plane16.obj", "dimples.png", {"camera": {"eye": [0.4, -0.3, -3.0]},
+                                                      "light": {"to_light": [0.3, 0.2, -1.0]}}),
+    "inside-cylinder": ("cylinder.obj", "bricks.png", {"camera": {"eye": [0.0, 0.2, 0.3], "target": [0.0, 0.0, -1.0],
+                                                                  "fov_y": 90.0},
+                                                       "light": {"type": "point", "position": [0.0, 0.5, 0.0]}}),
+    "transformed-ambient": ("sphere.obj", "bricks.png", {"mesh": {"transform": [2, 0, 0, 0.3, 0, 1, 0, 0, 0, 0, 1.5, 0,
+                                                                                 0, 0, 0, 1]},
+                                                         "camera": {"eye": [0.0, 0.0, 6.0]},
+                                                         "material": {"ambient": 0.2, "albedo": 0.7},
+                                                         "render": {"background": 0.25}}),
+}
+
+
+@pytest.mark.parametrize("name", list(SUITE))
+def test_opencl_matches_float64_reference(renderer, name):
+    mesh, bump, tables = SUITE[name]
+    scene = make_scene(mesh, bump, size=(48, 40), **tables)
+    img, ref, report, max_diff, differ = compare_with_reference(renderer, scene)
+    assert report.drawn + report.clipped > 0
+    assert max_diff <= 1e-3, f"{name}: max |OpenCL - reference| {max_diff} on same-triangle pixels"
+    assert differ <= 0.005, f"{name}: {differ:.2%} of covered pixels differ in coverage"
+    assert img.min() >= 0.0 and img.max() <= 1.0
+
+
+def test_supersampling_matches_reference(renderer):
+    scene = make_scene("sphere.obj", "dimples.png", size=(32, 32), render={"samples": 3})
+    img, ref, *_ = compare_with_reference(renderer, scene)
+    # coverage may differ at a few silhouette samples, each worth 1/9 of a pixel
+    assert np.mean(np.abs(img - ref)) < 2e-4
+    assert np.mean(np.abs(img - ref) > 1e-3) <= 0.005
+    # and it is a real average: silhouette pixels take intermediate values
+    single, _ = renderer.render(scene.with_(samples=1))
+    assert np.sum((img > 0.02) & (single == 0.0)) > 0
+
+
+def test_ramp_gives_the_exact_constant_normal(renderer):
+    """Plane facing the camera, h = u exactly linear: N' = 4 N^ + F_u (N^ x P_v) with
+    P_u = (2, 0, 0), P_v = (0, 2, 0), so n = unit(-F_u / 2, 0, 1) everywhere inside."""
+    W = 64
+    h = np.tile((np.arange(W) + 0.5) / W, (W, 1)).astype(np.float32)
+    scale = 0.6
+    L = np.array([1.0, 0.5, 2.0])
+    scene = make_scene("plane.obj", "ramp_u.png", size=(64, 64), bump={"scale": scale, "wrap": "clamp"},
+                       light={"to_light": L.tolist()}, camera={"eye": [0.0, 0.0, 2.5]})
+    img, report = renderer.render(scene, height_map=h)
+    n = np.array([-scale / 2, 0.0, 1.0])
+    expected = 0.8 * max(0.0, n @ L / np.linalg.norm(n) / np.linalg.norm(L))
+    ids = renderer.triangle_ids(scene)
+    # pixels whose u is at least 2 texels from the clamped border
+    c = np.arange(64) + 0.5
+    fp = camera.focal_pixels(40.0, 64)
+    u = ((c - 32) / fp * 2.5 + 1.0) / 2.0
+    inner_cols = (u > 2.0 / W) & (u < 1 - 2.0 / W)
+    inner = (ids >= 0) & inner_cols[None, :]
+    assert inner.sum() > 1000
+    assert np.abs(img[inner] - expected).max() <= 1e-4
+
+
+def test_scale_zero_is_plain_lambert(renderer):
+    bumped = make_scene("torus.obj", "bricks.png", size=(48, 48), bump={"scale": 0.0}, camera={"eye": [0, 3, 3]})
+    plain = make_scene("torus.obj", None, size=(48, 48), camera={"eye": [0, 3, 3]})
+    a, _ = renderer.render(bumped)
+    b, _ = renderer.render(plain)
+    assert np.abs(a - b).max() <= 1e-6
+    assert np.abs(a - clbump.reference.render_blinn(plain, clbump.load_mesh(plain.mesh_path))).max() <= 1e-4
+    # and the bump does change the picture when scale is not zero
+    c, _ = renderer.render(bumped.with_(bump=bumped.bump.__class__(bumped.bump.path, 0.05, "repeat")))
+    assert np.abs(c - a).max() > 0.05
+
+
+@pytest.mark.parametrize("segments", [64, 128])
+def test_unbumped_sphere_matches_lambert_closed_form(renderer, segments):
+    """Per pixel against the analytic sphere. Interpolated normals on a tessellation with
+    angular step d = pi / rings differ from the sphere's by O(d^2): we allow albedo d^2 / 2
+    (measured: 0.29 albedo d^2 at both resolutions), where the surface faces the eye
+    (n . view >= 0.5; toward the silhouette the facets' sagitta moves the hit)."""
+    rings = segments // 2
+    mesh = shapes.uv_sphere(1.0, segments, rings)
+    scene = make_scene("sphere.obj", None, size=(96, 96), camera={"eye": [0.5, 1.0, 4.0]},
+                       light={"to_light": [1.0, 2.0, 3.0]})
+    img, _ = renderer.render(scene, mesh=mesh)
+    R = camera.view_basis(scene.camera.eye, scene.camera.target, scene.camera.up)
+    fp = camera.focal_pixels(40.0, 96)
+    r, c = np.mgrid[0:96, 0:96] + 0.5
+    d = np.stack([(c - 48) / fp, -(r - 48) / fp, np.ones_like(c)], -1) @ R
+    d /= np.linalg.norm(d, axis=-1, keepdims=True)
+    e = np.array(scene.camera.eye)
+    b = d @ e
+    disc = b * b - (e @ e - 1.0)
+    P = e + (-b - np.sqrt(np.maximum(disc, 0)))[..., None] * d
+    L = np.array([1.0, 2.0, 3.0]) / np.sqrt(14.0)
+    expected = 0.8 * np.maximum(0.0, P @ L)
+    inner = (disc > 0) & (-(P * d).sum(-1) >= 0.5)
+    step = np.pi / rings
+    assert inner.sum() > 2000
+    assert np.abs(img - expected)[inner].max() <= 0.8 * step**2 / 2
+    assert np.all(img[disc < -0.05] == 0.0)  # background well outside the silhouette
+
+
+def test_shared_edges_are_watertight(renderer):
+    """A plane in 512 triangles covers exactly the pixels the same plane in 2 covers, and
+    shades them the same, with the camera placed so every grid edge (and every diagonal)
+    passes exactly through pixel centres: the fill rule decides every one of them."""
+    # fp = 64, eye 4 away: x_pix = 32 + 16 x - 0.5; grid vertices at 15.5 + 2 i (pixel centres)
+    fov = float(np.degrees(2 * np.arctan(0.5)))
+    cam = {"eye": [0.5 / 16, 0.5 / 16, 4.0], "target": [0.5 / 16, 0.5 / 16, 0.0], "fov_y": fov}
+    few = make_scene("plane.obj", "dimples.png", size=(64, 64), camera=cam)
+    many = make_scene("plane16.obj", "dimples.png", size=(64, 64), camera=cam)
+    ids_few, ids_many = renderer.triangle_ids(few), renderer.triangle_ids(many)
+    assert np.array_equal(ids_few >= 0, ids_many >= 0)
+    inside = ids_few >= 0
+    assert inside.sum() == 32 * 32  # the plane spans pixels 16..47 exactly: edges at 15.5 and 47.5 ... half in
+    a, _ = renderer.render(few)
+    b, _ = renderer.render(many)
+    assert np.abs(a - b).max() <= 1e-5
+    # every triangle of the fine plane owns the pixels its interior holds: no pixel double-claimed or lost
+    counts = np.bincount(ids_many[inside], minlength=512)
+    assert counts.sum() == inside.sum() and counts.max() <= 4
+
+
+def test_same_render_twice_is_bitwise_identical(renderer):
+    for scene in (make_scene("sphere.obj", "bricks.png", size=(64, 64)),
+                  make_scene("cylinder.obj", "bricks.png", size=(40, 40), render={"samples": 2})):
+        a, _ = renderer.render(scene)
+        b, _ = clbump.Renderer().render(scene)
+        assert a.tobytes() == b.tobytes()
+
+
+def test_near_plane_clips_and_nothing_wraps_behind_the_eye(renderer):
+    """A floor that extends behind the eye, seen from just above it: triangles under the
+    eye cross the near plane and are drawn in part, the ones behind are culled, and
+    nothing from behind the eye wraps into the sky."""
+    floor = shapes.plane(size=20.0, divisions=16)  # z = 0, R = 14.1, near = 0.014
+    scene = make_scene("plane.obj", None, size=(64, 64),
+                       camera={"eye": [0.0, 0.0, 0.05], "target": [0.0, 1.0, 0.05], "up": [0.0, 0.0, 1.0]},
+                       light={"to_light": [0.0, 0.0, 1.0]})
+    img, rep = renderer.render(scene, mesh=floor)
+    assert rep.drawn + rep.clipped + rep.culled == rep.triangles == 512
+    assert rep.clipped > 0 and rep.culled > 0 and rep.drawn > 0
+    assert rep.degenerate_uv == 0
+    assert {"transform", "setup", "rasterize", "shade", "readback"} <= set(rep.stage_ms)
+    assert all(v >= 0 for v in rep.stage_ms.values())
+    assert rep.passes == ["blinn"]
+    ids = renderer.triangle_ids(scene, mesh=floor)
+    # the far edge (y = 10) is 0.3 degrees below the horizon: rows up to 31 are sky
+    assert np.all(ids[:32] == -1)
+    assert np.all(ids[33:] >= 0)
+    assert np.allclose(img[33:], 0.8, atol=1e-5)  # light straight above the floor
+    # the rows next to the bottom see the triangles that cross the near plane
+    p = floor.positions
+    crossing = np.flatnonzero((p[floor.faces][:, :, 1] < 0.014).any(1) & (p[floor.faces][:, :, 1] >= 0.014).any(1))
+    assert np.isin(ids[-1], crossing).all()
