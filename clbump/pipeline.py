@@ -91,6 +91,7 @@ class Frame:
         self.V = rt.buffer(16 * n_vertices)
         self.edges = rt.buffer(3 * 16 * n_faces)
         self.local_edges = rt.buffer(3 * 16 * n_faces)
+        self.depth_planes = rt.buffer(16 * n_faces)
         self.bbox = rt.buffer(16 * n_faces)
         self.counts = rt.buffer(12)
         self.vis = rt.buffer(8 * n)
@@ -141,7 +142,7 @@ def setup(rt: Runtime, dm: DeviceMesh, frame: Frame, ev: Events):
     k = rt.kernel("raster.cl", "setup_triangles")
     ev.add("setup", rt.launch(k, dm.n_faces, dm.faces, frame.V, np.int32(dm.n_faces), np.float32(near_plane(dm)),
                               np.int32(frame.width), np.int32(frame.height), frame.edges, frame.local_edges,
-                              frame.bbox, frame.counts))
+                              frame.depth_planes, frame.bbox, frame.counts))
 
 
 def rasterize(rt: Runtime, dm: DeviceMesh, frame: Frame, offset, ev: Events):
@@ -149,7 +150,8 @@ def rasterize(rt: Runtime, dm: DeviceMesh, frame: Frame, offset, ev: Events):
     n = frame.width * frame.height
     ev.add("rasterize", rt.launch(rt.kernel("raster.cl", "clear_visibility"), n, frame.vis, np.int32(n)))
     k = rt.kernel("raster.cl", "rasterize")
-    ev.add("rasterize", rt.launch(k, dm.n_faces, frame.edges, frame.bbox, np.int32(dm.n_faces),
+    ev.add("rasterize", rt.launch(k, dm.n_faces, frame.edges, frame.local_edges, frame.depth_planes, frame.bbox,
+                                  np.int32(dm.n_faces),
                                   np.int32(frame.width), np.int32(frame.height), np.float32(offset[0]),
                                   np.float32(offset[1]), np.float32(near_plane(dm)), frame.vis))
 

@@ -103,7 +103,8 @@ def visibility(mesh: Mesh, camera, points: np.ndarray, chunk: int = 128):
         best_w[better] = wj[better]
         best_t[better] = s + j[better]
         cb = c[np.arange(len(pts)), j]
-        best_b[better] = (cb / cb.sum(axis=1, keepdims=True))[better]
+        with np.errstate(divide="ignore", invalid="ignore"):  # rows without a hit are not kept
+            best_b[better] = (cb / cb.sum(axis=1, keepdims=True))[better]
     return best_t.reshape(shape), best_b.reshape(shape + (3,))
 
 

@@ -1,0 +1,107 @@
+"""Every real mesh in ../shared/meshes: rendered finitely and right, or refused, per mesh.
+
+Each mesh is rendered with blinn under a procedural brick bump (1 % of its
+bounding radius) at 48x48, framed by its bounding sphere, and compared with the
+float64 reference. What is expected of each, and why, is in EXPECT.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+
+import clbump
+from clbump.camera import frame_sphere
+from conftest import compare_with_reference, mesh_file
+
+REFUSE = "zero UV area"
+# file -> (outcome, degenerate-UV triangles (None: at least the faces without vt), why)
+EXPECT = {
+    "spot/spot_quadrangulated.obj": ("render", 0, "quads fanned; a mirrored UV island"),
+    "spot/spot_triangulated.obj": ("render", 0, "mirrored UV island, no MTL"),
+    "blub/blub_control_mesh.obj": ("render", 0, "triangles, quads and pentagons (fans)"),
+    "blub/blub_quadrangulated.obj": ("render", 0, "quads"),
+    "blub/blub_triangulated.obj": ("render", 0, "clean"),
+    "bob/bob_tri.obj": ("render", 0, "genus 1"),
+    "suzanne/suzanne.obj": ("render", 0, "open, per-face normals"),
+    "teapot_mcguire/teapot.obj": ("render", 0, "large coordinates, valence-48 poles"),
+    "cube_mcguire/cube.obj": ("render", 0, "negative OBJ indices"),
+    "cube_cross_uv/cube_with_uv.obj": ("render", 0, "no normals: computed, shared across seams"),
+    "rounded_cube_blender/rounded_cube.obj": ("render", 0, "clean"),
+    "icosphere_uv/sphere-ico.obj": ("render", 0, "all UVs mirrored"),
+    "ico4uv/ico4uv.obj": ("render", 0, "all UVs mirrored, off-origin"),
+    "capsule_poles/capsule.obj": ("render", 0, "zero-area pole triangles"),
+    "fuze/fuze.obj": ("render", 0, "space in the texture's name, tiny mesh"),
+    "tube/tube.obj": ("render", 28, "28 zero-UV-area triangles shaded unbumped; MTL missing"),
+    "tetrahedron/textured_tetrahedron.obj": ("render", 0, "minimal"),
+    "chair_mixed_uv/chair_model.obj": ("render", None, "faces without vt: their UVs are (0, 0), unbumped"),
+    "quadknot/quadknot.obj": ("refuse", 2880, "3 vt on a line: no triangle has UV area"),
+    "robot_palette_uv/robot.obj": ("refuse", 1248, "palette UVs: no triangle has UV area"),
+}
+
+
+def scene_for(path: str, mesh: clbump.Mesh, size: int = 48):
+    c, r = mesh.bounding_sphere()
+    eye, target = frame_sphere(c, r, 40.0, size, size, direction=(0.3, 0.4, 1.0))
+    return clbump.scene_from_dict(
+        {"mesh": {"path": path}, "bump": {"path": mesh_file("bricks.png"), "scale": 0.01 * r},
+         "camera": {"eye": list(eye), "target": list(target), "width": size, "height": size},
+         "render": {"method": "blinn"}}, path, "/")
+
+
+def test_every_shared_mesh_is_listed(shared_dir):
+    on_disk = {os.path.relpath(os.path.join(d, f), os.path.join(shared_dir, "meshes"))
+               for d, _, files in os.walk(os.path.join(shared_dir, "meshes")) for f in files if f.endswith(".obj")}
+    assert on_disk == set(EXPECT)
+
+
+@pytest.mark.parametrize("name", list(EXPECT))
+def test_shared_mesh(shared_dir, renderer, name):
+    outcome, degenerate, why = EXPECT[name]
+    path = os.path.join(shared_dir, "meshes", name)
+    mesh = clbump.load_mesh(path)
+    scene = scene_for(path, mesh)
+    if outcome == "refuse":
+        with pytest.raises(clbump.InputError, match=REFUSE) as info:
+            renderer.render(scene, mesh=mesh)
+        assert path in str(info.value)
+        # without a bump map it is an ordinary Lambert render
+        img, report = renderer.render(scene.with_(bump=None), mesh=mesh)
+        assert np.all(np.isfinite(img)) and img.max() > 0
+        assert report.degenerate_uv == degenerate
+        return
+    img, ref, report, max_diff, differ = compare_with_reference(renderer, scene, mesh=mesh)
+    assert np.all(np.isfinite(img)) and 0 <= img.min() and img.max() <= 1
+    assert report.drawn + report.clipped > 0 and img.max() > 0, why
+    if degenerate is None:
+        without_vt = int(mesh.notes[0].split()[0])
+        assert report.degenerate_uv >= without_vt > 0
+    else:
+        assert report.degenerate_uv == degenerate, why
+    assert max_diff <= 1e-3, f"{name}: {max_diff}"
+    if name.startswith("chair"):
+        # A polygon soup whose faces come in coincident pairs of opposite winding: the
+        # two are at the same depth, so which one wins is decided by rounding in either
+        # renderer (z-fighting in the input). Everything else must agree.
+        return
+    assert differ <= 0.005, f"{name}: {differ:.2%} of covered pixels differ in coverage"
+
+
+def test_mtl_bump_map_is_used(shared_dir, tmp_path):
+    """A bump map named by the MTL (map_bump) is found; the mesh is not copied: a
+    small OBJ in tmp points at the shared cube's bump.mtl."""
+    cube = os.path.join(shared_dir, "meshes", "cube_mcguire")
+    obj = tmp_path / "cube.obj"
+    text = open(os.path.join(cube, "cube.obj")).read()
+    lines = [ln for ln in text.splitlines() if not ln.startswith("mtllib")]
+    obj.write_text(f"mtllib {os.path.join(cube, 'bump.mtl')}\n" + "\n".join(lines) + "\n")
+    mesh = clbump.load_mesh(str(obj))
+    assert mesh.bump_path == os.path.join(cube, "bump.png")
+    assert clbump.load_height_map(mesh.bump_path).shape == (256, 256)
+
+
+def test_fuze_texture_name_with_space_is_not_a_bump(shared_dir):
+    mesh = clbump.load_mesh(os.path.join(shared_dir, "meshes", "fuze", "fuze.obj"))
+    assert mesh.bump_path is None  # its MTL has only map_Kd "fuze uv.jpg"
