@@ -10,10 +10,9 @@ fixes what an image means is ``SCENE.md`` (summarised in the README).
 >>> image, report = clbump.render(scene)
 """
 
-from importlib import resources
-
 from .errors import InputError
 from .mesh import Mesh, load_mesh
+from .resources import data_dir
 from .render import RenderReport, Renderer, render
 from .scene import Scene, load_scene, scene_from_dict
 from .textures import load_height_map
@@ -25,4 +24,4 @@ __version__ = "0.1.0"
 
 def default_scene_path() -> str:
     """Path of the bundled default scene (the seed's cylinder with bricks)."""
-    return str(resources.files("clbump.meshes") / "default.toml")
+    return str(data_dir("meshes") / "default.toml")

@@ -17,16 +17,17 @@ from __future__ import annotations
 import os
 import time
 from functools import lru_cache
-from importlib import resources
 
 import numpy as np
+
+from .resources import data_dir
 
 LOCAL_SIZE = 64  # one fixed work-group size: each new size costs PoCL a compile (POCL-NOTES)
 
 
 def kernel_source(name: str) -> str:
     """Text of ``kernels/<name>`` with the shared header expanded."""
-    base = resources.files("clbump.kernels")
+    base = data_dir("kernels")
     text = (base / name).read_text()
     header = (base / "clbump.h").read_text()
     return text.replace('#include "clbump.h"', header)
