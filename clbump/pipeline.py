@@ -198,3 +198,170 @@ def shade_blinn(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: Fra
         np.int32(frame.width), np.int32(frame.height), np.float32(offset[0]), np.float32(offset[1]),
         light_vector(scene, dm), np.float32(scene.albedo), np.float32(scene.ambient),
         np.float32(scene.light.intensity), np.float32(scene.background), np.float32(weight), out))
+
+
+# -- tangent frames, shifts, emboss passes, normal map ---------------------------------
+
+@dataclass
+class TangentFrames:
+    """Per-vertex tangent frames on the device (built once per mesh by tangent.cl)."""
+
+    tangents: object    # (nv, 4) float32: T, w = handedness sign
+    bitangents: object  # (nv, 4) float32: B = sign (N x T)
+    lengths: object     # (nv, 2) float32: mean |P_u|, |P_v| of the vertex's triangles
+    frameless: int      # vertices given a frame from their normal alone
+
+
+FIXED_ONE = 2.0 ** 40  # fixed-point unit of tangent.cl
+
+
+def tangent_frames(rt: Runtime, dm: DeviceMesh) -> TangentFrames:
+    """Build (once) the mesh's tangent frames: triangle sums by 64-bit atomics, then
+    Gram-Schmidt per vertex. Cached on the DeviceMesh."""
+    frames = dm.extras.get("frames")
+    if frames is not None:
+        return frames
+    m = dm.mesh
+    pu, pv, degenerate = triangle_derivatives(m.positions, m.uvs, m.faces)
+    longest = float(max(np.linalg.norm(pu, axis=1).max(initial=0), np.linalg.norm(pv, axis=1).max(initial=0)))
+    len_scale = np.float32(FIXED_ONE / longest) if longest > 0 else np.float32(1.0)
+    nv = dm.n_vertices
+    acc = rt.buffer(9 * 8 * nv)
+    rt.cl.enqueue_fill_buffer(rt.queue, acc, np.int64(0), 0, 9 * 8 * nv)
+    counts = rt.buffer(np.zeros(1, dtype=np.int32))
+    frames = TangentFrames(rt.buffer(16 * nv), rt.buffer(16 * nv), rt.buffer(8 * nv), 0)
+    rt.launch(rt.kernel("tangent.cl", "triangle_tangents"), dm.n_faces, dm.faces, dm.pos, dm.uvs,
+              np.int32(dm.n_faces), len_scale, acc)
+    rt.launch(rt.kernel("tangent.cl", "vertex_frames"), nv, acc, dm.normals, np.int32(nv), len_scale,
+              frames.tangents, frames.bitangents, frames.lengths, counts)
+    n = np.empty(1, dtype=np.int32)
+    rt.cl.enqueue_copy(rt.queue, n, counts, is_blocking=True)
+    frames.frameless = int(n[0])
+    dm.extras["frames"] = frames
+    return frames
+
+
+def read_frames(rt: Runtime, frames: TangentFrames, nv: int):
+    """(T, sign, B, lengths) as numpy arrays, for tests."""
+    T = np.empty((nv, 4), np.float32)
+    B = np.empty((nv, 4), np.float32)
+    L = np.empty((nv, 2), np.float32)
+    for dst, src in ((T, frames.tangents), (B, frames.bitangents), (L, frames.lengths)):
+        rt.cl.enqueue_copy(rt.queue, dst, src, is_blocking=True)
+    return T[:, :3], T[:, 3], B[:, :3], L
+
+
+def mean_texel(mesh: Mesh, width: int, height: int) -> float:
+    """The mesh's mean texel size in world units (SCENE.md, "Emboss", step 2): the
+    area-weighted mean over triangles of sqrt(|P_u| / W * |P_v| / H)."""
+    pu, pv, degenerate = triangle_derivatives(mesh.positions, mesh.uvs, mesh.faces)
+    p = mesh.positions[mesh.faces]
+    area = 0.5 * np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1)
+    area = np.where(degenerate, 0.0, area)
+    texel = np.sqrt(np.linalg.norm(pu, axis=1) / width * np.linalg.norm(pv, axis=1) / height)
+    return float((area * texel).sum() / area.sum()) if area.sum() > 0 else 0.0
+
+
+def mean_derivative_lengths(mesh: Mesh) -> tuple[float, float]:
+    """Area-weighted mean |P_u| and |P_v| over the UV-regular triangles."""
+    pu, pv, degenerate = triangle_derivatives(mesh.positions, mesh.uvs, mesh.faces)
+    p = mesh.positions[mesh.faces]
+    area = np.where(degenerate, 0.0, 0.5 * np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1))
+    if area.sum() <= 0:
+        return 1.0, 1.0
+    return (float((area * np.linalg.norm(pu, axis=1)).sum() / area.sum()),
+            float((area * np.linalg.norm(pv, axis=1)).sum() / area.sum()))
+
+
+def shift_coords(rt, scene, dm: DeviceMesh, frames: TangentFrames, eps: float, frame: Frame, ev: Events):
+    """Per frame: (ds, dt, L_z) per vertex, (nv, 4) float32."""
+    shifts = frame.get(rt, "shifts", 16 * dm.n_vertices)
+    k = rt.kernel("tangent.cl", "shift_coords")
+    ev.add("shift", rt.launch(k, dm.n_vertices, dm.pos, dm.normals, frames.tangents, frames.bitangents,
+                              frames.lengths, np.int32(dm.n_vertices), light_vector(scene, dm), np.float32(eps),
+                              shifts))
+    return shifts
+
+
+def derived_normal_map(rt, scene, dm: DeviceMesh, tex: HeightTexture):
+    """(H W, 4) float32 texture (n, 1/|N'|) derived once per (height map, mesh, scale, wrap)."""
+    key = ("normal_map", id(tex), scene.bump.scale, scene.bump.wrap)
+    nm = dm.extras.get(key)
+    if nm is None:
+        mpu, mpv = mean_derivative_lengths(dm.mesh)
+        nm = rt.buffer(16 * tex.width * tex.height)
+        k = rt.kernel("normalmap.cl", "derive_normal_map", {"WRAP_CLAMP": scene.bump.wrap == "clamp"})
+        rt.launch(k, tex.width * tex.height, tex.buf, np.int32(tex.width), np.int32(tex.height),
+                  np.float32(scene.bump.scale), np.float32(mpu), np.float32(mpv), nm)
+        dm.extras[key] = nm
+    return nm
+
+
+def emboss_passes(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: Frame, offset, out, weight,
+                  ev: Events) -> list[str]:
+    """The seed's recipe for one sample offset; returns the names of the passes run.
+
+    Without a height map (or with scale 0) only the Gouraud pass runs: the bump
+    passes would add exactly zero.
+    """
+    defines = common_defines(scene)
+    n = frame.width * frame.height
+    acc = frame.get(rt, "accum", 4 * n)
+    frames = tangent_frames(rt, dm)
+    bumped = tex is not None and scene.bump.scale != 0.0
+    eps = scene.shift * mean_texel(dm.mesh, tex.width, tex.height) if bumped else 0.0
+    bumped = bumped and eps > 0
+    shifts = shift_coords(rt, scene, dm, frames, eps, frame, ev)
+    common = (frame.vis, frame.edges, frame.local_edges, dm.faces, dm.uvs, np.int32(frame.width),
+              np.int32(frame.height), np.float32(offset[0]), np.float32(offset[1]))
+    passes = []
+    if bumped:
+        w = np.float32(scene.bump.scale / eps)
+        hw, hh = np.int32(tex.width), np.int32(tex.height)
+        ev.add("pass1 height", rt.launch(rt.kernel("emboss.cl", "emboss_height", defines), n, *common,
+                                         dm.tri_pu, tex.buf, hw, hh, w, acc))
+        ev.add("pass2 shifted", rt.launch(rt.kernel("emboss.cl", "emboss_shifted", defines), n, *common,
+                                          dm.tri_pu, shifts, tex.buf, hw, hh, -w, acc))
+        passes += ["height F(s,t) [load]", "shifted F(s+ds,t+dt) [accum -]"]
+    else:
+        ev.add("accum", rt.launch(rt.kernel("accum.cl", "accum_clear"), n, acc, np.int32(n)))
+    ev.add("pass3 diffuse", rt.launch(rt.kernel("emboss.cl", "emboss_diffuse", defines), n, *common, shifts, acc))
+    passes.append("Gouraud diffuse L_z [accum +]")
+    if bumped and scene.normalize:
+        nm = derived_normal_map(rt, scene, dm, tex)
+        ev.add("pass4 normalize", rt.launch(rt.kernel("emboss.cl", "emboss_normalize", defines), n, *common,
+                                            dm.tri_pu, nm, np.int32(tex.width), np.int32(tex.height), acc))
+        passes.append("1/|N'| [mult]")
+    ev.add("return", rt.launch(rt.kernel("emboss.cl", "emboss_return", defines), n, frame.vis, acc, np.int32(n),
+                               np.float32(scene.albedo), np.float32(scene.ambient),
+                               np.float32(scene.light.intensity), np.float32(scene.background),
+                               np.float32(weight), out))
+    passes.append("return")
+    return passes
+
+
+def shade_normalmap(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: Frame, offset, out, weight,
+                    ev: Events) -> list[str]:
+    """Normal map: one pass, the interpolated tangent-space light dotted with the
+    fetched normal. Without a height map the normal is (0, 0, 1): Lambert of L_z."""
+    frames = tangent_frames(rt, dm)
+    lights = frame.get(rt, "tangent_lights", 16 * dm.n_vertices)
+    ev.add("light", rt.launch(rt.kernel("tangent.cl", "tangent_light"), dm.n_vertices, dm.pos, dm.normals,
+                              frames.tangents, frames.bitangents, np.int32(dm.n_vertices),
+                              light_vector(scene, dm), lights))
+    if tex is not None:
+        nm, hw, hh, flags = derived_normal_map(rt, scene, dm, tex), tex.width, tex.height, dm.tri_pu
+    else:  # one texel (0, 0, 1), and no triangle marked degenerate
+        nm = frame.get(rt, "flat_normal", 16)
+        rt.cl.enqueue_copy(rt.queue, nm, np.array([0, 0, 1, 1], np.float32))
+        hw = hh = 1
+        flags = frame.get(rt, "no_flags", 16 * max(1, dm.n_faces))
+        rt.cl.enqueue_fill_buffer(rt.queue, flags, np.float32(0), 0, 16 * max(1, dm.n_faces))
+    k = rt.kernel("normalmap.cl", "shade_normalmap", common_defines(scene))
+    n = frame.width * frame.height
+    ev.add("shade", rt.launch(k, n, frame.vis, frame.edges, frame.local_edges, dm.faces, dm.uvs, flags, lights, nm,
+                              np.int32(hw), np.int32(hh), np.int32(frame.width), np.int32(frame.height),
+                              np.float32(offset[0]), np.float32(offset[1]), np.float32(scene.albedo),
+                              np.float32(scene.ambient), np.float32(scene.light.intensity),
+                              np.float32(scene.background), np.float32(weight), out))
+    return ["normal map"]

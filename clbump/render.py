@@ -132,7 +132,8 @@ class Renderer:
         """Render a scene; see :func:`clbump.render`."""
         host = {}
         t0 = time.perf_counter()
-        bumped = scene.bump is not None or height_map is not None
+        # P_u, P_v per triangle: blinn's perturbation, and the UV-degenerate flags of the others
+        bumped = scene.bump is not None or height_map is not None or scene.method != "blinn"
         dm = self.device_mesh(mesh, bumped) if mesh is not None else self.mesh_for(scene, bumped)
         tex = None
         if height_map is not None:
@@ -206,8 +207,12 @@ class Renderer:
             if scene.method == "blinn":
                 P.shade_blinn(rt, scene, dm, tex, frame, offset, out, 1.0 / (k * k), ev)
                 passes = ["blinn"]
+            elif scene.method == "emboss":
+                passes = P.emboss_passes(rt, scene, dm, tex, frame, offset, out, 1.0 / (k * k), ev)
             else:
-                raise NotImplementedError(f"method {scene.method!r} is not implemented yet")
+                passes = P.shade_normalmap(rt, scene, dm, tex, frame, offset, out, 1.0 / (k * k), ev)
+        if scene.method != "blinn":
+            frameless = P.tangent_frames(rt, dm).frameless
         return out, passes, frameless
 
 

@@ -81,14 +81,26 @@ inline float texel(__global const float *h, int W, int H, int x, int y) {
     return h[wrap_texel(y, H) * W + wrap_texel(x, W)];
 }
 
-/* Bilinear height at (u, v). */
-inline float height_at(__global const float *h, int W, int H, float2 uv) {
+/* Bilinear value of a scalar texture (the height map, or one derived from it) at (u, v). */
+inline float sample_bilinear(__global const float *h, int W, int H, float2 uv) {
     float2 t = texel_position(uv, W, H);
     float x0f = FLOOR(t.x), y0f = FLOOR(t.y);
     float fx = t.x - x0f, fy = t.y - y0f;
     int x0 = (int)x0f, y0 = (int)y0f;
     float top = texel(h, W, H, x0, y0) * (1.0f - fx) + texel(h, W, H, x0 + 1, y0) * fx;
     float bot = texel(h, W, H, x0, y0 + 1) * (1.0f - fx) + texel(h, W, H, x0 + 1, y0 + 1) * fx;
+    return top * (1.0f - fy) + bot * fy;
+}
+
+/* Bilinear value of a float4 texture (a derived normal map) at (u, v). */
+inline float4 sample_bilinear4(__global const float4 *tex, int W, int H, float2 uv) {
+    float2 t = texel_position(uv, W, H);
+    float x0f = FLOOR(t.x), y0f = FLOOR(t.y);
+    float fx = t.x - x0f, fy = t.y - y0f;
+    int x0 = (int)x0f, y0 = (int)y0f;
+    int xa = wrap_texel(x0, W), xb = wrap_texel(x0 + 1, W), ya = wrap_texel(y0, H) * W, yb = wrap_texel(y0 + 1, H) * W;
+    float4 top = tex[ya + xa] * (1.0f - fx) + tex[ya + xb] * fx;
+    float4 bot = tex[yb + xa] * (1.0f - fx) + tex[yb + xb] * fx;
     return top * (1.0f - fy) + bot * fy;
 }
 
@@ -135,6 +147,27 @@ inline float3 barycentrics(float3 E) {
     float inv = 1.0f / (E.x + E.y + E.z);
     return E * inv;
 }
+
+/* The visible surface at pixel i: triangle, corners, barycentrics, side. */
+typedef struct {
+    uint t;      /* triangle index */
+    int4 f;      /* its vertex indices */
+    float3 b;    /* perspective-correct barycentrics */
+    float side;  /* +1 front face, -1 back face (SCENE.md: n is negated on back faces) */
+} Hit;
+
+inline bool visible_hit(__global const ulong *vis, __global const float4 *edges, __global const float4 *local_edges,
+                        __global const int4 *faces, int i, int width, float ox, float oy, Hit *hit) {
+    ulong key = vis[i];
+    if (key == NO_TRIANGLE) return false;
+    hit->t = (uint)key;
+    hit->f = faces[hit->t];
+    hit->b = barycentrics(edge_values(local_edges, hit->t, (float)(i % width) + ox, (float)(i / width) + oy));
+    hit->side = edges[3 * hit->t].w;
+    return true;
+}
+
+#define INTERP(a, h) ((a)[(h).f.x] * (h).b.x + (a)[(h).f.y] * (h).b.y + (a)[(h).f.z] * (h).b.z)
 
 /* Shading value of the contract: albedo (ambient + intensity max(0, n.L)), in [0, 1]. */
 inline float shade_value(float ndotl, float albedo, float ambient, float intensity) {

@@ -39,22 +39,18 @@ __kernel void shade_blinn(__global const ulong *vis, __global const float4 *edge
                           float weight, __global float *out) {
     int i = get_global_id(0);
     if (i >= width * height) return;
-    ulong key = vis[i];
-    if (key == NO_TRIANGLE) {
+    Hit hit;
+    if (!visible_hit(vis, edges, local_edges, faces, i, width, ox, oy, &hit)) {
         put_pixel(out, i, background, weight);
         return;
     }
-    uint t = (uint)key;
-    int4 f = faces[t];
-    float3 b = barycentrics(edge_values(local_edges, t, (float)(i % width) + ox, (float)(i / width) + oy));
-    float3 N = shading_normal(b, normals[f.x].xyz, normals[f.y].xyz, normals[f.z].xyz, pos, f);
-    float3 P = pos[f.x].xyz * b.x + pos[f.y].xyz * b.y + pos[f.z].xyz * b.z;
+    float3 N = shading_normal(hit.b, normals[hit.f.x].xyz, normals[hit.f.y].xyz, normals[hit.f.z].xyz, pos, hit.f);
+    float3 P = INTERP(pos, hit).xyz;
     float3 n = N;
 #ifdef HAS_BUMP
-    float4 pu = tri_pu[t], pv = tri_pv[t];
+    float4 pu = tri_pu[hit.t], pv = tri_pv[hit.t];
     if (pu.w == 0.0f) { /* P_u, P_v exist: the triangle's UV area is not (near) zero */
-        float2 uv = uvs[f.x] * b.x + uvs[f.y] * b.y + uvs[f.z] * b.z;
-        float2 F = height_gradient(hmap, hw, hh, uv) * bump_scale; /* (F_u, F_v) */
+        float2 F = height_gradient(hmap, hw, hh, INTERP(uvs, hit)) * bump_scale; /* (F_u, F_v) */
         float3 Pu = pu.xyz, Pv = pv.xyz;
         float sigma = dot3(cross3(Pu, Pv), N) < 0.0f ? -1.0f : 1.0f; /* -1 where UVs are mirrored */
         /* Blinn 1978 with the shading normal:
@@ -64,7 +60,6 @@ __kernel void shade_blinn(__global const ulong *vis, __global const float4 *edge
         n = unit3(Np);
     }
 #endif
-    float front = edges[3 * t].w; /* +1 front face, -1 back face: n negated */
-    float ndotl = dot3(n, light_vector(light, P)) * front;
+    float ndotl = dot3(n, light_vector(light, P)) * hit.side;
     put_pixel(out, i, shade_value(ndotl, albedo, ambient, intensity), weight);
 }

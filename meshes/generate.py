@@ -24,7 +24,8 @@ def main() -> None:
         "torus.obj": shapes.torus(),
     }
     images = {
-        "bricks.png": heightmaps.bricks(512, 512),
+        # world-square texels on the cylinder (1024:320 ~ 2 pi : 2), bricks 2:1, bevel slopes ~0.5
+        "bricks.png": heightmaps.bricks(1024, 320, rows=10, columns=16, mortar=0.08, bevel=0.2),
         "dimples.png": heightmaps.dimples(512, 512),
         "ramp_u.png": heightmaps.ramp(64, 64, axis="u"),
         "ramp_v.png": heightmaps.ramp(64, 64, axis="v"),

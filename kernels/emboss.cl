@@ -1,0 +1,97 @@
+/* emboss.cl: the seed's render-shift-subtract passes, in image space, into an
+ * accumulation buffer (Peercy et al. 1997; OpenGL advanced course notes 1998).
+ *
+ * Per visible pixel, with side = +1 on front faces and -1 on back faces:
+ *   pass 1  GL_LOAD   acc  =  side F(s, t) / eps
+ *   pass 2  GL_ACCUM  acc += -side F(s + ds, t + dt) / eps
+ *   pass 3  GL_ACCUM  acc +=  side L_z            (Gouraud: per-vertex N.L, interpolated)
+ *  (pass 4  GL_MULT   acc *=  1 / |N'|(s, t)      --normalize, the course notes' cure)
+ *   return            image = albedo (ambient + intensity max(0, acc)), background elsewhere
+ *
+ * Why these weights (SCENE.md, "Emboss"): with (ds, dt) = eps (L_x / |P_u|, L_y / |P_v|),
+ * F(s + ds, t + dt) = F + F_u ds + F_v dt + O(eps^2), so
+ *   (F(s, t) - F(s + ds, t + dt)) / eps = -(F_u / |P_u|) L_x - (F_v / |P_v|) L_y + O(eps),
+ * and acc -> L_z - (F_u / |P_u|) L_x - (F_v / |P_v|) L_y: Blinn's N'.L to first order in
+ * the slopes (|N'| taken as 1), as eps -> 0. On a back face the whole sum is negated,
+ * like Blinn's n there.
+ *
+ * float32: F / eps is ~ scale / texel (~3 on the default scene) and the two passes
+ * cancel to the bump term; the accumulator keeps ~1e-7 of that, far below the 8-bit
+ * output's 4e-3 (the seed's glAccum buffer had 16 bits).
+ *
+ * Options: -DWRAP_CLAMP, -DOUT_ACCUM (supersampling), as in shade.cl.
+ */
+#include "clbump.h"
+
+#define EMBOSS_ARGS                                                                              \
+    __global const ulong *vis, __global const float4 *edges, __global const float4 *local_edges, \
+        __global const int4 *faces, __global const float2 *uvs, int width, int height, float ox, float oy
+
+/* Shift of vertex v as seen from `side`: zero where the light is below the visible
+ * side of the surface at that vertex (L_z <= 0 seen from the front, >= 0 from the back). */
+inline float2 visible_shift(__global const float4 *shifts, int v, float side) {
+    float4 s = shifts[v];
+    return s.z * side > 0.0f ? s.xy : (float2)(0.0f, 0.0f);
+}
+
+/* Triangles with (near) zero UV area have no P_u, P_v: like blinn's n = N^ there, they
+ * get no bump term (their texture coordinates do not move across them, but a shift
+ * would still read another height). tri_pu.w is the host's degenerate flag. */
+inline bool has_bump(__global const float4 *tri_pu, uint t) { return tri_pu[t].w == 0.0f; }
+
+/* Pass 1, GL_LOAD: acc = side F(s, t) / eps, with weight = scale / eps. */
+__kernel void emboss_height(EMBOSS_ARGS, __global const float4 *tri_pu, __global const float *hmap, int hw, int hh,
+                            float weight, __global float *acc) {
+    int i = get_global_id(0);
+    if (i >= width * height) return;
+    Hit hit;
+    if (!visible_hit(vis, edges, local_edges, faces, i, width, ox, oy, &hit) || !has_bump(tri_pu, hit.t)) {
+        acc[i] = 0.0f;
+        return;
+    }
+    acc[i] = hit.side * weight * sample_bilinear(hmap, hw, hh, INTERP(uvs, hit));
+}
+
+/* Pass 2, GL_ACCUM with weight -scale / eps: the height at the shifted coordinates,
+ * the per-vertex shifts interpolated like texture coordinates. */
+__kernel void emboss_shifted(EMBOSS_ARGS, __global const float4 *tri_pu, __global const float4 *shifts,
+                             __global const float *hmap, int hw, int hh, float weight, __global float *acc) {
+    int i = get_global_id(0);
+    if (i >= width * height) return;
+    Hit hit;
+    if (!visible_hit(vis, edges, local_edges, faces, i, width, ox, oy, &hit) || !has_bump(tri_pu, hit.t)) return;
+    float2 shift = visible_shift(shifts, hit.f.x, hit.side) * hit.b.x + visible_shift(shifts, hit.f.y, hit.side) * hit.b.y
+                 + visible_shift(shifts, hit.f.z, hit.side) * hit.b.z;
+    float F = sample_bilinear(hmap, hw, hh, INTERP(uvs, hit) + shift);
+    accum_add((volatile __global float *)acc, i, hit.side * weight * F);
+}
+
+/* Pass 3, GL_ACCUM with weight 1: Gouraud diffuse, per-vertex L_z = N.L interpolated. */
+__kernel void emboss_diffuse(EMBOSS_ARGS, __global const float4 *shifts, __global float *acc) {
+    int i = get_global_id(0);
+    if (i >= width * height) return;
+    Hit hit;
+    if (!visible_hit(vis, edges, local_edges, faces, i, width, ox, oy, &hit)) return;
+    float Lz = shifts[hit.f.x].z * hit.b.x + shifts[hit.f.y].z * hit.b.y + shifts[hit.f.z].z * hit.b.z;
+    accum_add((volatile __global float *)acc, i, hit.side * Lz);
+}
+
+/* Pass 4 (--normalize), GL_MULT by a texture: acc *= 1 / |N'|, with |N'| derived from
+ * h and the mesh's mean |P_u|, |P_v|: the .w of the derived normal map (normalmap.cl). */
+__kernel void emboss_normalize(EMBOSS_ARGS, __global const float4 *tri_pu, __global const float4 *normal_map, int hw,
+                               int hh, __global float *acc) {
+    int i = get_global_id(0);
+    if (i >= width * height) return;
+    Hit hit;
+    if (!visible_hit(vis, edges, local_edges, faces, i, width, ox, oy, &hit) || !has_bump(tri_pu, hit.t)) return;
+    acc[i] = acc[i] * sample_bilinear4(normal_map, hw, hh, INTERP(uvs, hit)).w;
+}
+
+/* GL_RETURN, then the contract's shading of the accumulated N.L. */
+__kernel void emboss_return(__global const ulong *vis, __global const float *acc, int n, float albedo, float ambient,
+                            float intensity, float background, float weight, __global float *out) {
+    int i = get_global_id(0);
+    if (i >= n) return;
+    float value = vis[i] == NO_TRIANGLE ? background : shade_value(acc[i], albedo, ambient, intensity);
+    put_pixel(out, i, value, weight);
+}

@@ -1,0 +1,46 @@
+/* normalmap.cl: Peercy et al. 1997's other texture method, a tangent-space normal map.
+ *
+ * derive_normal_map runs once per (height map, mesh): at each texel centre,
+ *   n = (-F_u / |P_u|, -F_v / |P_v|, 1) / |N'|,  |N'| = sqrt(1 + (F_u/|P_u|)^2 + (F_v/|P_v|)^2),
+ * with the mesh's mean |P_u|, |P_v|: Blinn's N' in the tangent frame (T, B, N) when
+ * P_u is along T and P_v along B (SCENE.md, "Normal map"). The texture stores
+ * (n, 1/|N'|); emboss --normalize reads the .w.
+ * Texel centres sit on the bilinear's nodes, so the contract's central differences
+ * there are (h[x+1] - h[x-1]) W / 2 exactly.
+ *
+ * shade_normalmap is the one pass: the interpolated tangent-space light, normalised,
+ * dotted with the fetched (bilinear, renormalised) normal.
+ */
+#include "clbump.h"
+
+__kernel void derive_normal_map(__global const float *hmap, int hw, int hh, float bump_scale, float mean_pu,
+                                float mean_pv, __global float4 *normal_map) {
+    int i = get_global_id(0);
+    if (i >= hw * hh) return;
+    int x = i % hw, y = i / hw;
+    float Fu = (texel(hmap, hw, hh, x + 1, y) - texel(hmap, hw, hh, x - 1, y)) * (0.5f * (float)hw) * bump_scale;
+    float Fv = (texel(hmap, hw, hh, x, y - 1) - texel(hmap, hw, hh, x, y + 1)) * (0.5f * (float)hh) * bump_scale;
+    float3 N = (float3)(-Fu / mean_pu, -Fv / mean_pv, 1.0f);
+    float inv = 1.0f / SQRT(dot3(N, N));
+    normal_map[i] = (float4)(N * inv, inv);
+}
+
+__kernel void shade_normalmap(__global const ulong *vis, __global const float4 *edges,
+                              __global const float4 *local_edges, __global const int4 *faces,
+                              __global const float2 *uvs, __global const float4 *tri_pu,
+                              __global const float4 *lights, __global const float4 *normal_map, int hw, int hh,
+                              int width, int height, float ox, float oy, float albedo, float ambient,
+                              float intensity, float background, float weight, __global float *out) {
+    int i = get_global_id(0);
+    if (i >= width * height) return;
+    Hit hit;
+    if (!visible_hit(vis, edges, local_edges, faces, i, width, ox, oy, &hit)) {
+        put_pixel(out, i, background, weight);
+        return;
+    }
+    float3 L = unit3(INTERP(lights, hit).xyz);
+    /* UV-degenerate triangles: no P_u, P_v, so no bump (n = N, as blinn) */
+    float3 n = tri_pu[hit.t].w == 0.0f ? unit3(sample_bilinear4(normal_map, hw, hh, INTERP(uvs, hit)).xyz)
+                                       : (float3)(0.0f, 0.0f, 1.0f);
+    put_pixel(out, i, shade_value(dot3(n, L) * hit.side, albedo, ambient, intensity), weight);
+}
