@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .camera import NEAR_FRACTION, pixel_projection
-from .geometry import triangle_derivatives
+from .geometry import mean_derivative_lengths, mean_texel, triangle_derivatives
 from .mesh import Mesh
 from .runtime import Runtime, event_ms, get_runtime
 
@@ -251,26 +251,11 @@ def read_frames(rt: Runtime, frames: TangentFrames, nv: int):
     return T[:, :3], T[:, 3], B[:, :3], L
 
 
-def mean_texel(mesh: Mesh, width: int, height: int) -> float:
-    """The mesh's mean texel size in world units (SCENE.md, "Emboss", step 2): the
-    area-weighted mean over triangles of sqrt(|P_u| / W * |P_v| / H)."""
-    pu, pv, degenerate = triangle_derivatives(mesh.positions, mesh.uvs, mesh.faces)
-    p = mesh.positions[mesh.faces]
-    area = 0.5 * np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1)
-    area = np.where(degenerate, 0.0, area)
-    texel = np.sqrt(np.linalg.norm(pu, axis=1) / width * np.linalg.norm(pv, axis=1) / height)
-    return float((area * texel).sum() / area.sum()) if area.sum() > 0 else 0.0
-
-
-def mean_derivative_lengths(mesh: Mesh) -> tuple[float, float]:
-    """Area-weighted mean |P_u| and |P_v| over the UV-regular triangles."""
-    pu, pv, degenerate = triangle_derivatives(mesh.positions, mesh.uvs, mesh.faces)
-    p = mesh.positions[mesh.faces]
-    area = np.where(degenerate, 0.0, 0.5 * np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1))
-    if area.sum() <= 0:
-        return 1.0, 1.0
-    return (float((area * np.linalg.norm(pu, axis=1)).sum() / area.sum()),
-            float((area * np.linalg.norm(pv, axis=1)).sum() / area.sum()))
+def cached_mean_texel(dm: DeviceMesh, tex: HeightTexture) -> float:
+    key = ("texel", tex.width, tex.height)
+    if key not in dm.extras:
+        dm.extras[key] = mean_texel(dm.mesh, tex.width, tex.height)
+    return dm.extras[key]
 
 
 def shift_coords(rt, scene, dm: DeviceMesh, frames: TangentFrames, eps: float, frame: Frame, ev: Events):
@@ -288,7 +273,8 @@ def derived_normal_map(rt, scene, dm: DeviceMesh, tex: HeightTexture):
     key = ("normal_map", id(tex), scene.bump.scale, scene.bump.wrap)
     nm = dm.extras.get(key)
     if nm is None:
-        mpu, mpv = mean_derivative_lengths(dm.mesh)
+        mpu, mpv = dm.extras.get("mean_lengths") or mean_derivative_lengths(dm.mesh)
+        dm.extras["mean_lengths"] = (mpu, mpv)
         nm = rt.buffer(16 * tex.width * tex.height)
         k = rt.kernel("normalmap.cl", "derive_normal_map", {"WRAP_CLAMP": scene.bump.wrap == "clamp"})
         rt.launch(k, tex.width * tex.height, tex.buf, np.int32(tex.width), np.int32(tex.height),
@@ -309,7 +295,7 @@ def emboss_passes(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: F
     acc = frame.get(rt, "accum", 4 * n)
     frames = tangent_frames(rt, dm)
     bumped = tex is not None and scene.bump.scale != 0.0
-    eps = scene.shift * mean_texel(dm.mesh, tex.width, tex.height) if bumped else 0.0
+    eps = scene.shift * cached_mean_texel(dm, tex) if bumped else 0.0
     bumped = bumped and eps > 0
     shifts = shift_coords(rt, scene, dm, frames, eps, frame, ev)
     common = (frame.vis, frame.edges, frame.local_edges, dm.faces, dm.uvs, np.int32(frame.width),

@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from .camera import NEAR_FRACTION, focal_pixels, view_basis
-from .geometry import triangle_derivatives
+from .geometry import mean_derivative_lengths, mean_texel, triangle_derivatives
 from .mesh import Mesh
 
 
@@ -22,12 +22,15 @@ def _wrap(i: np.ndarray, n: int, wrap: str) -> np.ndarray:
 
 
 def sample_height(h: np.ndarray, u: np.ndarray, v: np.ndarray, wrap: str = "repeat") -> np.ndarray:
-    """Bilinear height at (u, v); texel centres at x = u W - 0.5, y = (1 - v) H - 0.5."""
-    H, W = h.shape
+    """Bilinear value of texture h (H, W) or (H, W, C) at (u, v); texel centres at
+    x = u W - 0.5, y = (1 - v) H - 0.5."""
+    H, W = h.shape[:2]
     x = np.asarray(u, dtype=np.float64) * W - 0.5
     y = (1.0 - np.asarray(v, dtype=np.float64)) * H - 0.5
     x0, y0 = np.floor(x), np.floor(y)
     fx, fy = x - x0, y - y0
+    if h.ndim == 3:
+        fx, fy = fx[..., None], fy[..., None]
     x0, y0 = x0.astype(np.int64), y0.astype(np.int64)
     xa, xb = _wrap(x0, W, wrap), _wrap(x0 + 1, W, wrap)
     ya, yb = _wrap(y0, H, wrap), _wrap(y0 + 1, H, wrap)
@@ -175,3 +178,133 @@ def render_blinn(scene, mesh: Mesh, h: np.ndarray | None = None, return_hits: bo
     value = np.where(hit, shade(scene, ndotl), scene.background)
     image = value.mean(axis=0)
     return (image, tri, bary) if return_hits else image
+
+
+# -- Emboss --------------------------------------------------------------------------
+
+def tangent_frames(mesh: Mesh):
+    """Per-vertex tangent frames (SCENE.md, "Emboss", step 1), float64.
+
+    Each UV-regular triangle adds unit P_u, unit P_v and their lengths into its
+    vertices; T is Gram-Schmidt of the P_u sum against N, B = sign (N x T) with
+    sign = +1 when B agrees with the P_v sum, -1 where UVs are mirrored.
+
+    Returns
+    -------
+    T, B : (V, 3) float64
+    sign : (V,) float64
+    lengths : (V, 2) float64
+        Mean |P_u|, |P_v| over the vertex's triangles (0 where it has none).
+    frameless : (V,) bool
+        No usable tangent: the frame comes from N alone (Duff et al. 2017).
+    """
+    pu, pv, degenerate = triangle_derivatives(mesh.positions, mesh.uvs, mesh.faces)
+    lu, lv = np.linalg.norm(pu, axis=1), np.linalg.norm(pv, axis=1)
+    ok = ~degenerate & (lu > 0) & (lv > 0)
+    nv = mesh.n_vertices
+    sums = np.zeros((nv, 9))
+    contrib = np.concatenate([pu / np.where(ok, lu, 1)[:, None], pv / np.where(ok, lv, 1)[:, None],
+                              lu[:, None], lv[:, None], np.ones((len(pu), 1))], axis=1)[ok]
+    for k in range(3):
+        np.add.at(sums, mesh.faces[ok, k], contrib)
+    N = mesh.normals
+    Ts, Bs, count = sums[:, 0:3], sums[:, 3:6], sums[:, 8]
+    T = Ts - N * np.einsum("ij,ij->i", N, Ts)[:, None]
+    tlen = np.linalg.norm(T, axis=1)
+    framed = (count > 0) & (tlen > 1e-4 * count)
+    T = T / np.where(framed, tlen, 1.0)[:, None]
+    B = np.cross(N, T)
+    sign = np.where(np.einsum("ij,ij->i", B, Bs) < 0, -1.0, 1.0)
+    sign = np.where(framed, sign, 1.0)
+    B = B * sign[:, None]
+    # frames from the normal alone
+    s = np.where(N[:, 2] >= 0, 1.0, -1.0)
+    a = -1.0 / (s + N[:, 2])
+    b = N[:, 0] * N[:, 1] * a
+    T0 = np.stack([1 + s * N[:, 0] ** 2 * a, s * b, -s * N[:, 0]], axis=1)
+    B0 = np.stack([b, s + N[:, 1] ** 2 * a, -N[:, 1]], axis=1)
+    T = np.where(framed[:, None], T, T0)
+    B = np.where(framed[:, None], B, B0)
+    lengths = sums[:, 6:8] / np.where(count > 0, count, 1.0)[:, None]
+    return T, B, sign, lengths, ~framed
+
+
+def tangent_space_light(scene, mesh: Mesh, T, B) -> np.ndarray:
+    """(V, 3): the unit light vector at each vertex in its frame, (L.T, L.B, L.N)."""
+    L = light_vectors(scene, mesh.positions)
+    return np.stack([np.einsum("ij,ij->i", L, T), np.einsum("ij,ij->i", L, B),
+                     np.einsum("ij,ij->i", L, mesh.normals)], axis=1)
+
+
+def derived_normal_map(h: np.ndarray, mesh: Mesh, scale: float, wrap: str) -> np.ndarray:
+    """(H, W, 4): unit (-F_u/|P_u|, -F_v/|P_v|, 1) at texel centres, and 1/|N'|, with the
+    mesh's mean |P_u|, |P_v| (SCENE.md, "Normal map")."""
+    H, W = h.shape
+    y, x = np.mgrid[0:H, 0:W]
+    h = h.astype(np.float64)
+    Fu = (h[y, _wrap(x + 1, W, wrap)] - h[y, _wrap(x - 1, W, wrap)]) * W / 2 * scale
+    Fv = (h[_wrap(y - 1, H, wrap), x] - h[_wrap(y + 1, H, wrap), x]) * H / 2 * scale
+    mpu, mpv = mean_derivative_lengths(mesh)
+    N = np.stack([-Fu / mpu, -Fv / mpv, np.ones_like(Fu)], axis=-1)
+    norm = np.linalg.norm(N, axis=-1, keepdims=True)
+    return np.concatenate([N / norm, 1.0 / norm], axis=-1)
+
+
+def render_emboss(scene, mesh: Mesh, h: np.ndarray | None = None) -> np.ndarray:
+    """Reference emboss image (SCENE.md, "Emboss", steps 1-5), (H, W) float64."""
+    cam = scene.camera
+    tri, bary = visibility(mesh, cam, sample_points(cam.width, cam.height, scene.samples))
+    hit = tri >= 0
+    t = np.where(hit, tri, 0)
+    side = np.where(front_facing(mesh, cam.eye)[t], 1.0, -1.0)
+    T, B, _, lengths, _ = tangent_frames(mesh)
+    Lt = tangent_space_light(scene, mesh, T, B)
+    Lz = interpolate(Lt[:, 2:3], mesh.faces, t, bary)[..., 0]
+    ndotl = side * Lz  # pass 3, Gouraud
+    if h is not None and scene.bump.scale != 0:
+        eps = scene.shift * mean_texel(mesh, h.shape[1], h.shape[0])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            shift = np.where(lengths > 0, eps * Lt[:, :2] / lengths, 0.0)  # (ds, dt) per vertex
+        # the shift of each corner as seen from this sample's side: zero where the light is below
+        corner_Lz = Lt[:, 2][mesh.faces[t]]  # (..., 3)
+        visible = (corner_Lz * side[..., None]) > 0
+        corner_shift = np.where(visible[..., None], shift[mesh.faces[t]], 0.0)
+        st = interpolate(mesh.uvs, mesh.faces, t, bary)
+        dst = np.einsum("...i,...ic->...c", bary, corner_shift)
+        F1 = scene.bump.scale * sample_height(h, st[..., 0], st[..., 1], scene.bump.wrap)
+        F2 = scene.bump.scale * sample_height(h, st[..., 0] + dst[..., 0], st[..., 1] + dst[..., 1], scene.bump.wrap)
+        _, _, degenerate = triangle_derivatives(mesh.positions, mesh.uvs, mesh.faces)
+        bump = np.where(degenerate[t], 0.0, side * (F1 - F2) / eps)
+        ndotl = ndotl + bump
+        if scene.normalize:
+            nm = derived_normal_map(h, mesh, scene.bump.scale, scene.bump.wrap)
+            inv_norm = sample_height(nm, st[..., 0], st[..., 1], scene.bump.wrap)[..., 3]
+            ndotl = np.where(degenerate[t], ndotl, ndotl * inv_norm)
+    value = np.where(hit, shade(scene, ndotl), scene.background)
+    return value.mean(axis=0)
+
+
+def render_normalmap(scene, mesh: Mesh, h: np.ndarray | None = None) -> np.ndarray:
+    """Reference normal-map image (SCENE.md, "Normal map"), (H, W) float64."""
+    cam = scene.camera
+    tri, bary = visibility(mesh, cam, sample_points(cam.width, cam.height, scene.samples))
+    hit = tri >= 0
+    t = np.where(hit, tri, 0)
+    side = np.where(front_facing(mesh, cam.eye)[t], 1.0, -1.0)
+    T, B, _, _, _ = tangent_frames(mesh)
+    L = _unit(interpolate(tangent_space_light(scene, mesh, T, B), mesh.faces, t, bary))
+    n = np.zeros(L.shape)
+    n[..., 2] = 1.0
+    if h is not None:
+        nm = derived_normal_map(h, mesh, scene.bump.scale, scene.bump.wrap)
+        st = interpolate(mesh.uvs, mesh.faces, t, bary)
+        fetched = _unit(sample_height(nm, st[..., 0], st[..., 1], scene.bump.wrap)[..., :3])
+        _, _, degenerate = triangle_derivatives(mesh.positions, mesh.uvs, mesh.faces)
+        n = np.where(degenerate[t][..., None], n, fetched)
+    ndotl = side * np.einsum("...i,...i->...", n, L)
+    return np.where(hit, shade(scene, ndotl), scene.background).mean(axis=0)
+
+
+def render(scene, mesh: Mesh, h: np.ndarray | None = None) -> np.ndarray:
+    """The reference image of the scene's method."""
+    return {"blinn": render_blinn, "emboss": render_emboss, "normalmap": render_normalmap}[scene.method](scene, mesh, h)
