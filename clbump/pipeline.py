@@ -230,8 +230,11 @@ def tangent_frames(rt: Runtime, dm: DeviceMesh) -> TangentFrames:
     rt.cl.enqueue_fill_buffer(rt.queue, acc, np.int64(0), 0, 9 * 8 * nv)
     counts = rt.buffer(np.zeros(1, dtype=np.int32))
     frames = TangentFrames(rt.buffer(16 * nv), rt.buffer(16 * nv), rt.buffer(8 * nv), 0)
-    rt.launch(rt.kernel("tangent.cl", "triangle_tangents"), dm.n_faces, dm.faces, dm.pos, dm.uvs,
-              np.int32(dm.n_faces), len_scale, acc)
+    real = np.float64 if rt.has_fp64 else np.float32
+    pos = rt.buffer((m.positions - dm.centre).astype(real), write=False)  # for this kernel only
+    uvs = rt.buffer(m.uvs.astype(real), write=False)
+    rt.launch(rt.kernel("tangent.cl", "triangle_tangents", {"USE_FP64": rt.has_fp64}),
+              dm.n_faces, dm.faces, pos, uvs, np.int32(dm.n_faces), len_scale, acc)
     rt.launch(rt.kernel("tangent.cl", "vertex_frames"), nv, acc, dm.normals, np.int32(nv), len_scale,
               frames.tangents, frames.bitangents, frames.lengths, counts)
     n = np.empty(1, dtype=np.int32)

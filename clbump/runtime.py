@@ -60,6 +60,7 @@ class Runtime:
         self._kernels: dict[tuple[int, str], object] = {}
         self.build_seconds = 0.0
         self.checker = "oclgrind" in self.device.platform.name.lower()
+        self.has_fp64 = bool(self.device.double_fp_config)
 
     def describe(self) -> str:
         d = self.device

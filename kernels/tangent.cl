@@ -11,40 +11,52 @@
  * >= 2^-16 go in exactly, and a valence of 2^20 still fits in 63 bits. Lengths
  * are scaled by len_scale = 2^40 / (longest |P_u| or |P_v| of the mesh), so the
  * same holds for them at any scene scale.
+ *
+ * The per-triangle solve runs in REAL = double where the device has it (-DUSE_FP64;
+ * PoCL on a CPU does), from float64 positions and UVs uploaded for this one kernel:
+ * it runs once per mesh, and float32 UVs cannot hold the differences it needs (a
+ * triangle 1e-4 wide in UV near u = 0.5 keeps only 3 digits of its UV edges).
  */
 #include "clbump.h"
+#ifdef USE_FP64
+#pragma OPENCL EXTENSION cl_khr_fp64 : enable
+#define REAL double
+#else
+#define REAL float
+#endif
 
 #define FIX_DIR 1099511627776.0f /* 2^40 */
 #define ACC_STRIDE 9             /* T.xyz, B.xyz, |P_u|, |P_v|, triangles */
 #define UV_DET_EPS 1e-12f        /* as clbump.geometry.UV_DET_EPS (SCENE.md) */
 
-inline void add_fixed(volatile __global long *acc, float x, float scale) {
-    atom_add(acc, convert_long_rte(x * scale));
-}
-
-__kernel void triangle_tangents(__global const int4 *faces, __global const float4 *pos,
-                                __global const float2 *uvs, int nf, float len_scale,
-                                volatile __global long *acc) {
+__kernel void triangle_tangents(__global const int4 *faces, __global const REAL *pos, __global const REAL *uvs,
+                                int nf, float len_scale, volatile __global long *acc) {
     int t = get_global_id(0);
     if (t >= nf) return;
     int4 f = faces[t];
-    float3 dp1 = pos[f.y].xyz - pos[f.x].xyz, dp2 = pos[f.z].xyz - pos[f.x].xyz;
-    float2 d1 = uvs[f.y] - uvs[f.x], d2 = uvs[f.z] - uvs[f.x];
-    float det = d1.x * d2.y - d2.x * d1.y;
+    int a = f.x, b = f.y, c = f.z;
+    REAL dp1x = pos[3 * b] - pos[3 * a], dp1y = pos[3 * b + 1] - pos[3 * a + 1], dp1z = pos[3 * b + 2] - pos[3 * a + 2];
+    REAL dp2x = pos[3 * c] - pos[3 * a], dp2y = pos[3 * c + 1] - pos[3 * a + 1], dp2z = pos[3 * c + 2] - pos[3 * a + 2];
+    REAL d1u = uvs[2 * b] - uvs[2 * a], d1v = uvs[2 * b + 1] - uvs[2 * a + 1];
+    REAL d2u = uvs[2 * c] - uvs[2 * a], d2v = uvs[2 * c + 1] - uvs[2 * a + 1];
+    REAL det = d1u * d2v - d2u * d1v;
     if (!(det > UV_DET_EPS || det < -UV_DET_EPS)) return; /* no P_u, P_v: contributes nothing */
-    float inv = 1.0f / det;
-    float3 Pu = (dp1 * d2.y - dp2 * d1.y) * inv;
-    float3 Pv = (dp2 * d1.x - dp1 * d2.x) * inv;
-    float lu = SQRT(dot3(Pu, Pu)), lv = SQRT(dot3(Pv, Pv));
-    if (!(lu > 0.0f && lv > 0.0f) || !isfinite(lu) || !isfinite(lv)) return; /* zero 3D area */
-    float3 tu = Pu * (1.0f / lu), tv = Pv * (1.0f / lv);
-    int vs[3] = {f.x, f.y, f.z};
+    REAL inv = 1.0 / det;
+    /* [dp1 dp2] = [P_u P_v] [[d1u d2u] [d1v d2v]] */
+    REAL pux = (dp1x * d2v - dp2x * d1v) * inv, puy = (dp1y * d2v - dp2y * d1v) * inv, puz = (dp1z * d2v - dp2z * d1v) * inv;
+    REAL pvx = (dp2x * d1u - dp1x * d2u) * inv, pvy = (dp2y * d1u - dp1y * d2u) * inv, pvz = (dp2z * d1u - dp1z * d2u) * inv;
+    REAL lu = sqrt(pux * pux + puy * puy + puz * puz), lv = sqrt(pvx * pvx + pvy * pvy + pvz * pvz);
+    if (!(lu > 0.0 && lv > 0.0) || !isfinite(lu) || !isfinite(lv)) return; /* zero 3D area */
+    /* fixed point straight from REAL: convert_long_rte(x * 2^40) */
+    long q[8] = {convert_long_rte(pux / lu * FIX_DIR), convert_long_rte(puy / lu * FIX_DIR),
+                 convert_long_rte(puz / lu * FIX_DIR), convert_long_rte(pvx / lv * FIX_DIR),
+                 convert_long_rte(pvy / lv * FIX_DIR), convert_long_rte(pvz / lv * FIX_DIR),
+                 convert_long_rte(lu * len_scale), convert_long_rte(lv * len_scale)};
+    int vs[3] = {a, b, c};
     for (int k = 0; k < 3; ++k) {
-        volatile __global long *a = acc + (long)ACC_STRIDE * vs[k];
-        add_fixed(a + 0, tu.x, FIX_DIR); add_fixed(a + 1, tu.y, FIX_DIR); add_fixed(a + 2, tu.z, FIX_DIR);
-        add_fixed(a + 3, tv.x, FIX_DIR); add_fixed(a + 4, tv.y, FIX_DIR); add_fixed(a + 5, tv.z, FIX_DIR);
-        add_fixed(a + 6, lu, len_scale); add_fixed(a + 7, lv, len_scale);
-        atom_add(a + 8, 1L);
+        volatile __global long *p = acc + (long)ACC_STRIDE * vs[k];
+        for (int j = 0; j < 8; ++j) atom_add(p + j, q[j]);
+        atom_add(p + 8, 1L);
     }
 }
 
