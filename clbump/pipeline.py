@@ -190,8 +190,8 @@ def shade_blinn(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: Fra
     k = rt.kernel("shade.cl", "shade_blinn", defines)
     dummy = frame.get(rt, "dummy", 16)
     n = frame.width * frame.height
-    ev.add("shade", rt.launch(
-        k, n, frame.vis, frame.edges, frame.local_edges, dm.faces, dm.pos, dm.normals, dm.uvs,
+    ev.add("shade", rt.launch_image(
+        k, frame.width, frame.height, frame.vis, frame.edges, frame.local_edges, dm.faces, dm.pos, dm.normals, dm.uvs,
         dm.tri_pu or dummy, dm.tri_pv or dummy, tex.buf if tex else dummy,
         np.int32(tex.width if tex else 1), np.int32(tex.height if tex else 1),
         np.float32(scene.bump.scale if tex else 0.0),
@@ -286,47 +286,59 @@ def derived_normal_map(rt, scene, dm: DeviceMesh, tex: HeightTexture):
     return nm
 
 
+EMBOSS_PASSES = ["height F(s,t) [load]", "shifted F(s+ds,t+dt) [accum -]", "Gouraud diffuse L_z [accum +]",
+                 "1/|N'| [mult]", "return"]
+
+
 def emboss_passes(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: Frame, offset, out, weight,
-                  ev: Events) -> list[str]:
+                  ev: Events, fused: bool = True) -> list[str]:
     """The seed's recipe for one sample offset; returns the names of the passes run.
 
+    ``fused`` runs the passes in one kernel with the accumulator in a register
+    (the same floats, in the same order: the same bits as separate passes);
+    otherwise one kernel per pass into the accumulation buffer, glAccum-style.
     Without a height map (or with scale 0) only the Gouraud pass runs: the bump
     passes would add exactly zero.
     """
     defines = common_defines(scene)
     n = frame.width * frame.height
-    acc = frame.get(rt, "accum", 4 * n)
     frames = tangent_frames(rt, dm)
     bumped = tex is not None and scene.bump.scale != 0.0
     eps = scene.shift * cached_mean_texel(dm, tex) if bumped else 0.0
     bumped = bumped and eps > 0
+    normalize = bumped and scene.normalize
     shifts = shift_coords(rt, scene, dm, frames, eps, frame, ev)
+    wh = (frame.width, frame.height)
     common = (frame.vis, frame.edges, frame.local_edges, dm.faces, dm.uvs, np.int32(frame.width),
               np.int32(frame.height), np.float32(offset[0]), np.float32(offset[1]))
-    passes = []
+    dummy = frame.get(rt, "dummy", 16)
+    hmap = tex.buf if bumped else dummy
+    hw, hh = np.int32(tex.width if bumped else 1), np.int32(tex.height if bumped else 1)
+    nm = derived_normal_map(rt, scene, dm, tex) if normalize else dummy
+    w = np.float32(scene.bump.scale / eps if bumped else 0.0)
+    shading = (np.float32(scene.albedo), np.float32(scene.ambient), np.float32(scene.light.intensity),
+               np.float32(scene.background), np.float32(weight), out)
+    passes = (EMBOSS_PASSES[:2] if bumped else []) + [EMBOSS_PASSES[2]] + ([EMBOSS_PASSES[3]] if normalize else [])
+    if fused:
+        k = rt.kernel("emboss.cl", "emboss_fused", dict(defines, BUMP=bumped, NORMALIZE=normalize))
+        ev.add("passes (fused)", rt.launch_image(k, *wh, *common, dm.tri_pu, shifts, hmap, nm, hw, hh, w, *shading))
+        return [p + " (fused)" for p in passes] + ["return (fused)"]
+    acc = frame.get(rt, "accum", 4 * n)
     if bumped:
-        w = np.float32(scene.bump.scale / eps)
-        hw, hh = np.int32(tex.width), np.int32(tex.height)
-        ev.add("pass1 height", rt.launch(rt.kernel("emboss.cl", "emboss_height", defines), n, *common,
-                                         dm.tri_pu, tex.buf, hw, hh, w, acc))
-        ev.add("pass2 shifted", rt.launch(rt.kernel("emboss.cl", "emboss_shifted", defines), n, *common,
-                                          dm.tri_pu, shifts, tex.buf, hw, hh, -w, acc))
-        passes += ["height F(s,t) [load]", "shifted F(s+ds,t+dt) [accum -]"]
+        ev.add("pass1 height", rt.launch_image(rt.kernel("emboss.cl", "emboss_height", defines), *wh, *common,
+                                               dm.tri_pu, hmap, hw, hh, w, acc))
+        ev.add("pass2 shifted", rt.launch_image(rt.kernel("emboss.cl", "emboss_shifted", defines), *wh, *common,
+                                                dm.tri_pu, shifts, hmap, hw, hh, -w, acc))
     else:
         ev.add("accum", rt.launch(rt.kernel("accum.cl", "accum_clear"), n, acc, np.int32(n)))
-    ev.add("pass3 diffuse", rt.launch(rt.kernel("emboss.cl", "emboss_diffuse", defines), n, *common, shifts, acc))
-    passes.append("Gouraud diffuse L_z [accum +]")
-    if bumped and scene.normalize:
-        nm = derived_normal_map(rt, scene, dm, tex)
-        ev.add("pass4 normalize", rt.launch(rt.kernel("emboss.cl", "emboss_normalize", defines), n, *common,
-                                            dm.tri_pu, nm, np.int32(tex.width), np.int32(tex.height), acc))
-        passes.append("1/|N'| [mult]")
+    ev.add("pass3 diffuse", rt.launch_image(rt.kernel("emboss.cl", "emboss_diffuse", defines), *wh, *common,
+                                            shifts, acc))
+    if normalize:
+        ev.add("pass4 normalize", rt.launch_image(rt.kernel("emboss.cl", "emboss_normalize", defines), *wh, *common,
+                                                  dm.tri_pu, nm, hw, hh, acc))
     ev.add("return", rt.launch(rt.kernel("emboss.cl", "emboss_return", defines), n, frame.vis, acc, np.int32(n),
-                               np.float32(scene.albedo), np.float32(scene.ambient),
-                               np.float32(scene.light.intensity), np.float32(scene.background),
-                               np.float32(weight), out))
-    passes.append("return")
-    return passes
+                               *shading))
+    return passes + ["return"]
 
 
 def shade_normalmap(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: Frame, offset, out, weight,
@@ -348,7 +360,8 @@ def shade_normalmap(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame:
         rt.cl.enqueue_fill_buffer(rt.queue, flags, np.float32(0), 0, 16 * max(1, dm.n_faces))
     k = rt.kernel("normalmap.cl", "shade_normalmap", common_defines(scene))
     n = frame.width * frame.height
-    ev.add("shade", rt.launch(k, n, frame.vis, frame.edges, frame.local_edges, dm.faces, dm.uvs, flags, lights, nm,
+    ev.add("shade", rt.launch_image(k, frame.width, frame.height, frame.vis, frame.edges, frame.local_edges,
+                                    dm.faces, dm.uvs, flags, lights, nm,
                               np.int32(hw), np.int32(hh), np.int32(frame.width), np.int32(frame.height),
                               np.float32(offset[0]), np.float32(offset[1]), np.float32(scene.albedo),
                               np.float32(scene.ambient), np.float32(scene.light.intensity),

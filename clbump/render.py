@@ -84,10 +84,19 @@ class Renderer:
 
     A second render of the same mesh at the same size uploads nothing but the
     light and camera (kernel arguments) and allocates nothing.
+
+    Parameters
+    ----------
+    runtime : Runtime, optional
+    fused : bool
+        emboss runs its passes in one kernel, the accumulator in a register
+        (default), or one kernel per pass into an accumulation buffer with atomic
+        adds, as glAccum does. Both give the same bits.
     """
 
-    def __init__(self, runtime: Runtime | None = None):
+    def __init__(self, runtime: Runtime | None = None, fused: bool = True):
         self.rt = runtime or get_runtime()
+        self.fused = fused  # emboss: all passes in one kernel (same bits as separate passes)
         self._meshes: dict = {}
         self._textures: dict = {}
         self._frames: dict = {}
@@ -208,7 +217,7 @@ class Renderer:
                 P.shade_blinn(rt, scene, dm, tex, frame, offset, out, 1.0 / (k * k), ev)
                 passes = ["blinn"]
             elif scene.method == "emboss":
-                passes = P.emboss_passes(rt, scene, dm, tex, frame, offset, out, 1.0 / (k * k), ev)
+                passes = P.emboss_passes(rt, scene, dm, tex, frame, offset, out, 1.0 / (k * k), ev, self.fused)
             else:
                 passes = P.shade_normalmap(rt, scene, dm, tex, frame, offset, out, 1.0 / (k * k), ev)
         if scene.method != "blinn":

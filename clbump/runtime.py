@@ -97,6 +97,12 @@ class Runtime:
             return self.cl.Buffer(self.ctx, flags | mf.COPY_HOST_PTR, hostbuf=a if a.nbytes else np.zeros(1, a.dtype))
         return self.cl.Buffer(self.ctx, flags, max(int(array_or_nbytes), 4))
 
+    def launch_image(self, kernel, width: int, height: int, *args):
+        """Enqueue an image-space kernel on a 2D grid of 8 x 8 work-groups (padded)."""
+        kernel.set_args(*args)
+        gsize = (-(-int(width) // 8) * 8, -(-int(height) // 8) * 8)
+        return self.cl.enqueue_nd_range_kernel(self.queue, kernel, gsize, (8, 8))
+
     def launch(self, kernel, n_items: int, *args):
         """Enqueue a 1-D kernel over ``n_items`` (padded to the work-group size)."""
         kernel.set_args(*args)

@@ -57,11 +57,15 @@ inline void accum_add(volatile __global float *acc, int i, float v) {
 
 /* ---- height map ----------------------------------------------------------- */
 
-/* Texel index with the scene's wrap mode (-DWRAP_CLAMP, else repeat). */
+/* Texel index with the scene's wrap mode (-DWRAP_CLAMP, else repeat). For repeat,
+ * texel_position has put x in [-0.5, n - 0.5), so the indices asked for lie in
+ * [-2, n + 2): one conditional step wraps them when n >= 4; an integer modulo (tens
+ * of cycles, and it keeps PoCL from vectorising) is left for tiny textures only. */
 inline int wrap_texel(int i, int n) {
 #ifdef WRAP_CLAMP
     return i < 0 ? 0 : (i >= n ? n - 1 : i);
 #else
+    if (n >= 4) return i < 0 ? i + n : (i >= n ? i - n : i);
     int m = i % n;
     return m < 0 ? m + n : m;
 #endif
@@ -148,7 +152,14 @@ inline float3 barycentrics(float3 E) {
     return E * inv;
 }
 
-/* The visible surface at pixel i: triangle, corners, barycentrics, side. */
+/* Image-space kernels run on a 2D grid of 8 x 8 work-groups, padded to cover the
+ * image (PoCL has no non-uniform work-groups): pixel (c, r), index i, no division. */
+#define PIXEL_OR_RETURN(width, height)                           \
+    int c = get_global_id(0), r = get_global_id(1);               \
+    if (c >= (width) || r >= (height)) return;                    \
+    int i = r * (width) + c;
+
+/* The visible surface at pixel (c, r): triangle, corners, barycentrics, side. */
 typedef struct {
     uint t;      /* triangle index */
     int4 f;      /* its vertex indices */
@@ -157,12 +168,12 @@ typedef struct {
 } Hit;
 
 inline bool visible_hit(__global const ulong *vis, __global const float4 *edges, __global const float4 *local_edges,
-                        __global const int4 *faces, int i, int width, float ox, float oy, Hit *hit) {
-    ulong key = vis[i];
+                        __global const int4 *faces, int c, int r, int width, float ox, float oy, Hit *hit) {
+    ulong key = vis[r * width + c];
     if (key == NO_TRIANGLE) return false;
     hit->t = (uint)key;
     hit->f = faces[hit->t];
-    hit->b = barycentrics(edge_values(local_edges, hit->t, (float)(i % width) + ox, (float)(i / width) + oy));
+    hit->b = barycentrics(edge_values(local_edges, hit->t, (float)c + ox, (float)r + oy));
     hit->side = edges[3 * hit->t].w;
     return true;
 }

@@ -39,52 +39,95 @@ inline float2 visible_shift(__global const float4 *shifts, int v, float side) {
  * would still read another height). tri_pu.w is the host's degenerate flag. */
 inline bool has_bump(__global const float4 *tri_pu, uint t) { return tri_pu[t].w == 0.0f; }
 
-/* Pass 1, GL_LOAD: acc = side F(s, t) / eps, with weight = scale / eps. */
-__kernel void emboss_height(EMBOSS_ARGS, __global const float4 *tri_pu, __global const float *hmap, int hw, int hh,
-                            float weight, __global float *acc) {
-    int i = get_global_id(0);
-    if (i >= width * height) return;
-    Hit hit;
-    if (!visible_hit(vis, edges, local_edges, faces, i, width, ox, oy, &hit) || !has_bump(tri_pu, hit.t)) {
-        acc[i] = 0.0f;
-        return;
-    }
-    acc[i] = hit.side * weight * sample_bilinear(hmap, hw, hh, INTERP(uvs, hit));
+/* What each pass contributes at a visible pixel (shared by the separate-pass kernels
+ * and the fused one, so the two compute the same floats in the same order). */
+
+/* pass 1: side F(s, t) / eps, with weight = scale / eps */
+inline float pass_height(Hit hit, __global const float2 *uvs, __global const float *hmap, int hw, int hh, float weight) {
+    return hit.side * weight * sample_bilinear(hmap, hw, hh, INTERP(uvs, hit));
 }
 
-/* Pass 2, GL_ACCUM with weight -scale / eps: the height at the shifted coordinates,
- * the per-vertex shifts interpolated like texture coordinates. */
-__kernel void emboss_shifted(EMBOSS_ARGS, __global const float4 *tri_pu, __global const float4 *shifts,
-                             __global const float *hmap, int hw, int hh, float weight, __global float *acc) {
-    int i = get_global_id(0);
-    if (i >= width * height) return;
-    Hit hit;
-    if (!visible_hit(vis, edges, local_edges, faces, i, width, ox, oy, &hit) || !has_bump(tri_pu, hit.t)) return;
+/* pass 2: the height at the shifted coordinates, the per-vertex shifts interpolated
+ * like texture coordinates; weight = -scale / eps */
+inline float pass_shifted(Hit hit, __global const float2 *uvs, __global const float4 *shifts,
+                          __global const float *hmap, int hw, int hh, float weight) {
     float2 shift = visible_shift(shifts, hit.f.x, hit.side) * hit.b.x + visible_shift(shifts, hit.f.y, hit.side) * hit.b.y
                  + visible_shift(shifts, hit.f.z, hit.side) * hit.b.z;
-    float F = sample_bilinear(hmap, hw, hh, INTERP(uvs, hit) + shift);
-    accum_add((volatile __global float *)acc, i, hit.side * weight * F);
+    return hit.side * weight * sample_bilinear(hmap, hw, hh, INTERP(uvs, hit) + shift);
 }
 
-/* Pass 3, GL_ACCUM with weight 1: Gouraud diffuse, per-vertex L_z = N.L interpolated. */
-__kernel void emboss_diffuse(EMBOSS_ARGS, __global const float4 *shifts, __global float *acc) {
-    int i = get_global_id(0);
-    if (i >= width * height) return;
+/* pass 3: Gouraud diffuse, per-vertex L_z = N.L interpolated */
+inline float pass_diffuse(Hit hit, __global const float4 *shifts) {
+    return hit.side * (shifts[hit.f.x].z * hit.b.x + shifts[hit.f.y].z * hit.b.y + shifts[hit.f.z].z * hit.b.z);
+}
+
+/* pass 4: 1 / |N'| from the .w of the derived normal map (normalmap.cl) */
+inline float pass_normalize(Hit hit, __global const float2 *uvs, __global const float4 *normal_map, int hw, int hh) {
+    return sample_bilinear4(normal_map, hw, hh, INTERP(uvs, hit)).w;
+}
+
+/* Pass 1, GL_LOAD: acc = side F(s, t) / eps. */
+__kernel void emboss_height(EMBOSS_ARGS, __global const float4 *tri_pu, __global const float *hmap, int hw, int hh,
+                            float weight, __global float *acc) {
+    PIXEL_OR_RETURN(width, height)
     Hit hit;
-    if (!visible_hit(vis, edges, local_edges, faces, i, width, ox, oy, &hit)) return;
-    float Lz = shifts[hit.f.x].z * hit.b.x + shifts[hit.f.y].z * hit.b.y + shifts[hit.f.z].z * hit.b.z;
-    accum_add((volatile __global float *)acc, i, hit.side * Lz);
+    bool bump = visible_hit(vis, edges, local_edges, faces, c, r, width, ox, oy, &hit) && has_bump(tri_pu, hit.t);
+    acc[i] = bump ? pass_height(hit, uvs, hmap, hw, hh, weight) : 0.0f;
 }
 
-/* Pass 4 (--normalize), GL_MULT by a texture: acc *= 1 / |N'|, with |N'| derived from
- * h and the mesh's mean |P_u|, |P_v|: the .w of the derived normal map (normalmap.cl). */
+/* Pass 2, GL_ACCUM with weight -scale / eps. */
+__kernel void emboss_shifted(EMBOSS_ARGS, __global const float4 *tri_pu, __global const float4 *shifts,
+                             __global const float *hmap, int hw, int hh, float weight, __global float *acc) {
+    PIXEL_OR_RETURN(width, height)
+    Hit hit;
+    if (!visible_hit(vis, edges, local_edges, faces, c, r, width, ox, oy, &hit) || !has_bump(tri_pu, hit.t)) return;
+    accum_add((volatile __global float *)acc, i, pass_shifted(hit, uvs, shifts, hmap, hw, hh, weight));
+}
+
+/* Pass 3, GL_ACCUM with weight 1: Gouraud diffuse. */
+__kernel void emboss_diffuse(EMBOSS_ARGS, __global const float4 *shifts, __global float *acc) {
+    PIXEL_OR_RETURN(width, height)
+    Hit hit;
+    if (!visible_hit(vis, edges, local_edges, faces, c, r, width, ox, oy, &hit)) return;
+    accum_add((volatile __global float *)acc, i, pass_diffuse(hit, shifts));
+}
+
+/* Pass 4 (--normalize), GL_MULT by a texture: acc *= 1 / |N'|. */
 __kernel void emboss_normalize(EMBOSS_ARGS, __global const float4 *tri_pu, __global const float4 *normal_map, int hw,
                                int hh, __global float *acc) {
-    int i = get_global_id(0);
-    if (i >= width * height) return;
+    PIXEL_OR_RETURN(width, height)
     Hit hit;
-    if (!visible_hit(vis, edges, local_edges, faces, i, width, ox, oy, &hit) || !has_bump(tri_pu, hit.t)) return;
-    acc[i] = acc[i] * sample_bilinear4(normal_map, hw, hh, INTERP(uvs, hit)).w;
+    if (!visible_hit(vis, edges, local_edges, faces, c, r, width, ox, oy, &hit) || !has_bump(tri_pu, hit.t)) return;
+    acc[i] = acc[i] * pass_normalize(hit, uvs, normal_map, hw, hh);
+}
+
+/* All passes in one kernel, the accumulator in a register: the same loads, adds and
+ * multiply as the separate passes, in the same order, so the same bits; what it saves
+ * is three trips through the visibility buffer and the compare-and-swap loops.
+ * -DBUMP: passes 1 and 2 (a height map and scale != 0); -DNORMALIZE: pass 4. */
+__kernel void emboss_fused(EMBOSS_ARGS, __global const float4 *tri_pu, __global const float4 *shifts,
+                           __global const float *hmap, __global const float4 *normal_map, int hw, int hh,
+                           float weight, float albedo, float ambient, float intensity, float background,
+                           float out_weight, __global float *out) {
+    PIXEL_OR_RETURN(width, height)
+    Hit hit;
+    if (!visible_hit(vis, edges, local_edges, faces, c, r, width, ox, oy, &hit)) {
+        put_pixel(out, i, background, out_weight);
+        return;
+    }
+    float acc = 0.0f;
+#ifdef BUMP
+    bool bump = has_bump(tri_pu, hit.t);
+    if (bump) {
+        acc = pass_height(hit, uvs, hmap, hw, hh, weight);                /* GL_LOAD */
+        acc = acc + pass_shifted(hit, uvs, shifts, hmap, hw, hh, -weight); /* GL_ACCUM */
+    }
+#endif
+    acc = acc + pass_diffuse(hit, shifts);                                /* GL_ACCUM */
+#if defined(BUMP) && defined(NORMALIZE)
+    if (bump) acc = acc * pass_normalize(hit, uvs, normal_map, hw, hh);   /* GL_MULT */
+#endif
+    put_pixel(out, i, shade_value(acc, albedo, ambient, intensity), out_weight); /* GL_RETURN */
 }
 
 /* GL_RETURN, then the contract's shading of the accumulated N.L. */

@@ -31,10 +31,9 @@ __kernel void shade_normalmap(__global const ulong *vis, __global const float4 *
                               __global const float4 *lights, __global const float4 *normal_map, int hw, int hh,
                               int width, int height, float ox, float oy, float albedo, float ambient,
                               float intensity, float background, float weight, __global float *out) {
-    int i = get_global_id(0);
-    if (i >= width * height) return;
+    PIXEL_OR_RETURN(width, height)
     Hit hit;
-    if (!visible_hit(vis, edges, local_edges, faces, i, width, ox, oy, &hit)) {
+    if (!visible_hit(vis, edges, local_edges, faces, c, r, width, ox, oy, &hit)) {
         put_pixel(out, i, background, weight);
         return;
     }

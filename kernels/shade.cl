@@ -37,10 +37,9 @@ __kernel void shade_blinn(__global const ulong *vis, __global const float4 *edge
                           int hw, int hh, float bump_scale, int width, int height, float ox, float oy,
                           float4 light, float albedo, float ambient, float intensity, float background,
                           float weight, __global float *out) {
-    int i = get_global_id(0);
-    if (i >= width * height) return;
+    PIXEL_OR_RETURN(width, height)
     Hit hit;
-    if (!visible_hit(vis, edges, local_edges, faces, i, width, ox, oy, &hit)) {
+    if (!visible_hit(vis, edges, local_edges, faces, c, r, width, ox, oy, &hit)) {
         put_pixel(out, i, background, weight);
         return;
     }

@@ -180,6 +180,18 @@ def test_emboss_sign_on_a_ramp(renderer, side):
     assert abs(change - expected) < 0.2 * abs(expected)
 
 
+@pytest.mark.parametrize("normalize", [False, True])
+@pytest.mark.parametrize("samples", [1, 2])
+def test_fused_passes_give_the_same_bits_as_separate_passes(renderer, normalize, samples):
+    scene = make_scene("torus.obj", "bricks.png", size=(64, 48), method="emboss", camera={"eye": [0, 3, 3]},
+                       light={"type": "point", "position": [1.0, 2.0, 0.5]},
+                       render={"samples": samples, "normalize": normalize})
+    fused, rf = renderer.render(scene)
+    separate, rs = clbump.Renderer(renderer.rt, fused=False).render(scene)
+    assert fused.tobytes() == separate.tobytes()
+    assert [p.replace(" (fused)", "") for p in rf.passes] == rs.passes
+
+
 def test_emboss_is_bitwise_repeatable(renderer):
     scene = make_scene("torus.obj", "bricks.png", size=(96, 96), method="emboss",
                        camera={"eye": [0, 3, 3]}, render={"samples": 2, "normalize": True})
@@ -198,10 +210,15 @@ def test_only_what_the_scene_needs_is_built(renderer):
     assert "frames" not in dm.extras  # no tangent frames for blinn
     emboss = make_scene("sphere.obj", None, size=(32, 32), method="emboss")
     _, report = fresh.render(emboss)
-    assert report.passes == ["Gouraud diffuse L_z [accum +]", "return"]  # no height: no bump passes
+    assert report.passes == ["Gouraud diffuse L_z [accum +] (fused)", "return (fused)"]  # no height: no bump passes
     _, report = fresh.render(make_scene("sphere.obj", "dimples.png", size=(32, 32), method="emboss"))
     assert len(report.passes) == 4
-    assert not any("normalize" in k for k in report.stage_ms)
+    assert "accum" not in frame.buffers  # the fused passes accumulate in registers
+    separate = clbump.Renderer(renderer.rt, fused=False)
+    _, report = separate.render(make_scene("sphere.obj", "dimples.png", size=(32, 32), method="emboss"))
+    assert [k for k in report.stage_ms if k.startswith("pass")] == ["pass1 height", "pass2 shifted", "pass3 diffuse"]
+    (frame,) = separate._frames.values()
+    assert "accum" in frame.buffers
     names = {key for key in renderer.rt._programs}
     assert ("shade.cl", ()) in names or any(k[0] == "shade.cl" and "-DHAS_BUMP" not in k[1] for k in names)
 
