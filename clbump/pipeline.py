@@ -93,10 +93,22 @@ class Frame:
         self.local_edges = rt.buffer(3 * 16 * n_faces)
         self.depth_planes = rt.buffer(16 * n_faces)
         self.bbox = rt.buffer(16 * n_faces)
-        self.counts = rt.buffer(12)
+        self.counts = rt.buffer(16)  # drawn, clipped, culled; bins used
         self.vis = rt.buffer(8 * n)
+        # 8 x 8 tiles and their triangle bins (raster.cl); tile_counts starts at zero and
+        # each frame's bin_fill counts it back to zero
+        self.tiles_x, self.tiles_y = -(-width // 8), -(-height // 8)
+        self.n_tiles = self.tiles_x * self.tiles_y
+        self.tile_counts = rt.buffer(np.zeros(self.n_tiles, dtype=np.int32))
+        self.tile_offsets = rt.buffer(4 * (self.n_tiles + 1))
+        self.grow_bins(rt, 2 * n_faces + self.n_tiles)
         self.image = rt.buffer(4 * n)
         self.buffers = {}  # method-specific: accumulation buffers, built when a pass needs them
+
+    def grow_bins(self, rt: Runtime, capacity: int):
+        """(Re)allocate the triangle bins for ``capacity`` (triangle, tile) pairs."""
+        self.bin_capacity = int(capacity)
+        self.bins = rt.buffer(4 * self.bin_capacity)
 
     def get(self, rt: Runtime, name: str, nbytes: int):
         buf = self.buffers.get(name)
@@ -138,22 +150,39 @@ def near_plane(dm: DeviceMesh) -> float:
 
 def setup(rt: Runtime, dm: DeviceMesh, frame: Frame, ev: Events):
     """Stage 2: edge functions, bounding boxes, facing; drawn/clipped/culled counts."""
-    rt.cl.enqueue_fill_buffer(rt.queue, frame.counts, np.int32(0), 0, 12)
+    rt.cl.enqueue_fill_buffer(rt.queue, frame.counts, np.int32(0), 0, 16)
     k = rt.kernel("raster.cl", "setup_triangles")
     ev.add("setup", rt.launch(k, dm.n_faces, dm.faces, frame.V, np.int32(dm.n_faces), np.float32(near_plane(dm)),
                               np.int32(frame.width), np.int32(frame.height), frame.edges, frame.local_edges,
                               frame.depth_planes, frame.bbox, frame.counts))
 
 
+def bin_triangles(rt: Runtime, dm: DeviceMesh, frame: Frame, ev: Events):
+    """Stage 3a, once per frame: large triangles into the 8 x 8 tiles they may touch.
+    counts[3] gets the number of (triangle, tile) pairs; where it exceeds the bins'
+    capacity the frame is redone with larger bins (see Renderer.render)."""
+    common = (frame.bbox, frame.edges, np.int32(dm.n_faces), np.int32(frame.width), np.int32(frame.height),
+              np.int32(frame.tiles_x))
+    ev.add("bin", rt.launch(rt.kernel("raster.cl", "bin_count"), dm.n_faces, *common, frame.tile_counts))
+    k = rt.kernel("raster.cl", "bin_offsets")
+    k.set_args(frame.tile_counts, np.int32(frame.n_tiles), frame.tile_offsets, frame.counts)
+    ev.add("bin", rt.cl.enqueue_nd_range_kernel(rt.queue, k, (64,), (64,)))
+    ev.add("bin", rt.launch(rt.kernel("raster.cl", "bin_fill"), dm.n_faces, *common, frame.tile_offsets,
+                            frame.tile_counts, np.int32(frame.bin_capacity), frame.bins))
+
+
 def rasterize(rt: Runtime, dm: DeviceMesh, frame: Frame, offset, ev: Events):
-    """Stage 3: visibility buffer for samples at (c + dx, r + dy)."""
-    n = frame.width * frame.height
-    ev.add("rasterize", rt.launch(rt.kernel("raster.cl", "clear_visibility"), n, frame.vis, np.int32(n)))
-    k = rt.kernel("raster.cl", "rasterize")
-    ev.add("rasterize", rt.launch(k, dm.n_faces, frame.edges, frame.local_edges, frame.depth_planes, frame.bbox,
-                                  np.int32(dm.n_faces),
-                                  np.int32(frame.width), np.int32(frame.height), np.float32(offset[0]),
-                                  np.float32(offset[1]), np.float32(near_plane(dm)), frame.vis))
+    """Stage 3b: visibility buffer for samples at (c + dx, r + dy): large triangles tile
+    by tile, then small ones one by one."""
+    ox, oy, inv_near = np.float32(offset[0]), np.float32(offset[1]), np.float32(1.0 / near_plane(dm))
+    size = (np.int32(frame.width), np.int32(frame.height))
+    ev.add("rasterize", rt.launch(rt.kernel("raster.cl", "raster_tiles"), frame.n_tiles, frame.edges,
+                                  frame.local_edges, frame.depth_planes, frame.tile_offsets, frame.bins,
+                                  np.int32(frame.bin_capacity), *size, np.int32(frame.tiles_x),
+                                  np.int32(frame.n_tiles), ox, oy, inv_near, frame.vis))
+    ev.add("rasterize", rt.launch(rt.kernel("raster.cl", "rasterize_small"), dm.n_faces, frame.edges,
+                                  frame.local_edges, frame.depth_planes, frame.bbox, np.int32(dm.n_faces), *size,
+                                  ox, oy, inv_near, frame.vis))
 
 
 def light_vector(scene, dm: DeviceMesh) -> np.ndarray:
@@ -174,13 +203,43 @@ def common_defines(scene) -> dict:
     }
 
 
+TEX_PAD = 3  # border texels on every side of a device texture (clbump.h)
+
+
 class HeightTexture:
-    """A height map on the device: (H, W) float32, row 0 = top (v = 1)."""
+    """A height map on the device: (H, W) float32, row 0 = top (v = 1), stored with a
+    TEX_PAD border per wrap mode (built on first use): wrapped copies for repeat,
+    edge copies for clamp, so kernels index taps with no wrap logic."""
 
     def __init__(self, rt: Runtime, h: np.ndarray):
         self.height, self.width = h.shape
-        self.data = h
-        self.buf = rt.buffer(np.ascontiguousarray(h, dtype=np.float32), write=False)
+        self.data = np.ascontiguousarray(h, dtype=np.float32)
+        self.rt = rt
+        self._padded = {}
+
+    def padded(self, wrap: str):
+        """The heights, padded: (H + 2 TEX_PAD, W + 2 TEX_PAD) float32."""
+        buf = self._padded.get(wrap)
+        if buf is None:
+            mode = "wrap" if wrap == "repeat" else "edge"
+            buf = self._padded[wrap] = self.rt.buffer(np.pad(self.data, TEX_PAD, mode=mode), write=False)
+        return buf
+
+    def differences(self, wrap: str):
+        """Central differences of h one texel apart, scaled to derivatives, padded:
+        (H + 2 TEX_PAD, W + 2 TEX_PAD, 2) float32 of ((h[i+1] - h[i-1]) W/2, (h[j-1] - h[j+1]) H/2),
+        computed in float64 from h padded by the wrap mode, pads included (clbump.h:
+        height_gradient_fast)."""
+        key = ("diff", wrap)
+        buf = self._padded.get(key)
+        if buf is None:
+            mode = "wrap" if wrap == "repeat" else "edge"
+            hp = np.pad(self.data.astype(np.float64), TEX_PAD + 1, mode=mode)
+            d = np.empty(hp[1:-1, 1:-1].shape + (2,), dtype=np.float32)
+            d[..., 0] = (hp[1:-1, 2:] - hp[1:-1, :-2]) * (self.width / 2.0)
+            d[..., 1] = (hp[:-2, 1:-1] - hp[2:, 1:-1]) * (self.height / 2.0)
+            buf = self._padded[key] = self.rt.buffer(d, write=False)
+        return buf
 
 
 def shade_blinn(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: Frame, offset, out, weight, ev):
@@ -192,7 +251,7 @@ def shade_blinn(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: Fra
     n = frame.width * frame.height
     ev.add("shade", rt.launch_image(
         k, frame.width, frame.height, frame.vis, frame.edges, frame.local_edges, dm.faces, dm.pos, dm.normals, dm.uvs,
-        dm.tri_pu or dummy, dm.tri_pv or dummy, tex.buf if tex else dummy,
+        dm.tri_pu or dummy, dm.tri_pv or dummy, tex.differences(scene.bump.wrap) if tex else dummy,
         np.int32(tex.width if tex else 1), np.int32(tex.height if tex else 1),
         np.float32(scene.bump.scale if tex else 0.0),
         np.int32(frame.width), np.int32(frame.height), np.float32(offset[0]), np.float32(offset[1]),
@@ -278,9 +337,10 @@ def derived_normal_map(rt, scene, dm: DeviceMesh, tex: HeightTexture):
     if nm is None:
         mpu, mpv = dm.extras.get("mean_lengths") or mean_derivative_lengths(dm.mesh)
         dm.extras["mean_lengths"] = (mpu, mpv)
-        nm = rt.buffer(16 * tex.width * tex.height)
+        n_padded = (tex.width + 2 * TEX_PAD) * (tex.height + 2 * TEX_PAD)
+        nm = rt.buffer(16 * n_padded)
         k = rt.kernel("normalmap.cl", "derive_normal_map", {"WRAP_CLAMP": scene.bump.wrap == "clamp"})
-        rt.launch(k, tex.width * tex.height, tex.buf, np.int32(tex.width), np.int32(tex.height),
+        rt.launch(k, n_padded, tex.padded(scene.bump.wrap), np.int32(tex.width), np.int32(tex.height),
                   np.float32(scene.bump.scale), np.float32(mpu), np.float32(mpv), nm)
         dm.extras[key] = nm
     return nm
@@ -312,7 +372,7 @@ def emboss_passes(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: F
     common = (frame.vis, frame.edges, frame.local_edges, dm.faces, dm.uvs, np.int32(frame.width),
               np.int32(frame.height), np.float32(offset[0]), np.float32(offset[1]))
     dummy = frame.get(rt, "dummy", 16)
-    hmap = tex.buf if bumped else dummy
+    hmap = tex.padded(scene.bump.wrap) if bumped else dummy
     hw, hh = np.int32(tex.width if bumped else 1), np.int32(tex.height if bumped else 1)
     nm = derived_normal_map(rt, scene, dm, tex) if normalize else dummy
     w = np.float32(scene.bump.scale / eps if bumped else 0.0)

@@ -159,13 +159,18 @@ class Renderer:
         build0 = self.rt.build_seconds
         t_frame = time.perf_counter()
         frame = self.frame_for(dm, scene.camera.width, scene.camera.height)
-        ev = P.Events()
-        image_buf, passes, frameless = self._run_frame(scene, dm, tex, frame, ev)
         image = np.empty((frame.height, frame.width), dtype=np.float32)
-        counts = np.empty(3, dtype=np.int32)
+        counts = np.empty(4, dtype=np.int32)
         cl = self.rt.cl
-        ev.add("readback", cl.enqueue_copy(self.rt.queue, counts, frame.counts, is_blocking=False))
-        ev.add("readback", cl.enqueue_copy(self.rt.queue, image, image_buf, is_blocking=False)).wait()
+        while True:
+            ev = P.Events()
+            image_buf, passes, frameless = self._run_frame(scene, dm, tex, frame, ev)
+            ev.add("readback", cl.enqueue_copy(self.rt.queue, counts, frame.counts, is_blocking=False))
+            ev.add("readback", cl.enqueue_copy(self.rt.queue, image, image_buf, is_blocking=False)).wait()
+            if counts[3] <= frame.bin_capacity:
+                break
+            # more (triangle, tile) pairs than bins: grow them and draw the frame again
+            frame.grow_bins(self.rt, int(counts[3] * 1.25) + 1024)
         wall_ms = (time.perf_counter() - t_frame) * 1e3
         stage_ms = ev.milliseconds()
         build = (self.rt.build_seconds - build0) * 1e3
@@ -190,9 +195,16 @@ class Renderer:
         dm = self.device_mesh(mesh, False) if mesh is not None else self.mesh_for(scene, False)
         frame = self.frame_for(dm, scene.camera.width, scene.camera.height)
         ev = P.Events()
-        P.transform(self.rt, dm, scene.camera, frame, ev)
-        P.setup(self.rt, dm, frame, ev)
-        P.rasterize(self.rt, dm, frame, (0.5, 0.5), ev)
+        counts = np.empty(4, dtype=np.int32)
+        while True:
+            P.transform(self.rt, dm, scene.camera, frame, ev)
+            P.setup(self.rt, dm, frame, ev)
+            P.bin_triangles(self.rt, dm, frame, ev)
+            P.rasterize(self.rt, dm, frame, (0.5, 0.5), ev)
+            self.rt.cl.enqueue_copy(self.rt.queue, counts, frame.counts, is_blocking=True)
+            if counts[3] <= frame.bin_capacity:
+                break
+            frame.grow_bins(self.rt, int(counts[3] * 1.25) + 1024)
         keys = np.empty(frame.width * frame.height, dtype=np.uint64)
         self.rt.cl.enqueue_copy(self.rt.queue, keys, frame.vis, is_blocking=True)
         ids = (keys & np.uint64(0xFFFFFFFF)).astype(np.int64)
@@ -203,6 +215,7 @@ class Renderer:
         rt = self.rt
         P.transform(rt, dm, scene.camera, frame, ev)
         P.setup(rt, dm, frame, ev)
+        P.bin_triangles(rt, dm, frame, ev)
         k = scene.samples
         n = frame.width * frame.height
         if k > 1:

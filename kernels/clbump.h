@@ -55,34 +55,41 @@ inline void accum_add(volatile __global float *acc, int i, float v) {
     }
 }
 
-/* ---- height map ----------------------------------------------------------- */
+/* ---- textures: the height map and the maps derived from it ---------------------
+ * Textures are stored with TEX_PAD texels of border on every side, filled by the
+ * host (numpy.pad, "wrap" for repeat, "edge" for clamp): a fetch is then a plain
+ * index, with no wrap logic per tap (that logic cost more than the fetches, and it
+ * kept PoCL from vectorising). texel() takes unpadded indices in [-3, W + 3). */
+#define TEX_PAD 3
 
-/* Texel index with the scene's wrap mode (-DWRAP_CLAMP, else repeat). For repeat,
- * texel_position has put x in [-0.5, n - 0.5), so the indices asked for lie in
- * [-2, n + 2): one conditional step wraps them when n >= 4; an integer modulo (tens
- * of cycles, and it keeps PoCL from vectorising) is left for tiny textures only. */
+inline float texel(__global const float *h, int W, int x, int y) {
+    return h[(y + TEX_PAD) * (W + 2 * TEX_PAD) + x + TEX_PAD];
+}
+
+/* Texel index with the scene's wrap mode (-DWRAP_CLAMP, else repeat); not in hot code. */
 inline int wrap_texel(int i, int n) {
 #ifdef WRAP_CLAMP
     return i < 0 ? 0 : (i >= n ? n - 1 : i);
 #else
-    if (n >= 4) return i < 0 ? i + n : (i >= n ? i - n : i);
     int m = i % n;
     return m < 0 ? m + n : m;
 #endif
 }
 
-/* Texel-space position of (u, v): x = u W - 0.5, y = (1 - v) H - 0.5 (SCENE.md).
- * For repeat, u and v are first reduced to [0, 1): float32 u * W keeps its
- * fraction only while |u W| << 2^24, and far-off UVs (u = 1e4) would lose it. */
+/* Texel-space position of (u, v): x = u W - 0.5, y = (1 - v) H - 0.5 (SCENE.md),
+ * brought where every tap of a fetch (x - 1 .. x + 2) falls in the padded texture.
+ * Repeat: u and v are reduced to [0, 1) first, which also keeps float32's fraction
+ * of u W for far-off UVs (u = 1e4). Clamp: x is clamped to [-1.5, W + 0.5]; past
+ * that, every tap of the true position reads the edge texel anyway, so nothing changes. */
 inline float2 texel_position(float2 uv, int W, int H) {
-#ifndef WRAP_CLAMP
+#ifdef WRAP_CLAMP
+    float x = CLAMPF(uv.x * (float)W - 0.5f, -1.5f, (float)W + 0.5f);
+    float y = CLAMPF((1.0f - uv.y) * (float)H - 0.5f, -1.5f, (float)H + 0.5f);
+    return (float2)(x, y);
+#else
     uv = uv - (float2)(FLOOR(uv.x), FLOOR(uv.y));
-#endif
     return (float2)(uv.x * (float)W - 0.5f, (1.0f - uv.y) * (float)H - 0.5f);
-}
-
-inline float texel(__global const float *h, int W, int H, int x, int y) {
-    return h[wrap_texel(y, H) * W + wrap_texel(x, W)];
+#endif
 }
 
 /* Bilinear value of a scalar texture (the height map, or one derived from it) at (u, v). */
@@ -91,8 +98,8 @@ inline float sample_bilinear(__global const float *h, int W, int H, float2 uv) {
     float x0f = FLOOR(t.x), y0f = FLOOR(t.y);
     float fx = t.x - x0f, fy = t.y - y0f;
     int x0 = (int)x0f, y0 = (int)y0f;
-    float top = texel(h, W, H, x0, y0) * (1.0f - fx) + texel(h, W, H, x0 + 1, y0) * fx;
-    float bot = texel(h, W, H, x0, y0 + 1) * (1.0f - fx) + texel(h, W, H, x0 + 1, y0 + 1) * fx;
+    float top = texel(h, W, x0, y0) * (1.0f - fx) + texel(h, W, x0 + 1, y0) * fx;
+    float bot = texel(h, W, x0, y0 + 1) * (1.0f - fx) + texel(h, W, x0 + 1, y0 + 1) * fx;
     return top * (1.0f - fy) + bot * fy;
 }
 
@@ -101,11 +108,32 @@ inline float4 sample_bilinear4(__global const float4 *tex, int W, int H, float2 
     float2 t = texel_position(uv, W, H);
     float x0f = FLOOR(t.x), y0f = FLOOR(t.y);
     float fx = t.x - x0f, fy = t.y - y0f;
-    int x0 = (int)x0f, y0 = (int)y0f;
-    int xa = wrap_texel(x0, W), xb = wrap_texel(x0 + 1, W), ya = wrap_texel(y0, H) * W, yb = wrap_texel(y0 + 1, H) * W;
-    float4 top = tex[ya + xa] * (1.0f - fx) + tex[ya + xb] * fx;
-    float4 bot = tex[yb + xa] * (1.0f - fx) + tex[yb + xb] * fx;
+    int stride = W + 2 * TEX_PAD;
+    int i = ((int)y0f + TEX_PAD) * stride + (int)x0f + TEX_PAD;
+    float4 top = tex[i] * (1.0f - fx) + tex[i + 1] * fx;
+    float4 bot = tex[i + stride] * (1.0f - fx) + tex[i + stride + 1] * fx;
     return top * (1.0f - fy) + bot * fy;
+}
+
+/* Bilinear value of a float2 texture (the height-difference texture) at (u, v). */
+inline float2 sample_bilinear2(__global const float2 *tex, int W, int H, float2 uv) {
+    float2 t = texel_position(uv, W, H);
+    float x0f = FLOOR(t.x), y0f = FLOOR(t.y);
+    float fx = t.x - x0f, fy = t.y - y0f;
+    int stride = W + 2 * TEX_PAD;
+    int i = ((int)y0f + TEX_PAD) * stride + (int)x0f + TEX_PAD;
+    float2 top = tex[i] * (1.0f - fx) + tex[i + 1] * fx;
+    float2 bot = tex[i + stride] * (1.0f - fx) + tex[i + stride + 1] * fx;
+    return top * (1.0f - fy) + bot * fy;
+}
+
+/* (dh/du, dh/dv) from the height-difference texture D (pipeline.HeightTexture.differences):
+ * D[j][i] = ((h[j][i+1] - h[j][i-1]) W / 2, (h[j-1][i] - h[j+1][i]) H / 2). The bilinear
+ * height at x + 1 and at x - 1 has the same weights on shifted texels, so the contract's
+ * central difference h(u + 1/W) - h(u - 1/W) (times W/2) IS the bilinear of D at (u, v):
+ * 4 taps instead of 12, the same function (float32 rounding apart). */
+inline float2 height_gradient_fast(__global const float2 *diff, int W, int H, float2 uv) {
+    return sample_bilinear2(diff, W, H, uv);
 }
 
 /* (dh/du, dh/dv): central differences one texel apart on the bilinear height,
@@ -113,7 +141,8 @@ inline float4 sample_bilinear4(__global const float4 *tex, int W, int H, float2 
  * of one texel in u is x +- 1 at the same fraction fx; a step up in v is y - 1.
  * Twelve texels (a 4x4 block without corners) serve both differences.
  * float32 is enough: h is 16-bit at most, and the differences of texels one
- * apart lose nothing beyond that. */
+ * apart lose nothing beyond that. (The literal definition, kept for checking the
+ * difference texture against it; the shading uses height_gradient_fast.) */
 inline float2 height_gradient(__global const float *h, int W, int H, float2 uv) {
     float2 t = texel_position(uv, W, H);
     float x0f = FLOOR(t.x), y0f = FLOOR(t.y);
@@ -121,15 +150,15 @@ inline float2 height_gradient(__global const float *h, int W, int H, float2 uv) 
     int x = (int)x0f, y = (int)y0f;
     float gx = 1.0f - fx, gy = 1.0f - fy;
     /* h(x + 1) - h(x - 1) on rows y and y + 1 */
-    float du0 = (texel(h, W, H, x + 1, y) * gx + texel(h, W, H, x + 2, y) * fx)
-              - (texel(h, W, H, x - 1, y) * gx + texel(h, W, H, x, y) * fx);
-    float du1 = (texel(h, W, H, x + 1, y + 1) * gx + texel(h, W, H, x + 2, y + 1) * fx)
-              - (texel(h, W, H, x - 1, y + 1) * gx + texel(h, W, H, x, y + 1) * fx);
+    float du0 = (texel(h, W, x + 1, y) * gx + texel(h, W, x + 2, y) * fx)
+              - (texel(h, W, x - 1, y) * gx + texel(h, W, x, y) * fx);
+    float du1 = (texel(h, W, x + 1, y + 1) * gx + texel(h, W, x + 2, y + 1) * fx)
+              - (texel(h, W, x - 1, y + 1) * gx + texel(h, W, x, y + 1) * fx);
     /* h(y - 1) - h(y + 1) on columns x and x + 1 (up in v is up the image) */
-    float dv0 = (texel(h, W, H, x, y - 1) * gy + texel(h, W, H, x, y) * fy)
-              - (texel(h, W, H, x, y + 1) * gy + texel(h, W, H, x, y + 2) * fy);
-    float dv1 = (texel(h, W, H, x + 1, y - 1) * gy + texel(h, W, H, x + 1, y) * fy)
-              - (texel(h, W, H, x + 1, y + 1) * gy + texel(h, W, H, x + 1, y + 2) * fy);
+    float dv0 = (texel(h, W, x, y - 1) * gy + texel(h, W, x, y) * fy)
+              - (texel(h, W, x, y + 1) * gy + texel(h, W, x, y + 2) * fy);
+    float dv1 = (texel(h, W, x + 1, y - 1) * gy + texel(h, W, x + 1, y) * fy)
+              - (texel(h, W, x + 1, y + 1) * gy + texel(h, W, x + 1, y + 2) * fy);
     return (float2)((du0 * gy + du1 * fy) * (0.5f * (float)W), (dv0 * gx + dv1 * fx) * (0.5f * (float)H));
 }
 

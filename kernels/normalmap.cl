@@ -13,13 +13,16 @@
  */
 #include "clbump.h"
 
+/* Writes the padded layout directly: padded texel (px, py) holds the normal of source
+ * texel (wrap(px - TEX_PAD), wrap(py - TEX_PAD)), so the map wraps or clamps like h. */
 __kernel void derive_normal_map(__global const float *hmap, int hw, int hh, float bump_scale, float mean_pu,
                                 float mean_pv, __global float4 *normal_map) {
     int i = get_global_id(0);
-    if (i >= hw * hh) return;
-    int x = i % hw, y = i / hw;
-    float Fu = (texel(hmap, hw, hh, x + 1, y) - texel(hmap, hw, hh, x - 1, y)) * (0.5f * (float)hw) * bump_scale;
-    float Fv = (texel(hmap, hw, hh, x, y - 1) - texel(hmap, hw, hh, x, y + 1)) * (0.5f * (float)hh) * bump_scale;
+    int stride = hw + 2 * TEX_PAD;
+    if (i >= stride * (hh + 2 * TEX_PAD)) return;
+    int x = wrap_texel(i % stride - TEX_PAD, hw), y = wrap_texel(i / stride - TEX_PAD, hh);
+    float Fu = (texel(hmap, hw, x + 1, y) - texel(hmap, hw, x - 1, y)) * (0.5f * (float)hw) * bump_scale;
+    float Fv = (texel(hmap, hw, x, y - 1) - texel(hmap, hw, x, y + 1)) * (0.5f * (float)hh) * bump_scale;
     float3 N = (float3)(-Fu / mean_pu, -Fv / mean_pv, 1.0f);
     float inv = 1.0f / SQRT(dot3(N, N));
     normal_map[i] = (float4)(N * inv, inv);

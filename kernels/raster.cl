@@ -118,11 +118,6 @@ __kernel void setup_triangles(__global const int4 *faces, __global const float4 
     if (lid < 3) atomic_add(&counts[lid], local_counts[lid]);
 }
 
-__kernel void clear_visibility(__global ulong *vis, int n) {
-    int i = get_global_id(0);
-    if (i < n) vis[i] = NO_TRIANGLE;
-}
-
 /* Top-left rule: a sample exactly on an edge belongs to the triangle for which
  * the edge's coefficients (a, b) satisfy a > 0, or a == 0 and b > 0. The
  * neighbour across the edge has (-a, -b), so exactly one of them takes it. */
@@ -130,41 +125,168 @@ inline bool inside_edge(float E, float4 e) {
     return E > 0.0f || (E == 0.0f && (e.x > 0.0f || (e.x == 0.0f && e.y > 0.0f)));
 }
 
-/* One work-item per triangle, over the samples of its bounding box. Samples sit
- * at (c + ox, r + oy): (0.5, 0.5) is the pixel centre; supersampling moves them.
- * Depth test: the key (bits of w_p, triangle) goes in with a 64-bit atomic_min.
- * w_p > 0, so its float bits order like the floats: the nearest surface wins, and
- * equal depths go to the lower triangle index, whatever order threads run in. */
-__kernel void rasterize(__global const float4 *edges, __global const float4 *local_edges,
-                        __global const float4 *depth_planes, __global const float4 *bbox, int nf, int width,
-                        int height, float ox, float oy, float near, __global ulong *vis) {
+/* Visibility key of triangle t at sample (px, py): (~bits of 1/w_p) << 32 | t, or
+ * NO_TRIANGLE where the sample is outside it or before the near plane. 1/w_p > 0,
+ * so its float bits order like the floats, and inverted they make the nearest
+ * surface the smallest key (no division per sample); equal depths go to the lower
+ * triangle index, whatever order work runs in. inv_near = 1 / near.
+ * The edges are evaluated directly, never stepped: stepping would round
+ * differently in the two triangles of an edge and break the fill rule. */
+inline ulong sample_key(float4 e0, float4 e1, float4 e2, float4 q, float qx, float qy, float px, float py,
+                        float inv_near, uint t) {
+    float E0 = e0.x * px + e0.y * py + e0.z;
+    float E1 = e1.x * px + e1.y * py + e1.z;
+    float E2 = e2.x * px + e2.y * py + e2.z;
+    float inv_w = q.x * (px - qx) + q.y * (py - qy) + q.z; /* from the triangle's own origin */
+    bool in = inside_edge(E0, e0) && inside_edge(E1, e1) && inside_edge(E2, e2) && inv_w > 0.0f && inv_w <= inv_near;
+    return in ? ((ulong)(~as_uint(inv_w)) << 32) | (ulong)t : NO_TRIANGLE;
+}
+
+/* Pixel columns c0..c1 and rows r0..r1 whose samples (c + ox, r + oy) can fall in the
+ * box; (ox, oy) = (-1, -1) gives the range for any offset in [0, 1) (binning). */
+inline int4 pixel_range(float4 box, float ox, float oy, int width, int height) {
+    int c0 = (int)(-FLOOR(ox - box.x)), c1 = (int)FLOOR(box.z - ox);
+    int r0 = (int)(-FLOOR(oy - box.y)), r1 = (int)FLOOR(box.w - oy);
+    return (int4)(c0 < 0 ? 0 : c0, r0 < 0 ? 0 : r0, c1 > width - 1 ? width - 1 : c1, r1 > height - 1 ? height - 1 : r1);
+}
+
+/* ---- rasterization: large triangles by tiles, small ones one by one -----------------
+ * The image is cut in 8 x 8 tiles. A triangle whose box holds more than SMALL pixels
+ * is binned into the tiles it may touch (count, scan, fill) and drawn by
+ * raster_tiles: one work-item per tile runs through the tile's list, testing all 64
+ * samples of each triangle in a loop the compiler vectorises, the nearest keys in
+ * private memory; it writes every pixel, so no clearing pass. Then rasterize_small
+ * draws the small triangles, one work-item each over its box, with a 64-bit
+ * atomic_min (64 tests per tiny triangle would waste most of them). The key of every
+ * pixel is the minimum over all triangles either way: the order of work never shows.
+ * Per frame: bin_count, bin_offsets, bin_fill once; the two rasterizers per sample offset. */
+#define TILE 8
+#define SMALL 48 /* pixels in a triangle's box at most, to be drawn on its own */
+
+inline bool is_small(float4 box) { return (box.z - box.x + 1.0f) * (box.w - box.y + 1.0f) <= (float)SMALL; }
+
+/* Tiles (tx0, ty0, tx1, ty1) a large triangle's samples may fall in; empty for small or culled ones. */
+inline int4 tile_range(float4 box, int width, int height) {
+    if (!(box.x <= box.z) || is_small(box)) return (int4)(0, 0, -1, -1);
+    int4 p = pixel_range(box, 0.0f, 0.0f, width, height);
+    p.x = p.x > 0 ? p.x - 1 : 0; /* samples sit anywhere in [c, c + 1): one pixel of slack */
+    p.y = p.y > 0 ? p.y - 1 : 0;
+    return p / TILE;
+}
+
+/* False when one edge function is negative over the whole tile, by more than half a
+ * pixel's worth: then no sample of the tile is inside (E is linear, so its largest
+ * value on the tile's square is at a corner; the half pixel dwarfs float error). */
+inline bool tile_touched(float4 e0, float4 e1, float4 e2, int tx, int ty) {
+    float x0 = (float)(tx * TILE) - 0.5f, y0 = (float)(ty * TILE) - 0.5f, x1 = x0 + TILE + 1.0f, y1 = y0 + TILE + 1.0f;
+    float4 e[3] = {e0, e1, e2};
+    for (int k = 0; k < 3; ++k) {
+        float m = MAXF(MAXF(e[k].x * x0 + e[k].y * y0, e[k].x * x1 + e[k].y * y0),
+                       MAXF(e[k].x * x0 + e[k].y * y1, e[k].x * x1 + e[k].y * y1)) + e[k].z;
+        if (m < 0.0f) return false;
+    }
+    return true;
+}
+
+/* tile_counts[tile] += large triangles that may touch it (starts at 0; bin_fill counts
+ * it back down to 0 for the next frame). */
+__kernel void bin_count(__global const float4 *bbox, __global const float4 *edges, int nf, int width, int height,
+                        int tiles_x, volatile __global int *tile_counts) {
+    int t = get_global_id(0);
+    if (t >= nf) return;
+    int4 tr = tile_range(bbox[t], width, height);
+    float4 e0 = edges[3 * t], e1 = edges[3 * t + 1], e2 = edges[3 * t + 2];
+    for (int ty = tr.y; ty <= tr.w; ++ty)
+        for (int tx = tr.x; tx <= tr.z; ++tx)
+            if (tile_touched(e0, e1, e2, tx, ty)) atomic_inc(&tile_counts[ty * tiles_x + tx]);
+}
+
+/* Exclusive prefix sum of the counts (one work-group of 64): tile_offsets[n_tiles]
+ * and counts[3] get the total, which the host compares with the bins' capacity. */
+__kernel void bin_offsets(__global const int *tile_counts, int n_tiles, __global int *tile_offsets,
+                          __global int *counts) {
+    __local int partial[64];
+    int lid = get_local_id(0);
+    int per = (n_tiles + 63) / 64, start = lid * per, end = start + per < n_tiles ? start + per : n_tiles;
+    int sum = 0;
+    for (int i = start; i < end; ++i) sum += tile_counts[i];
+    partial[lid] = sum;
+    barrier(CLK_LOCAL_MEM_FENCE);
+    if (lid == 0) {
+        int run = 0;
+        for (int k = 0; k < 64; ++k) {
+            int v = partial[k];
+            partial[k] = run;
+            run += v;
+        }
+        tile_offsets[n_tiles] = run;
+        counts[3] = run;
+    }
+    barrier(CLK_LOCAL_MEM_FENCE);
+    int run = partial[lid];
+    for (int i = start; i < end; ++i) {
+        tile_offsets[i] = run;
+        run += tile_counts[i];
+    }
+}
+
+__kernel void bin_fill(__global const float4 *bbox, __global const float4 *edges, int nf, int width, int height,
+                       int tiles_x, __global const int *tile_offsets, volatile __global int *tile_counts,
+                       int capacity, __global uint *bins) {
+    int t = get_global_id(0);
+    if (t >= nf) return;
+    int4 tr = tile_range(bbox[t], width, height);
+    float4 e0 = edges[3 * t], e1 = edges[3 * t + 1], e2 = edges[3 * t + 2];
+    for (int ty = tr.y; ty <= tr.w; ++ty)
+        for (int tx = tr.x; tx <= tr.z; ++tx) {
+            if (!tile_touched(e0, e1, e2, tx, ty)) continue;
+            int tile = ty * tiles_x + tx;
+            int slot = tile_offsets[tile] + atomic_dec(&tile_counts[tile]) - 1;
+            if (slot < capacity) bins[slot] = (uint)t;
+        }
+}
+
+__kernel void raster_tiles(__global const float4 *edges, __global const float4 *local_edges,
+                           __global const float4 *depth_planes, __global const int *tile_offsets,
+                           __global const uint *bins, int capacity, int width, int height, int tiles_x, int n_tiles,
+                           float ox, float oy, float inv_near, __global ulong *vis) {
+    int tile = get_global_id(0);
+    if (tile >= n_tiles) return;
+    int x0 = (tile % tiles_x) * TILE, y0 = (tile / tiles_x) * TILE;
+    int begin = tile_offsets[tile], end = tile_offsets[tile + 1];
+    end = end < capacity ? end : capacity;
+    ulong best[TILE * TILE];
+    for (int k = 0; k < TILE * TILE; ++k) best[k] = NO_TRIANGLE;
+    for (int j = begin; j < end; ++j) {
+        uint t = bins[j];
+        float4 e0 = edges[3 * t], e1 = edges[3 * t + 1], e2 = edges[3 * t + 2], q = depth_planes[t];
+        float qx = local_edges[3 * t].w, qy = local_edges[3 * t + 1].w;
+        for (int k = 0; k < TILE * TILE; ++k) { /* the vectorised loop */
+            float px = (float)(x0 + (k % TILE)) + ox, py = (float)(y0 + k / TILE) + oy;
+            ulong key = sample_key(e0, e1, e2, q, qx, qy, px, py, inv_near, t);
+            best[k] = key < best[k] ? key : best[k];
+        }
+    }
+    for (int k = 0; k < TILE * TILE; ++k) {
+        int c = x0 + k % TILE, r = y0 + k / TILE;
+        if (c < width && r < height) vis[r * width + c] = best[k];
+    }
+}
+
+__kernel void rasterize_small(__global const float4 *edges, __global const float4 *local_edges,
+                              __global const float4 *depth_planes, __global const float4 *bbox, int nf, int width,
+                              int height, float ox, float oy, float inv_near, __global ulong *vis) {
     int t = get_global_id(0);
     if (t >= nf) return;
     float4 box = bbox[t];
-    if (!(box.x <= box.z)) return;
+    if (!(box.x <= box.z) || !is_small(box)) return;
     float4 e0 = edges[3 * t], e1 = edges[3 * t + 1], e2 = edges[3 * t + 2];
     float4 q = depth_planes[t];
     float qx = local_edges[3 * t].w, qy = local_edges[3 * t + 1].w; /* its origin */
-    int c0 = (int)(-FLOOR(ox - box.x)), c1 = (int)FLOOR(box.z - ox);
-    int r0 = (int)(-FLOOR(oy - box.y)), r1 = (int)FLOOR(box.w - oy);
-    c0 = c0 < 0 ? 0 : c0; r0 = r0 < 0 ? 0 : r0;
-    c1 = c1 > width - 1 ? width - 1 : c1; r1 = r1 > height - 1 ? height - 1 : r1;
-    for (int r = r0; r <= r1; ++r) {
-        float py = (float)r + oy;
-        for (int c = c0; c <= c1; ++c) {
-            float px = (float)c + ox;
-            /* evaluated directly, never stepped: stepping would round differently in
-             * the two triangles of an edge and break the fill rule */
-            float E0 = e0.x * px + e0.y * py + e0.z;
-            float E1 = e1.x * px + e1.y * py + e1.z;
-            float E2 = e2.x * px + e2.y * py + e2.z;
-            if (!(inside_edge(E0, e0) && inside_edge(E1, e1) && inside_edge(E2, e2))) continue;
-            float inv_w = q.x * (px - qx) + q.y * (py - qy) + q.z;
-            if (!(inv_w > 0.0f)) continue;
-            float w = 1.0f / inv_w;
-            if (!(w >= near)) continue;
-            ulong key = ((ulong)as_uint(w) << 32) | (ulong)(uint)t;
-            atom_min(&vis[r * width + c], key);
+    int4 p = pixel_range(box, ox, oy, width, height);
+    for (int r = p.y; r <= p.w; ++r)
+        for (int c = p.x; c <= p.z; ++c) {
+            ulong key = sample_key(e0, e1, e2, q, qx, qy, (float)c + ox, (float)r + oy, inv_near, (uint)t);
+            if (key != NO_TRIANGLE) atom_min(&vis[r * width + c], key);
         }
-    }
 }

@@ -33,7 +33,7 @@ inline float3 light_vector(float4 light, float3 P) {
 __kernel void shade_blinn(__global const ulong *vis, __global const float4 *edges,
                           __global const float4 *local_edges, __global const int4 *faces,
                           __global const float4 *pos, __global const float4 *normals, __global const float2 *uvs,
-                          __global const float4 *tri_pu, __global const float4 *tri_pv, __global const float *hmap,
+                          __global const float4 *tri_pu, __global const float4 *tri_pv, __global const float2 *hdiff,
                           int hw, int hh, float bump_scale, int width, int height, float ox, float oy,
                           float4 light, float albedo, float ambient, float intensity, float background,
                           float weight, __global float *out) {
@@ -44,12 +44,11 @@ __kernel void shade_blinn(__global const ulong *vis, __global const float4 *edge
         return;
     }
     float3 N = shading_normal(hit.b, normals[hit.f.x].xyz, normals[hit.f.y].xyz, normals[hit.f.z].xyz, pos, hit.f);
-    float3 P = INTERP(pos, hit).xyz;
     float3 n = N;
 #ifdef HAS_BUMP
     float4 pu = tri_pu[hit.t], pv = tri_pv[hit.t];
     if (pu.w == 0.0f) { /* P_u, P_v exist: the triangle's UV area is not (near) zero */
-        float2 F = height_gradient(hmap, hw, hh, INTERP(uvs, hit)) * bump_scale; /* (F_u, F_v) */
+        float2 F = height_gradient_fast(hdiff, hw, hh, INTERP(uvs, hit)) * bump_scale; /* (F_u, F_v) */
         float3 Pu = pu.xyz, Pv = pv.xyz;
         float sigma = dot3(cross3(Pu, Pv), N) < 0.0f ? -1.0f : 1.0f; /* -1 where UVs are mirrored */
         /* Blinn 1978 with the shading normal:
@@ -59,6 +58,11 @@ __kernel void shade_blinn(__global const ulong *vis, __global const float4 *edge
         n = unit3(Np);
     }
 #endif
-    float ndotl = dot3(n, light_vector(light, P)) * hit.side;
+#ifdef LIGHT_POINT
+    float3 L = light_vector(light, INTERP(pos, hit).xyz);
+#else
+    float3 L = light.xyz;
+#endif
+    float ndotl = dot3(n, L) * hit.side;
     put_pixel(out, i, shade_value(ndotl, albedo, ambient, intensity), weight);
 }
