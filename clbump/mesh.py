@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import InputError
+from .objfast import read_simple_obj
 
 
 @dataclass
@@ -149,6 +150,31 @@ def _mtl_bump_path(obj_path: str) -> str | None:
     return None
 
 
+def _trimesh_parts(path: str) -> list:
+    """(positions, uvs or None, the file's own normals or None, faces) per geometry, by trimesh."""
+    import trimesh  # half a second to import: only for files the fast reader leaves
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            loaded = trimesh.load(path, process=False)
+    except Exception as exc:  # trimesh raises many kinds; all mean "not a mesh we can read"
+        raise InputError(path, f"cannot be read as a mesh ({type(exc).__name__}: {exc})") from None
+    geoms = list(loaded.geometry.values()) if isinstance(loaded, trimesh.Scene) else [loaded]
+    parts = []
+    for g in geoms:
+        if not isinstance(g, trimesh.Trimesh):
+            continue
+        uv = getattr(g.visual, "uv", None)
+        # the file's own vn, kept by process=False, sit in the cache
+        n = g._cache.cache.get("vertex_normals") if "vertex_normals" in g._cache.cache else None
+        parts.append((np.asarray(g.vertices, dtype=np.float64),
+                      None if uv is None else np.asarray(uv, dtype=np.float64),
+                      None if n is None else np.asarray(n, dtype=np.float64),
+                      np.asarray(g.faces, dtype=np.int64)))
+    return parts
+
+
 def load_mesh(path: str) -> Mesh:
     """Load a mesh file with texture coordinates (any format trimesh loads).
 
@@ -167,46 +193,33 @@ def load_mesh(path: str) -> Mesh:
         The file is missing, unreadable, not a mesh, empty, has no texture
         coordinates, has non-finite values or out-of-range face indices.
     """
-    import trimesh
-
     if not os.path.exists(path):
         raise InputError(path, "no such file")
     if os.path.isdir(path):
         raise InputError(path, "is a folder, not a mesh file")
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            loaded = trimesh.load(path, process=False)
-    except Exception as exc:  # trimesh raises many kinds; all mean "not a mesh we can read"
-        raise InputError(path, f"cannot be read as a mesh ({type(exc).__name__}: {exc})") from None
-
-    parts = list(loaded.geometry.values()) if isinstance(loaded, trimesh.Scene) else [loaded]
-    parts = [g for g in parts if isinstance(g, trimesh.Trimesh)]
-    if not parts or sum(len(g.faces) for g in parts) == 0:
+    simple = read_simple_obj(path) if str(path).lower().endswith(".obj") else None
+    if simple is not None:
+        parts = [simple]
+    else:
+        parts = _trimesh_parts(path)
+    if not parts or sum(len(p[3]) for p in parts) == 0:
         raise InputError(path, "holds no triangles")
 
     positions, normals, uvs, faces, notes = [], [], [], [], []
     offset = 0
     any_uv = False
-    for g in parts:
-        v = np.asarray(g.vertices, dtype=np.float64)
-        uv = getattr(g.visual, "uv", None)
+    for v, uv, n, f in parts:
         if uv is not None and len(uv) == len(v):
-            uv = np.asarray(uv, dtype=np.float64)
             any_uv = True
         else:
             # Faces without vt (a mixed file): their UV triangles have zero area, so the
             # renderer shades them unbumped and counts them as degenerate-UV triangles.
             uv = np.zeros((len(v), 2))
-            notes.append(f"{len(g.faces)} faces have no texture coordinates")
-        if "vertex_normals" in g._cache.cache:  # the file's own vn, kept by process=False
-            n = np.asarray(g._cache.cache["vertex_normals"], dtype=np.float64)
-        else:
-            n = None
+            notes.append(f"{len(f)} faces have no texture coordinates")
         positions.append(v)
         uvs.append(uv)
         normals.append(n)
-        faces.append(np.asarray(g.faces, dtype=np.int64) + offset)
+        faces.append(f + offset)
         offset += len(v)
     if not any_uv:
         raise InputError(path, "mesh has no texture coordinates; bump mapping needs UVs")

@@ -3,12 +3,13 @@
 ::
 
     upload_mesh   Mesh -> DeviceMesh          once per mesh (positions relative to its centre)
-    transform     DeviceMesh, camera -> V     (nv, 4) float32 homogeneous pixel coords
-    setup         V -> edges, bbox, counts    (3 nf, 4), (nf, 4) float32; 3 int32
-    rasterize     edges, bbox -> vis          (H W,) uint64 keys: depth bits << 32 | triangle
+    setup         DeviceMesh, camera -> edges, local edges, depth planes (3 nf, 3 nf, nf, 4)
+                  float32, bbox (nf, 4), counts; corners projected to homogeneous pixel coords
+    bin           bbox, edges -> tile offsets, bins: large triangles by the 8x8 tiles they touch
+    rasterize     edges, bins -> vis          (H W,) uint64 keys: ~(1/w bits) << 32 | triangle
     shade_*       vis -> image / accumulation (H W,) float32, in image space
 
-Every method reuses transform/setup/rasterize; only the image-space passes
+Every method reuses setup, bin and rasterize; only the image-space passes
 differ. Supersampling (``samples = k``) runs rasterize and the passes once per
 sample offset and adds the k^2 sub-images into an accumulation buffer.
 Nothing goes back to the host inside a frame but the final image and the
@@ -88,7 +89,6 @@ class Frame:
     def __init__(self, rt: Runtime, n_vertices: int, n_faces: int, width: int, height: int):
         self.width, self.height = width, height
         n = width * height
-        self.V = rt.buffer(16 * n_vertices)
         self.edges = rt.buffer(3 * 16 * n_faces)
         self.local_edges = rt.buffer(3 * 16 * n_faces)
         self.depth_planes = rt.buffer(16 * n_faces)
@@ -136,34 +136,29 @@ class Events:
         return {k: sum(event_ms(e) for e in v) for k, v in self.by_stage.items()}
 
 
-def transform(rt: Runtime, dm: DeviceMesh, camera, frame: Frame, ev: Events):
-    """Stage 1: positions -> homogeneous pixel coordinates V, (nv, 4) float32."""
-    M = pixel_projection(camera, dm.centre).astype(np.float32)
-    k = rt.kernel("raster.cl", "transform_vertices")
-    ev.add("transform", rt.launch(k, dm.n_vertices, dm.pos, np.int32(dm.n_vertices),
-                                  M[0], M[1], M[2], frame.V))
-
-
 def near_plane(dm: DeviceMesh) -> float:
     return float(NEAR_FRACTION * max(dm.radius, 1e-30))
 
 
-def setup(rt: Runtime, dm: DeviceMesh, frame: Frame, ev: Events):
-    """Stage 2: edge functions, bounding boxes, facing; drawn/clipped/culled counts."""
+def setup(rt: Runtime, dm: DeviceMesh, camera, frame: Frame, ev: Events):
+    """Stages 1-2: corners to homogeneous pixel coordinates, then per triangle edge
+    functions, depth plane, bounding box, facing, drawn/clipped/culled counts, and the
+    first binning step (counting the tiles each large triangle may touch)."""
+    M = pixel_projection(camera, dm.centre).astype(np.float32)
     rt.cl.enqueue_fill_buffer(rt.queue, frame.counts, np.int32(0), 0, 16)
     k = rt.kernel("raster.cl", "setup_triangles")
-    ev.add("setup", rt.launch(k, dm.n_faces, dm.faces, frame.V, np.int32(dm.n_faces), np.float32(near_plane(dm)),
-                              np.int32(frame.width), np.int32(frame.height), frame.edges, frame.local_edges,
-                              frame.depth_planes, frame.bbox, frame.counts))
+    ev.add("setup", rt.launch(k, dm.n_faces, dm.faces, dm.pos, M[0], M[1], M[2], np.int32(dm.n_faces),
+                              np.float32(near_plane(dm)), np.int32(frame.width), np.int32(frame.height),
+                              np.int32(frame.tiles_x), frame.edges, frame.local_edges, frame.depth_planes,
+                              frame.bbox, frame.counts, frame.tile_counts))
 
 
 def bin_triangles(rt: Runtime, dm: DeviceMesh, frame: Frame, ev: Events):
-    """Stage 3a, once per frame: large triangles into the 8 x 8 tiles they may touch.
-    counts[3] gets the number of (triangle, tile) pairs; where it exceeds the bins'
-    capacity the frame is redone with larger bins (see Renderer.render)."""
+    """Stage 3a, once per frame: large triangles into the 8 x 8 tiles they may touch
+    (setup counted them). counts[3] gets the number of (triangle, tile) pairs; where it
+    exceeds the bins' capacity the frame is redone with larger bins (Renderer.render)."""
     common = (frame.bbox, frame.edges, np.int32(dm.n_faces), np.int32(frame.width), np.int32(frame.height),
               np.int32(frame.tiles_x))
-    ev.add("bin", rt.launch(rt.kernel("raster.cl", "bin_count"), dm.n_faces, *common, frame.tile_counts))
     k = rt.kernel("raster.cl", "bin_offsets")
     k.set_args(frame.tile_counts, np.int32(frame.n_tiles), frame.tile_offsets, frame.counts)
     ev.add("bin", rt.cl.enqueue_nd_range_kernel(rt.queue, k, (64,), (64,)))
@@ -274,6 +269,11 @@ class TangentFrames:
 FIXED_ONE = 2.0 ** 40  # fixed-point unit of tangent.cl
 
 
+def tangent_defines(rt: Runtime) -> dict:
+    """One build of tangent.cl serves all its kernels (each build costs 40 ms warm)."""
+    return {"USE_FP64": rt.has_fp64}
+
+
 def tangent_frames(rt: Runtime, dm: DeviceMesh) -> TangentFrames:
     """Build (once) the mesh's tangent frames: triangle sums by 64-bit atomics, then
     Gram-Schmidt per vertex. Cached on the DeviceMesh."""
@@ -292,9 +292,9 @@ def tangent_frames(rt: Runtime, dm: DeviceMesh) -> TangentFrames:
     real = np.float64 if rt.has_fp64 else np.float32
     pos = rt.buffer((m.positions - dm.centre).astype(real), write=False)  # for this kernel only
     uvs = rt.buffer(m.uvs.astype(real), write=False)
-    rt.launch(rt.kernel("tangent.cl", "triangle_tangents", {"USE_FP64": rt.has_fp64}),
+    rt.launch(rt.kernel("tangent.cl", "triangle_tangents", tangent_defines(rt)),
               dm.n_faces, dm.faces, pos, uvs, np.int32(dm.n_faces), len_scale, acc)
-    rt.launch(rt.kernel("tangent.cl", "vertex_frames"), nv, acc, dm.normals, np.int32(nv), len_scale,
+    rt.launch(rt.kernel("tangent.cl", "vertex_frames", tangent_defines(rt)), nv, acc, dm.normals, np.int32(nv), len_scale,
               frames.tangents, frames.bitangents, frames.lengths, counts)
     n = np.empty(1, dtype=np.int32)
     rt.cl.enqueue_copy(rt.queue, n, counts, is_blocking=True)
@@ -323,7 +323,7 @@ def cached_mean_texel(dm: DeviceMesh, tex: HeightTexture) -> float:
 def shift_coords(rt, scene, dm: DeviceMesh, frames: TangentFrames, eps: float, frame: Frame, ev: Events):
     """Per frame: (ds, dt, L_z) per vertex, (nv, 4) float32."""
     shifts = frame.get(rt, "shifts", 16 * dm.n_vertices)
-    k = rt.kernel("tangent.cl", "shift_coords")
+    k = rt.kernel("tangent.cl", "shift_coords", tangent_defines(rt))
     ev.add("shift", rt.launch(k, dm.n_vertices, dm.pos, dm.normals, frames.tangents, frames.bitangents,
                               frames.lengths, np.int32(dm.n_vertices), light_vector(scene, dm), np.float32(eps),
                               shifts))
@@ -407,7 +407,7 @@ def shade_normalmap(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame:
     fetched normal. Without a height map the normal is (0, 0, 1): Lambert of L_z."""
     frames = tangent_frames(rt, dm)
     lights = frame.get(rt, "tangent_lights", 16 * dm.n_vertices)
-    ev.add("light", rt.launch(rt.kernel("tangent.cl", "tangent_light"), dm.n_vertices, dm.pos, dm.normals,
+    ev.add("light", rt.launch(rt.kernel("tangent.cl", "tangent_light", tangent_defines(rt)), dm.n_vertices, dm.pos, dm.normals,
                               frames.tangents, frames.bitangents, np.int32(dm.n_vertices),
                               light_vector(scene, dm), lights))
     if tex is not None:

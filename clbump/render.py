@@ -26,8 +26,8 @@ class RenderReport:
     passes : list of str
         Image-space passes run per sample, in order.
     stage_ms : dict of str to float
-        Device time per pipeline stage from profiling events (``transform``,
-        ``setup``, ``rasterize``, the passes, ``readback``) and host time of the
+        Device time per pipeline stage from profiling events (``setup``, which
+        includes the vertex transform, ``bin``, ``rasterize``, the passes, ``readback``) and host time of the
         host-side stages (``load`` of files and upload, ``build`` of kernels), ms.
     wall_ms : float
         Host wall time of the frame, from the first launch to the image in
@@ -189,7 +189,7 @@ class Renderer:
     def triangle_ids(self, scene: Scene, mesh: Mesh | None = None) -> np.ndarray:
         """Visible triangle per pixel centre, (H, W) int64, -1 for background.
 
-        Runs the transform, setup and rasterize stages only: what the shading
+        Runs the setup, bin and rasterize stages only: what the shading
         passes see, for tests and debugging.
         """
         dm = self.device_mesh(mesh, False) if mesh is not None else self.mesh_for(scene, False)
@@ -197,8 +197,7 @@ class Renderer:
         ev = P.Events()
         counts = np.empty(4, dtype=np.int32)
         while True:
-            P.transform(self.rt, dm, scene.camera, frame, ev)
-            P.setup(self.rt, dm, frame, ev)
+            P.setup(self.rt, dm, scene.camera, frame, ev)
             P.bin_triangles(self.rt, dm, frame, ev)
             P.rasterize(self.rt, dm, frame, (0.5, 0.5), ev)
             self.rt.cl.enqueue_copy(self.rt.queue, counts, frame.counts, is_blocking=True)
@@ -213,8 +212,7 @@ class Renderer:
 
     def _run_frame(self, scene, dm, tex, frame, ev):
         rt = self.rt
-        P.transform(rt, dm, scene.camera, frame, ev)
-        P.setup(rt, dm, frame, ev)
+        P.setup(rt, dm, scene.camera, frame, ev)
         P.bin_triangles(rt, dm, frame, ev)
         k = scene.samples
         n = frame.width * frame.height

@@ -19,19 +19,86 @@
  */
 #include "clbump.h"
 
-/* V = M (p, 1): local positions (relative to the mesh centre) -> homogeneous
- * pixel coordinates. M (3x4, rows m0..m2) is formed on the host in float64; in
- * float32 the relative error of V is ~1e-7 of (|p| + distance to the eye) times
- * the focal length, a small fraction of a pixel at any scene scale. */
-__kernel void transform_vertices(__global const float4 *pos, int nv, float4 m0, float4 m1, float4 m2,
-                                 __global float4 *V) {
-    int i = get_global_id(0);
-    if (i >= nv) return;
-    float4 p = pos[i];
-    p.w = 1.0f;
-    V[i] = (float4)(m0.x * p.x + m0.y * p.y + m0.z * p.z + m0.w,
-                    m1.x * p.x + m1.y * p.y + m1.z * p.z + m1.w,
-                    m2.x * p.x + m2.y * p.y + m2.z * p.z + m2.w, 0.0f);
+/* V = M (p, 1): a local position (relative to the mesh centre) -> homogeneous pixel
+ * coordinates. M (3x4, rows m0..m2) is formed on the host in float64; in float32 the
+ * relative error of V is ~1e-7 of (|p| + distance to the eye) times the focal
+ * length, a small fraction of a pixel at any scene scale. Setup projects each
+ * triangle's corners itself: a shared vertex gets the same bits in every triangle
+ * (the same operations on the same inputs), which the fill rule relies on. */
+inline float3 project(float4 p, float4 m0, float4 m1, float4 m2) {
+    return (float3)(m0.x * p.x + m0.y * p.y + m0.z * p.z + m0.w, m1.x * p.x + m1.y * p.y + m1.z * p.z + m1.w,
+                    m2.x * p.x + m2.y * p.y + m2.z * p.z + m2.w);
+}
+
+/* Top-left rule: a sample exactly on an edge belongs to the triangle for which
+ * the edge's coefficients (a, b) satisfy a > 0, or a == 0 and b > 0. The
+ * neighbour across the edge has (-a, -b), so exactly one of them takes it. */
+inline bool inside_edge(float E, float4 e) {
+    return E > 0.0f || (E == 0.0f && (e.x > 0.0f || (e.x == 0.0f && e.y > 0.0f)));
+}
+
+/* Visibility key of triangle t at sample (px, py): (~bits of 1/w_p) << 32 | t, or
+ * NO_TRIANGLE where the sample is outside it or before the near plane. 1/w_p > 0,
+ * so its float bits order like the floats, and inverted they make the nearest
+ * surface the smallest key (no division per sample); equal depths go to the lower
+ * triangle index, whatever order work runs in. inv_near = 1 / near.
+ * The edges are evaluated directly, never stepped: stepping would round
+ * differently in the two triangles of an edge and break the fill rule. */
+inline ulong sample_key(float4 e0, float4 e1, float4 e2, float4 q, float qx, float qy, float px, float py,
+                        float inv_near, uint t) {
+    float E0 = e0.x * px + e0.y * py + e0.z;
+    float E1 = e1.x * px + e1.y * py + e1.z;
+    float E2 = e2.x * px + e2.y * py + e2.z;
+    float inv_w = q.x * (px - qx) + q.y * (py - qy) + q.z; /* from the triangle's own origin */
+    bool in = inside_edge(E0, e0) && inside_edge(E1, e1) && inside_edge(E2, e2) && inv_w > 0.0f && inv_w <= inv_near;
+    return in ? ((ulong)(~as_uint(inv_w)) << 32) | (ulong)t : NO_TRIANGLE;
+}
+
+/* Pixel columns c0..c1 and rows r0..r1 whose samples (c + ox, r + oy) can fall in the
+ * box; (ox, oy) = (-1, -1) gives the range for any offset in [0, 1) (binning). */
+inline int4 pixel_range(float4 box, float ox, float oy, int width, int height) {
+    int c0 = (int)(-FLOOR(ox - box.x)), c1 = (int)FLOOR(box.z - ox);
+    int r0 = (int)(-FLOOR(oy - box.y)), r1 = (int)FLOOR(box.w - oy);
+    return (int4)(c0 < 0 ? 0 : c0, r0 < 0 ? 0 : r0, c1 > width - 1 ? width - 1 : c1, r1 > height - 1 ? height - 1 : r1);
+}
+
+/* ---- rasterization: large triangles by tiles, small ones one by one -----------------
+ * The image is cut in 8 x 8 tiles. A triangle whose box holds more than SMALL pixels
+ * is binned into the tiles it may touch (count, scan, fill) and drawn by
+ * raster_tiles: one work-item per tile runs through the tile's list, testing all 64
+ * samples of each triangle in a loop the compiler vectorises, the nearest keys in
+ * private memory; it writes every pixel, so no clearing pass. Then rasterize_small
+ * draws the small triangles, one work-item each over its box, with a 64-bit
+ * atomic_min (64 tests per tiny triangle would waste most of them). The key of every
+ * pixel is the minimum over all triangles either way: the order of work never shows.
+ * Per frame: setup_triangles (which counts), bin_offsets, bin_fill once; the two
+ * rasterizers per sample offset. */
+#define TILE 8
+#define SMALL 48 /* pixels in a triangle's box at most, to be drawn on its own */
+
+inline bool is_small(float4 box) { return (box.z - box.x + 1.0f) * (box.w - box.y + 1.0f) <= (float)SMALL; }
+
+/* Tiles (tx0, ty0, tx1, ty1) a large triangle's samples may fall in; empty for small or culled ones. */
+inline int4 tile_range(float4 box, int width, int height) {
+    if (!(box.x <= box.z) || is_small(box)) return (int4)(0, 0, -1, -1);
+    int4 p = pixel_range(box, 0.0f, 0.0f, width, height);
+    p.x = p.x > 0 ? p.x - 1 : 0; /* samples sit anywhere in [c, c + 1): one pixel of slack */
+    p.y = p.y > 0 ? p.y - 1 : 0;
+    return p / TILE;
+}
+
+/* False when one edge function is negative over the whole tile, by more than half a
+ * pixel's worth: then no sample of the tile is inside (E is linear, so its largest
+ * value on the tile's square is at a corner; the half pixel dwarfs float error). */
+inline bool tile_touched(float4 e0, float4 e1, float4 e2, int tx, int ty) {
+    float x0 = (float)(tx * TILE) - 0.5f, y0 = (float)(ty * TILE) - 0.5f, x1 = x0 + TILE + 1.0f, y1 = y0 + TILE + 1.0f;
+    float4 e[3] = {e0, e1, e2};
+    for (int k = 0; k < 3; ++k) {
+        float m = MAXF(MAXF(e[k].x * x0 + e[k].y * y0, e[k].x * x1 + e[k].y * y0),
+                       MAXF(e[k].x * x0 + e[k].y * y1, e[k].x * x1 + e[k].y * y1)) + e[k].z;
+        if (m < 0.0f) return false;
+    }
+    return true;
 }
 
 /* Per triangle: edge functions, depth plane, screen bounding box, facing, counts.
@@ -50,10 +117,12 @@ __kernel void transform_vertices(__global const float4 *pos, int nv, float4 m0, 
  *             marks a culled triangle.
  *   counts[0..2] += drawn, clipped (crosses the near plane, partly drawn), culled
  *                   (zero area on screen, wholly before the near plane, or off-screen).
+ *   tile_counts: see the binning below.
  */
-__kernel void setup_triangles(__global const int4 *faces, __global const float4 *V, int nf, float near,
-                              int width, int height, __global float4 *edges, __global float4 *local_edges,
-                              __global float4 *depth_planes, __global float4 *bbox, __global int *counts) {
+__kernel void setup_triangles(__global const int4 *faces, __global const float4 *pos, float4 m0, float4 m1,
+                              float4 m2, int nf, float near, int width, int height, int tiles_x,
+                              __global float4 *edges, __global float4 *local_edges, __global float4 *depth_planes,
+                              __global float4 *bbox, __global int *counts, volatile __global int *tile_counts) {
     __local int local_counts[3];
     int t = get_global_id(0), lid = get_local_id(0);
     if (lid < 3) local_counts[lid] = 0;
@@ -61,7 +130,7 @@ __kernel void setup_triangles(__global const int4 *faces, __global const float4 
 
     if (t < nf) {
         int4 f = faces[t];
-        float3 v[3] = {V[f.x].xyz, V[f.y].xyz, V[f.z].xyz};
+        float3 v[3] = {project(pos[f.x], m0, m1, m2), project(pos[f.y], m0, m1, m2), project(pos[f.z], m0, m1, m2)};
 
         /* Bounding box of the part with w >= near: clip the polygon against the
          * near plane (Sutherland-Hodgman, at most 4 points), then project. */
@@ -113,92 +182,17 @@ __kernel void setup_triangles(__global const int4 *faces, __global const float4 
         depth_planes[t] = (float4)((l0 + l1 + l2) * (s * inv_absdet), 0.0f);
         bbox[t] = box;
         atomic_inc(&local_counts[status]);
+
+        /* binning, first step: tile_counts[tile] += large triangles that may touch it
+         * (it starts at 0, and bin_fill counts it back down to 0 for the next frame) */
+        int4 tr = tile_range(box, width, height);
+        float4 e0 = edges[3 * t], e1 = edges[3 * t + 1], e2 = edges[3 * t + 2];
+        for (int ty = tr.y; ty <= tr.w; ++ty)
+            for (int tx = tr.x; tx <= tr.z; ++tx)
+                if (tile_touched(e0, e1, e2, tx, ty)) atomic_inc(&tile_counts[ty * tiles_x + tx]);
     }
     barrier(CLK_LOCAL_MEM_FENCE);
     if (lid < 3) atomic_add(&counts[lid], local_counts[lid]);
-}
-
-/* Top-left rule: a sample exactly on an edge belongs to the triangle for which
- * the edge's coefficients (a, b) satisfy a > 0, or a == 0 and b > 0. The
- * neighbour across the edge has (-a, -b), so exactly one of them takes it. */
-inline bool inside_edge(float E, float4 e) {
-    return E > 0.0f || (E == 0.0f && (e.x > 0.0f || (e.x == 0.0f && e.y > 0.0f)));
-}
-
-/* Visibility key of triangle t at sample (px, py): (~bits of 1/w_p) << 32 | t, or
- * NO_TRIANGLE where the sample is outside it or before the near plane. 1/w_p > 0,
- * so its float bits order like the floats, and inverted they make the nearest
- * surface the smallest key (no division per sample); equal depths go to the lower
- * triangle index, whatever order work runs in. inv_near = 1 / near.
- * The edges are evaluated directly, never stepped: stepping would round
- * differently in the two triangles of an edge and break the fill rule. */
-inline ulong sample_key(float4 e0, float4 e1, float4 e2, float4 q, float qx, float qy, float px, float py,
-                        float inv_near, uint t) {
-    float E0 = e0.x * px + e0.y * py + e0.z;
-    float E1 = e1.x * px + e1.y * py + e1.z;
-    float E2 = e2.x * px + e2.y * py + e2.z;
-    float inv_w = q.x * (px - qx) + q.y * (py - qy) + q.z; /* from the triangle's own origin */
-    bool in = inside_edge(E0, e0) && inside_edge(E1, e1) && inside_edge(E2, e2) && inv_w > 0.0f && inv_w <= inv_near;
-    return in ? ((ulong)(~as_uint(inv_w)) << 32) | (ulong)t : NO_TRIANGLE;
-}
-
-/* Pixel columns c0..c1 and rows r0..r1 whose samples (c + ox, r + oy) can fall in the
- * box; (ox, oy) = (-1, -1) gives the range for any offset in [0, 1) (binning). */
-inline int4 pixel_range(float4 box, float ox, float oy, int width, int height) {
-    int c0 = (int)(-FLOOR(ox - box.x)), c1 = (int)FLOOR(box.z - ox);
-    int r0 = (int)(-FLOOR(oy - box.y)), r1 = (int)FLOOR(box.w - oy);
-    return (int4)(c0 < 0 ? 0 : c0, r0 < 0 ? 0 : r0, c1 > width - 1 ? width - 1 : c1, r1 > height - 1 ? height - 1 : r1);
-}
-
-/* ---- rasterization: large triangles by tiles, small ones one by one -----------------
- * The image is cut in 8 x 8 tiles. A triangle whose box holds more than SMALL pixels
- * is binned into the tiles it may touch (count, scan, fill) and drawn by
- * raster_tiles: one work-item per tile runs through the tile's list, testing all 64
- * samples of each triangle in a loop the compiler vectorises, the nearest keys in
- * private memory; it writes every pixel, so no clearing pass. Then rasterize_small
- * draws the small triangles, one work-item each over its box, with a 64-bit
- * atomic_min (64 tests per tiny triangle would waste most of them). The key of every
- * pixel is the minimum over all triangles either way: the order of work never shows.
- * Per frame: bin_count, bin_offsets, bin_fill once; the two rasterizers per sample offset. */
-#define TILE 8
-#define SMALL 48 /* pixels in a triangle's box at most, to be drawn on its own */
-
-inline bool is_small(float4 box) { return (box.z - box.x + 1.0f) * (box.w - box.y + 1.0f) <= (float)SMALL; }
-
-/* Tiles (tx0, ty0, tx1, ty1) a large triangle's samples may fall in; empty for small or culled ones. */
-inline int4 tile_range(float4 box, int width, int height) {
-    if (!(box.x <= box.z) || is_small(box)) return (int4)(0, 0, -1, -1);
-    int4 p = pixel_range(box, 0.0f, 0.0f, width, height);
-    p.x = p.x > 0 ? p.x - 1 : 0; /* samples sit anywhere in [c, c + 1): one pixel of slack */
-    p.y = p.y > 0 ? p.y - 1 : 0;
-    return p / TILE;
-}
-
-/* False when one edge function is negative over the whole tile, by more than half a
- * pixel's worth: then no sample of the tile is inside (E is linear, so its largest
- * value on the tile's square is at a corner; the half pixel dwarfs float error). */
-inline bool tile_touched(float4 e0, float4 e1, float4 e2, int tx, int ty) {
-    float x0 = (float)(tx * TILE) - 0.5f, y0 = (float)(ty * TILE) - 0.5f, x1 = x0 + TILE + 1.0f, y1 = y0 + TILE + 1.0f;
-    float4 e[3] = {e0, e1, e2};
-    for (int k = 0; k < 3; ++k) {
-        float m = MAXF(MAXF(e[k].x * x0 + e[k].y * y0, e[k].x * x1 + e[k].y * y0),
-                       MAXF(e[k].x * x0 + e[k].y * y1, e[k].x * x1 + e[k].y * y1)) + e[k].z;
-        if (m < 0.0f) return false;
-    }
-    return true;
-}
-
-/* tile_counts[tile] += large triangles that may touch it (starts at 0; bin_fill counts
- * it back down to 0 for the next frame). */
-__kernel void bin_count(__global const float4 *bbox, __global const float4 *edges, int nf, int width, int height,
-                        int tiles_x, volatile __global int *tile_counts) {
-    int t = get_global_id(0);
-    if (t >= nf) return;
-    int4 tr = tile_range(bbox[t], width, height);
-    float4 e0 = edges[3 * t], e1 = edges[3 * t + 1], e2 = edges[3 * t + 2];
-    for (int ty = tr.y; ty <= tr.w; ++ty)
-        for (int tx = tr.x; tx <= tr.z; ++tx)
-            if (tile_touched(e0, e1, e2, tx, ty)) atomic_inc(&tile_counts[ty * tiles_x + tx]);
 }
 
 /* Exclusive prefix sum of the counts (one work-group of 64): tile_offsets[n_tiles]

@@ -159,7 +159,7 @@ def test_near_plane_clips_and_nothing_wraps_behind_the_eye(renderer):
     assert rep.drawn + rep.clipped + rep.culled == rep.triangles == 512
     assert rep.clipped > 0 and rep.culled > 0 and rep.drawn > 0
     assert rep.degenerate_uv == 0
-    assert {"transform", "setup", "rasterize", "shade", "readback"} <= set(rep.stage_ms)
+    assert {"setup", "bin", "rasterize", "shade", "readback"} <= set(rep.stage_ms)
     assert all(v >= 0 for v in rep.stage_ms.values())
     assert rep.passes == ["blinn"]
     ids = renderer.triangle_ids(scene, mesh=floor)

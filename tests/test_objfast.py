@@ -1,0 +1,66 @@
+"""The fast OBJ reader gives exactly trimesh's arrays wherever it reads a file."""
+
+from __future__ import annotations
+
+import glob
+import os
+import warnings
+
+import numpy as np
+import pytest
+
+from clbump import shapes
+from clbump.mesh import _trimesh_parts
+from clbump.objfast import read_simple_obj
+from conftest import MESHES, SHARED
+
+
+def obj_files():
+    files = sorted(glob.glob(os.path.join(MESHES, "*.obj")))
+    files += sorted(glob.glob(os.path.join(SHARED, "meshes", "*", "*.obj")))
+    return files
+
+
+@pytest.mark.parametrize("path", obj_files(), ids=os.path.basename)
+def test_fast_reader_agrees_with_trimesh(path):
+    fast = read_simple_obj(path)
+    if path.startswith(MESHES):
+        assert fast is not None, "the project's own meshes are plain OBJ files"
+    if fast is None:
+        return  # trimesh reads it
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        (ref,) = _trimesh_parts(path)
+    for a, b in zip(fast, ref):
+        assert (a is None) == (b is None)
+        if a is not None:
+            assert a.shape == b.shape and np.array_equal(a, b)
+
+
+def test_anything_unusual_goes_to_trimesh(tmp_path):
+    base = "v 0 0 0\nv 1 0 0\nv 0 1 0\nvt 0 0\nvt 1 0\nvt 0 1\n"
+    cases = {
+        "quad": base + "v 1 1 0\nvt 1 1\nf 1/1 2/2 4/4 3/3\n",
+        "split-index": base + "vt 0.5 0.5\nf 1/1 2/2 3/4\n",
+        "negative": base + "f -3/-3 -2/-2 -1/-1\n",
+        "no-vt": "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n",
+        "two-materials": base + "usemtl a\nf 1/1 2/2 3/3\nusemtl b\nf 1/1 3/3 2/2\n",
+        "unknown-line": base + "l 1 2\nf 1/1 2/2 3/3\n",
+        "bad-number": base.replace("v 1 0 0", "v 1 x 0") + "f 1/1 2/2 3/3\n",
+    }
+    for name, text in cases.items():
+        p = tmp_path / f"{name}.obj"
+        p.write_text(text)
+        assert read_simple_obj(str(p)) is None, name
+    p = tmp_path / "plain.obj"
+    p.write_text(base + "f 1/1 2/2 3/3\n")
+    v, uv, n, f = read_simple_obj(str(p))
+    assert v.shape == (3, 3) and uv.shape == (3, 2) and n is None and f.tolist() == [[0, 1, 2]]
+
+
+def test_generated_meshes_round_trip(tmp_path):
+    mesh = shapes.torus(segments=12, rings=6)
+    path = tmp_path / "t.obj"
+    shapes.write_obj(str(path), mesh)
+    v, uv, n, f = read_simple_obj(str(path))
+    assert np.array_equal(f, mesh.faces) and np.allclose(v, mesh.positions, atol=1e-8)
