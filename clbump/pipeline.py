@@ -101,7 +101,7 @@ class Frame:
         self.n_tiles = self.tiles_x * self.tiles_y
         self.tile_counts = rt.buffer(np.zeros(self.n_tiles, dtype=np.int32))
         self.tile_offsets = rt.buffer(4 * (self.n_tiles + 1))
-        self.grow_bins(rt, 2 * n_faces + self.n_tiles)
+        self.grow_bins(rt, 2 * n_faces + 8 * self.n_tiles)
         self.image = rt.buffer(4 * n)
         self.buffers = {}  # method-specific: accumulation buffers, built when a pass needs them
 
@@ -115,6 +115,9 @@ class Frame:
         if buf is None:
             buf = self.buffers[name] = rt.buffer(nbytes)
         return buf
+
+
+ZEROS4 = np.zeros(4, dtype=np.int32)
 
 
 def sample_offsets(k: int):
@@ -145,7 +148,7 @@ def setup(rt: Runtime, dm: DeviceMesh, camera, frame: Frame, ev: Events):
     functions, depth plane, bounding box, facing, drawn/clipped/culled counts, and the
     first binning step (counting the tiles each large triangle may touch)."""
     M = pixel_projection(camera, dm.centre).astype(np.float32)
-    rt.cl.enqueue_fill_buffer(rt.queue, frame.counts, np.int32(0), 0, 16)
+    rt.cl.enqueue_copy(rt.queue, frame.counts, ZEROS4)  # not fill_buffer: PoCL compiles a kernel for it
     k = rt.kernel("raster.cl", "setup_triangles")
     ev.add("setup", rt.launch(k, dm.n_faces, dm.faces, dm.pos, M[0], M[1], M[2], np.int32(dm.n_faces),
                               np.float32(near_plane(dm)), np.int32(frame.width), np.int32(frame.height),
@@ -161,7 +164,7 @@ def bin_triangles(rt: Runtime, dm: DeviceMesh, frame: Frame, ev: Events):
               np.int32(frame.tiles_x))
     k = rt.kernel("raster.cl", "bin_offsets")
     k.set_args(frame.tile_counts, np.int32(frame.n_tiles), frame.tile_offsets, frame.counts)
-    ev.add("bin", rt.cl.enqueue_nd_range_kernel(rt.queue, k, (64,), (64,)))
+    ev.add("bin", rt.cl.enqueue_nd_range_kernel(rt.queue, k, (1,), (1,)))
     ev.add("bin", rt.launch(rt.kernel("raster.cl", "bin_fill"), dm.n_faces, *common, frame.tile_offsets,
                             frame.tile_counts, np.int32(frame.bin_capacity), frame.bins))
 
@@ -285,8 +288,7 @@ def tangent_frames(rt: Runtime, dm: DeviceMesh) -> TangentFrames:
     longest = float(max(np.linalg.norm(pu, axis=1).max(initial=0), np.linalg.norm(pv, axis=1).max(initial=0)))
     len_scale = np.float32(FIXED_ONE / longest) if longest > 0 else np.float32(1.0)
     nv = dm.n_vertices
-    acc = rt.buffer(9 * 8 * nv)
-    rt.cl.enqueue_fill_buffer(rt.queue, acc, np.int64(0), 0, 9 * 8 * nv)
+    acc = rt.buffer(np.zeros(9 * nv, dtype=np.int64))
     counts = rt.buffer(np.zeros(1, dtype=np.int32))
     frames = TangentFrames(rt.buffer(16 * nv), rt.buffer(16 * nv), rt.buffer(8 * nv), 0)
     real = np.float64 if rt.has_fp64 else np.float32
@@ -416,8 +418,9 @@ def shade_normalmap(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame:
         nm = frame.get(rt, "flat_normal", 16)
         rt.cl.enqueue_copy(rt.queue, nm, np.array([0, 0, 1, 1], np.float32))
         hw = hh = 1
-        flags = frame.get(rt, "no_flags", 16 * max(1, dm.n_faces))
-        rt.cl.enqueue_fill_buffer(rt.queue, flags, np.float32(0), 0, 16 * max(1, dm.n_faces))
+        flags = frame.buffers.get("no_flags")
+        if flags is None:
+            flags = frame.buffers["no_flags"] = rt.buffer(np.zeros((max(1, dm.n_faces), 4), np.float32))
     k = rt.kernel("normalmap.cl", "shade_normalmap", common_defines(scene))
     n = frame.width * frame.height
     ev.add("shade", rt.launch_image(k, frame.width, frame.height, frame.vis, frame.edges, frame.local_edges,

@@ -179,7 +179,7 @@ class Renderer:
         stage_ms.update(host)
         report = RenderReport(
             method=scene.method, passes=passes, stage_ms=stage_ms, triangles=dm.n_faces,
-            drawn=int(counts[0]), clipped=int(counts[1]), culled=int(counts[2]),
+            drawn=dm.n_faces - int(counts[1]) - int(counts[2]), clipped=int(counts[1]), culled=int(counts[2]),
             degenerate_uv=dm.degenerate_uv, frameless_vertices=frameless,
             width=frame.width, height=frame.height, samples=scene.samples, device=self.rt.describe(),
             wall_ms=wall_ms - build, notes=list(dm.mesh.notes),

@@ -115,19 +115,16 @@ inline bool tile_touched(float4 e0, float4 e1, float4 e2, int tx, int ty) {
  *   depth_planes[t] = q with 1/w = q . (px - o.x, py - o.y, 1) (sum E / |det|).
  *   bbox[t] = (xmin, ymin, xmax, ymax) in pixels, clamped to the image; xmin > xmax
  *             marks a culled triangle.
- *   counts[0..2] += drawn, clipped (crosses the near plane, partly drawn), culled
- *                   (zero area on screen, wholly before the near plane, or off-screen).
+ *   counts[1..2] += clipped (crosses the near plane, partly drawn), culled (zero
+ *                   area on screen, wholly before the near plane, or off-screen).
  *   tile_counts: see the binning below.
  */
 __kernel void setup_triangles(__global const int4 *faces, __global const float4 *pos, float4 m0, float4 m1,
                               float4 m2, int nf, float near, int width, int height, int tiles_x,
                               __global float4 *edges, __global float4 *local_edges, __global float4 *depth_planes,
-                              __global float4 *bbox, __global int *counts, volatile __global int *tile_counts) {
-    __local int local_counts[3];
-    int t = get_global_id(0), lid = get_local_id(0);
-    if (lid < 3) local_counts[lid] = 0;
-    barrier(CLK_LOCAL_MEM_FENCE);
-
+                              __global float4 *bbox, volatile __global int *counts,
+                              volatile __global int *tile_counts) {
+    int t = get_global_id(0);
     if (t < nf) {
         int4 f = faces[t];
         float3 v[3] = {project(pos[f.x], m0, m1, m2), project(pos[f.y], m0, m1, m2), project(pos[f.z], m0, m1, m2)};
@@ -181,7 +178,9 @@ __kernel void setup_triangles(__global const int4 *faces, __global const float4 
         float inv_absdet = 1.0f / (s * det);
         depth_planes[t] = (float4)((l0 + l1 + l2) * (s * inv_absdet), 0.0f);
         bbox[t] = box;
-        atomic_inc(&local_counts[status]);
+        /* counts[1], counts[2] += clipped, culled; drawn = nf - both (host). Only the
+         * rare cases touch the shared counters, so they are seldom contended. */
+        if (status) atomic_inc(&counts[status]);
 
         /* binning, first step: tile_counts[tile] += large triangles that may touch it
          * (it starts at 0, and bin_fill counts it back down to 0 for the next frame) */
@@ -191,37 +190,21 @@ __kernel void setup_triangles(__global const int4 *faces, __global const float4 
             for (int tx = tr.x; tx <= tr.z; ++tx)
                 if (tile_touched(e0, e1, e2, tx, ty)) atomic_inc(&tile_counts[ty * tiles_x + tx]);
     }
-    barrier(CLK_LOCAL_MEM_FENCE);
-    if (lid < 3) atomic_add(&counts[lid], local_counts[lid]);
 }
 
-/* Exclusive prefix sum of the counts (one work-group of 64): tile_offsets[n_tiles]
+/* Exclusive prefix sum of the counts, by one work-item: a few hundred thousand tiles
+ * at most, well under a millisecond, and no barriers for PoCL to compile (a
+ * work-group scan cost 0.3 s of compilation on a cold cache). tile_offsets[n_tiles]
  * and counts[3] get the total, which the host compares with the bins' capacity. */
 __kernel void bin_offsets(__global const int *tile_counts, int n_tiles, __global int *tile_offsets,
                           __global int *counts) {
-    __local int partial[64];
-    int lid = get_local_id(0);
-    int per = (n_tiles + 63) / 64, start = lid * per, end = start + per < n_tiles ? start + per : n_tiles;
-    int sum = 0;
-    for (int i = start; i < end; ++i) sum += tile_counts[i];
-    partial[lid] = sum;
-    barrier(CLK_LOCAL_MEM_FENCE);
-    if (lid == 0) {
-        int run = 0;
-        for (int k = 0; k < 64; ++k) {
-            int v = partial[k];
-            partial[k] = run;
-            run += v;
-        }
-        tile_offsets[n_tiles] = run;
-        counts[3] = run;
-    }
-    barrier(CLK_LOCAL_MEM_FENCE);
-    int run = partial[lid];
-    for (int i = start; i < end; ++i) {
+    int run = 0;
+    for (int i = 0; i < n_tiles; ++i) {
         tile_offsets[i] = run;
         run += tile_counts[i];
     }
+    tile_offsets[n_tiles] = run;
+    counts[3] = run;
 }
 
 __kernel void bin_fill(__global const float4 *bbox, __global const float4 *edges, int nf, int width, int height,

@@ -75,11 +75,8 @@ inline void frame_from_normal(float3 n, float3 *T, float3 *B) {
  * counts[0] += vertices left frameless. */
 __kernel void vertex_frames(__global const long *acc, __global const float4 *normals, int nv, float len_scale,
                             __global float4 *tangents, __global float4 *bitangents, __global float2 *lengths,
-                            __global int *counts) {
-    __local int frameless;
+                            volatile __global int *counts) {
     int v = get_global_id(0);
-    if (get_local_id(0) == 0) frameless = 0;
-    barrier(CLK_LOCAL_MEM_FENCE);
     if (v < nv) {
         __global const long *a = acc + (long)ACC_STRIDE * v;
         float inv = 1.0f / FIX_DIR;
@@ -100,15 +97,13 @@ __kernel void vertex_frames(__global const long *acc, __global const float4 *nor
             B = B * sign;
         } else {
             frame_from_normal(N, &T, &B);
-            atomic_inc(&frameless);
+            atomic_inc(counts); /* rare: the shared counter is seldom contended */
         }
         tangents[v] = (float4)(T, sign);
         bitangents[v] = (float4)(B, 0.0f);
         float m = n_tri > 0.0f ? 1.0f / (n_tri * len_scale) : 0.0f;
         lengths[v] = (float2)((float)a[6] * m, (float)a[7] * m);
     }
-    barrier(CLK_LOCAL_MEM_FENCE);
-    if (get_local_id(0) == 0) atomic_add(counts, frameless);
 }
 
 /* The unit light vector at vertex v in its tangent frame: (L.T, L.B, L.N). */
