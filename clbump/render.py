@@ -99,7 +99,6 @@ class Renderer:
         self.fused = fused  # emboss: all passes in one kernel (same bits as separate passes)
         self._meshes: dict = {}
         self._textures: dict = {}
-        self._frames: dict = {}
 
     # -- inputs -------------------------------------------------------------
     def mesh_for(self, scene: Scene, need_derivatives: bool) -> P.DeviceMesh:
@@ -109,6 +108,8 @@ class Renderer:
             mesh = dm.mesh if dm is not None else load_mesh(scene.mesh_path)
             if scene.transform is not None and dm is None:
                 mesh = mesh.transformed(np.array(scene.transform))
+            self._meshes.pop(key, None)
+            self._bound_cache()
             dm = self._meshes[key] = P.upload_mesh(self.rt, mesh, need_derivatives)
         return dm
 
@@ -117,8 +118,14 @@ class Renderer:
         key = ("<array>", id(mesh))
         dm = self._meshes.get(key)
         if dm is None or dm.mesh is not mesh or (need_derivatives and dm.tri_pu is None):
+            self._bound_cache()
             dm = self._meshes[key] = P.upload_mesh(self.rt, mesh, need_derivatives)
         return dm
+
+    def _bound_cache(self, keep: int = 8):
+        """Forget the oldest meshes (and their device buffers) beyond ``keep``."""
+        while len(self._meshes) >= keep:
+            self._meshes.pop(next(iter(self._meshes)))
 
     def texture_for(self, path: str) -> P.HeightTexture:
         key = (path, _mtime(path))
@@ -128,12 +135,14 @@ class Renderer:
         return tex
 
     def frame_for(self, dm: P.DeviceMesh, width: int, height: int) -> P.Frame:
-        key = (id(dm), width, height)
-        fr = self._frames.get(key)
+        """Working buffers for this mesh at this size, kept with the mesh (so they live
+        and die with it) and reused by every frame of that size."""
+        frames = dm.extras.setdefault("frame_buffers", {})
+        fr = frames.get((width, height))
         if fr is None:
-            if len(self._frames) > 8:
-                self._frames.clear()
-            fr = self._frames[key] = P.Frame(self.rt, dm.n_vertices, dm.n_faces, width, height)
+            if len(frames) >= 4:
+                frames.clear()
+            fr = frames[width, height] = P.Frame(self.rt, dm.n_vertices, dm.n_faces, width, height)
         return fr
 
     # -- the render ---------------------------------------------------------

@@ -204,9 +204,9 @@ def test_only_what_the_scene_needs_is_built(renderer):
     fresh = clbump.Renderer(renderer.rt)
     blinn = make_scene("sphere.obj", None, size=(32, 32))
     fresh.render(blinn)
-    (frame,) = fresh._frames.values()
-    assert "accum" not in frame.buffers and "supersample" not in frame.buffers
     (dm,) = fresh._meshes.values()
+    (frame,) = dm.extras["frame_buffers"].values()
+    assert "accum" not in frame.buffers and "supersample" not in frame.buffers
     assert "frames" not in dm.extras  # no tangent frames for blinn
     emboss = make_scene("sphere.obj", None, size=(32, 32), method="emboss")
     _, report = fresh.render(emboss)
@@ -217,7 +217,8 @@ def test_only_what_the_scene_needs_is_built(renderer):
     separate = clbump.Renderer(renderer.rt, fused=False)
     _, report = separate.render(make_scene("sphere.obj", "dimples.png", size=(32, 32), method="emboss"))
     assert [k for k in report.stage_ms if k.startswith("pass")] == ["pass1 height", "pass2 shifted", "pass3 diffuse"]
-    (frame,) = separate._frames.values()
+    (dm,) = separate._meshes.values()
+    (frame,) = dm.extras["frame_buffers"].values()
     assert "accum" in frame.buffers
     names = {key for key in renderer.rt._programs}
     assert ("shade.cl", ()) in names or any(k[0] == "shade.cl" and "-DHAS_BUMP" not in k[1] for k in names)
