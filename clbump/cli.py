@@ -147,6 +147,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="emboss shift length in texels, > 0")
     r.add_argument("--normalize", action=argparse.BooleanOptionalAction, default=None,
                    help="set the scene's render.normalize (clbump's emboss extension, see the README)")
+    r.add_argument("--separate-passes", action="store_true",
+                   help="emboss: one kernel per pass into an accumulation buffer, as glAccum does, so the "
+                        "report times each pass (default: the passes fused in one kernel; the same image)")
     r.add_argument("--bump", metavar="HEIGHT.png",
                    help="height map (grey 8/16-bit or RGB(A) -> Rec.709 luminance); replaces the "
                         "scene's or the mesh MTL's")
@@ -287,7 +290,12 @@ def _cmd_render(args) -> int:
     sys.stdout.flush()
 
     try:
-        image, report = render(scene, mesh=mesh)
+        if args.separate_passes:
+            from .render import Renderer
+
+            image, report = Renderer(fused=False).render(scene, mesh=mesh)
+        else:
+            image, report = render(scene, mesh=mesh)
     except NotImplementedError as exc:
         raise InputError(scene.source, f"cannot be rendered: {exc}") from None
 

@@ -44,6 +44,8 @@ class RenderReport:
         Vertices left with no tangent (emboss/normalmap), given a valid frame.
     width, height, samples : int
     device : str
+    tile_pairs : int
+        (triangle, 8x8 tile) pairs binned for the tiled rasterizer this frame.
     """
 
     method: str
@@ -60,6 +62,7 @@ class RenderReport:
     samples: int
     device: str
     wall_ms: float = 0.0
+    tile_pairs: int = 0
     notes: list = field(default_factory=list)
 
     @property
@@ -191,7 +194,7 @@ class Renderer:
             drawn=dm.n_faces - int(counts[1]) - int(counts[2]), clipped=int(counts[1]), culled=int(counts[2]),
             degenerate_uv=dm.degenerate_uv, frameless_vertices=frameless,
             width=frame.width, height=frame.height, samples=scene.samples, device=self.rt.describe(),
-            wall_ms=wall_ms - build, notes=list(dm.mesh.notes),
+            wall_ms=wall_ms - build, tile_pairs=int(counts[3]), notes=list(dm.mesh.notes),
         )
         return image, report
 

@@ -380,3 +380,16 @@ def test_save_is_atomic(tmp_path, monkeypatch):
     assert target.read_bytes() == b"old"
     save_png(target, np.ones((3, 2)))
     np.testing.assert_array_equal(read_png(target), np.full((3, 2), 255))
+
+
+def test_separate_passes_flag_times_each_pass(tmp_path, capsys):
+    from clbump.cli import main
+
+    out = tmp_path / "sep.png"
+    assert main(["render", "--size", "32x32", "--separate-passes", "-o", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "pass1 height" in text and "pass2 shifted" in text and "pass3 diffuse" in text
+    fused = tmp_path / "fused.png"
+    assert main(["render", "--size", "32x32", "-o", str(fused)]) == 0
+    assert "passes (fused)" in capsys.readouterr().out
+    assert out.read_bytes() == fused.read_bytes()

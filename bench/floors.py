@@ -1,0 +1,166 @@
+"""Each stage's time next to its floor: bytes over the measured bandwidth, arithmetic
+over the measured rate, both measured in this run.
+
+    python bench/floors.py [--size 1024] [--frames 15]
+
+The byte and operation counts per item are a model read off the kernels (counted
+below, next to each stage); a floor is max(bytes / bandwidth, flops / rate) with the
+copy bandwidth of a 64 MB float4 copy kernel and the float8 multiply-add rate of
+PoCL on this machine. Gathers are counted as the bytes they fetch, which makes the
+floors optimistic for the image-space passes (their reads are scattered).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import clbump  # noqa: E402
+from clbump import shapes  # noqa: E402
+from clbump.runtime import event_ms, get_runtime  # noqa: E402
+
+PROBE = r"""
+__kernel void copy4(__global const float4 *a, __global float4 *b) { int i = get_global_id(0); b[i] = a[i]; }
+__kernel void madd8(__global float8 *x, float a, float b, int n) {
+    int i = get_global_id(0);
+    float8 v0 = x[i], v1 = v0 + 1.0f, v2 = v0 + 2.0f, v3 = v0 + 3.0f; /* independent chains */
+    for (int k = 0; k < n; ++k) { v0 = v0 * a + b; v1 = v1 * a + b; v2 = v2 * a + b; v3 = v3 * a + b; }
+    x[i] = v0 + v1 + v2 + v3;
+}
+"""
+
+# Per-item bytes moved and arithmetic operations, read off the kernels.
+MODEL = {
+    # setup_triangles, per triangle: faces 16 B + 3 corner positions 48 B in; edges,
+    # local edges (48 B each), depth plane and box (16 B each) out; 3 projections (54),
+    # near clip and box (~30), 6 cross products (54), depth plane and the rest (~40)
+    "setup": ("triangles", 192, 180),
+    # bin_offsets: a count in and an offset out per tile; bin_fill: box and edges per
+    # triangle (64 B), an atomic and a bin entry per pair (~12 B)
+    "bin": ("tiles+pairs", 8, 2),
+    # raster_tiles, per (triangle, tile) pair: 64 samples x (3 edges, depth plane, tests:
+    # ~22 operations), the triangle's 64 B (1 B per sample); rasterize_small the same
+    # per sample of a small triangle's box; per pixel an 8 B key out (not counted)
+    "rasterize": ("tested samples", 1, 22),
+    # emboss_fused, per covered pixel: key 8, corners 16, local edges 48, uvs 24,
+    # shifts 48, flag 16, 8 height taps 32 = 192 B; ~100 operations; 4 B out per pixel
+    "passes (fused)": ("covered pixels", 196, 100),
+    # shade_blinn: key 8, corners 16, local edges 48, uvs 24, normals 48, P_u and P_v
+    # 32, 4 difference taps 32 = 208 B; ~125 operations
+    "shade:blinn": ("covered pixels", 212, 125),
+    # shade_normalmap: key 8, corners 16, local edges 48, uvs 24, lights 48, flag 16,
+    # 4 normal-map taps 64 = 224 B; ~95 operations
+    "shade:normalmap": ("covered pixels", 228, 95),
+    # the image, read from the device buffer and written into numpy
+    "readback": ("pixels", 8, 0),
+}
+
+
+def measure_machine(rt, reps: int = 9):
+    import pyopencl as cl
+
+    prog = cl.Program(rt.ctx, PROBE).build()
+    n = 4 * 1024 * 1024  # float4: 64 MB
+    a = rt.buffer(n * 16)
+    b = rt.buffer(n * 16)
+    copy = cl.Kernel(prog, "copy4")
+    copy.set_args(a, b)
+    t = []
+    for _ in range(reps):
+        e = cl.enqueue_nd_range_kernel(rt.queue, copy, (n,), (64,))
+        e.wait()
+        t.append(event_ms(e))
+    bandwidth = 2 * n * 16 / (np.median(t[2:]) * 1e-3)  # bytes read + written per second
+    m = 1024 * 64
+    x = rt.buffer(np.ones(m * 8, np.float32))
+    madd = cl.Kernel(prog, "madd8")
+    iters = 256
+    madd.set_args(x, np.float32(0.999), np.float32(0.001), np.int32(iters))
+    t = []
+    for _ in range(reps):
+        e = cl.enqueue_nd_range_kernel(rt.queue, madd, (m,), (64,))
+        e.wait()
+        t.append(event_ms(e))
+    rate = m * 8 * iters * 4 * 2 / (np.median(t[2:]) * 1e-3)  # a multiply and an add each
+    return bandwidth, rate
+
+
+def small_box_samples(renderer, scene, mesh) -> int:
+    """Samples in the boxes of the triangles drawn one by one (rasterize_small)."""
+    dm = renderer.device_mesh(mesh) if mesh is not None else renderer.mesh_for(scene, True)
+    frame = renderer.frame_for(dm, scene.camera.width, scene.camera.height)
+    box = np.empty((dm.n_faces, 4), np.float32)
+    renderer.rt.cl.enqueue_copy(renderer.rt.queue, box, frame.bbox, is_blocking=True)
+    w, h = box[:, 2] - box[:, 0] + 1, box[:, 3] - box[:, 1] + 1
+    small = (box[:, 0] <= box[:, 2]) & (w * h <= 48)
+    return int(np.sum(np.ceil(w[small]) * np.ceil(h[small])))
+
+
+def stage_items(stage, method, report, covered, n_tiles, small_samples=0):
+    if stage == "setup":
+        return report.triangles
+    if stage == "bin":
+        return n_tiles + report.tile_pairs
+    if stage == "rasterize":
+        return (report.tile_pairs * 64 + small_samples) * report.samples ** 2
+    if stage in ("passes (fused)", "shade"):
+        return covered * report.samples ** 2
+    if stage == "readback":
+        return report.width * report.height
+    return None
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--size", type=int, default=1024)
+    ap.add_argument("--frames", type=int, default=15)
+    args = ap.parse_args(argv)
+    rt = get_runtime()
+    bandwidth, rate = measure_machine(rt)
+    print(f"# Stage floors, {time.strftime('%Y-%m-%d')}, {os.cpu_count()} cores, {platform.processor() or platform.machine()}")
+    print(f"device: {rt.describe()}")
+    print(f"measured: copy bandwidth {bandwidth / 1e9:.1f} GB/s (read + write), float8 multiply-add "
+          f"{rate / 1e9:.1f} GFLOP/s\n")
+    renderer = clbump.Renderer()
+    default = clbump.load_scene(clbump.default_scene_path()).with_(width=args.size, height=args.size)
+    big = shapes.subdivide(shapes.torus(segments=256, rings=128), 2)
+    cases = [("cylinder", default, None), ("1M torus", default.with_(eye=(0.0, 2.5, 3.0)), big)]
+    print("| scene | method | stage | median ms | items | MB | Mflop | floor ms | ratio |")
+    print("|---|---|---|---:|---:|---:|---:|---:|---:|")
+    for name, scene, mesh in cases:
+        for method in ("emboss", "blinn", "normalmap"):
+            sc = scene.with_(method=method)
+            renderer.render(sc, mesh=mesh)
+            stages = []
+            for k in range(args.frames):
+                a = 2 * np.pi * k / args.frames
+                img, rep = renderer.render(sc.with_(to_light=(np.cos(a), np.sin(a), 1.0)), mesh=mesh)
+                stages.append(rep.stage_ms)
+            covered = int(np.sum(renderer.triangle_ids(sc, mesh=mesh) >= 0))
+            small = small_box_samples(renderer, sc, mesh)
+            n_tiles = -(-sc.camera.width // 8) * -(-sc.camera.height // 8)
+            for stage in stages[0]:
+                if stage in ("load", "build"):
+                    continue
+                ms = float(np.median([s.get(stage, 0.0) for s in stages]))
+                key = f"shade:{method}" if stage == "shade" else stage
+                items = stage_items(stage, method, rep, covered, n_tiles, small)
+                if key not in MODEL or items is None:
+                    print(f"| {name} | {method} | {stage} | {ms:.2f} | | | | | |")
+                    continue
+                _, b, f = MODEL[key]
+                mb, mflop = items * b / 1e6, items * f / 1e6
+                floor = max(items * b / bandwidth, items * f / rate) * 1e3
+                print(f"| {name} | {method} | {stage} | {ms:.2f} | {items} | {mb:.1f} | {mflop:.1f} | "
+                      f"{floor:.2f} | {ms / floor:.1f} |")
+
+
+if __name__ == "__main__":
+    main()
