@@ -66,8 +66,10 @@ def upload_mesh(rt: Runtime, mesh: Mesh, need_derivatives: bool) -> DeviceMesh:
     """Copy a mesh to the device; with ``need_derivatives`` also P_u, P_v per triangle."""
     centre, radius = mesh.bounding_sphere()
     local = mesh.positions - centre
+    pu, pv, degenerate = triangle_derivatives(mesh.positions, mesh.uvs, mesh.faces)
     faces4 = np.zeros((mesh.n_faces, 4), dtype=np.int32)
     faces4[:, :3] = mesh.faces
+    faces4[:, 3] = degenerate  # the UV-degenerate flag, read with the corners (Hit.f.w)
     dm = DeviceMesh(
         mesh, centre, radius,
         pos=rt.buffer(_f4(local), write=False),
@@ -75,7 +77,6 @@ def upload_mesh(rt: Runtime, mesh: Mesh, need_derivatives: bool) -> DeviceMesh:
         uvs=rt.buffer(mesh.uvs.astype(np.float32), write=False),
         faces=rt.buffer(faces4, write=False),
     )
-    pu, pv, degenerate = triangle_derivatives(mesh.positions, mesh.uvs, mesh.faces)
     dm.degenerate_uv = int(degenerate.sum())
     if need_derivatives:
         dm.tri_pu = rt.buffer(_f4(pu, degenerate.astype(np.float32)), write=False)
@@ -383,21 +384,21 @@ def emboss_passes(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: F
     passes = (EMBOSS_PASSES[:2] if bumped else []) + [EMBOSS_PASSES[2]] + ([EMBOSS_PASSES[3]] if normalize else [])
     if fused:
         k = rt.kernel("emboss.cl", "emboss_fused", dict(defines, BUMP=bumped, NORMALIZE=normalize))
-        ev.add("passes (fused)", rt.launch_image(k, *wh, *common, dm.tri_pu, shifts, hmap, nm, hw, hh, w, *shading))
+        ev.add("passes (fused)", rt.launch_image(k, *wh, *common, shifts, hmap, nm, hw, hh, w, *shading))
         return [p + " (fused)" for p in passes] + ["return (fused)"]
     acc = frame.get(rt, "accum", 4 * n)
     if bumped:
         ev.add("pass1 height", rt.launch_image(rt.kernel("emboss.cl", "emboss_height", defines), *wh, *common,
-                                               dm.tri_pu, hmap, hw, hh, w, acc))
+                                               hmap, hw, hh, w, acc))
         ev.add("pass2 shifted", rt.launch_image(rt.kernel("emboss.cl", "emboss_shifted", defines), *wh, *common,
-                                                dm.tri_pu, shifts, hmap, hw, hh, -w, acc))
+                                                shifts, hmap, hw, hh, -w, acc))
     else:
         ev.add("accum", rt.launch(rt.kernel("accum.cl", "accum_clear"), n, acc, np.int32(n)))
     ev.add("pass3 diffuse", rt.launch_image(rt.kernel("emboss.cl", "emboss_diffuse", defines), *wh, *common,
                                             shifts, acc))
     if normalize:
         ev.add("pass4 normalize", rt.launch_image(rt.kernel("emboss.cl", "emboss_normalize", defines), *wh, *common,
-                                                  dm.tri_pu, nm, hw, hh, acc))
+                                                  nm, hw, hh, acc))
     ev.add("return", rt.launch(rt.kernel("emboss.cl", "emboss_return", defines), n, frame.vis, acc, np.int32(n),
                                *shading))
     return passes + ["return"]
@@ -413,18 +414,18 @@ def shade_normalmap(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame:
                               frames.tangents, frames.bitangents, np.int32(dm.n_vertices),
                               light_vector(scene, dm), lights))
     if tex is not None:
-        nm, hw, hh, flags = derived_normal_map(rt, scene, dm, tex), tex.width, tex.height, dm.tri_pu
-    else:  # one texel (0, 0, 1), and no triangle marked degenerate
-        nm = frame.get(rt, "flat_normal", 16)
-        rt.cl.enqueue_copy(rt.queue, nm, np.array([0, 0, 1, 1], np.float32))
+        nm, hw, hh = derived_normal_map(rt, scene, dm, tex), tex.width, tex.height
+    else:  # a flat normal map: (0, 0, 1) everywhere (padded: 1 + 2 TEX_PAD texels a side)
+        nm = frame.buffers.get("flat_normal")
+        if nm is None:
+            flat = np.zeros((1 + 2 * TEX_PAD, 1 + 2 * TEX_PAD, 4), np.float32)
+            flat[..., 2:] = 1.0
+            nm = frame.buffers["flat_normal"] = rt.buffer(flat)
         hw = hh = 1
-        flags = frame.buffers.get("no_flags")
-        if flags is None:
-            flags = frame.buffers["no_flags"] = rt.buffer(np.zeros((max(1, dm.n_faces), 4), np.float32))
     k = rt.kernel("normalmap.cl", "shade_normalmap", common_defines(scene))
     n = frame.width * frame.height
     ev.add("shade", rt.launch_image(k, frame.width, frame.height, frame.vis, frame.edges, frame.local_edges,
-                                    dm.faces, dm.uvs, flags, lights, nm,
+                                    dm.faces, dm.uvs, lights, nm,
                               np.int32(hw), np.int32(hh), np.int32(frame.width), np.int32(frame.height),
                               np.float32(offset[0]), np.float32(offset[1]), np.float32(scene.albedo),
                               np.float32(scene.ambient), np.float32(scene.light.intensity),

@@ -153,8 +153,8 @@ class Renderer:
         """Render a scene; see :func:`clbump.render`."""
         host = {}
         t0 = time.perf_counter()
-        # P_u, P_v per triangle: blinn's perturbation, and the UV-degenerate flags of the others
-        bumped = scene.bump is not None or height_map is not None or scene.method != "blinn"
+        # P_u, P_v per triangle: only blinn's perturbation needs them on the device
+        bumped = (scene.bump is not None or height_map is not None) and scene.method == "blinn"
         dm = self.device_mesh(mesh, bumped) if mesh is not None else self.mesh_for(scene, bumped)
         tex = None
         if height_map is not None:

@@ -191,7 +191,7 @@ inline float3 barycentrics(float3 E) {
 /* The visible surface at pixel (c, r): triangle, corners, barycentrics, side. */
 typedef struct {
     uint t;      /* triangle index */
-    int4 f;      /* its vertex indices */
+    int4 f;      /* its vertex indices; f.w = 1 where its UV area is (near) zero */
     float3 b;    /* perspective-correct barycentrics */
     float side;  /* +1 front face, -1 back face (SCENE.md: n is negated on back faces) */
 } Hit;

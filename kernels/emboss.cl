@@ -36,8 +36,8 @@ inline float2 visible_shift(__global const float4 *shifts, int v, float side) {
 
 /* Triangles with (near) zero UV area have no P_u, P_v: like blinn's n = N^ there, they
  * get no bump term (their texture coordinates do not move across them, but a shift
- * would still read another height). tri_pu.w is the host's degenerate flag. */
-inline bool has_bump(__global const float4 *tri_pu, uint t) { return tri_pu[t].w == 0.0f; }
+ * would still read another height). The host's flag rides in the corners' .w. */
+inline bool has_bump(Hit hit) { return hit.f.w == 0; }
 
 /* What each pass contributes at a visible pixel (shared by the separate-pass kernels
  * and the fused one, so the two compute the same floats in the same order). */
@@ -67,20 +67,20 @@ inline float pass_normalize(Hit hit, __global const float2 *uvs, __global const 
 }
 
 /* Pass 1, GL_LOAD: acc = side F(s, t) / eps. */
-__kernel void emboss_height(EMBOSS_ARGS, __global const float4 *tri_pu, __global const float *hmap, int hw, int hh,
+__kernel void emboss_height(EMBOSS_ARGS, __global const float *hmap, int hw, int hh,
                             float weight, __global float *acc) {
     PIXEL_OR_RETURN(width, height)
     Hit hit;
-    bool bump = visible_hit(vis, edges, local_edges, faces, c, r, width, ox, oy, &hit) && has_bump(tri_pu, hit.t);
+    bool bump = visible_hit(vis, edges, local_edges, faces, c, r, width, ox, oy, &hit) && has_bump(hit);
     acc[i] = bump ? pass_height(hit, uvs, hmap, hw, hh, weight) : 0.0f;
 }
 
 /* Pass 2, GL_ACCUM with weight -scale / eps. */
-__kernel void emboss_shifted(EMBOSS_ARGS, __global const float4 *tri_pu, __global const float4 *shifts,
+__kernel void emboss_shifted(EMBOSS_ARGS, __global const float4 *shifts,
                              __global const float *hmap, int hw, int hh, float weight, __global float *acc) {
     PIXEL_OR_RETURN(width, height)
     Hit hit;
-    if (!visible_hit(vis, edges, local_edges, faces, c, r, width, ox, oy, &hit) || !has_bump(tri_pu, hit.t)) return;
+    if (!visible_hit(vis, edges, local_edges, faces, c, r, width, ox, oy, &hit) || !has_bump(hit)) return;
     accum_add((volatile __global float *)acc, i, pass_shifted(hit, uvs, shifts, hmap, hw, hh, weight));
 }
 
@@ -93,11 +93,11 @@ __kernel void emboss_diffuse(EMBOSS_ARGS, __global const float4 *shifts, __globa
 }
 
 /* Pass 4 (--normalize), GL_MULT by a texture: acc *= 1 / |N'|. */
-__kernel void emboss_normalize(EMBOSS_ARGS, __global const float4 *tri_pu, __global const float4 *normal_map, int hw,
+__kernel void emboss_normalize(EMBOSS_ARGS, __global const float4 *normal_map, int hw,
                                int hh, __global float *acc) {
     PIXEL_OR_RETURN(width, height)
     Hit hit;
-    if (!visible_hit(vis, edges, local_edges, faces, c, r, width, ox, oy, &hit) || !has_bump(tri_pu, hit.t)) return;
+    if (!visible_hit(vis, edges, local_edges, faces, c, r, width, ox, oy, &hit) || !has_bump(hit)) return;
     acc[i] = acc[i] * pass_normalize(hit, uvs, normal_map, hw, hh);
 }
 
@@ -105,7 +105,7 @@ __kernel void emboss_normalize(EMBOSS_ARGS, __global const float4 *tri_pu, __glo
  * multiply as the separate passes, in the same order, so the same bits; what it saves
  * is three trips through the visibility buffer and the compare-and-swap loops.
  * -DBUMP: passes 1 and 2 (a height map and scale != 0); -DNORMALIZE: pass 4. */
-__kernel void emboss_fused(EMBOSS_ARGS, __global const float4 *tri_pu, __global const float4 *shifts,
+__kernel void emboss_fused(EMBOSS_ARGS, __global const float4 *shifts,
                            __global const float *hmap, __global const float4 *normal_map, int hw, int hh,
                            float weight, float albedo, float ambient, float intensity, float background,
                            float out_weight, __global float *out) {
@@ -117,7 +117,7 @@ __kernel void emboss_fused(EMBOSS_ARGS, __global const float4 *tri_pu, __global 
     }
     float acc = 0.0f;
 #ifdef BUMP
-    bool bump = has_bump(tri_pu, hit.t);
+    bool bump = has_bump(hit);
     if (bump) {
         acc = pass_height(hit, uvs, hmap, hw, hh, weight);                /* GL_LOAD */
         acc = acc + pass_shifted(hit, uvs, shifts, hmap, hw, hh, -weight); /* GL_ACCUM */

@@ -30,7 +30,7 @@ __kernel void derive_normal_map(__global const float *hmap, int hw, int hh, floa
 
 __kernel void shade_normalmap(__global const ulong *vis, __global const float4 *edges,
                               __global const float4 *local_edges, __global const int4 *faces,
-                              __global const float2 *uvs, __global const float4 *tri_pu,
+                              __global const float2 *uvs,
                               __global const float4 *lights, __global const float4 *normal_map, int hw, int hh,
                               int width, int height, float ox, float oy, float albedo, float ambient,
                               float intensity, float background, float weight, __global float *out) {
@@ -42,7 +42,7 @@ __kernel void shade_normalmap(__global const ulong *vis, __global const float4 *
     }
     float3 L = unit3(INTERP(lights, hit).xyz);
     /* UV-degenerate triangles: no P_u, P_v, so no bump (n = N, as blinn) */
-    float3 n = tri_pu[hit.t].w == 0.0f ? unit3(sample_bilinear4(normal_map, hw, hh, INTERP(uvs, hit)).xyz)
+    float3 n = hit.f.w == 0 ? unit3(sample_bilinear4(normal_map, hw, hh, INTERP(uvs, hit)).xyz)
                                        : (float3)(0.0f, 0.0f, 1.0f);
     put_pixel(out, i, shade_value(dot3(n, L) * hit.side, albedo, ambient, intensity), weight);
 }
