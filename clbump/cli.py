@@ -282,6 +282,22 @@ def _cmd_render(args) -> int:
     else:
         scene, mesh, info = _scene_from_mesh(args, path)
         what = f"mesh {path}"
+    # Every input is read and checked before the render starts (and before any output is
+    # written): the mesh (with the scene's transform), the height map, and whether the
+    # render fits in memory.
+    import numpy as np
+
+    from .memory import check_memory
+    from .mesh import load_mesh
+    from .textures import load_height_map
+
+    if mesh is None:
+        mesh = load_mesh(scene.mesh_path)
+        if scene.transform is not None:
+            mesh = mesh.transformed(np.array(scene.transform))
+    height_map = load_height_map(scene.bump.path) if scene.bump is not None else None
+    check_memory(scene, mesh.n_vertices, mesh.n_faces, None if height_map is None else height_map.shape)
+
     cam = scene.camera
     print(f"rendering {what} with method {scene.method}, {cam.width}x{cam.height}, "
           f"samples {scene.samples} -> {out_png}" + (f" and {out_npy}" if out_npy else ""))
@@ -293,9 +309,9 @@ def _cmd_render(args) -> int:
         if args.separate_passes:
             from .render import Renderer
 
-            image, report = Renderer(fused=False).render(scene, mesh=mesh)
+            image, report = Renderer(fused=False).render(scene, mesh=mesh, height_map=height_map)
         else:
-            image, report = render(scene, mesh=mesh)
+            image, report = render(scene, mesh=mesh, height_map=height_map)
     except NotImplementedError as exc:
         raise InputError(scene.source, f"cannot be rendered: {exc}") from None
 
@@ -377,6 +393,8 @@ def main(argv=None) -> int:
         return _fail(str(exc))
     except InputError as exc:
         return _fail(str(exc))
+    except MemoryError:
+        return _fail("out of memory while rendering: make the image (--size) or the mesh smaller")
     except KeyboardInterrupt:
         _fail("interrupted")
         return 130  # the shell's convention for SIGINT

@@ -56,6 +56,24 @@ class Mesh:
         self.normals = np.ascontiguousarray(self.normals, dtype=np.float64).reshape(-1, 3)
         self.uvs = np.ascontiguousarray(self.uvs, dtype=np.float64).reshape(-1, 2)
         self.faces = np.ascontiguousarray(self.faces, dtype=np.int32).reshape(-1, 3)
+        self.check()
+
+    def check(self) -> None:
+        """Raise :class:`InputError` (a ValueError) naming ``source`` unless the arrays make a
+        mesh the kernels can read safely: one normal and one UV per vertex, face indices in
+        range (an index past the end would make a kernel read out of bounds), and no NaN or
+        Inf anywhere (they would spread into the picture)."""
+        nv = len(self.positions)
+        if len(self.normals) != nv or len(self.uvs) != nv:
+            raise InputError(self.source, f"{nv} positions but {len(self.normals)} normals and "
+                                          f"{len(self.uvs)} texture coordinates: one of each per vertex")
+        if self.faces.size and (int(self.faces.min()) < 0 or int(self.faces.max()) >= nv):
+            raise InputError(self.source, f"face indices out of range: {int(self.faces.min())}.."
+                                          f"{int(self.faces.max())} for {nv} vertices")
+        for name, a in (("vertex positions", self.positions), ("texture coordinates", self.uvs),
+                        ("vertex normals", self.normals)):
+            if not np.isfinite(a).all():
+                raise InputError(self.source, f"{name} contain NaN or Inf")
 
     @property
     def n_vertices(self) -> int:
@@ -150,6 +168,196 @@ def _mtl_bump_path(obj_path: str) -> str | None:
     return None
 
 
+# Control characters that never occur in a text OBJ (tab, newlines, form feed and DOS's EOF do).
+_BINARY_BYTES = bytes(c for c in range(32) if c not in (9, 10, 11, 12, 13, 26))
+_NOT_BINARY = bytes(c for c in range(256) if c not in _BINARY_BYTES)
+
+
+def _line_of(data: bytes, offset: int) -> int:
+    return data.count(b"\n", 0, offset) + 1
+
+
+def _fields_slow(tokens: list[bytes]) -> np.ndarray:
+    """(n, 3) int64 of (v, vt, vn) per face corner, 0 where absent; -2**62 where unreadable."""
+    out = np.zeros((len(tokens), 3), dtype=np.int64)
+    for i, tok in enumerate(tokens):
+        parts = tok.split(b"/")
+        if len(parts) > 3:
+            out[i] = -(2**62)
+            continue
+        for j, part in enumerate(parts):
+            if part == b"" and j > 0:
+                continue
+            try:
+                out[i, j] = int(part)
+            except ValueError:
+                out[i, j] = -(2**62)
+    return out
+
+
+class _ObjText:
+    """An OBJ file's bytes, split into lines by kind with numpy (no per-line Python work
+    but slicing out the lines of one kind)."""
+
+    def __init__(self, path: str, data: bytes):
+        self.path, self.data = path, data
+        a = np.frombuffer(data, dtype=np.uint8)
+        n = len(a)
+        newlines = np.flatnonzero(a == 10)
+        starts = np.concatenate([[0], newlines + 1])
+        self.starts = starts[starts < n]
+        self.ends = np.concatenate([newlines, [n]])[: len(self.starts)]
+        # the first three bytes of every line (lines with leading blanks are left to trimesh)
+        padded = np.concatenate([a, np.zeros(3, dtype=np.uint8)])
+        c0, c1, c2 = padded[self.starts], padded[self.starts + 1], padded[self.starts + 2]
+        blank1, blank2 = (c1 == 32) | (c1 == 9), (c2 == 32) | (c2 == 9)
+        self.kinds = {"v": (c0 == 118) & blank1, "vt": (c0 == 118) & (c1 == 116) & blank2,
+                      "vn": (c0 == 118) & (c1 == 110) & blank2, "f": (c0 == 102) & blank1}
+        self.counts = {k: int(m.sum()) for k, m in self.kinds.items()}
+
+    def line_number(self, offset: int) -> int:
+        return self.data.count(b"\n", 0, offset) + 1
+
+    def body(self, kind: str):
+        """The text after the keyword of every line of this kind, comments cut, one per
+        line, and the lines' byte offsets."""
+        skip = len(kind) + 1
+        at = self.starts[self.kinds[kind]]
+        lines = [self.data[s + skip:e] for s, e in zip(at.tolist(), self.ends[self.kinds[kind]].tolist())]
+        text = b"\n".join(lines) + b"\n"
+        if b"#" in text:
+            text = b"\n".join(line.split(b"#", 1)[0] for line in lines) + b"\n"
+        return text, at
+
+    @staticmethod
+    def tokens(text: bytes):
+        """Start offset of every blank-separated token, and the number of tokens per line."""
+        b = np.frombuffer(text, dtype=np.uint8)
+        sep = b <= 32
+        first = ~sep
+        first[1:] &= sep[:-1]
+        pos = np.flatnonzero(first)
+        line = np.searchsorted(np.flatnonzero(b == 10), pos)
+        return pos, np.bincount(line, minlength=text.count(b"\n"))
+
+    def check_numbers(self, kind: str, need: int, what: str) -> None:
+        """Every line of this kind has at least ``need`` numbers, or InputError names it."""
+        if not self.counts[kind]:
+            return
+        text, at = self.body(kind)
+        _, per_line = self.tokens(text)
+        short = np.flatnonzero(per_line < need)
+        if short.size:
+            raise InputError(self.path, f"line {self.line_number(int(at[short[0]]))}: '{kind}' needs {need} "
+                                        f"numbers ({what}), got {int(per_line[short[0]])}")
+
+
+    def diagnose(self) -> None:
+        """After trimesh failed: name the first line whose numbers do not read (slow; the
+        error path only). Returns quietly if none is found."""
+        for kind in ("v", "vt", "vn"):
+            if not self.counts[kind]:
+                continue
+            text, at = self.body(kind)
+            for k, line in enumerate(text.split(b"\n")[:-1]):
+                for tok in line.split():
+                    try:
+                        float(tok)
+                    except ValueError:
+                        raise InputError(self.path, f"line {self.line_number(int(at[k]))}: '{kind}' value "
+                                                    f"{tok.decode(errors='replace')!r} is not a number") from None
+        if self.counts["f"]:
+            at = self.starts[self.kinds["f"]]
+            raw = [self.data[s + 2:e] for s, e in zip(at.tolist(), self.ends[self.kinds["f"]].tolist())]
+            for k, line in enumerate(raw):  # comments left in: trimesh does not read them there
+                for tok in line.split():
+                    if _fields_slow([tok]).min() == -(2**62):
+                        raise InputError(self.path, f"line {self.line_number(int(at[k]))}: face corner "
+                                                    f"{tok.decode(errors='replace')!r} is not a valid index")
+
+
+def _read_obj_text(path: str) -> _ObjText | None:
+    """The file as an :class:`_ObjText`, or InputError if it holds binary data; None if unreadable."""
+    try:
+        with open(path, "rb") as f:
+            data = f.read()
+    except OSError:
+        return None
+    binary = data.translate(None, _NOT_BINARY)
+    if binary:
+        raise InputError(path, f"is not a mesh: binary data (byte 0x{binary[0]:02x} at offset "
+                               f"{data.find(binary[:1])}) in what should be a text OBJ file")
+    return _ObjText(path, data)
+
+
+def _check_obj_faces(obj: _ObjText) -> int:
+    """Check an OBJ's faces for what trimesh drops or reads silently wrong.
+
+    trimesh (``process=False``) silently accepts a face index 0, drops faces with fewer
+    than three corners, and drops every normal when one ``vn`` index is out of range (and
+    all UVs when one ``vt`` index is). So, before trimesh reads the file: every face needs
+    three corners whose ``v``, ``vt`` and ``vn`` indices are in range (1-based, or negative
+    counting back from the end). Also counts the corners with a ``vt``, for the message when
+    trimesh keeps no UVs.
+    Vectorised with numpy: about 1 s for a 120 MB, million-triangle file (trimesh takes 6).
+
+    Returns
+    -------
+    int
+        The number of triangles the faces make when fanned, for the caller to compare
+        with what trimesh returns.
+
+    Raises
+    ------
+    InputError
+        Naming the first offending line.
+    """
+    path = obj.path
+    if not obj.counts["f"]:
+        return 0
+    text, line_at = obj.body("f")
+    pos, per_line = obj.tokens(text)
+    short = np.flatnonzero(per_line < 3)
+    if short.size:
+        raise InputError(path, f"line {obj.line_number(int(line_at[short[0]]))}: a face needs at least 3 "
+                               f"corners, got {int(per_line[short[0]])}")
+    # (v, vt, vn) of every corner: 'a', 'a/b', 'a/b/c', 'a//c'
+    b = np.frombuffer(text, dtype=np.uint8)
+    slashes = np.bincount(np.searchsorted(pos, np.flatnonzero(b == 47), side="right") - 1, minlength=len(pos))
+    flat = text.replace(b"//", b"/0/").replace(b"/", b" ")
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            values = np.fromstring(flat, dtype=np.int64, sep=" ")
+    except ValueError:  # NumPy >= 2.3 raises on text that is not all integers
+        values = np.zeros(0, dtype=np.int64)
+    if slashes.max(initial=0) <= 2 and len(values) == int((slashes + 1).sum()):
+        fields = np.zeros((len(pos), 3), dtype=np.int64)
+        first = np.concatenate([[0], np.cumsum(slashes + 1)[:-1]])
+        for j in range(3):
+            has = slashes >= j
+            fields[has, j] = values[first[has] + j]
+    else:  # empty fields ('1/'), junk: corner by corner
+        fields = _fields_slow(text.split())
+    corner_line = np.repeat(np.arange(len(per_line)), per_line)
+    for j, (kind, name) in enumerate((("v", "vertex"), ("vt", "texture coordinate"), ("vn", "normal"))):
+        idx, count = fields[:, j], obj.counts[kind]
+        present = idx != 0 if j else np.ones(len(idx), dtype=bool)
+        bad = present & ((idx > count) | (idx < -count) | (idx == 0))
+        if bad.any():
+            k = int(np.flatnonzero(bad)[0])
+            line = obj.line_number(int(line_at[corner_line[k]]))
+            value = int(idx[k])
+            if value == -(2**62):
+                raise InputError(path, f"line {line}: face corner '{text.split()[k].decode(errors='replace')}' "
+                                       "is not a valid index")
+            why = "OBJ indices start at 1" if value == 0 else f"the file has {count} '{kind}' lines"
+            raise InputError(path, f"line {line}: face {name} index {value} is out of range ({why})")
+    # for the message when trimesh keeps no UVs of a file where only some corners have vt
+    obj.corners, obj.vt_corners = len(fields), int((fields[:, 1] != 0).sum())
+    return int((per_line - 2).sum())
+
+
 def _trimesh_parts(path: str) -> list:
     """(positions, uvs or None, the file's own normals or None, faces) per geometry, by trimesh."""
     import trimesh  # half a second to import: only for files the fast reader leaves
@@ -197,13 +405,39 @@ def load_mesh(path: str) -> Mesh:
         raise InputError(path, "no such file")
     if os.path.isdir(path):
         raise InputError(path, "is a folder, not a mesh file")
-    simple = read_simple_obj(path) if str(path).lower().endswith(".obj") else None
+    is_obj = str(path).lower().endswith(".obj")
+    simple = read_simple_obj(path) if is_obj else None
+    obj = None
     if simple is not None:
         parts = [simple]
     else:
-        parts = _trimesh_parts(path)
+        obj = _read_obj_text(path) if is_obj else None
+        expected = _check_obj_faces(obj) if obj is not None else None
+        try:
+            parts = _trimesh_parts(path)
+        except InputError:
+            if obj is not None:
+                obj.diagnose()  # a clearer message when it finds the line
+            raise
+        got = sum(len(p[3]) for p in parts)
+        # fewer than the 'f' lines make: trimesh dropped some (more: lines this scan does not
+        # classify, such as indented ones, which trimesh reads)
+        if expected is not None and 0 < got < expected:
+            raise InputError(path, f"its faces make {expected} triangles but only {got} could be read")
     if not parts or sum(len(p[3]) for p in parts) == 0:
-        raise InputError(path, "holds no triangles")
+        raise InputError(path, "holds no triangles (no 'f' lines that make a mesh)")
+    for v, uv, n, f in parts:
+        if v.ndim != 2 or v.shape[1] != 3:
+            if simple is None and obj is not None:
+                obj.check_numbers("v", 3, "x y z")  # names the line
+            raise InputError(path, f"vertex positions must have 3 coordinates, got shape {v.shape}")
+        if uv is not None and (uv.ndim != 2 or uv.shape[1] < 2):
+            if simple is None and obj is not None:
+                obj.check_numbers("vt", 2, "u v")
+            raise InputError(path, f"texture coordinates must have 2 components (u v), got shape {uv.shape}")
+        if n is not None and n.shape != v.shape:
+            raise InputError(path, f"vertex normals have shape {n.shape}, positions {v.shape}")
+    parts = [(v, None if uv is None else uv[:, :2], n, f) for v, uv, n, f in parts]
 
     positions, normals, uvs, faces, notes = [], [], [], [], []
     offset = 0
@@ -222,6 +456,10 @@ def load_mesh(path: str) -> Mesh:
         faces.append(f + offset)
         offset += len(v)
     if not any_uv:
+        if obj is not None and getattr(obj, "vt_corners", 0):
+            raise InputError(path, f"only {obj.vt_corners} of {obj.corners} face corners have texture "
+                                   "coordinates, and faces with and without them share one object and "
+                                   "material (then no UVs can be kept); bump mapping needs UVs")
         raise InputError(path, "mesh has no texture coordinates; bump mapping needs UVs")
 
     P = np.concatenate(positions)

@@ -58,11 +58,14 @@ def read_simple_obj(path: str):
     if len(corners) != 3 * len(groups["f"]):
         return None  # polygons: trimesh fans them
     width = 3 if groups["vn"] else 2
+    text = " ".join(corners)
+    if "//" in text or text.count("/") != (width - 1) * len(corners):
+        return None
     try:
-        idx = np.array([c.split("/") for c in corners], dtype=np.int64)
+        idx = np.array(text.replace("/", " ").split(), dtype=np.int64).reshape(-1, width)
     except ValueError:
         return None
-    if idx.ndim != 2 or idx.shape[1] != width or np.any(idx != idx[:, :1]) or idx.min() < 1 or idx.max() > nv:
+    if np.any(idx != idx[:, :1]) or idx.min() < 1 or idx.max() > nv:
         return None
     return (v.reshape(-1, 3), vt.reshape(-1, 2), vn.reshape(-1, 3) if groups["vn"] else None,
             idx[:, 0].reshape(-1, 3) - 1)

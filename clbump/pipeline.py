@@ -41,6 +41,7 @@ class DeviceMesh:
     normals: object
     uvs: object
     faces: object
+    uvs_repeat: object = None  # the UVs less an integer shift, for repeat (see upload_mesh)
     tri_pu: object | None = None  # (nf, 4): P_u, w = 1 on UV-degenerate triangles
     tri_pv: object | None = None  # (nf, 4): P_v, w = |P_u x P_v|
     degenerate_uv: int = 0
@@ -49,6 +50,10 @@ class DeviceMesh:
     @property
     def n_vertices(self):
         return self.mesh.n_vertices
+
+    def uvs_for(self, scene):
+        """The UV buffer for the scene's wrap mode."""
+        return self.uvs_repeat if scene.bump is not None and scene.bump.wrap == "repeat" else self.uvs
 
     @property
     def n_faces(self):
@@ -78,6 +83,15 @@ def upload_mesh(rt: Runtime, mesh: Mesh, need_derivatives: bool) -> DeviceMesh:
         faces=rt.buffer(faces4, write=False),
     )
     dm.degenerate_uv = int(degenerate.sum())
+    # Repeat does not see an integer shift of the UVs, so for it they go up less the integer
+    # part of their box's centre (float64 here): UVs near u = 1000 would keep only ~6e-5
+    # of their fraction in float32, before the kernels could reduce them. Clamp keeps the
+    # UVs as they are: far outside [0, 1] it clamps to the edge whatever the fraction.
+    if mesh.n_vertices:
+        k = np.floor((mesh.uvs.min(axis=0) + mesh.uvs.max(axis=0)) / 2)
+        dm.uvs_repeat = rt.buffer((mesh.uvs - k).astype(np.float32), write=False) if k.any() else dm.uvs
+    else:
+        dm.uvs_repeat = dm.uvs
     if need_derivatives:
         dm.tri_pu = rt.buffer(_f4(pu, degenerate.astype(np.float32)), write=False)
         dm.tri_pv = rt.buffer(_f4(pv, np.linalg.norm(np.cross(pu, pv), axis=1)), write=False)
@@ -249,7 +263,8 @@ def shade_blinn(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: Fra
     dummy = frame.get(rt, "dummy", 16)
     n = frame.width * frame.height
     ev.add("shade", rt.launch_image(
-        k, frame.width, frame.height, frame.vis, frame.edges, frame.local_edges, dm.faces, dm.pos, dm.normals, dm.uvs,
+        k, frame.width, frame.height, frame.vis, frame.edges, frame.local_edges, dm.faces, dm.pos, dm.normals,
+        dm.uvs_for(scene),
         dm.tri_pu or dummy, dm.tri_pv or dummy, tex.differences(scene.bump.wrap) if tex else dummy,
         np.int32(tex.width if tex else 1), np.int32(tex.height if tex else 1),
         np.float32(scene.bump.scale if tex else 0.0),
@@ -372,7 +387,7 @@ def emboss_passes(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: F
     normalize = bumped and scene.normalize
     shifts = shift_coords(rt, scene, dm, frames, eps, frame, ev)
     wh = (frame.width, frame.height)
-    common = (frame.vis, frame.edges, frame.local_edges, dm.faces, dm.uvs, np.int32(frame.width),
+    common = (frame.vis, frame.edges, frame.local_edges, dm.faces, dm.uvs_for(scene), np.int32(frame.width),
               np.int32(frame.height), np.float32(offset[0]), np.float32(offset[1]))
     dummy = frame.get(rt, "dummy", 16)
     hmap = tex.padded(scene.bump.wrap) if bumped else dummy
@@ -425,7 +440,7 @@ def shade_normalmap(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame:
     k = rt.kernel("normalmap.cl", "shade_normalmap", common_defines(scene))
     n = frame.width * frame.height
     ev.add("shade", rt.launch_image(k, frame.width, frame.height, frame.vis, frame.edges, frame.local_edges,
-                                    dm.faces, dm.uvs, lights, nm,
+                                    dm.faces, dm.uvs_for(scene), lights, nm,
                               np.int32(hw), np.int32(hh), np.int32(frame.width), np.int32(frame.height),
                               np.float32(offset[0]), np.float32(offset[1]), np.float32(scene.albedo),
                               np.float32(scene.ambient), np.float32(scene.light.intensity),

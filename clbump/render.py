@@ -10,6 +10,7 @@ import numpy as np
 
 from . import pipeline as P
 from .errors import InputError
+from .memory import check_memory
 from .mesh import Mesh, load_mesh
 from .runtime import Runtime, get_runtime
 from .scene import Scene
@@ -163,6 +164,7 @@ class Renderer:
             tex = self.texture_for(scene.bump.path)
         if tex is not None and scene.bump is None:
             raise ValueError("a height_map needs scene.bump (its scale and wrap)")
+        check_memory(scene, dm.n_vertices, dm.n_faces, None if tex is None else (tex.height, tex.width))
         if tex is not None and dm.n_faces and dm.degenerate_uv == dm.n_faces and scene.bump.scale != 0:
             raise InputError(dm.mesh.source, f"all {dm.n_faces} triangles have zero UV area; "
                                              "bump mapping needs a UV parameterization")

@@ -185,7 +185,9 @@ def scene_from_dict(data: dict, path: str = "<scene>", base_dir: str | None = No
             raise InputError(path, f"camera.{name} must be between 1 and {MAX_SIDE}, got {side}")
     eye, target, up = (np.array(get("camera", k)) for k in ("eye", "target", "up"))
     view = target - eye
-    if np.linalg.norm(view) <= 1e-12 * max(1.0, np.abs(eye).max()):
+    # relative to the coordinates' size: a scene scaled by 1e-9 is still a scene
+    size = max(np.abs(eye).max(), np.abs(target).max())
+    if np.linalg.norm(view) == 0 or np.linalg.norm(view) <= 1e-12 * size:
         raise InputError(path, "camera.eye equals camera.target: no view direction")
     if np.linalg.norm(up) == 0 or np.linalg.norm(np.cross(view / np.linalg.norm(view), up / np.linalg.norm(up))) < 1e-9:
         raise InputError(path, "camera.up is zero or parallel to the view direction")
@@ -216,6 +218,8 @@ def scene_from_dict(data: dict, path: str = "<scene>", base_dir: str | None = No
     if not 1 <= samples <= 16:
         raise InputError(path, f"render.samples must be between 1 and 16, got {samples}")
     background = get("render", "background")
+    if not 0.0 <= background <= 1.0:
+        raise InputError(path, f"render.background must be between 0 and 1 (an image value), got {background}")
 
     return Scene(
         mesh_path=mesh_path, transform=transform, bump=bump,

@@ -56,12 +56,20 @@ def load_height_map(path: str) -> np.ndarray:
 
     if not os.path.exists(path):
         raise InputError(path, "no such file (height map)")
+    if os.path.isdir(path):
+        raise InputError(path, "is a folder, not a height map image")
+    if os.path.getsize(path) == 0:
+        raise InputError(path, "is an empty file (0 bytes), not a height map image")
     try:
         with Image.open(path) as img:
             img.load()
             h = image_to_height(img)
-    except (UnidentifiedImageError, OSError, ValueError, SyntaxError) as exc:
-        raise InputError(path, f"cannot be read as an image ({exc})") from None
+    except Image.DecompressionBombError as exc:
+        raise InputError(path, f"height map is too large to read ({exc})") from None
+    except (UnidentifiedImageError, OSError, ValueError, SyntaxError, EOFError) as exc:
+        what = "is truncated or corrupt" if "truncated" in str(exc) or isinstance(exc, EOFError) else \
+            "cannot be read as an image"
+        raise InputError(path, f"{what} ({exc})") from None
     if h.ndim != 2 or h.size == 0:
         raise InputError(path, "height map is empty")
     if not np.all(np.isfinite(h)):

@@ -1,0 +1,115 @@
+"""bench/: the quick benchmark runs and writes sane numbers; the numpy baseline agrees with clbump."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import clbump
+from clbump.compare import compare_images
+
+BENCH = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "bench")
+
+pytestmark = pytest.mark.skipif(not os.path.isfile(os.path.join(BENCH, "run.py")),
+                                reason=f"no benchmark sources at {BENCH} (not a source checkout)")
+
+
+@pytest.fixture(scope="module")
+def quick_run(tmp_path_factory):
+    """`python bench/run.py --quick --out DIR` in a subprocess: (DIR, stdout, parsed JSON)."""
+    pytest.importorskip("matplotlib")
+    out = tmp_path_factory.mktemp("bench")
+    proc = subprocess.run([sys.executable, os.path.join(BENCH, "run.py"), "--quick", "--out", str(out)],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, f"exit {proc.returncode}\nstdout:\n{proc.stdout[-4000:]}\nstderr:\n{proc.stderr[-4000:]}"
+    with open(out / "results.json") as f:
+        return out, proc.stdout, json.load(f)
+
+
+def test_quick_run_writes_json_csv_png(quick_run):
+    out, stdout, result = quick_run
+    for name in ("results.json", "results.csv", "time_vs_error.png"):
+        assert (out / name).is_file() and (out / name).stat().st_size > 0, name
+    with open(out / "time_vs_error.png", "rb") as f:
+        assert f.read(8) == b"\x89PNG\r\n\x1a\n"
+    with open(out / "results.csv", newline="") as f:
+        assert len(list(csv.DictReader(f))) == len(result["rows"])
+    assert "| scene | res | method | median ms |" in stdout
+    for key in ("cores", "cpu", "opencl", "python", "numpy", "pyopencl", "date"):
+        assert result["machine"].get(key), key
+
+
+def test_quick_run_rows_are_finite(quick_run):
+    _, _, result = quick_run
+    rows = result["rows"]
+    assert rows
+    failed = [(r["scene"], r["resolution"], r["renderer"], r["label"], r["error"]) for r in rows if "error" in r]
+    assert not failed, failed
+    labels = {r["label"] for r in rows if r["renderer"] == "clbump"}
+    assert labels == {"blinn", "emboss 0.25", "emboss 0.5", "emboss 1", "emboss 2", "emboss 4", "normalmap"}
+    for r in rows:
+        where = (r["scene"], r["resolution"], r["renderer"], r["label"])
+        assert r["frames"] >= 3 and len(r["ms"]) == r["frames"], where
+        for key in ("median_ms", "min_ms", "max_ms"):
+            assert math.isfinite(r[key]) and r[key] > 0, (where, key, r[key])
+        assert r["min_ms"] <= r["median_ms"] <= r["max_ms"], where
+        assert 0 < r["ssim"] <= 1 + 1e-12, (where, r["ssim"])
+        for key in ("mean_abs", "max_abs"):
+            assert math.isfinite(r[key]) and 0 <= r[key] <= 1, (where, key, r[key])
+        if r["renderer"] == "clbump":
+            assert r["stage_ms"] and all(math.isfinite(v) and v >= 0 for v in r["stage_ms"].values()), where
+            assert "load" not in r["stage_ms"] and "build" not in r["stage_ms"], where
+            if r["method"] == "blinn":
+                assert r["ssim"] == 1.0 and r["mean_abs"] == 0.0 and r["max_abs"] == 0.0, where
+        else:
+            assert math.isfinite(r["ratio"]) and r["ratio"] > 0, where
+
+
+def test_quick_run_measures_the_numpy_baseline_side_by_side(quick_run):
+    _, _, result = quick_run
+    rows = result["rows"]
+    numpy_rows = [r for r in rows if r["renderer"] == "numpy"]
+    assert {r["label"] for r in numpy_rows} == {"blinn", "emboss 0.25", "emboss 0.5", "emboss 1", "emboss 2",
+                                                "emboss 4"}
+    clb = {(r["scene"], r["resolution"], r["label"]) for r in rows if r["renderer"] == "clbump"}
+    for r in numpy_rows:
+        assert (r["scene"], r["resolution"], r["label"]) in clb
+        assert r["ssim_vs_clbump"] > 0.99, r
+    gl = [r for r in rows if r["renderer"] == "gl"]
+    if gl:
+        assert all(r["scene"] == "cylinder" and r["method"] == "emboss" for r in gl)
+    else:  # skipped: the run says why
+        assert any(s.startswith("GL peer: skipped") for s in result["skipped"]), result["skipped"]
+
+
+@pytest.fixture(scope="module")
+def numpy_baseline():
+    sys.path.insert(0, BENCH)
+    try:
+        import numpy_baseline as nb
+    finally:
+        sys.path.remove(BENCH)
+    return nb
+
+
+@pytest.mark.parametrize("method", ["blinn", "emboss"])
+def test_numpy_baseline_agrees_with_clbump(renderer, numpy_baseline, method):
+    scene = clbump.load_scene(clbump.default_scene_path()).with_(method=method, width=128, height=128)
+    mesh = clbump.load_mesh(scene.mesh_path)
+    nr = numpy_baseline.NumpyRenderer(mesh, clbump.load_height_map(scene.bump.path), scene.bump.scale,
+                                      scene.bump.wrap)
+    for to_light in ((1.0, 1.0, 1.0), (-0.6, 0.3, 1.0)):
+        s = scene.with_(to_light=to_light)
+        ours = nr.render(s)
+        assert ours.dtype == np.float32 and ours.shape == (128, 128)
+        theirs, _ = renderer.render(s)
+        m = compare_images(ours, theirs)
+        assert m["ssim"] > 0.99, (method, to_light, m)
+        assert m["mean_abs"] < 2e-3, (method, to_light, m)

@@ -1,0 +1,627 @@
+"""Hard cases: degenerate and awkward geometry, cameras, lights and height maps.
+
+Every picture must be finite and within [0, 1]; blinn must still match the float64
+reference (``clbump.reference``: max |diff| <= 1e-3 on pixels where both see the same
+triangle, coverage differing on <= 0.5 % of the covered pixels), and so must emboss and
+normalmap against their own float64 references; the report must count degenerate-UV
+triangles and frameless vertices exactly. The awkward meshes come from
+``meshes/hard_cases.py`` (``clbump.meshes.hard_cases``), made in memory.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+from PIL import Image
+
+import clbump
+from clbump import reference, shapes
+from clbump.compare import compare_images
+from clbump.scene import Bump
+from conftest import compare_with_reference, make_scene, mesh_file
+
+
+def _load_hard_cases():
+    """meshes/hard_cases.py: ``clbump.meshes.hard_cases`` where clbump is installed, else (clbump
+    imported from a source checkout, as ``python -m pytest`` in the repository does) by path."""
+    try:
+        from clbump.meshes import hard_cases
+    except ImportError:
+        import importlib.util
+
+        path = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "meshes", "hard_cases.py")
+        spec = importlib.util.spec_from_file_location("hard_cases", path)
+        hard_cases = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(hard_cases)
+    return hard_cases
+
+
+hc = _load_hard_cases()
+
+METHODS = ["blinn", "emboss", "normalmap"]
+TOL = 1e-3          # the suite's same-triangle tolerance against the float64 reference
+COVERAGE = 0.005    # the suite's coverage tolerance
+
+@pytest.fixture(scope="module")
+def dimples():
+    return clbump.load_height_map(mesh_file("dimples.png"))
+
+
+@pytest.fixture(scope="module")
+def bricks():
+    return clbump.load_height_map(mesh_file("bricks.png"))
+
+
+def check_image(img, scene=None):
+    assert img.dtype == np.float32
+    assert np.all(np.isfinite(img)), "NaN or Inf in the image"
+    assert img.min() >= 0.0 and img.max() <= 1.0, (img.min(), img.max())
+    if scene is not None:
+        assert img.shape == (scene.camera.height, scene.camera.width)
+
+
+def check_counts(report):
+    assert report.drawn + report.clipped + report.culled == report.triangles
+    assert min(report.drawn, report.clipped, report.culled) >= 0
+
+
+def against_reference(renderer, scene, mesh, h):
+    """The method's OpenCL image against its float64 reference: (img, report, max |diff| on
+    same-triangle pixels, fraction of covered pixels whose triangle differs)."""
+    if scene.method == "blinn":
+        img, _, report, max_diff, differ = compare_with_reference(renderer, scene, mesh=mesh, h=h)
+    else:
+        img, report = renderer.render(scene, mesh=mesh, height_map=h)
+        ref = reference.render(scene, mesh, h)
+        ids = renderer.triangle_ids(scene, mesh=mesh)
+        tri, _ = reference.visibility(mesh, scene.camera,
+                                      reference.sample_points(scene.camera.width, scene.camera.height, 1))
+        tri = tri[0]
+        same = (ids == tri) & (ids >= 0)
+        covered = (ids >= 0) | (tri >= 0)
+        differ = float((covered & (ids != tri)).sum()) / max(1, int(covered.sum()))
+        max_diff = float(np.abs(img - ref)[same].max()) if same.any() else 0.0
+    check_image(img, scene)
+    check_counts(report)
+    return img, report, max_diff, differ
+
+
+def assert_matches_reference(renderer, scene, mesh, h, min_covered=100):
+    img, report, max_diff, differ = against_reference(renderer, scene, mesh, h)
+    assert (report.drawn + report.clipped) > 0
+    assert max_diff <= TOL, f"{scene.method}: max |OpenCL - float64| {max_diff} on same-triangle pixels"
+    assert differ <= COVERAGE, f"{scene.method}: {differ:.2%} of covered pixels differ in coverage"
+    ids = renderer.triangle_ids(scene, mesh=mesh)
+    assert (ids >= 0).sum() >= min_covered
+    return img, report
+
+
+def flat(scene):
+    """The same scene with bump scale 0 (the height map still bound)."""
+    return scene.with_(bump=Bump(scene.bump.path, 0.0, scene.bump.wrap))
+
+
+def tri_mask(ids, faces_mask):
+    return (ids >= 0) & faces_mask[np.maximum(ids, 0)]
+
+
+# ---------------------------------------------------------------- mirrored UVs
+
+MIRRORS = {
+    # name: (unmirrored, mirrored, camera, light); both halves in view and lit
+    "plane": (lambda: shapes.plane(divisions=8), lambda: hc.mirrored_plane(8),
+              {"eye": [0.3, 0.2, 3.0]}, {"to_light": [1.0, 1.0, 1.0]}),
+    "cylinder": (lambda: shapes.cylinder(segments=64, rings=4), lambda: hc.mirrored_cylinder(64, 4),
+                 {"eye": [0.0, 0.5, -4.0]}, {"to_light": [0.0, -0.5, -1.0]}),
+}
+
+
+@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("name", list(MIRRORS))
+def test_mirrored_uvs_equal_a_mirrored_height_map(renderer, name, method):
+    """u -> 1 - u on the upper half of the UVs equals, there, the unmirrored mesh with
+    np.fliplr(h) (the bilinear of fliplr(h) at u is h at 1 - u, exactly), and on the lower half
+    the unmirrored mesh with h itself. The geometry is the same, so the same triangle covers
+    every pixel: on the lower half every input of the pixel is the same, and the pixel is
+    bitwise equal; on the upper half UV interpolation and texel fractions round differently
+    (1 - u vs u), so equal within float32 noise. With sigma = -1 (blinn), or the tangent
+    frame's sign (emboss, normalmap), the bump goes the right way on both halves.
+    Emboss and normalmap are compared away from the mirror line, whose vertices are
+    frameless (their unit P_u from the two halves cancel) and counted."""
+    make_plain, make_mirrored, cam, light = MIRRORS[name]
+    plain, mirrored = make_plain(), make_mirrored()
+    h = hc.asymmetric_heights()
+    assert np.abs(h - np.fliplr(h)).max() > 0.5  # a map that shows a mirrored lookup
+    scene = make_scene("plane.obj", "bricks.png", size=(64, 64), method=method, camera=cam, light=light,
+                       bump={"scale": 0.05})
+    a, rep = renderer.render(scene, mesh=mirrored, height_map=h)
+    check_image(a, scene)
+    b, _ = renderer.render(scene, mesh=plain, height_map=np.fliplr(h))
+    c, _ = renderer.render(scene, mesh=plain, height_map=h)
+    ids = renderer.triangle_ids(scene, mesh=plain)
+    assert np.array_equal(ids, renderer.triangle_ids(scene, mesh=mirrored))
+    upper = hc.upper_half_faces(plain)
+    _, _, _, _, frameless = reference.tangent_frames(mirrored)
+    if method == "blinn":
+        assert rep.frameless_vertices is None
+        near_line = np.zeros(len(upper), bool)
+    else:
+        # the interior of the mirror line: divisions - 1 (plane) or rings - 1 (cylinder) vertices
+        assert rep.frameless_vertices == int(frameless.sum()) == {"plane": 7, "cylinder": 3}[name]
+        near_line = frameless[plain.faces].any(axis=1)
+    up, low = tri_mask(ids, upper & ~near_line), tri_mask(ids, ~upper & ~near_line)
+    assert up.sum() > 500 and low.sum() > 500
+    assert np.abs(a - b)[up].max() <= 1e-4
+    assert np.array_equal(a[low], c[low])
+    assert np.abs(a - c)[up].max() > 0.05  # the mirroring does change the upper half
+
+
+@pytest.mark.parametrize("name", list(MIRRORS))
+def test_mirrored_uvs_bump_direction_of_every_method(renderer, name):
+    """The sign of (method - flat) agrees with (blinn - flat) on both halves of the mirrored mesh
+    (a bump term of the wrong sign on a half would agree on far fewer than half its pixels)."""
+    _, make_mirrored, cam, light = MIRRORS[name]
+    mirrored, plain = make_mirrored(), MIRRORS[name][0]()
+    h = hc.asymmetric_heights()
+    scene = make_scene("plane.obj", "bricks.png", size=(64, 64), camera=cam, light=light, bump={"scale": 0.05})
+    blinn, _ = renderer.render(scene, mesh=mirrored, height_map=h)
+    blinn0, _ = renderer.render(flat(scene), mesh=mirrored, height_map=h)
+    ids = renderer.triangle_ids(scene, mesh=mirrored)
+    upper = hc.upper_half_faces(plain)
+    strong = np.abs(blinn - blinn0) > 0.02
+    for method in ("emboss", "normalmap"):
+        s = scene.with_(method=method)
+        e, _ = renderer.render(s, mesh=mirrored, height_map=h)
+        e0, _ = renderer.render(flat(s), mesh=mirrored, height_map=h)
+        for half, faces in (("upper", upper), ("lower", ~upper)):
+            sel = tri_mask(ids, faces) & strong
+            assert sel.sum() > 50, (method, half)
+            agree = float(np.mean(np.sign(e - e0)[sel] == np.sign(blinn - blinn0)[sel]))
+            assert agree >= 0.85, (name, method, half, agree)
+
+
+@pytest.mark.parametrize("name", list(MIRRORS))
+def test_mirrored_uvs_match_the_reference(renderer, name, dimples):
+    _, make_mirrored, cam, light = MIRRORS[name]
+    for method in METHODS:
+        scene = make_scene("plane.obj", "dimples.png", size=(48, 48), method=method, camera=cam, light=light,
+                           bump={"scale": 0.05})
+        assert_matches_reference(renderer, scene, make_mirrored(), dimples)
+
+
+# ---------------------------------------------------------------- degenerate triangles
+
+@pytest.mark.parametrize("method", METHODS)
+def test_degenerate_triangles_are_counted_and_shaded_unbumped(renderer, method, dimples):
+    """Zero UV area, zero 3D area, a repeated vertex (a, a, b), a point triangle
+    (hard_cases.degenerate_plane documents each): counted exactly, finite, and the visible
+    zero-UV-area triangles shaded as without bump."""
+    mesh = hc.degenerate_plane()
+    counts = hc.DEGENERATE_PLANE_COUNTS
+    scene = make_scene("plane.obj", "dimples.png", size=(48, 48), method=method,
+                       camera={"eye": [0.3, 0.2, 3.0]}, bump={"scale": 0.05})
+    img, report = assert_matches_reference(renderer, scene, mesh, dimples)
+    assert report.triangles == counts["triangles"]
+    assert report.degenerate_uv == counts["degenerate_uv"]
+    assert report.frameless_vertices == (None if method == "blinn" else counts["frameless_vertices"])
+    assert report.culled >= 3  # (0, 0, 1), (a, a, b) and the point have no area on screen
+    ids = renderer.triangle_ids(scene, mesh=mesh)
+    zero_uv = np.isin(ids, [34, 35])
+    assert zero_uv.sum() > 20  # the visible zero-UV-area triangles
+    plain, _ = renderer.render(flat(scene), mesh=mesh, height_map=dimples)
+    assert np.abs(img - plain)[zero_uv].max() <= 1e-6
+    bumped = tri_mask(ids, np.arange(mesh.n_faces) < 32)
+    assert np.abs(img - plain)[bumped].max() > 0.02  # the regular triangles are bumped
+
+
+POLES = {
+    # name: (mesh, degenerate-UV triangles, frameless vertices)
+    "uv_sphere (a vertex per pole triangle)": (lambda: shapes.uv_sphere(32, 16), 0, 0),
+    "shared pole vertex": (lambda: hc.shared_pole_sphere(32, 16), 64, 2),
+    "collapsed pole rows": (lambda: hc.collapsed_pole_sphere(32, 16), 0, 2),
+}
+
+
+@pytest.mark.parametrize("pole", ["north", "south"])
+@pytest.mark.parametrize("name", list(POLES))
+def test_poles(renderer, name, pole, dimples):
+    """Where the tangent frame collapses. The light avoids being exactly tangent at a vertex
+    (emboss's rule "no shift where L_z <= 0" is a step there, which float32 and float64 may
+    take on either side)."""
+    make, degenerate, frameless = POLES[name]
+    mesh = make()
+    y = 3.0 if pole == "north" else -3.0
+    for method in METHODS:
+        scene = make_scene("sphere.obj", "dimples.png", size=(48, 48), method=method,
+                           camera={"eye": [0.5, y, 1.0]}, light={"to_light": [0.8, 1.3 * np.sign(y), 0.9]},
+                           bump={"scale": 0.03})
+        _, report = assert_matches_reference(renderer, scene, mesh, dimples)
+        assert report.degenerate_uv == degenerate
+        assert report.frameless_vertices == (None if method == "blinn" else frameless)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_uv_seam_in_view_equals_seam_at_the_back(renderer, method, bricks):
+    """The cylinder's seam (u = 0 | 1, split vertices) faces the camera; the same surface and
+    texture placement with its seam at the back must give the same picture (so no seam shows:
+    frames, shifts and lookups agree across it)."""
+    front, back = shapes.cylinder(), hc.rotated_seam_cylinder()
+    scene = make_scene("cylinder.obj", "bricks.png", size=(64, 64), method=method, camera={"eye": [0.0, 0.3, 4.0]})
+    a, ra = renderer.render(scene, mesh=front, height_map=bricks)
+    b, rb = renderer.render(scene, mesh=back, height_map=bricks)
+    check_image(a, scene)
+    ia, ib = renderer.triangle_ids(scene, mesh=front), renderer.triangle_ids(scene, mesh=back)
+    assert np.array_equal(ia >= 0, ib >= 0)
+    assert np.abs(a - b).max() <= 1e-4
+    assert ra.frameless_vertices == rb.frameless_vertices == (None if method == "blinn" else 0)
+    seam = front.uvs[front.faces][:, :, 0]
+    at_seam = tri_mask(ia, (seam == 0).any(1) | (seam == 1).any(1))
+    assert at_seam.sum() > 50  # the seam is in view
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_uv_seam_matches_the_reference(renderer, method, bricks):
+    scene = make_scene("cylinder.obj", "bricks.png", size=(48, 48), method=method, camera={"eye": [0.0, 0.3, 4.0]})
+    assert_matches_reference(renderer, scene, shapes.cylinder(), bricks)
+
+
+# ---------------------------------------------------------------- UVs far outside [0, 1]
+
+def rolled(h, du, dv):
+    """h such that its lookup at (u, v) is h's at (u + du, v + dv) under repeat
+    (du W and dv H must be whole texels)."""
+    H, W = h.shape
+    sx, sy = du * W, dv * H
+    assert sx == int(sx) and sy == int(sy)
+    return np.roll(np.roll(h, -int(sx), axis=1), int(sy), axis=0)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_far_negative_uvs_repeat_like_the_original(renderer, method):
+    """uv - 37.25 with repeat is uv + 0.75: the picture of the original UVs with the map rolled
+    by (0.75 W, 0.75 H), within 1e-3, on a smooth map."""
+    h = hc.asymmetric_heights(1024, 320)
+    cyl = shapes.cylinder()
+    scene = make_scene("cylinder.obj", "bricks.png", size=(64, 64), method=method, camera={"eye": [0.0, 0.3, 4.0]})
+    far, _ = renderer.render(scene, mesh=hc.offset_uvs(cyl, -37.25), height_map=h)
+    near, _ = renderer.render(scene, mesh=cyl, height_map=rolled(h, 0.75, 0.75))
+    check_image(far, scene)
+    assert np.abs(far - near).max() <= TOL
+
+
+@pytest.mark.parametrize("offset", [1000.0, -37.25])
+@pytest.mark.parametrize("method", METHODS)
+def test_far_uvs_repeat_like_the_original_on_a_detailed_map(renderer, method, offset):
+    """The same with a map of independent texels (the hardest to look up): within 1e-3 of the
+    original. Uploaded as float32 at full size, UVs far from [0, 1] missed by 5e-3 (uv - 37.25)
+    to 0.3 (uv + 1000); pipeline.upload_mesh now shifts them by an integer in float64 first."""
+    h = np.random.default_rng(1).random((256, 1024)).astype(np.float32)
+    cyl = shapes.cylinder()
+    scene = make_scene("cylinder.obj", "bricks.png", size=(64, 64), method=method, camera={"eye": [0.0, 0.3, 4.0]})
+    far, _ = renderer.render(scene, mesh=hc.offset_uvs(cyl, offset), height_map=h)
+    frac = offset - np.floor(offset)
+    near, _ = renderer.render(scene, mesh=cyl, height_map=rolled(h, frac, frac))
+    check_image(far, scene)
+    assert np.abs(far - near).max() <= TOL
+
+
+@pytest.mark.parametrize("offset", [1000.0, -37.25])
+@pytest.mark.parametrize("method", METHODS)
+def test_far_uvs_clamp_to_the_edge(renderer, method, offset, bricks):
+    """With clamp, UVs all beyond one corner of the map read that corner's texel everywhere:
+    blinn's and emboss's height derivatives are exactly 0 there, so the picture is the flat one.
+    Normalmap's derived normal at the corner texel is a one-sided difference (the contract's
+    central difference at that texel centre), not 0: it must match its float64 reference."""
+    cyl = hc.offset_uvs(shapes.cylinder(), offset)
+    scene = make_scene("cylinder.obj", "bricks.png", size=(48, 48), method=method, camera={"eye": [0.0, 0.3, 4.0]},
+                       bump={"wrap": "clamp"})
+    if method == "normalmap":
+        assert_matches_reference(renderer, scene, cyl, bricks)
+        return
+    img, _ = renderer.render(scene, mesh=cyl, height_map=bricks)
+    plain, _ = renderer.render(flat(scene), mesh=cyl, height_map=bricks)
+    check_image(img, scene)
+    assert np.abs(img - plain).max() <= 1e-6
+
+
+# ---------------------------------------------------------------- scale and position extremes
+
+def scaled(s=1.0, offset=0.0):
+    return [s, 0, 0, offset, 0, s, 0, offset, 0, 0, s, offset, 0, 0, 0, 1]
+
+
+@pytest.mark.parametrize("case", ["scale 1e-6", "scale 1e6", "offset 1e5"])
+@pytest.mark.parametrize("method", METHODS)
+def test_scale_and_offset_extremes(renderer, method, case):
+    """The same scene scaled by 1e-6 or 1e6 (mesh transform, camera, point light and bump scale
+    together), or moved 1e5 away from the origin (camera and light with it), renders the same
+    picture within 1e-3."""
+    s, off = {"scale 1e-6": (1e-6, 0.0), "scale 1e6": (1e6, 0.0), "offset 1e5": (1.0, 1e5)}[case]
+    eye, light = np.array([0.5, 0.8, 4.0]), np.array([2.0, 3.0, 3.0])
+    base = make_scene("cylinder.obj", "bricks.png", size=(64, 64), method=method, camera={"eye": eye.tolist()},
+                      light={"type": "point", "position": light.tolist()})
+    moved = make_scene("cylinder.obj", "bricks.png", size=(64, 64), method=method,
+                       mesh={"transform": scaled(s, off)}, bump={"scale": 0.02 * s},
+                       camera={"eye": (eye * s + off).tolist(), "target": [off] * 3},
+                       light={"type": "point", "position": (light * s + off).tolist()})
+    a, ra = renderer.render(base)
+    b, rb = renderer.render(moved)
+    check_image(b, moved)
+    ia, ib = renderer.triangle_ids(base), renderer.triangle_ids(moved)
+    same = (ia == ib) & (ia >= 0)
+    assert same.sum() > 1000
+    assert float(((ia >= 0) | (ib >= 0))[ia != ib].sum()) <= COVERAGE * ((ia >= 0) | (ib >= 0)).sum()
+    assert np.abs(a - b)[same].max() <= TOL
+    assert (ra.drawn, ra.clipped, ra.culled, ra.degenerate_uv) == (rb.drawn, rb.clipped, rb.culled, rb.degenerate_uv)
+
+
+# ---------------------------------------------------------------- camera
+
+@pytest.mark.parametrize("method", METHODS)
+def test_triangles_crossing_the_near_plane_and_behind_the_eye(renderer, method, dimples):
+    """A floor that runs under and behind the eye: triangles crossing the near plane are drawn
+    in part, the ones behind are culled, nothing wraps, and every method matches its reference."""
+    floor = shapes.plane(size=20.0, divisions=16)
+    scene = make_scene("plane.obj", "dimples.png", size=(48, 48), method=method, bump={"scale": 0.05},
+                       camera={"eye": [0.0, 0.0, 0.05], "target": [0.0, 1.0, 0.05], "up": [0.0, 0.0, 1.0]},
+                       light={"to_light": [0.2, -0.5, 1.0]})
+    _, report = assert_matches_reference(renderer, scene, floor, dimples)
+    assert report.clipped > 0 and report.culled > 0 and report.drawn > 0
+
+
+def reference_at(scene, mesh, h, rows, cols):
+    """The float64 blinn value at the given pixel centres (the reference's visibility takes
+    any sample points: no need for the whole 4096 x 4096 image)."""
+    pts = np.stack([cols + 0.5, rows + 0.5], axis=-1).astype(np.float64)
+    tri, bary = reference.visibility(mesh, scene.camera, pts)
+    t = np.maximum(tri, 0)
+    n = reference.blinn_normals(mesh, t, bary, h, scene.bump.scale if h is not None else 0.0,
+                                scene.bump.wrap if scene.bump is not None else "repeat")
+    P = reference.interpolate(mesh.positions, mesh.faces, t, bary)
+    side = np.where(reference.front_facing(mesh, scene.camera.eye)[t], 1.0, -1.0)
+    ndotl = np.einsum("...i,...i->...", n, reference.light_vectors(scene, P)) * side
+    return np.where(tri >= 0, reference.shade(scene, ndotl), scene.background), tri
+
+
+@pytest.fixture(scope="module")
+def huge_planes():
+    big = hc.big_plane(1e4, 1)
+    fine = hc.big_plane(1e4, 64)
+    # 400 repeats of the map across the plane (dimples ~3 units apart), u = v = 0 at its centre:
+    # A mesh whose UVs span hundreds of periods keeps float32's fraction only near its centre
+    # (the upload shifts the whole mesh by one integer), which is not what this test is about;
+    # the huge span still does (the barycentrics' own rounding).
+    for m in (big, fine):
+        m.uvs[:] = (m.uvs - 0.5) * 400.0
+    return big, fine
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_triangles_far_larger_than_a_4096_image(renderer, method, huge_planes, dimples):
+    """Two triangles 1e4 across, seen from 20 units at 4096 x 4096 (their corners project
+    ~1e7 pixels away): edge functions, barycentrics and depth must keep their precision.
+    Compared with the same plane in 8192 triangles, and (blinn, with a point light near the
+    plane, so that per-pixel positions matter) with the float64 reference at 1/37 of the
+    pixels. Emboss and normalmap light per vertex, so they are compared with a directional
+    light (a point light's per-vertex direction differs by tessellation, by design)."""
+    big, fine = huge_planes
+    N = 4096
+    light = {"type": "point", "position": [3.5, 2.4, 6.0]} if method == "blinn" else {"to_light": [1.0, 0.7, 1.5]}
+    scene = make_scene("plane.obj", "dimples.png", size=(N, N), method=method, light=light, bump={"scale": 0.3},
+                       camera={"eye": [0.3, 0.2, 20.0], "target": [0.3, 0.2, 0.0]})
+    a, ra = renderer.render(scene, mesh=big, height_map=dimples)
+    check_image(a)
+    assert (ra.drawn, ra.clipped, ra.culled) == (2, 0, 0)
+    b, _ = renderer.render(scene, mesh=fine, height_map=dimples)
+    # the plane covers the whole image: not a pixel lost or doubled by the huge edge functions
+    assert a.min() > 0.0 and b.min() > 0.0
+    assert np.abs(a - b).max() <= TOL
+    assert a.std() > 0.02  # the bumps are in the picture
+    if method == "blinn":
+        rows, cols = np.mgrid[0:N:37, 0:N:37]
+        ref, tri = reference_at(scene, big, dimples, rows, cols)
+        assert np.all(tri >= 0)
+        assert np.abs(a[rows, cols] - ref).max() <= TOL
+
+
+@pytest.fixture(scope="module")
+def million_triangle_torus():
+    coarse = shapes.torus(segments=256, rings=128)
+    return coarse, shapes.subdivide(coarse, 2)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_a_million_sub_pixel_triangles(renderer, method, million_triangle_torus):
+    """1,048,576 triangles at 256 x 256 (16 per pixel) against the same surface in 65,536:
+    midpoint subdivision does not move the surface, so the pictures agree but for the
+    interpolated normals' tessellation and a few silhouette pixels."""
+    coarse, fine = million_triangle_torus
+    assert fine.n_faces == 2**20
+    scene = make_scene("torus.obj", "bricks.png", size=(256, 256), method=method, camera={"eye": [0.0, 3.0, 3.0]})
+    a, report = renderer.render(scene, mesh=fine)
+    b, _ = renderer.render(scene, mesh=coarse)
+    check_image(a, scene)
+    check_counts(report)
+    assert report.triangles == 2**20 and report.degenerate_uv == 0
+    assert report.frameless_vertices == (None if method == "blinn" else 0)
+    m = compare_images(a, b)
+    assert m["ssim"] >= 0.98 and m["mean_abs"] <= 1e-3, m
+
+
+@pytest.mark.parametrize("bumped", [False, True])
+def test_eye_inside_a_sphere(renderer, bumped, dimples):
+    """The eye and a point light at the centre of the sphere: every visible sample is a back face,
+    whose n (negated) points at the light. Unbumped, n . L = 1 to float32 precision: the value is
+    the albedo everywhere (every method); bumped, each method matches its reference."""
+    sphere = shapes.uv_sphere(32, 16)
+    for method in METHODS:
+        scene = make_scene("sphere.obj", "dimples.png", size=(48, 48), method=method, bump={"scale": 0.03},
+                           camera={"eye": [0.0, 0.0, 0.0], "target": [0.3, 0.0, -1.0], "fov_y": 90.0},
+                           light={"type": "point", "position": [0.0, 0.0, 0.0]})
+        if not bumped:
+            scene = flat(scene)
+        img, report = assert_matches_reference(renderer, scene, sphere, dimples, min_covered=48 * 48)
+        assert report.culled == 0 or report.drawn > 0
+        if not bumped:
+            assert np.abs(img - 0.8).max() <= 1e-5, method
+    scene = make_scene("sphere.obj", "dimples.png", size=(48, 48), bump={"scale": 0.03},
+                       camera={"eye": [0.1, 0.2, 0.3], "target": [0.3, 0.0, -1.0], "fov_y": 90.0},
+                       light={"type": "point", "position": [-0.2, 0.3, 0.1]})
+    for method in METHODS:
+        assert_matches_reference(renderer, scene.with_(method=method), sphere, dimples, min_covered=48 * 48)
+
+
+# ---------------------------------------------------------------- light
+
+LIGHTS = {
+    "grazing": [1.0, 0.0, 1e-4],
+    "exactly tangent": [1.0, 0.0, 0.0],
+    "tangent, diagonal": [1.0, 1.0, 0.0],
+    "behind the surface": [0.3, 0.2, -1.0],
+}
+
+
+@pytest.mark.parametrize("light", list(LIGHTS))
+@pytest.mark.parametrize("method", METHODS)
+def test_grazing_tangent_and_behind_lights(renderer, method, light, dimples):
+    scene = make_scene("plane.obj", "dimples.png", size=(48, 48), method=method, camera={"eye": [0.3, 0.2, 3.0]},
+                       bump={"scale": 0.05}, light={"to_light": LIGHTS[light]}, material={"ambient": 0.1})
+    plane = shapes.plane(divisions=8)
+    img, _ = assert_matches_reference(renderer, scene, plane, dimples)
+    ids = renderer.triangle_ids(scene, mesh=plane)
+    covered = ids >= 0
+    ambient_only = 0.8 * 0.1
+    plain, _ = renderer.render(flat(scene), mesh=plane, height_map=dimples)
+    if light != "grazing":
+        # unbumped, n . L = 0 (tangent) or < 0 (behind) exactly: the ambient term alone
+        assert np.abs(plain[covered] - ambient_only).max() <= 1e-6
+    if light == "behind the surface" or (method == "emboss" and light != "grazing"):
+        # emboss adds no bump term where the light is below the surface (SCENE.md step 4)
+        assert np.abs(img[covered] - ambient_only).max() <= 1e-6
+    elif light != "behind the surface":
+        assert img[covered].max() > ambient_only + 0.05  # the bumps facing the light catch it
+
+
+@pytest.mark.parametrize("where", ["plane", "sphere vertex"])
+@pytest.mark.parametrize("method", METHODS)
+def test_point_light_on_the_surface(renderer, method, where, dimples):
+    """A point light lying on the surface: no direction where it touches (n . L = 0 there, never
+    NaN); a flat surface sees it edge-on everywhere, bumps facing it catch it."""
+    if where == "plane":
+        mesh, pos, eye = shapes.plane(divisions=8), [0.1, 0.2, 0.0], [0.3, 0.2, 3.0]
+    else:
+        mesh = shapes.uv_sphere()
+        pos = mesh.positions[1000].tolist()
+        eye = (mesh.positions[1000] * 3 + [0.3, 0.2, 0.0]).tolist()
+    scene = make_scene("plane.obj", "dimples.png", size=(48, 48), method=method, camera={"eye": eye},
+                       bump={"scale": 0.05}, light={"type": "point", "position": pos})
+    img, _ = assert_matches_reference(renderer, scene, mesh, dimples)
+    if where == "plane":
+        plain, _ = renderer.render(flat(scene), mesh=mesh, height_map=dimples)
+        assert np.abs(plain).max() <= 1e-6
+        if method != "emboss":  # emboss: L_z = 0 at every vertex, no shift, no bump term
+            assert img.max() > 0.05
+
+
+@pytest.mark.parametrize("scene_name", ["inside sphere", "tangent light"])
+def test_normalmap_without_a_height_map_is_lambert_of_L_z(renderer, scene_name):
+    """Without a [bump] table normalmap is Lambert of the interpolated tangent-space L_z, the
+    same as with a height map of scale 0. (Found by Oclgrind as an out-of-bounds read of the
+    one-texel flat normal once textures were padded; fixed since.)"""
+    if scene_name == "inside sphere":
+        mesh = shapes.uv_sphere()
+        scene = make_scene("sphere.obj", None, size=(32, 32), method="normalmap",
+                           camera={"eye": [0.0, 0.0, 0.0], "target": [0.3, 0.0, -1.0], "fov_y": 90.0},
+                           light={"type": "point", "position": [0.0, 0.0, 0.0]})
+    else:
+        mesh = shapes.plane(divisions=8)
+        scene = make_scene("plane.obj", None, size=(32, 32), method="normalmap", camera={"eye": [0.3, 0.2, 3.0]},
+                           light={"to_light": [1.0, 0.0, 0.0]}, material={"ambient": 0.1})
+    img, _ = renderer.render(scene, mesh=mesh)
+    ref = reference.render(scene, mesh, None)
+    with_zero_bump, _ = renderer.render(scene.with_(bump=Bump(mesh_file("dimples.png"), 0.0)), mesh=mesh)
+    assert np.abs(img - with_zero_bump).max() <= 1e-6
+    assert np.abs(img - ref).max() <= TOL
+
+
+# ---------------------------------------------------------------- height maps (files)
+
+def save_png(path, array, mode=None):
+    Image.fromarray(array, mode=mode).save(path)
+    return str(path)
+
+
+def grey(shape, seed=0):
+    """Smooth 8-bit heights of the given (H, W)."""
+    H, W = shape
+    y, x = np.mgrid[0:H, 0:W] + 0.5
+    rng = np.random.default_rng(seed)
+    p = rng.uniform(0, 2 * np.pi, 2)
+    h = 0.5 + 0.25 * np.sin(2 * np.pi * x / W + p[0]) + 0.2 * np.cos(2 * np.pi * 2 * y / H + p[1])
+    return np.round(255 * np.clip(h, 0, 1)).astype(np.uint8)
+
+
+HEIGHT_FILES = {
+    "1x1": lambda d: save_png(d / "one.png", np.array([[200]], np.uint8)),
+    "1xN (one row)": lambda d: save_png(d / "row.png", grey((1, 64))),
+    "Nx1 (one column)": lambda d: save_png(d / "col.png", grey((64, 1))),
+    "non-square 37x13": lambda d: save_png(d / "odd.png", grey((13, 37))),
+    "8-bit": lambda d: save_png(d / "g8.png", grey((32, 48))),
+    "16-bit": lambda d: save_png(d / "g16.png", grey((32, 48)).astype(np.uint16) * 257),
+    "RGBA": lambda d: save_png(d / "rgba.png", np.dstack([grey((32, 48))] * 3 + [grey((32, 48), 9)]), "RGBA"),
+}
+
+
+@pytest.mark.parametrize("wrap", ["repeat", "clamp"])
+@pytest.mark.parametrize("name", list(HEIGHT_FILES))
+def test_height_map_files(renderer, tmp_path, name, wrap):
+    """Height maps of awkward shapes and encodings, written as PNG files and loaded through the
+    scene (clbump.textures): every method renders finitely and matches its reference."""
+    path = HEIGHT_FILES[name](tmp_path)
+    h = clbump.load_height_map(path)
+    assert h.dtype == np.float32 and np.all((h >= 0) & (h <= 1))
+    sphere = shapes.uv_sphere(32, 16)
+    for method in METHODS:
+        scene = make_scene("sphere.obj", path, size=(40, 40), method=method, bump={"scale": 0.05, "wrap": wrap},
+                           camera={"eye": [1.0, 2.0, 3.0]})
+        assert_matches_reference(renderer, scene, sphere, h)
+    if name in ("16-bit", "RGBA"):  # the same heights as the 8-bit file, so the same picture
+        g8 = HEIGHT_FILES["8-bit"](tmp_path)
+        np.testing.assert_allclose(h, clbump.load_height_map(g8), atol=1e-6)
+        for method in METHODS:
+            s = make_scene("sphere.obj", path, size=(40, 40), method=method, bump={"scale": 0.05, "wrap": wrap})
+            a, _ = renderer.render(s, mesh=sphere)
+            b, _ = renderer.render(s.with_(bump=Bump(g8, 0.05, wrap)), mesh=sphere)
+            assert np.abs(a - b).max() <= 1e-6
+    if name == "1x1":  # a single texel has no slope: the picture is the flat one
+        for method in METHODS:
+            s = make_scene("sphere.obj", path, size=(40, 40), method=method, bump={"scale": 0.05, "wrap": wrap})
+            a, _ = renderer.render(s, mesh=sphere)
+            b, _ = renderer.render(flat(s), mesh=sphere)
+            assert np.abs(a - b).max() <= 1e-6
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_constant_height_map_is_scale_zero(renderer, tmp_path, method):
+    path = save_png(tmp_path / "const.png", np.full((16, 24), 179, np.uint8))
+    scene = make_scene("torus.obj", path, size=(48, 48), method=method, bump={"scale": 0.5},
+                       camera={"eye": [0.0, 3.0, 3.0]})
+    a, _ = renderer.render(scene)
+    b, _ = renderer.render(flat(scene))
+    check_image(a, scene)
+    assert np.abs(a - b).max() <= 1e-6
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_steep_height_map(renderer, method, dimples):
+    """scale 2 on a 2 x 2 plane: slopes up to ~12, |N'| dominated by the perturbation. Still
+    finite, and every method matches its float64 reference."""
+    scene = make_scene("plane.obj", "dimples.png", size=(48, 48), method=method, bump={"scale": 2.0},
+                       camera={"eye": [0.3, 0.2, 3.0]}, light={"to_light": [0.4, 0.3, 1.0]})
+    plane = shapes.plane(divisions=4)
+    img, _ = assert_matches_reference(renderer, scene, plane, dimples)
+    _, _, deg = clbump.geometry.triangle_derivatives(plane.positions, plane.uvs, plane.faces)
+    assert not deg.any()
+    assert img.std() > 0.1
