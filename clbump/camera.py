@@ -20,9 +20,12 @@ import math
 import numpy as np
 
 #: near-plane distance as a fraction of the mesh's bounding-sphere radius. The
-#: contract allows up to 1 %; depth is compared as float32 w itself (relative
-#: precision at every distance), so a smaller near plane costs no depth precision.
-NEAR_FRACTION = 1e-3
+#: contract allows up to 1 %; depth is compared as float32 1/w (the same relative
+#: precision at every distance), so a small near plane costs no depth precision,
+#: and at 1e-5 a camera close to a huge mesh (1 unit from a plane 1e4 across)
+#: still sees it. Below that the near clip's projected points (x/near) would
+#: approach float32's range for scenes far from the eye.
+NEAR_FRACTION = 1e-5
 
 
 def view_basis(eye, target, up) -> np.ndarray:

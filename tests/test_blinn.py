@@ -151,7 +151,7 @@ def test_near_plane_clips_and_nothing_wraps_behind_the_eye(renderer):
     """A floor that extends behind the eye, seen from just above it: triangles under the
     eye cross the near plane and are drawn in part, the ones behind are culled, and
     nothing from behind the eye wraps into the sky."""
-    floor = shapes.plane(size=20.0, divisions=16)  # z = 0, R = 14.1, near = 0.014
+    floor = shapes.plane(size=20.0, divisions=16)  # z = 0, R = 14.1
     scene = make_scene("plane.obj", None, size=(64, 64),
                        camera={"eye": [0.0, 0.0, 0.05], "target": [0.0, 1.0, 0.05], "up": [0.0, 0.0, 1.0]},
                        light={"to_light": [0.0, 0.0, 1.0]})
@@ -169,5 +169,17 @@ def test_near_plane_clips_and_nothing_wraps_behind_the_eye(renderer):
     assert np.allclose(img[33:], 0.8, atol=1e-5)  # light straight above the floor
     # the rows next to the bottom see the triangles that cross the near plane
     p = floor.positions
-    crossing = np.flatnonzero((p[floor.faces][:, :, 1] < 0.014).any(1) & (p[floor.faces][:, :, 1] >= 0.014).any(1))
+    near = camera.NEAR_FRACTION * floor.bounding_sphere()[1]
+    crossing = np.flatnonzero((p[floor.faces][:, :, 1] < near).any(1) & (p[floor.faces][:, :, 1] >= near).any(1))
     assert np.isin(ids[-1], crossing).all()
+
+
+def test_camera_close_to_a_huge_mesh_sees_it(renderer):
+    """The near plane scales with the mesh (1e-5 of its radius): one unit above a plane
+    1e4 across, looking down, the whole image is plane, lit as Lambert says."""
+    plane = shapes.plane(size=1e4, divisions=2)
+    scene = make_scene("plane.obj", None, size=(32, 32), camera={"eye": [0.3, 0.2, 1.0], "target": [0.3, 0.2, 0.0]},
+                       light={"to_light": [0.0, 0.6, 0.8]})
+    img, rep = renderer.render(scene, mesh=plane)
+    assert np.all(renderer.triangle_ids(scene, mesh=plane) >= 0)
+    assert np.allclose(img, 0.8 * 0.8, atol=1e-5)
