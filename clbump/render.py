@@ -275,7 +275,8 @@ def render(scene: Scene, mesh: Mesh | None = None, height_map: np.ndarray | None
     scene : Scene
         From :func:`clbump.load_scene` (or :func:`clbump.scene_from_dict`).
     mesh : Mesh, optional
-        Use these arrays instead of loading ``scene.mesh_path``.
+        Use these arrays instead of loading ``scene.mesh_path`` (as they are:
+        ``scene.transform`` applies to the loaded file only; use ``Mesh.transformed``).
     height_map : (H, W) array_like, optional
         Use these heights in [0, 1] instead of loading ``scene.bump.path``
         (``scene.bump`` still gives scale and wrap).
