@@ -439,7 +439,7 @@ def stage_table(rows, resolution) -> str:
     stages = []
     for r in sel:
         stages += [k for k in r["stage_ms"] if k not in stages]
-    lines = [f"| scene | method | wall ms | device ms | " + " | ".join(stages) + " |",
+    lines = ["| scene | method | wall ms | device ms | " + " | ".join(stages) + " |",
              "|---|---|---:|---:|" + "---:|" * len(stages)]
     for r in sel:
         lines.append(f"| {r['scene']} | {r['label']} | {r['median_ms']:.2f} | {r['device_ms']:.2f} | "
@@ -586,7 +586,7 @@ def count_steps(cfg: Config, gl_on: bool) -> int:
 
 def parse_args(argv):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--quick", action="store_true", help="smoke run (about a minute): 2 scenes, 256, 3 frames, "
+    p.add_argument("--quick", action="store_true", help="smoke run (seconds; CI): 2 scenes, 256, 3 frames, "
                                                         "baselines at 128")
     p.add_argument("--out", default=os.path.join(HERE, "out"), help="folder for results.json/.csv and the plot "
                                                                      "(default bench/out/)")

@@ -350,17 +350,18 @@ def shift_coords(rt, scene, dm: DeviceMesh, frames: TangentFrames, eps: float, f
 
 def derived_normal_map(rt, scene, dm: DeviceMesh, tex: HeightTexture):
     """(H W, 4) float32 texture (n, 1/|N'|) derived once per (height map, mesh, scale, wrap)."""
-    key = ("normal_map", id(tex), scene.bump.scale, scene.bump.wrap)
-    nm = dm.extras.get(key)
+    mpu, mpv = dm.extras.get("mean_lengths") or mean_derivative_lengths(dm.mesh)
+    dm.extras["mean_lengths"] = (mpu, mpv)
+    # kept with the texture (it dies with it), keyed by every value it depends on
+    key = ("normal_map", mpu, mpv, scene.bump.scale, scene.bump.wrap)
+    nm = tex._padded.get(key)
     if nm is None:
-        mpu, mpv = dm.extras.get("mean_lengths") or mean_derivative_lengths(dm.mesh)
-        dm.extras["mean_lengths"] = (mpu, mpv)
         n_padded = (tex.width + 2 * TEX_PAD) * (tex.height + 2 * TEX_PAD)
         nm = rt.buffer(16 * n_padded)
         k = rt.kernel("normalmap.cl", "derive_normal_map", {"WRAP_CLAMP": scene.bump.wrap == "clamp"})
         rt.launch(k, n_padded, tex.padded(scene.bump.wrap), np.int32(tex.width), np.int32(tex.height),
                   np.float32(scene.bump.scale), np.float32(mpu), np.float32(mpv), nm)
-        dm.extras[key] = nm
+        tex._padded[key] = nm
     return nm
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import os
 import time
 from dataclasses import dataclass, field
@@ -138,6 +139,20 @@ class Renderer:
             tex = self._textures[key] = P.HeightTexture(self.rt, load_height_map(path))
         return tex
 
+    def texture_from_array(self, h) -> P.HeightTexture:
+        """The device texture of a height array, uploaded once per content (keyed by a
+        hash of its bytes, so an array changed in place is uploaded again)."""
+        a = np.ascontiguousarray(h, dtype=np.float32)
+        if a.ndim != 2 or a.size == 0 or not np.isfinite(a).all():
+            raise ValueError(f"height_map must be a finite, non-empty 2-D array, got shape {a.shape}")
+        key = ("<array>", a.shape, hashlib.blake2b(a.tobytes(), digest_size=16).hexdigest())
+        tex = self._textures.get(key)
+        if tex is None:
+            for old in [k for k in self._textures if k[0] == "<array>"][:-3]:
+                del self._textures[old]  # keep the last few arrays' textures
+            tex = self._textures[key] = P.HeightTexture(self.rt, a)
+        return tex
+
     def frame_for(self, dm: P.DeviceMesh, width: int, height: int) -> P.Frame:
         """Working buffers for this mesh at this size, kept with the mesh (so they live
         and die with it) and reused by every frame of that size."""
@@ -159,7 +174,7 @@ class Renderer:
         dm = self.device_mesh(mesh, bumped) if mesh is not None else self.mesh_for(scene, bumped)
         tex = None
         if height_map is not None:
-            tex = P.HeightTexture(self.rt, np.asarray(height_map, dtype=np.float32))
+            tex = self.texture_from_array(height_map)
         elif scene.bump is not None:
             tex = self.texture_for(scene.bump.path)
         if tex is not None and scene.bump is None:
