@@ -128,7 +128,7 @@ def main(argv=None):
     print(f"device: {rt.describe()}")
     print(f"measured: copy bandwidth {bandwidth / 1e9:.1f} GB/s (read + write), float8 multiply-add "
           f"{rate / 1e9:.1f} GFLOP/s\n")
-    renderer = clbump.Renderer()
+    renderer = clbump.Renderer(reuse_visibility=False)  # every stage, every frame
     default = clbump.load_scene(clbump.default_scene_path()).with_(width=args.size, height=args.size)
     big = shapes.subdivide(shapes.torus(segments=256, rings=128), 2)
     cases = [("cylinder", default, None), ("1M torus", default.with_(eye=(0.0, 2.5, 3.0)), big)]

@@ -223,6 +223,7 @@ class Config:
     numpy_frames: int
     gl_resolutions: list
     gl_frames: int
+    full_frames: bool = False
     extra: dict = field(default_factory=dict)
 
 
@@ -291,7 +292,9 @@ def run(cfg: Config, gl: GLWorker | None, progress) -> tuple[list, list]:
     rows, notes = [], []
     gl_on = gl is not None and gl.pool is not None
     for bs in make_scenes(cfg.scenes):
-        renderer = clbump.Renderer()  # one per scene: frames reuse its device buffers
+        # one per scene: frames reuse its device buffers, and (unless --full-frames) the
+        # visibility buffer, since only the light moves between frames
+        renderer = clbump.Renderer(reuse_visibility=not cfg.full_frames)
         np_cache = {}                 # the scene's numpy renderer, made on first use
         sizes = sorted(set(cfg.resolutions) | (set(cfg.numpy_resolutions) if bs.name in cfg.numpy_scenes else set())
                        | (set(cfg.gl_resolutions) if "gl" in bs.peers and gl_on else set()))
@@ -595,6 +598,9 @@ def parse_args(argv):
     p.add_argument("--frames", type=int, help="timed frames per row (after one warm-up frame)")
     p.add_argument("--no-numpy", action="store_true", help="skip the numpy baseline")
     p.add_argument("--no-gl", action="store_true", help="skip the OpenGL/OSMesa peer")
+    p.add_argument("--full-frames", action="store_true",
+                   help="rasterize every frame (as if the camera moved too); by default a frame whose camera is "
+                        "the last one's shades the visibility buffer it has, as an animation of the light can")
     return p.parse_args(argv)
 
 
@@ -615,6 +621,7 @@ def main(argv=None) -> int:
         cfg.gl_frames = args.frames
     if args.no_numpy:
         cfg.numpy_scenes = []
+    cfg.full_frames = args.full_frames
     os.makedirs(args.out, exist_ok=True)
 
     t_start = time.perf_counter()
@@ -638,6 +645,7 @@ def main(argv=None) -> int:
 
     print("# clbump benchmark: speed against error\n")
     print(f"- date: {machine['date']}")
+    print(f"- frames: {'full (setup, binning and rasterization every frame)' if cfg.full_frames else 'light only (the visibility buffer of the unchanged camera is reused)'}")
     print(f"- machine: {machine['cores']} cores, {machine['cpu']} ({machine['platform']})")
     print(f"- OpenCL: {machine['opencl']} (pocl-binary-distribution {machine['pocl']})")
     print(f"- Python {machine['python']}, numpy {machine['numpy']}, pyopencl {machine['pyopencl']}, "

@@ -119,6 +119,7 @@ class Frame:
         self.grow_bins(rt, 2 * n_faces + 8 * self.n_tiles)
         self.image = rt.buffer(4 * n)
         self.buffers = {}  # method-specific: accumulation buffers, built when a pass needs them
+        self.visibility_of = None  # (camera, 1) whose visibility vis holds, or None
 
     def grow_bins(self, rt: Runtime, capacity: int):
         """(Re)allocate the triangle bins for ``capacity`` (triangle, tile) pairs."""

@@ -48,6 +48,9 @@ class RenderReport:
     device : str
     tile_pairs : int
         (triangle, 8x8 tile) pairs binned for the tiled rasterizer this frame.
+    reused_visibility : bool
+        The frame shaded the previous frame's visibility buffer (same mesh, size and
+        camera): no setup, binning or rasterization ran.
     """
 
     method: str
@@ -65,6 +68,7 @@ class RenderReport:
     device: str
     wall_ms: float = 0.0
     tile_pairs: int = 0
+    reused_visibility: bool = False
     notes: list = field(default_factory=list)
 
     @property
@@ -78,7 +82,8 @@ class RenderReport:
             f"triangles {self.triangles}: drawn {self.drawn}, clipped {self.clipped}, culled {self.culled}; "
             f"degenerate-UV {self.degenerate_uv}"
             + ("" if self.frameless_vertices is None else f"; frameless vertices {self.frameless_vertices}"),
-            "stages (ms): " + ", ".join(f"{k} {v:.2f}" for k, v in self.stage_ms.items()),
+            "stages (ms): " + ", ".join(f"{k} {v:.2f}" for k, v in self.stage_ms.items())
+            + (" (visibility of the previous frame: same camera)" if self.reused_visibility else ""),
             f"frame: {self.frame_ms:.2f} ms of kernels and readback, {self.wall_ms:.2f} ms wall, on {self.device}",
         ]
         return "\n".join(lines + self.notes)
@@ -97,11 +102,18 @@ class Renderer:
         emboss runs its passes in one kernel, the accumulator in a register
         (default), or one kernel per pass into an accumulation buffer with atomic
         adds, as glAccum does. Both give the same bits.
+    reuse_visibility : bool
+        A frame whose mesh, size and camera are those of the frame before (one
+        sample per pixel) skips setup, binning and rasterization and shades the
+        visibility buffer it already has: an animated light costs only the shading.
+        The image is the same bits either way.
     """
 
-    def __init__(self, runtime: Runtime | None = None, fused: bool = True):
+    def __init__(self, runtime: Runtime | None = None, fused: bool = True, reuse_visibility: bool = True):
         self.rt = runtime or get_runtime()
         self.fused = fused  # emboss: all passes in one kernel (same bits as separate passes)
+        self.reuse_visibility = reuse_visibility
+        self.reused_visibility = False
         self._meshes: dict = {}
         self._textures: dict = {}
 
@@ -200,6 +212,7 @@ class Renderer:
                 break
             # more (triangle, tile) pairs than bins: grow them and draw the frame again
             frame.grow_bins(self.rt, int(counts[3] * 1.25) + 1024)
+            frame.visibility_of = None
         wall_ms = (time.perf_counter() - t_frame) * 1e3
         stage_ms = ev.milliseconds()
         build = (self.rt.build_seconds - build0) * 1e3
@@ -211,7 +224,8 @@ class Renderer:
             drawn=dm.n_faces - int(counts[1]) - int(counts[2]), clipped=int(counts[1]), culled=int(counts[2]),
             degenerate_uv=dm.degenerate_uv, frameless_vertices=frameless,
             width=frame.width, height=frame.height, samples=scene.samples, device=self.rt.describe(),
-            wall_ms=wall_ms - build, tile_pairs=int(counts[3]), notes=list(dm.mesh.notes),
+            wall_ms=wall_ms - build, tile_pairs=int(counts[3]), reused_visibility=self.reused_visibility,
+            notes=list(dm.mesh.notes),
         )
         return image, report
 
@@ -233,6 +247,7 @@ class Renderer:
             if counts[3] <= frame.bin_capacity:
                 break
             frame.grow_bins(self.rt, int(counts[3] * 1.25) + 1024)
+        frame.visibility_of = (scene.camera, 1)
         keys = np.empty(frame.width * frame.height, dtype=np.uint64)
         self.rt.cl.enqueue_copy(self.rt.queue, keys, frame.vis, is_blocking=True)
         ids = (keys & np.uint64(0xFFFFFFFF)).astype(np.int64)
@@ -241,9 +256,16 @@ class Renderer:
 
     def _run_frame(self, scene, dm, tex, frame, ev):
         rt = self.rt
-        P.setup(rt, dm, scene.camera, frame, ev)
-        P.bin_triangles(rt, dm, frame, ev)
         k = scene.samples
+        # Visibility depends on the mesh, the camera and the sample grid, not on the light:
+        # when only the light moved since the last frame (one sample per pixel), the
+        # visibility buffer and the setup data it points into are still right.
+        key = (scene.camera, 1)
+        reuse = self.reuse_visibility and k == 1 and frame.visibility_of == key
+        frame.visibility_of = None
+        if not reuse:
+            P.setup(rt, dm, scene.camera, frame, ev)
+            P.bin_triangles(rt, dm, frame, ev)
         n = frame.width * frame.height
         if k > 1:
             out = frame.get(rt, "supersample", 4 * n)
@@ -252,7 +274,8 @@ class Renderer:
             out = frame.image
         passes, frameless = [], None
         for offset in P.sample_offsets(k):
-            P.rasterize(rt, dm, frame, offset, ev)
+            if not reuse:
+                P.rasterize(rt, dm, frame, offset, ev)
             if scene.method == "blinn":
                 P.shade_blinn(rt, scene, dm, tex, frame, offset, out, 1.0 / (k * k), ev)
                 passes = ["blinn"]
@@ -262,6 +285,9 @@ class Renderer:
                 passes = P.shade_normalmap(rt, scene, dm, tex, frame, offset, out, 1.0 / (k * k), ev)
         if scene.method != "blinn":
             frameless = P.tangent_frames(rt, dm).frameless
+        if k == 1:
+            frame.visibility_of = key  # the caller clears it again if the bins overflowed
+        self.reused_visibility = reuse
         return out, passes, frameless
 
 

@@ -183,3 +183,22 @@ def test_camera_close_to_a_huge_mesh_sees_it(renderer):
     img, rep = renderer.render(scene, mesh=plane)
     assert np.all(renderer.triangle_ids(scene, mesh=plane) >= 0)
     assert np.allclose(img, 0.8 * 0.8, atol=1e-5)
+
+
+@pytest.mark.parametrize("method", ["blinn", "emboss", "normalmap"])
+def test_a_moving_light_reuses_visibility_and_gives_the_same_bits(renderer, method):
+    scene = make_scene("torus.obj", "bricks.png", size=(48, 40), method=method, camera={"eye": [0, 3, 3]})
+    r = clbump.Renderer(renderer.rt)
+    _, first = r.render(scene)
+    assert not first.reused_visibility and "rasterize" in first.stage_ms
+    lit = scene.with_(to_light=(-1.0, 0.5, 0.2))
+    img, rep = r.render(lit)
+    assert rep.reused_visibility and "rasterize" not in rep.stage_ms
+    assert (rep.drawn, rep.clipped, rep.culled) == (first.drawn, first.clipped, first.culled)
+    fresh, _ = clbump.Renderer(renderer.rt, reuse_visibility=False).render(lit)
+    assert img.tobytes() == fresh.tobytes()
+    # a new camera, or supersampling, rasterizes again
+    _, rep = r.render(lit.with_(eye=(0.0, 2.9, 3.1)))
+    assert not rep.reused_visibility
+    _, rep = r.render(lit.with_(eye=(0.0, 2.9, 3.1), samples=2))
+    assert not rep.reused_visibility
