@@ -89,15 +89,12 @@ def _perspective(fov_y: float, aspect: float, near: float, far: float) -> np.nda
 
 
 def _look_at(eye, target, up) -> np.ndarray:
-    eye, target, up = (np.asarray(a, dtype=np.float64) for a in (eye, target, up))
-    f = target - eye
-    f /= np.linalg.norm(f)
-    s = np.cross(f, up)
-    s /= np.linalg.norm(s)
-    u = np.cross(s, f)
+    """gluLookAt's matrix, from clbump's view basis (rows r, u, f; GL looks down -f)."""
+    from clbump.camera import view_basis
+
     m = np.eye(4)
-    m[0, :3], m[1, :3], m[2, :3] = s, u, -f
-    m[:3, 3] = -m[:3, :3] @ eye
+    m[:3, :3] = view_basis(eye, target, up) * np.array([[1.0], [1.0], [-1.0]])
+    m[:3, 3] = -m[:3, :3] @ np.asarray(eye, dtype=np.float64)
     return m
 
 

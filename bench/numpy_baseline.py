@@ -18,7 +18,9 @@ Per frame, all in float32:
    difference plus Gouraud ``L_z``.
 
 Per-mesh work (``P_u``, ``P_v``, tangent frames, mean texel) is done once, in
-float64, when the renderer is made, as a Python user would cache it.
+float64, when the renderer is made, as a Python user would cache it; steps 1-3 are
+kept for the last camera (like ``clbump.Renderer(reuse_visibility=True)``), so a
+frame that only moves the light costs step 4 alone, unless ``reuse_visibility=False``.
 
 Limits (none matters for the benchmark's scenes): triangles that cross the near
 plane are dropped instead of clipped; no supersampling (``samples`` must be 1); no
@@ -31,8 +33,10 @@ import math
 
 import numpy as np
 
+from clbump.camera import NEAR_FRACTION  # the near plane: this fraction of the bounding-sphere radius
+from clbump.reference import frame_from_normal
+
 METHODS = ("blinn", "emboss")
-NEAR_FRACTION = 1e-3        # near plane: this fraction of the bounding-sphere radius
 UV_DET_EPS = 1e-12          # a triangle with |UV det| <= this has no P_u, P_v (SCENE.md)
 PAIRS_PER_CHUNK = 1 << 21   # (triangle, pixel) candidates evaluated at once
 
@@ -54,7 +58,10 @@ class NumpyRenderer:
     wrap : "repeat" or "clamp"
     """
 
-    def __init__(self, mesh, height=None, bump_scale: float = 0.02, wrap: str = "repeat"):
+    def __init__(self, mesh, height=None, bump_scale: float = 0.02, wrap: str = "repeat",
+                 reuse_visibility: bool = True):
+        self.reuse_visibility = reuse_visibility  # as clbump.Renderer: a light-only frame shades the last visibility
+        self._vis_cache = None
         P = np.asarray(mesh.positions, dtype=np.float64)
         F = np.asarray(mesh.faces, dtype=np.int64)
         UV = np.asarray(mesh.uvs, dtype=np.float64)
@@ -107,11 +114,7 @@ class NumpyRenderer:
             B = np.cross(N, T)
             B *= np.where(np.einsum("ij,ij->i", B, sums[:, 3:6]) < 0, -1.0, 1.0)[:, None]
             # a vertex whose tangents cancel: any orthonormal frame around N (Duff et al. 2017)
-            s = np.where(N[:, 2] >= 0, 1.0, -1.0)
-            a = -1.0 / (s + N[:, 2])
-            b = N[:, 0] * N[:, 1] * a
-            T0 = np.stack([1 + s * N[:, 0] ** 2 * a, s * b, -s * N[:, 0]], axis=1)
-            B0 = np.stack([b, s + N[:, 1] ** 2 * a, -N[:, 1]], axis=1)
+            T0, B0 = frame_from_normal(N)
             T = np.where(framed[:, None], T, T0)
             B = np.where(framed[:, None], B, B0)
             lengths = sums[:, 6:8] / np.where(count > 0, count, 1)[:, None]
@@ -160,16 +163,14 @@ class NumpyRenderer:
         return dhdu, dhdv
 
     # -- the frame --------------------------------------------------------------------
-    def render(self, scene) -> np.ndarray:
-        """The scene's image, (height, width) float32, for method blinn or emboss."""
-        if scene.method not in METHODS:
-            raise ValueError(f"the numpy baseline renders {' and '.join(METHODS)}, not {scene.method}")
-        if scene.samples != 1 or scene.normalize:
-            raise ValueError("the numpy baseline renders samples = 1 without normalize only")
-        cam = scene.camera
+    def _visibility(self, cam):
+        """Steps 1-3 for a camera: what the shading of step 4 needs. Cached for the last
+        camera (with ``reuse_visibility``): a frame that only moves the light reuses it."""
+        cam_key = (cam, self.reuse_visibility)
+        if self.reuse_visibility and self._vis_cache is not None and self._vis_cache[0] == cam_key:
+            return self._vis_cache[1]
         W, H = cam.width, cam.height
         f32 = np.float32
-
         # 1. view and pixel coordinates, float32
         eye = np.asarray(cam.eye, dtype=np.float64)
         fwd = np.asarray(cam.target, dtype=np.float64) - eye
@@ -246,6 +247,23 @@ class NumpyRenderer:
             key = (depth.view(np.uint32).astype(np.uint64) << np.uint64(32)) | t.astype(np.uint64)
             np.minimum.at(vis, pix, key)
             start = stop
+
+        out = (q, tri, A, B, C, IW, ci0, ri0, vis)
+        self._vis_cache = (cam_key, out)
+        return out
+
+    def render(self, scene) -> np.ndarray:
+        """The scene's image, (height, width) float32, for method blinn or emboss."""
+        if scene.method not in METHODS:
+            raise ValueError(f"the numpy baseline renders {' and '.join(METHODS)}, not {scene.method}")
+        if scene.samples != 1 or scene.normalize:
+            raise ValueError("the numpy baseline renders samples = 1 without normalize only")
+        cam = scene.camera
+        W, H = cam.width, cam.height
+        f32 = np.float32
+
+        q, tri, A, B, C, IW, ci0, ri0, vis = self._visibility(cam)
+        F = self.faces
 
         # 4. deferred shading of the covered pixels
         image = np.full(W * H, scene.background, dtype=np.float32)

@@ -330,7 +330,8 @@ def run(cfg: Config, gl: GLWorker | None, progress) -> tuple[list, list]:
                         if scene.transform is not None and bs.mesh is None:
                             mesh = mesh.transformed(np.array(scene.transform))
                         nr = np_cache["r"] = numpy_baseline.NumpyRenderer(
-                            mesh, clbump.load_height_map(scene.bump.path), scene.bump.scale, scene.bump.wrap)
+                            mesh, clbump.load_height_map(scene.bump.path), scene.bump.scale, scene.bump.wrap,
+                            reuse_visibility=not cfg.full_frames)
                     t0 = time.perf_counter()
                     img = nr.render(scene)
                     return (time.perf_counter() - t0) * 1e3, img, None

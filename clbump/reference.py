@@ -182,6 +182,17 @@ def render_blinn(scene, mesh: Mesh, h: np.ndarray | None = None, return_hits: bo
 
 # -- Emboss --------------------------------------------------------------------------
 
+def frame_from_normal(N: np.ndarray):
+    """A right-handed orthonormal (T, B) for unit normals N (V, 3) alone (Duff et al. 2017):
+    the frame of a vertex whose triangles gave no usable tangent."""
+    s = np.where(N[:, 2] >= 0, 1.0, -1.0)
+    a = -1.0 / (s + N[:, 2])
+    b = N[:, 0] * N[:, 1] * a
+    T = np.stack([1 + s * N[:, 0] ** 2 * a, s * b, -s * N[:, 0]], axis=1)
+    B = np.stack([b, s + N[:, 1] ** 2 * a, -N[:, 1]], axis=1)
+    return T, B
+
+
 def tangent_frames(mesh: Mesh):
     """Per-vertex tangent frames (SCENE.md, "Emboss", step 1), float64.
 
@@ -217,12 +228,7 @@ def tangent_frames(mesh: Mesh):
     sign = np.where(np.einsum("ij,ij->i", B, Bs) < 0, -1.0, 1.0)
     sign = np.where(framed, sign, 1.0)
     B = B * sign[:, None]
-    # frames from the normal alone
-    s = np.where(N[:, 2] >= 0, 1.0, -1.0)
-    a = -1.0 / (s + N[:, 2])
-    b = N[:, 0] * N[:, 1] * a
-    T0 = np.stack([1 + s * N[:, 0] ** 2 * a, s * b, -s * N[:, 0]], axis=1)
-    B0 = np.stack([b, s + N[:, 1] ** 2 * a, -N[:, 1]], axis=1)
+    T0, B0 = frame_from_normal(N)
     T = np.where(framed[:, None], T, T0)
     B = np.where(framed[:, None], B, B0)
     lengths = sums[:, 6:8] / np.where(count > 0, count, 1.0)[:, None]

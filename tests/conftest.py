@@ -15,6 +15,21 @@ MESHES = os.path.dirname(clbump.default_scene_path())
 SHARED = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..", "shared"))
 
 
+def load_hard_cases():
+    """meshes/hard_cases.py: ``clbump.meshes.hard_cases`` where clbump is installed, else (clbump
+    imported from a source checkout, as ``python -m pytest`` in the repository does) by path."""
+    try:
+        from clbump.meshes import hard_cases
+    except ImportError:
+        import importlib.util
+
+        path = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "meshes", "hard_cases.py")
+        spec = importlib.util.spec_from_file_location("hard_cases", path)
+        hard_cases = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(hard_cases)
+    return hard_cases
+
+
 def mesh_file(name: str) -> str:
     return os.path.join(MESHES, name)
 

@@ -113,3 +113,17 @@ def test_numpy_baseline_agrees_with_clbump(renderer, numpy_baseline, method):
         m = compare_images(ours, theirs)
         assert m["ssim"] > 0.99, (method, to_light, m)
         assert m["mean_abs"] < 2e-3, (method, to_light, m)
+
+
+def test_numpy_baseline_reuses_visibility_only_for_the_same_camera(numpy_baseline):
+    """Like clbump, the baseline keeps the last camera's visibility: a light-only frame gives
+    the same image as one drawn from scratch, and a new camera draws from scratch."""
+    scene = clbump.load_scene(clbump.default_scene_path()).with_(width=64, height=64)
+    mesh = clbump.load_mesh(scene.mesh_path)
+    h = clbump.load_height_map(scene.bump.path)
+    cached = numpy_baseline.NumpyRenderer(mesh, h, scene.bump.scale)
+    fresh = numpy_baseline.NumpyRenderer(mesh, h, scene.bump.scale, reuse_visibility=False)
+    for method in ("blinn", "emboss"):
+        for k, light in enumerate(((1.0, 1.0, 1.0), (-0.6, 0.3, 1.0))):
+            s = scene.with_(method=method, to_light=light, eye=(0.0, 0.2 * k, 4.0) if method == "emboss" else (0, 0, 4))
+            assert np.array_equal(cached.render(s), fresh.render(s)), (method, light)

@@ -20,25 +20,12 @@ import clbump
 from clbump import reference, shapes
 from clbump.compare import compare_images
 from clbump.scene import Bump
-from conftest import compare_with_reference, make_scene, mesh_file
+from conftest import compare_with_reference, load_hard_cases, make_scene, mesh_file
 
 
-def _load_hard_cases():
-    """meshes/hard_cases.py: ``clbump.meshes.hard_cases`` where clbump is installed, else (clbump
-    imported from a source checkout, as ``python -m pytest`` in the repository does) by path."""
-    try:
-        from clbump.meshes import hard_cases
-    except ImportError:
-        import importlib.util
-
-        path = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "meshes", "hard_cases.py")
-        spec = importlib.util.spec_from_file_location("hard_cases", path)
-        hard_cases = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(hard_cases)
-    return hard_cases
 
 
-hc = _load_hard_cases()
+hc = load_hard_cases()
 
 METHODS = ["blinn", "emboss", "normalmap"]
 TOL = 1e-3          # the suite's same-triangle tolerance against the float64 reference

@@ -91,25 +91,12 @@ def _scenes() -> dict:
 SCENES = _scenes()
 
 
-def _load_hard_cases():
-    """meshes/hard_cases.py: ``clbump.meshes.hard_cases`` where clbump is installed, else (clbump
-    imported from a source checkout, as ``python -m pytest`` in the repository does) by path."""
-    try:
-        from clbump.meshes import hard_cases
-    except ImportError:
-        import importlib.util
-
-        path = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "meshes", "hard_cases.py")
-        spec = importlib.util.spec_from_file_location("hard_cases", path)
-        hard_cases = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(hard_cases)
-    return hard_cases
 
 
 def _meshes():
     from clbump import shapes
 
-    hc = _load_hard_cases()
+    hc = load_hard_cases()
 
     return {
         "sphere16": lambda: shapes.uv_sphere(16, 8),
@@ -128,7 +115,7 @@ def child() -> int:
     sys.path.insert(0, HERE)
     import clbump
     from clbump import heightmaps
-    from conftest import make_scene
+    from conftest import load_hard_cases, make_scene
 
     renderer = clbump.Renderer()
     print(f"device: {renderer.rt.describe()}", flush=True)
