@@ -94,7 +94,8 @@ def measure_machine(rt, reps: int = 9):
 
 def small_box_samples(renderer, scene, mesh) -> int:
     """Samples in the boxes of the triangles drawn one by one (rasterize_small)."""
-    dm = renderer.device_mesh(mesh) if mesh is not None else renderer.mesh_for(scene, True)
+    # need_derivatives=False: the mesh already on the device, whatever the method made of it
+    dm = renderer.device_mesh(mesh, False) if mesh is not None else renderer.mesh_for(scene, False)
     frame = renderer.frame_for(dm, scene.camera.width, scene.camera.height)
     box = np.empty((dm.n_faces, 4), np.float32)
     renderer.rt.cl.enqueue_copy(renderer.rt.queue, box, frame.bbox, is_blocking=True)

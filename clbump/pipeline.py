@@ -10,15 +10,16 @@
     shade_*       vis -> image / accumulation (H W,) float32, in image space
 
 Every method reuses setup, bin and rasterize; only the image-space passes
-differ. Supersampling (``samples = k``) runs rasterize and the passes once per
-sample offset and adds the k^2 sub-images into an accumulation buffer.
-Nothing goes back to the host inside a frame but the final image and the
-three counters, read together at the end.
+differ (``shade_blinn``; ``emboss_passes``, after the per-mesh ``tangent_frames``
+and the per-frame ``shift_coords``; ``shade_normalmap``). Supersampling
+(``samples = k``) runs rasterize and the passes once per sample offset and adds
+the k^2 sub-images into an accumulation buffer. Nothing goes back to the host
+inside a frame but the final image and four counters, read together at the end;
+``Renderer`` skips setup, bin and rasterize when only the light changed.
 """
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -26,7 +27,7 @@ import numpy as np
 from .camera import NEAR_FRACTION, pixel_projection
 from .geometry import mean_derivative_lengths, mean_texel, triangle_derivatives
 from .mesh import Mesh
-from .runtime import Runtime, event_ms, get_runtime
+from .runtime import Runtime, event_ms
 
 
 @dataclass
@@ -262,7 +263,6 @@ def shade_blinn(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: Fra
     defines["HAS_BUMP"] = tex is not None
     k = rt.kernel("shade.cl", "shade_blinn", defines)
     dummy = frame.get(rt, "dummy", 16)
-    n = frame.width * frame.height
     ev.add("shade", rt.launch_image(
         k, frame.width, frame.height, frame.vis, frame.edges, frame.local_edges, dm.faces, dm.pos, dm.normals,
         dm.uvs_for(scene),
@@ -440,7 +440,6 @@ def shade_normalmap(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame:
             nm = frame.buffers["flat_normal"] = rt.buffer(flat)
         hw = hh = 1
     k = rt.kernel("normalmap.cl", "shade_normalmap", common_defines(scene))
-    n = frame.width * frame.height
     ev.add("shade", rt.launch_image(k, frame.width, frame.height, frame.vis, frame.edges, frame.local_edges,
                                     dm.faces, dm.uvs_for(scene), lights, nm,
                               np.int32(hw), np.int32(hh), np.int32(frame.width), np.int32(frame.height),

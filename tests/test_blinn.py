@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import clbump
-from clbump import camera, heightmaps, shapes
+from clbump import camera, shapes
 from conftest import compare_with_reference, make_scene
 
 # Scenes of the suite: (mesh, bump, extra tables). Small images; the reference is O(pixels x triangles).

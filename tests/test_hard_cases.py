@@ -10,7 +10,6 @@ triangles and frameless vertices exactly. The awkward meshes come from
 
 from __future__ import annotations
 
-import os
 
 import numpy as np
 import pytest

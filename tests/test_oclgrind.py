@@ -91,10 +91,9 @@ def _scenes() -> dict:
 SCENES = _scenes()
 
 
-
-
 def _meshes():
     from clbump import shapes
+    from conftest import load_hard_cases
 
     hc = load_hard_cases()
 
@@ -115,7 +114,7 @@ def child() -> int:
     sys.path.insert(0, HERE)
     import clbump
     from clbump import heightmaps
-    from conftest import load_hard_cases, make_scene
+    from conftest import make_scene
 
     renderer = clbump.Renderer()
     print(f"device: {renderer.rt.describe()}", flush=True)
