@@ -1,0 +1,36 @@
+"""normalmap against blinn: the one-pass tangent-space normal texture."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from clbump.compare import compare_images
+from conftest import make_scene
+
+
+@pytest.mark.parametrize("texture", ["bricks.png", "dimples.png"])
+def test_on_the_plane_normalmap_matches_blinn(renderer, texture):
+    """Uniform parameterization: the mean |P_u|, |P_v| are every triangle's, so the derived
+    normals are Blinn's up to interpolating them instead of the heights (issue: <= 1e-2)."""
+    for light in ((1.0, 1.0, 1.0), (-0.7, 0.2, 0.6)):
+        scene = make_scene("plane16.obj", texture, size=(256, 256), method="normalmap",
+                           camera={"eye": [0.4, -0.3, 3.0]}, light={"to_light": list(light)})
+        nm, report = renderer.render(scene)
+        blinn, _ = renderer.render(scene.with_(method="blinn"))
+        m = compare_images(nm, blinn)
+        assert m["mean_abs"] <= 1e-2, (texture, light, m)
+        assert m["ssim"] >= 0.99
+        assert report.passes == ["normal map"]
+
+
+@pytest.mark.parametrize("mesh", ["cylinder.obj", "sphere.obj", "torus.obj"])
+def test_normalmap_is_close_to_blinn_on_curved_meshes(renderer, mesh):
+    """Non-uniform |P_u|, |P_v| (the sphere's shrink toward the poles) is the method's error:
+    the benchmark measured SSIM 0.9956-1.0000; here >= 0.99 and a bump that is really there."""
+    scene = make_scene(mesh, "bricks.png", size=(192, 192), method="normalmap", camera={"eye": [0.5, 2.0, 3.5]})
+    nm, _ = renderer.render(scene)
+    blinn, _ = renderer.render(scene.with_(method="blinn"))
+    flat, _ = renderer.render(scene.with_(bump=None, method="blinn"))
+    assert compare_images(nm, blinn)["ssim"] >= 0.99
+    assert np.abs(nm - flat).mean() > 5 * np.abs(nm - blinn).mean()
