@@ -9,7 +9,7 @@
  * the hit's depth is w_p = |det| / sum E_i, and E_i / sum E_i are the
  * perspective-correct barycentrics. No vertex is ever divided by its w, so
  * triangles that cross the eye plane are never wrapped; the near plane is the
- * per-sample test w_p >= near, which is exact clipping.
+ * per-sample test w_p >= near (as 1/w_p <= 1/near), which is exact clipping.
  *
  * Fill rule: a triangle and its neighbour compute the shared edge's function
  * from the same two vertices in opposite order: the cross product's components
