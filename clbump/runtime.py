@@ -61,10 +61,15 @@ class Runtime:
         self.build_seconds = 0.0
         self.checker = "oclgrind" in self.device.platform.name.lower()
         self.has_fp64 = bool(self.device.double_fp_config)
+        self._description = None
 
     def describe(self) -> str:
-        d = self.device
-        return f"{d.platform.name} {d.platform.version.strip()} / {d.name.strip()} ({d.max_compute_units} compute units)"
+        """Platform, version and device, in one line (queried once: it is in every report)."""
+        if self._description is None:
+            d = self.device
+            self._description = (f"{d.platform.name} {d.platform.version.strip()} / {d.name.strip()} "
+                                 f"({d.max_compute_units} compute units)")
+        return self._description
 
     def program(self, name: str, defines: dict | None = None):
         """The built program ``kernels/<name>`` for these ``-D`` defines (cached)."""
