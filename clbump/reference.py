@@ -161,19 +161,24 @@ def shade(scene, ndotl: np.ndarray) -> np.ndarray:
     return np.clip(v, 0.0, 1.0)
 
 
-def render_blinn(scene, mesh: Mesh, h: np.ndarray | None = None, return_hits: bool = False):
-    """Reference Blinn image, (H, W) float64 (plus tri, bary of every sample if asked)."""
+def visible_samples(scene, mesh: Mesh):
+    """Every sample of the scene's k x k grid: (tri, bary, hit, t, side), with t = tri where
+    hit and 0 elsewhere, and side = +1 on front faces, -1 on back faces (SCENE.md, "Image")."""
     cam = scene.camera
-    k = scene.samples
-    pts = sample_points(cam.width, cam.height, k)
-    tri, bary = visibility(mesh, cam, pts)
+    tri, bary = visibility(mesh, cam, sample_points(cam.width, cam.height, scene.samples))
     hit = tri >= 0
     t = np.where(hit, tri, 0)
+    side = np.where(front_facing(mesh, cam.eye)[t], 1.0, -1.0)
+    return tri, bary, hit, t, side
+
+
+def render_blinn(scene, mesh: Mesh, h: np.ndarray | None = None, return_hits: bool = False):
+    """Reference Blinn image, (H, W) float64 (plus tri, bary of every sample if asked)."""
+    tri, bary, hit, t, side = visible_samples(scene, mesh)
     scale = scene.bump.scale if scene.bump is not None else 0.0
     wrap = scene.bump.wrap if scene.bump is not None else "repeat"
     n = blinn_normals(mesh, t, bary, h, scale, wrap)
     P = interpolate(mesh.positions, mesh.faces, t, bary)
-    side = np.where(front_facing(mesh, cam.eye)[t], 1.0, -1.0)
     ndotl = np.einsum("...i,...i->...", n, light_vectors(scene, P)) * side
     value = np.where(hit, shade(scene, ndotl), scene.background)
     image = value.mean(axis=0)
@@ -258,11 +263,7 @@ def derived_normal_map(h: np.ndarray, mesh: Mesh, scale: float, wrap: str) -> np
 
 def render_emboss(scene, mesh: Mesh, h: np.ndarray | None = None) -> np.ndarray:
     """Reference emboss image (SCENE.md, "Emboss", steps 1-5), (H, W) float64."""
-    cam = scene.camera
-    tri, bary = visibility(mesh, cam, sample_points(cam.width, cam.height, scene.samples))
-    hit = tri >= 0
-    t = np.where(hit, tri, 0)
-    side = np.where(front_facing(mesh, cam.eye)[t], 1.0, -1.0)
+    tri, bary, hit, t, side = visible_samples(scene, mesh)
     T, B, _, lengths, _ = tangent_frames(mesh)
     Lt = tangent_space_light(scene, mesh, T, B)
     Lz = interpolate(Lt[:, 2:3], mesh.faces, t, bary)[..., 0]
@@ -292,11 +293,7 @@ def render_emboss(scene, mesh: Mesh, h: np.ndarray | None = None) -> np.ndarray:
 
 def render_normalmap(scene, mesh: Mesh, h: np.ndarray | None = None) -> np.ndarray:
     """Reference normal-map image (SCENE.md, "Normal map"), (H, W) float64."""
-    cam = scene.camera
-    tri, bary = visibility(mesh, cam, sample_points(cam.width, cam.height, scene.samples))
-    hit = tri >= 0
-    t = np.where(hit, tri, 0)
-    side = np.where(front_facing(mesh, cam.eye)[t], 1.0, -1.0)
+    tri, bary, hit, t, side = visible_samples(scene, mesh)
     T, B, _, _, _ = tangent_frames(mesh)
     L = _unit(interpolate(tangent_space_light(scene, mesh, T, B), mesh.faces, t, bary))
     n = np.zeros(L.shape)
