@@ -203,7 +203,7 @@ inline bool visible_hit(__global const ulong *vis, __global const float4 *edges,
     hit->t = (uint)key;
     hit->f = faces[hit->t];
     hit->b = barycentrics(edge_values(local_edges, hit->t, (float)c + ox, (float)r + oy));
-    hit->side = edges[3 * hit->t].w;
+    hit->side = local_edges[3 * hit->t + 2].w; /* (also edges[3t].w; this one is in cache already) */
     return true;
 }
 

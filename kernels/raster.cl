@@ -107,7 +107,7 @@ inline bool tile_touched(float4 e0, float4 e1, float4 e2, int tx, int ty) {
  *                   -1 back face.
  *   local_edges[3t + i] = the same functions with pixel coordinates measured from
  *                   an origin o on the triangle (o.x in .w of the first, o.y of the
- *                   second): for barycentrics and depth. Image-wide, E is a small
+ *                   second, the facing in the third's): for barycentrics and depth. Image-wide, E is a small
  *                   difference of terms ~ |p| |e|: for a few-pixel triangle 50 pixels
  *                   from the corner that is ~1e-3 relative error, and det of a
  *                   sub-pixel triangle loses all its digits (depth order of a fold
@@ -174,7 +174,8 @@ __kernel void setup_triangles(__global const int4 *faces, __global const float4 
         edges[3 * t + 2] = (float4)(s * cross3(v[0], v[1]), 0.0f);
         local_edges[3 * t] = (float4)(s * l0, o.x);
         local_edges[3 * t + 1] = (float4)(s * l1, o.y);
-        local_edges[3 * t + 2] = (float4)(s * l2, 0.0f);
+        local_edges[3 * t + 2] = (float4)(s * l2, det < 0.0f ? 1.0f : -1.0f); /* the facing again: shading
+                                                                                    reads it with the edges */
         float inv_absdet = 1.0f / (s * det);
         depth_planes[t] = (float4)((l0 + l1 + l2) * (s * inv_absdet), 0.0f);
         bbox[t] = box;
