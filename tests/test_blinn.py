@@ -202,3 +202,16 @@ def test_a_moving_light_reuses_visibility_and_gives_the_same_bits(renderer, meth
     assert not rep.reused_visibility
     _, rep = r.render(lit.with_(eye=(0.0, 2.9, 3.1), samples=2))
     assert not rep.reused_visibility
+
+
+def test_bins_that_overflow_are_grown_and_the_frame_redrawn(renderer):
+    scene = make_scene("cylinder.obj", "bricks.png", size=(96, 96), method="emboss")
+    r = clbump.Renderer(renderer.rt)
+    reference_image, ref = r.render(scene)
+    (dm,) = r._meshes.values()
+    frame = r.frame_for(dm, 96, 96)
+    frame.grow_bins(r.rt, 8)  # far fewer than the frame's (triangle, tile) pairs
+    frame.visibility_of = None
+    img, rep = r.render(scene.with_(to_light=(1.0, 1.0, 1.0)))
+    assert frame.bin_capacity >= rep.tile_pairs > 8
+    assert img.tobytes() == reference_image.tobytes()
