@@ -42,25 +42,26 @@ def triangle_derivatives(positions: np.ndarray, uvs: np.ndarray, faces: np.ndarr
     return pu, pv, degenerate
 
 
-def _regular_triangles(mesh):
-    """P_u, P_v and 3D area per triangle, the area zeroed on UV-degenerate triangles."""
-    pu, pv, degenerate = triangle_derivatives(mesh.positions, mesh.uvs, mesh.faces)
+def _regular_triangles(mesh, derivatives=None):
+    """P_u, P_v and 3D area per triangle, the area zeroed on UV-degenerate triangles
+    (``derivatives``: triangle_derivatives' result when the caller has it already)."""
+    pu, pv, degenerate = derivatives or triangle_derivatives(mesh.positions, mesh.uvs, mesh.faces)
     p = mesh.positions[mesh.faces]
     area = 0.5 * np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1)
     return pu, pv, np.where(degenerate, 0.0, area)
 
 
-def mean_texel(mesh, width: int, height: int) -> float:
+def mean_texel(mesh, width: int, height: int, derivatives=None) -> float:
     """The mesh's mean texel size in world units (SCENE.md, "Emboss", step 2): the
     area-weighted mean over triangles of sqrt(|P_u| / W * |P_v| / H)."""
-    pu, pv, area = _regular_triangles(mesh)
+    pu, pv, area = _regular_triangles(mesh, derivatives)
     texel = np.sqrt(np.linalg.norm(pu, axis=1) / width * np.linalg.norm(pv, axis=1) / height)
     return float((area * texel).sum() / area.sum()) if area.sum() > 0 else 0.0
 
 
-def mean_derivative_lengths(mesh) -> tuple[float, float]:
+def mean_derivative_lengths(mesh, derivatives=None) -> tuple[float, float]:
     """Area-weighted mean |P_u| and |P_v| over the UV-regular triangles."""
-    pu, pv, area = _regular_triangles(mesh)
+    pu, pv, area = _regular_triangles(mesh, derivatives)
     if area.sum() <= 0:
         return 1.0, 1.0
     return (float((area * np.linalg.norm(pu, axis=1)).sum() / area.sum()),

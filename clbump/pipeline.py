@@ -42,6 +42,7 @@ class DeviceMesh:
     normals: object
     uvs: object
     faces: object
+    derivatives: tuple = ()  # host float64 (P_u, P_v, degenerate) per triangle, solved once
     uvs_repeat: object = None  # the UVs less an integer shift, for repeat (see upload_mesh)
     tri_pu: object | None = None  # (nf, 4): P_u, w = 1 on UV-degenerate triangles
     tri_pv: object | None = None  # (nf, 4): P_v, w = |P_u x P_v|
@@ -69,7 +70,8 @@ def _f4(a3: np.ndarray, w=0.0) -> np.ndarray:
 
 
 def upload_mesh(rt: Runtime, mesh: Mesh, need_derivatives: bool) -> DeviceMesh:
-    """Copy a mesh to the device; with ``need_derivatives`` also P_u, P_v per triangle."""
+    """Copy a mesh to the device; with ``need_derivatives`` also P_u, P_v per triangle
+    (``upload_derivatives`` adds them later to a mesh uploaded without)."""
     centre, radius = mesh.bounding_sphere()
     local = mesh.positions - centre
     pu, pv, degenerate = triangle_derivatives(mesh.positions, mesh.uvs, mesh.faces)
@@ -82,6 +84,7 @@ def upload_mesh(rt: Runtime, mesh: Mesh, need_derivatives: bool) -> DeviceMesh:
         normals=rt.buffer(_f4(mesh.normals), write=False),
         uvs=rt.buffer(mesh.uvs.astype(np.float32), write=False),
         faces=rt.buffer(faces4, write=False),
+        derivatives=(pu, pv, degenerate),
     )
     dm.degenerate_uv = int(degenerate.sum())
     # Repeat does not see an integer shift of the UVs, so for it they go up less the integer
@@ -94,6 +97,14 @@ def upload_mesh(rt: Runtime, mesh: Mesh, need_derivatives: bool) -> DeviceMesh:
     else:
         dm.uvs_repeat = dm.uvs
     if need_derivatives:
+        upload_derivatives(rt, dm)
+    return dm
+
+
+def upload_derivatives(rt: Runtime, dm: DeviceMesh) -> DeviceMesh:
+    """P_u, P_v per triangle on the device (blinn's perturbation), once per mesh."""
+    if dm.tri_pu is None:
+        pu, pv, degenerate = dm.derivatives
         dm.tri_pu = rt.buffer(_f4(pu, degenerate.astype(np.float32)), write=False)
         dm.tri_pv = rt.buffer(_f4(pv, np.linalg.norm(np.cross(pu, pv), axis=1)), write=False)
     return dm
@@ -264,7 +275,7 @@ def shade_blinn(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: Fra
     k = rt.kernel("shade.cl", "shade_blinn", defines)
     dummy = frame.get(rt, "dummy", 16)
     ev.add("shade", rt.launch_image(
-        k, frame.width, frame.height, frame.vis, frame.edges, frame.local_edges, dm.faces, dm.pos, dm.normals,
+        k, frame.width, frame.height, frame.vis, frame.local_edges, dm.faces, dm.pos, dm.normals,
         dm.uvs_for(scene),
         dm.tri_pu or dummy, dm.tri_pv or dummy, tex.differences(scene.bump.wrap) if tex else dummy,
         np.int32(tex.width if tex else 1), np.int32(tex.height if tex else 1),
@@ -301,7 +312,7 @@ def tangent_frames(rt: Runtime, dm: DeviceMesh) -> TangentFrames:
     if frames is not None:
         return frames
     m = dm.mesh
-    pu, pv, degenerate = triangle_derivatives(m.positions, m.uvs, m.faces)
+    pu, pv, _ = dm.derivatives
     longest = float(max(np.linalg.norm(pu, axis=1).max(initial=0), np.linalg.norm(pv, axis=1).max(initial=0)))
     len_scale = np.float32(FIXED_ONE / longest) if longest > 0 else np.float32(1.0)
     nv = dm.n_vertices
@@ -335,7 +346,7 @@ def read_frames(rt: Runtime, frames: TangentFrames, nv: int):
 def cached_mean_texel(dm: DeviceMesh, tex: HeightTexture) -> float:
     key = ("texel", tex.width, tex.height)
     if key not in dm.extras:
-        dm.extras[key] = mean_texel(dm.mesh, tex.width, tex.height)
+        dm.extras[key] = mean_texel(dm.mesh, tex.width, tex.height, dm.derivatives)
     return dm.extras[key]
 
 
@@ -351,7 +362,7 @@ def shift_coords(rt, scene, dm: DeviceMesh, frames: TangentFrames, eps: float, f
 
 def derived_normal_map(rt, scene, dm: DeviceMesh, tex: HeightTexture):
     """(H W, 4) float32 texture (n, 1/|N'|) derived once per (height map, mesh, scale, wrap)."""
-    mpu, mpv = dm.extras.get("mean_lengths") or mean_derivative_lengths(dm.mesh)
+    mpu, mpv = dm.extras.get("mean_lengths") or mean_derivative_lengths(dm.mesh, dm.derivatives)
     dm.extras["mean_lengths"] = (mpu, mpv)
     # kept with the texture (it dies with it), keyed by every value it depends on
     key = ("normal_map", mpu, mpv, scene.bump.scale, scene.bump.wrap)
@@ -389,7 +400,7 @@ def emboss_passes(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: F
     normalize = bumped and scene.normalize
     shifts = shift_coords(rt, scene, dm, frames, eps, frame, ev)
     wh = (frame.width, frame.height)
-    common = (frame.vis, frame.edges, frame.local_edges, dm.faces, dm.uvs_for(scene), np.int32(frame.width),
+    common = (frame.vis, frame.local_edges, dm.faces, dm.uvs_for(scene), np.int32(frame.width),
               np.int32(frame.height), np.float32(offset[0]), np.float32(offset[1]))
     dummy = frame.get(rt, "dummy", 16)
     hmap = tex.padded(scene.bump.wrap) if bumped else dummy
@@ -440,7 +451,7 @@ def shade_normalmap(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame:
             nm = frame.buffers["flat_normal"] = rt.buffer(flat)
         hw = hh = 1
     k = rt.kernel("normalmap.cl", "shade_normalmap", common_defines(scene))
-    ev.add("shade", rt.launch_image(k, frame.width, frame.height, frame.vis, frame.edges, frame.local_edges,
+    ev.add("shade", rt.launch_image(k, frame.width, frame.height, frame.vis, frame.local_edges,
                                     dm.faces, dm.uvs_for(scene), lights, nm,
                               np.int32(hw), np.int32(hh), np.int32(frame.width), np.int32(frame.height),
                               np.float32(offset[0]), np.float32(offset[1]), np.float32(scene.albedo),

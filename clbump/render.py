@@ -121,22 +121,25 @@ class Renderer:
     def mesh_for(self, scene: Scene, need_derivatives: bool) -> P.DeviceMesh:
         key = (scene.mesh_path, _mtime(scene.mesh_path), scene.transform)
         dm = self._meshes.get(key)
-        if dm is None or (need_derivatives and dm.tri_pu is None):
-            mesh = dm.mesh if dm is not None else load_mesh(scene.mesh_path)
-            if scene.transform is not None and dm is None:
+        if dm is None:
+            mesh = load_mesh(scene.mesh_path)
+            if scene.transform is not None:
                 mesh = mesh.transformed(np.array(scene.transform))
-            self._meshes.pop(key, None)
             self._bound_cache()
             dm = self._meshes[key] = P.upload_mesh(self.rt, mesh, need_derivatives)
+        elif need_derivatives:
+            P.upload_derivatives(self.rt, dm)  # on the mesh already there: its frames and buffers stay
         return dm
 
     def device_mesh(self, mesh: Mesh, need_derivatives: bool = True) -> P.DeviceMesh:
         """Upload (once) a Mesh given as arrays."""
         key = ("<array>", id(mesh))
         dm = self._meshes.get(key)
-        if dm is None or dm.mesh is not mesh or (need_derivatives and dm.tri_pu is None):
+        if dm is None or dm.mesh is not mesh:
             self._bound_cache()
             dm = self._meshes[key] = P.upload_mesh(self.rt, mesh, need_derivatives)
+        elif need_derivatives:
+            P.upload_derivatives(self.rt, dm)
         return dm
 
     def _bound_cache(self, keep: int = 8):

@@ -92,74 +92,31 @@ inline float2 texel_position(float2 uv, int W, int H) {
 #endif
 }
 
-/* Bilinear value of a scalar texture (the height map, or one derived from it) at (u, v). */
-inline float sample_bilinear(__global const float *h, int W, int H, float2 uv) {
-    float2 t = texel_position(uv, W, H);
-    float x0f = FLOOR(t.x), y0f = FLOOR(t.y);
-    float fx = t.x - x0f, fy = t.y - y0f;
-    int x0 = (int)x0f, y0 = (int)y0f;
-    float top = texel(h, W, x0, y0) * (1.0f - fx) + texel(h, W, x0 + 1, y0) * fx;
-    float bot = texel(h, W, x0, y0 + 1) * (1.0f - fx) + texel(h, W, x0 + 1, y0 + 1) * fx;
-    return top * (1.0f - fy) + bot * fy;
-}
-
-/* Bilinear value of a float4 texture (a derived normal map) at (u, v). */
-inline float4 sample_bilinear4(__global const float4 *tex, int W, int H, float2 uv) {
-    float2 t = texel_position(uv, W, H);
-    float x0f = FLOOR(t.x), y0f = FLOOR(t.y);
-    float fx = t.x - x0f, fy = t.y - y0f;
-    int stride = W + 2 * TEX_PAD;
-    int i = ((int)y0f + TEX_PAD) * stride + (int)x0f + TEX_PAD;
-    float4 top = tex[i] * (1.0f - fx) + tex[i + 1] * fx;
-    float4 bot = tex[i + stride] * (1.0f - fx) + tex[i + stride + 1] * fx;
-    return top * (1.0f - fy) + bot * fy;
-}
-
-/* Bilinear value of a float2 texture (the height-difference texture) at (u, v). */
-inline float2 sample_bilinear2(__global const float2 *tex, int W, int H, float2 uv) {
-    float2 t = texel_position(uv, W, H);
-    float x0f = FLOOR(t.x), y0f = FLOOR(t.y);
-    float fx = t.x - x0f, fy = t.y - y0f;
-    int stride = W + 2 * TEX_PAD;
-    int i = ((int)y0f + TEX_PAD) * stride + (int)x0f + TEX_PAD;
-    float2 top = tex[i] * (1.0f - fx) + tex[i + 1] * fx;
-    float2 bot = tex[i + stride] * (1.0f - fx) + tex[i + stride + 1] * fx;
-    return top * (1.0f - fy) + bot * fy;
-}
+/* Bilinear value at (u, v) of a padded texture of T: float (the height map), float2
+ * (its difference texture), float4 (a derived normal map). One definition for the three. */
+#define DEFINE_SAMPLE_BILINEAR(NAME, T)                                         \
+    inline T NAME(__global const T *tex, int W, int H, float2 uv) {             \
+        float2 t = texel_position(uv, W, H);                                    \
+        float x0f = FLOOR(t.x), y0f = FLOOR(t.y);                               \
+        float fx = t.x - x0f, fy = t.y - y0f;                                   \
+        int stride = W + 2 * TEX_PAD;                                           \
+        int i = ((int)y0f + TEX_PAD) * stride + (int)x0f + TEX_PAD;             \
+        T top = tex[i] * (1.0f - fx) + tex[i + 1] * fx;                         \
+        T bot = tex[i + stride] * (1.0f - fx) + tex[i + stride + 1] * fx;       \
+        return top * (1.0f - fy) + bot * fy;                                    \
+    }
+DEFINE_SAMPLE_BILINEAR(sample_bilinear, float)
+DEFINE_SAMPLE_BILINEAR(sample_bilinear2, float2)
+DEFINE_SAMPLE_BILINEAR(sample_bilinear4, float4)
 
 /* (dh/du, dh/dv) from the height-difference texture D (pipeline.HeightTexture.differences):
  * D[j][i] = ((h[j][i+1] - h[j][i-1]) W / 2, (h[j-1][i] - h[j+1][i]) H / 2). The bilinear
  * height at x + 1 and at x - 1 has the same weights on shifted texels, so the contract's
  * central difference h(u + 1/W) - h(u - 1/W) (times W/2) IS the bilinear of D at (u, v):
- * 4 taps instead of 12, the same function (float32 rounding apart). */
+ * 4 taps instead of 12, the same function (float32 rounding apart). float32 is enough: h
+ * is 16-bit at most, and the differences of texels one apart lose nothing beyond that. */
 inline float2 height_gradient_fast(__global const float2 *diff, int W, int H, float2 uv) {
     return sample_bilinear2(diff, W, H, uv);
-}
-
-/* (dh/du, dh/dv): central differences one texel apart on the bilinear height,
- * dh/du = (h(u + 1/W) - h(u - 1/W)) W / 2, dh/dv likewise (SCENE.md). A step
- * of one texel in u is x +- 1 at the same fraction fx; a step up in v is y - 1.
- * Twelve texels (a 4x4 block without corners) serve both differences.
- * float32 is enough: h is 16-bit at most, and the differences of texels one
- * apart lose nothing beyond that. (The literal definition, kept for checking the
- * difference texture against it; the shading uses height_gradient_fast.) */
-inline float2 height_gradient(__global const float *h, int W, int H, float2 uv) {
-    float2 t = texel_position(uv, W, H);
-    float x0f = FLOOR(t.x), y0f = FLOOR(t.y);
-    float fx = t.x - x0f, fy = t.y - y0f;
-    int x = (int)x0f, y = (int)y0f;
-    float gx = 1.0f - fx, gy = 1.0f - fy;
-    /* h(x + 1) - h(x - 1) on rows y and y + 1 */
-    float du0 = (texel(h, W, x + 1, y) * gx + texel(h, W, x + 2, y) * fx)
-              - (texel(h, W, x - 1, y) * gx + texel(h, W, x, y) * fx);
-    float du1 = (texel(h, W, x + 1, y + 1) * gx + texel(h, W, x + 2, y + 1) * fx)
-              - (texel(h, W, x - 1, y + 1) * gx + texel(h, W, x, y + 1) * fx);
-    /* h(y - 1) - h(y + 1) on columns x and x + 1 (up in v is up the image) */
-    float dv0 = (texel(h, W, x, y - 1) * gy + texel(h, W, x, y) * fy)
-              - (texel(h, W, x, y + 1) * gy + texel(h, W, x, y + 2) * fy);
-    float dv1 = (texel(h, W, x + 1, y - 1) * gy + texel(h, W, x + 1, y) * fy)
-              - (texel(h, W, x + 1, y + 1) * gy + texel(h, W, x + 1, y + 2) * fy);
-    return (float2)((du0 * gy + du1 * fy) * (0.5f * (float)W), (dv0 * gx + dv1 * fx) * (0.5f * (float)H));
 }
 
 /* ---- visibility buffer -> barycentrics ------------------------------------ */
@@ -196,14 +153,14 @@ typedef struct {
     float side;  /* +1 front face, -1 back face (SCENE.md: n is negated on back faces) */
 } Hit;
 
-inline bool visible_hit(__global const ulong *vis, __global const float4 *edges, __global const float4 *local_edges,
-                        __global const int4 *faces, int c, int r, int width, float ox, float oy, Hit *hit) {
+inline bool visible_hit(__global const ulong *vis, __global const float4 *local_edges, __global const int4 *faces,
+                        int c, int r, int width, float ox, float oy, Hit *hit) {
     ulong key = vis[r * width + c];
     if (key == NO_TRIANGLE) return false;
     hit->t = (uint)key;
     hit->f = faces[hit->t];
     hit->b = barycentrics(edge_values(local_edges, hit->t, (float)c + ox, (float)r + oy));
-    hit->side = local_edges[3 * hit->t + 2].w; /* (also edges[3t].w; this one is in cache already) */
+    hit->side = local_edges[3 * hit->t + 2].w; /* the facing, kept with the local edges by setup */
     return true;
 }
 

@@ -24,7 +24,7 @@
 #include "clbump.h"
 
 #define EMBOSS_ARGS                                                                              \
-    __global const ulong *vis, __global const float4 *edges, __global const float4 *local_edges, \
+    __global const ulong *vis, __global const float4 *local_edges,                               \
         __global const int4 *faces, __global const float2 *uvs, int width, int height, float ox, float oy
 
 /* Shift of vertex v as seen from `side`: zero where the light is below the visible
@@ -71,7 +71,7 @@ __kernel void emboss_height(EMBOSS_ARGS, __global const float *hmap, int hw, int
                             float weight, __global float *acc) {
     PIXEL_OR_RETURN(width, height)
     Hit hit;
-    bool bump = visible_hit(vis, edges, local_edges, faces, c, r, width, ox, oy, &hit) && has_bump(hit);
+    bool bump = visible_hit(vis, local_edges, faces, c, r, width, ox, oy, &hit) && has_bump(hit);
     acc[i] = bump ? pass_height(hit, uvs, hmap, hw, hh, weight) : 0.0f;
 }
 
@@ -80,7 +80,7 @@ __kernel void emboss_shifted(EMBOSS_ARGS, __global const float4 *shifts,
                              __global const float *hmap, int hw, int hh, float weight, __global float *acc) {
     PIXEL_OR_RETURN(width, height)
     Hit hit;
-    if (!visible_hit(vis, edges, local_edges, faces, c, r, width, ox, oy, &hit) || !has_bump(hit)) return;
+    if (!visible_hit(vis, local_edges, faces, c, r, width, ox, oy, &hit) || !has_bump(hit)) return;
     accum_add((volatile __global float *)acc, i, pass_shifted(hit, uvs, shifts, hmap, hw, hh, weight));
 }
 
@@ -88,7 +88,7 @@ __kernel void emboss_shifted(EMBOSS_ARGS, __global const float4 *shifts,
 __kernel void emboss_diffuse(EMBOSS_ARGS, __global const float4 *shifts, __global float *acc) {
     PIXEL_OR_RETURN(width, height)
     Hit hit;
-    if (!visible_hit(vis, edges, local_edges, faces, c, r, width, ox, oy, &hit)) return;
+    if (!visible_hit(vis, local_edges, faces, c, r, width, ox, oy, &hit)) return;
     accum_add((volatile __global float *)acc, i, pass_diffuse(hit, shifts));
 }
 
@@ -97,7 +97,7 @@ __kernel void emboss_normalize(EMBOSS_ARGS, __global const float4 *normal_map, i
                                int hh, __global float *acc) {
     PIXEL_OR_RETURN(width, height)
     Hit hit;
-    if (!visible_hit(vis, edges, local_edges, faces, c, r, width, ox, oy, &hit) || !has_bump(hit)) return;
+    if (!visible_hit(vis, local_edges, faces, c, r, width, ox, oy, &hit) || !has_bump(hit)) return;
     acc[i] = acc[i] * pass_normalize(hit, uvs, normal_map, hw, hh);
 }
 
@@ -111,7 +111,7 @@ __kernel void emboss_fused(EMBOSS_ARGS, __global const float4 *shifts,
                            float out_weight, __global float *out) {
     PIXEL_OR_RETURN(width, height)
     Hit hit;
-    if (!visible_hit(vis, edges, local_edges, faces, c, r, width, ox, oy, &hit)) {
+    if (!visible_hit(vis, local_edges, faces, c, r, width, ox, oy, &hit)) {
         put_pixel(out, i, background, out_weight);
         return;
     }

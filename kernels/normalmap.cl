@@ -28,15 +28,14 @@ __kernel void derive_normal_map(__global const float *hmap, int hw, int hh, floa
     normal_map[i] = (float4)(N * inv, inv);
 }
 
-__kernel void shade_normalmap(__global const ulong *vis, __global const float4 *edges,
-                              __global const float4 *local_edges, __global const int4 *faces,
+__kernel void shade_normalmap(__global const ulong *vis, __global const float4 *local_edges, __global const int4 *faces,
                               __global const float2 *uvs,
                               __global const float4 *lights, __global const float4 *normal_map, int hw, int hh,
                               int width, int height, float ox, float oy, float albedo, float ambient,
                               float intensity, float background, float weight, __global float *out) {
     PIXEL_OR_RETURN(width, height)
     Hit hit;
-    if (!visible_hit(vis, edges, local_edges, faces, c, r, width, ox, oy, &hit)) {
+    if (!visible_hit(vis, local_edges, faces, c, r, width, ox, oy, &hit)) {
         put_pixel(out, i, background, weight);
         return;
     }

@@ -103,11 +103,11 @@ inline bool tile_touched(float4 e0, float4 e1, float4 e2, int tx, int ty) {
 
 /* Per triangle: edge functions, depth plane, screen bounding box, facing, counts.
  *   edges[3t + i] = sign(det) (V_j x V_k), image-wide pixel coordinates: for the
- *                   coverage test, watertight (see the top). e0.w = +1 front face,
- *                   -1 back face.
+ *                   coverage test only, watertight (see the top).
  *   local_edges[3t + i] = the same functions with pixel coordinates measured from
  *                   an origin o on the triangle (o.x in .w of the first, o.y of the
- *                   second, the facing in the third's): for barycentrics and depth. Image-wide, E is a small
+ *                   second; the third's .w is the facing, +1 front face, -1 back face):
+ *                   for barycentrics, depth and shading. Image-wide, E is a small
  *                   difference of terms ~ |p| |e|: for a few-pixel triangle 50 pixels
  *                   from the corner that is ~1e-3 relative error, and det of a
  *                   sub-pixel triangle loses all its digits (depth order of a fold
@@ -169,13 +169,12 @@ __kernel void setup_triangles(__global const int4 *faces, __global const float4 
         float s = det < 0.0f ? -1.0f : 1.0f;
         /* det < 0 is a front face: det(V) = fpix^2 (p0 - eye) . n_geo, with n_geo the
          * counter-clockwise geometric normal, and it is negative when n_geo faces the eye. */
-        edges[3 * t] = (float4)(s * cross3(v[1], v[2]), det < 0.0f ? 1.0f : -1.0f);
+        edges[3 * t] = (float4)(s * cross3(v[1], v[2]), 0.0f);
         edges[3 * t + 1] = (float4)(s * cross3(v[2], v[0]), 0.0f);
         edges[3 * t + 2] = (float4)(s * cross3(v[0], v[1]), 0.0f);
         local_edges[3 * t] = (float4)(s * l0, o.x);
         local_edges[3 * t + 1] = (float4)(s * l1, o.y);
-        local_edges[3 * t + 2] = (float4)(s * l2, det < 0.0f ? 1.0f : -1.0f); /* the facing again: shading
-                                                                                    reads it with the edges */
+        local_edges[3 * t + 2] = (float4)(s * l2, det < 0.0f ? 1.0f : -1.0f); /* the facing */
         float inv_absdet = 1.0f / (s * det);
         depth_planes[t] = (float4)((l0 + l1 + l2) * (s * inv_absdet), 0.0f);
         bbox[t] = box;

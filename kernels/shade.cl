@@ -30,8 +30,7 @@ inline float3 light_vector(float4 light, float3 P) {
 #endif
 }
 
-__kernel void shade_blinn(__global const ulong *vis, __global const float4 *edges,
-                          __global const float4 *local_edges, __global const int4 *faces,
+__kernel void shade_blinn(__global const ulong *vis, __global const float4 *local_edges, __global const int4 *faces,
                           __global const float4 *pos, __global const float4 *normals, __global const float2 *uvs,
                           __global const float4 *tri_pu, __global const float4 *tri_pv, __global const float2 *hdiff,
                           int hw, int hh, float bump_scale, int width, int height, float ox, float oy,
@@ -39,7 +38,7 @@ __kernel void shade_blinn(__global const ulong *vis, __global const float4 *edge
                           float weight, __global float *out) {
     PIXEL_OR_RETURN(width, height)
     Hit hit;
-    if (!visible_hit(vis, edges, local_edges, faces, c, r, width, ox, oy, &hit)) {
+    if (!visible_hit(vis, local_edges, faces, c, r, width, ox, oy, &hit)) {
         put_pixel(out, i, background, weight);
         return;
     }

@@ -230,3 +230,17 @@ def test_default_scene_is_emboss(renderer):
     img, report = renderer.render(scene.with_(width=128, height=128))
     assert report.passes[0].startswith("height") and report.frameless_vertices == 0
     assert np.all(np.isfinite(img)) and img.max() > 0.3
+
+
+def test_switching_to_blinn_adds_derivatives_to_the_same_mesh(renderer):
+    """P_u, P_v go up onto the mesh already on the device: its tangent frames and frame
+    buffers stay, and each method's image is what a fresh renderer makes."""
+    scene = make_scene("torus.obj", "bricks.png", size=(40, 32), method="emboss", camera={"eye": [0, 3, 3]})
+    r = clbump.Renderer(renderer.rt)
+    emboss, _ = r.render(scene)
+    (dm,) = r._meshes.values()
+    assert dm.tri_pu is None and "frames" in dm.extras
+    blinn, _ = r.render(scene.with_(method="blinn"))
+    assert list(r._meshes.values()) == [dm] and dm.tri_pu is not None and "frames" in dm.extras
+    assert blinn.tobytes() == clbump.Renderer(renderer.rt).render(scene.with_(method="blinn"))[0].tobytes()
+    assert emboss.tobytes() == r.render(scene)[0].tobytes()
