@@ -194,7 +194,9 @@ class Renderer:
             tex = self.texture_for(scene.bump.path)
         if tex is not None and scene.bump is None:
             raise ValueError("a height_map needs scene.bump (its scale and wrap)")
-        check_memory(scene, dm.n_vertices, dm.n_faces, None if tex is None else (tex.height, tex.width))
+        if (scene.camera.width, scene.camera.height) not in dm.extras.get("frame_buffers", {}):
+            # before this size's buffers are allocated; a frame that reuses them needs no more
+            check_memory(scene, dm.n_vertices, dm.n_faces, None if tex is None else (tex.height, tex.width))
         if tex is not None and dm.n_faces and dm.degenerate_uv == dm.n_faces and scene.bump.scale != 0:
             raise InputError(dm.mesh.source, f"all {dm.n_faces} triangles have zero UV area; "
                                              "bump mapping needs a UV parameterization")
