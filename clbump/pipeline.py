@@ -44,7 +44,7 @@ class DeviceMesh:
     faces: object
     derivatives: tuple = ()  # host float64 (P_u, P_v, degenerate) per triangle, solved once
     uvs_repeat: object = None  # the UVs less an integer shift, for repeat (see upload_mesh)
-    tri_pu: object | None = None  # (nf, 4): P_u, w = 1 on UV-degenerate triangles
+    tri_pu: object | None = None  # (nf, 4): P_u (w unused; faces.w flags UV-degenerate triangles)
     tri_pv: object | None = None  # (nf, 4): P_v, w = |P_u x P_v|
     degenerate_uv: int = 0
     extras: dict = field(default_factory=dict)  # per-method data, built on first use
@@ -105,7 +105,7 @@ def upload_derivatives(rt: Runtime, dm: DeviceMesh) -> DeviceMesh:
     """P_u, P_v per triangle on the device (blinn's perturbation), once per mesh."""
     if dm.tri_pu is None:
         pu, pv, degenerate = dm.derivatives
-        dm.tri_pu = rt.buffer(_f4(pu, degenerate.astype(np.float32)), write=False)
+        dm.tri_pu = rt.buffer(_f4(pu), write=False)  # (the degenerate flag is faces.w)
         dm.tri_pv = rt.buffer(_f4(pv, np.linalg.norm(np.cross(pu, pv), axis=1)), write=False)
     return dm
 

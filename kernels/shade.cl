@@ -45,8 +45,8 @@ __kernel void shade_blinn(__global const ulong *vis, __global const float4 *loca
     float3 N = shading_normal(hit.b, normals[hit.f.x].xyz, normals[hit.f.y].xyz, normals[hit.f.z].xyz, pos, hit.f);
     float3 n = N;
 #ifdef HAS_BUMP
-    float4 pu = tri_pu[hit.t], pv = tri_pv[hit.t];
-    if (pu.w == 0.0f) { /* P_u, P_v exist: the triangle's UV area is not (near) zero */
+    if (hit.f.w == 0) { /* P_u, P_v exist: the triangle's UV area is not (near) zero */
+        float4 pu = tri_pu[hit.t], pv = tri_pv[hit.t];
         float2 F = height_gradient_fast(hdiff, hw, hh, INTERP(uvs, hit)) * bump_scale; /* (F_u, F_v) */
         float3 Pu = pu.xyz, Pv = pv.xyz;
         float sigma = dot3(cross3(Pu, Pv), N) < 0.0f ? -1.0f : 1.0f; /* -1 where UVs are mirrored */
