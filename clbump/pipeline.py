@@ -274,7 +274,7 @@ def shade_blinn(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: Fra
     defines["HAS_BUMP"] = tex is not None
     k = rt.kernel("shade.cl", "shade_blinn", defines)
     dummy = frame.get(rt, "dummy", 16)
-    ev.add("shade", rt.launch_image(
+    ev.add("shade", rt.launch_runs(
         k, frame.width, frame.height, frame.vis, frame.local_edges, dm.faces, dm.pos, dm.normals,
         dm.uvs_for(scene),
         dm.tri_pu or dummy, dm.tri_pv or dummy, tex.differences(scene.bump.wrap) if tex else dummy,
@@ -412,7 +412,7 @@ def emboss_passes(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: F
     passes = (EMBOSS_PASSES[:2] if bumped else []) + [EMBOSS_PASSES[2]] + ([EMBOSS_PASSES[3]] if normalize else [])
     if fused:
         k = rt.kernel("emboss.cl", "emboss_fused", dict(defines, BUMP=bumped, NORMALIZE=normalize))
-        ev.add("passes (fused)", rt.launch_image(k, *wh, *common, shifts, hmap, nm, hw, hh, w, *shading))
+        ev.add("passes (fused)", rt.launch_runs(k, *wh, *common, shifts, hmap, nm, hw, hh, w, *shading))
         return [p + " (fused)" for p in passes] + ["return (fused)"]
     acc = frame.get(rt, "accum", 4 * n)
     if bumped:
@@ -451,8 +451,8 @@ def shade_normalmap(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame:
             nm = frame.buffers["flat_normal"] = rt.buffer(flat)
         hw = hh = 1
     k = rt.kernel("normalmap.cl", "shade_normalmap", common_defines(scene))
-    ev.add("shade", rt.launch_image(k, frame.width, frame.height, frame.vis, frame.local_edges,
-                                    dm.faces, dm.uvs_for(scene), lights, nm,
+    ev.add("shade", rt.launch_runs(k, frame.width, frame.height, frame.vis, frame.local_edges,
+                                   dm.faces, dm.uvs_for(scene), lights, nm,
                               np.int32(hw), np.int32(hh), np.int32(frame.width), np.int32(frame.height),
                               np.float32(offset[0]), np.float32(offset[1]), np.float32(scene.albedo),
                               np.float32(scene.ambient), np.float32(scene.light.intensity),

@@ -101,33 +101,47 @@ __kernel void emboss_normalize(EMBOSS_ARGS, __global const float4 *normal_map, i
     acc[i] = acc[i] * pass_normalize(hit, uvs, normal_map, hw, hh);
 }
 
-/* All passes in one kernel, the accumulator in a register: the same loads, adds and
- * multiply as the separate passes, in the same order, so the same bits; what it saves
- * is three trips through the visibility buffer and the compare-and-swap loops.
+/* All passes in one kernel, the accumulator in a register, eight pixels at a time (the
+ * runs of clbump.h): the same loads, adds and multiply as the separate passes, in the
+ * same order, lane by lane, so the same bits; what it saves is three trips through the
+ * visibility buffer, the compare-and-swap loops, and (the lanes) most instructions.
  * -DBUMP: passes 1 and 2 (a height map and scale != 0); -DNORMALIZE: pass 4. */
 __kernel void emboss_fused(EMBOSS_ARGS, __global const float4 *shifts,
                            __global const float *hmap, __global const float4 *normal_map, int hw, int hh,
                            float weight, float albedo, float ambient, float intensity, float background,
                            float out_weight, __global float *out) {
-    PIXEL_OR_RETURN(width, height)
-    Hit hit;
-    if (!visible_hit(vis, local_edges, faces, c, r, width, ox, oy, &hit)) {
-        put_pixel(out, i, background, out_weight);
-        return;
-    }
-    float acc = 0.0f;
+    Run run;
+    if (!run_at(vis, width, height, &run)) return;
+    float8 value = background;
+    uint t;
+    int8 lanes;
+    while (run_next(&run, &t, &lanes)) {
+        int4 f = faces[t];
+        Bary8 b = run_barycentrics(local_edges, t, &run, ox, oy, lanes);
+        float side = local_edges[3 * t + 2].w;
+        float4 s0 = shifts[f.x], s1 = shifts[f.y], s2 = shifts[f.z];
+        float8 acc = 0.0f, u = 0.0f, v = 0.0f;
 #ifdef BUMP
-    bool bump = has_bump(hit);
-    if (bump) {
-        acc = pass_height(hit, uvs, hmap, hw, hh, weight);                /* GL_LOAD */
-        acc = acc + pass_shifted(hit, uvs, shifts, hmap, hw, hh, -weight); /* GL_ACCUM */
-    }
+        bool bump = f.w == 0; /* has_bump */
+        if (bump) {
+            float2 uv0 = uvs[f.x], uv1 = uvs[f.y], uv2 = uvs[f.z];
+            u = interp8(uv0.x, uv1.x, uv2.x, b);
+            v = interp8(uv0.y, uv1.y, uv2.y, b);
+            acc = side * weight * sample_bilinear8(hmap, hw, hh, u, v);                   /* GL_LOAD */
+            float2 d0 = s0.z * side > 0.0f ? s0.xy : (float2)(0.0f, 0.0f); /* visible_shift */
+            float2 d1 = s1.z * side > 0.0f ? s1.xy : (float2)(0.0f, 0.0f);
+            float2 d2 = s2.z * side > 0.0f ? s2.xy : (float2)(0.0f, 0.0f);
+            float8 su = interp8(d0.x, d1.x, d2.x, b), sv = interp8(d0.y, d1.y, d2.y, b);
+            acc = acc + side * -weight * sample_bilinear8(hmap, hw, hh, u + su, v + sv); /* GL_ACCUM */
+        }
 #endif
-    acc = acc + pass_diffuse(hit, shifts);                                /* GL_ACCUM */
+        acc = acc + side * interp8(s0.z, s1.z, s2.z, b);                                  /* GL_ACCUM */
 #if defined(BUMP) && defined(NORMALIZE)
-    if (bump) acc = acc * pass_normalize(hit, uvs, normal_map, hw, hh);   /* GL_MULT */
+        if (bump) acc = acc * sample_bilinear8_w(normal_map, hw, hh, u, v);               /* GL_MULT */
 #endif
-    put_pixel(out, i, shade_value(acc, albedo, ambient, intensity), out_weight); /* GL_RETURN */
+        value = lanes ? shade_value8(acc, albedo, ambient, intensity) : value;           /* GL_RETURN */
+    }
+    run_store(out, &run, value, out_weight);
 }
 
 /* GL_RETURN, then the contract's shading of the accumulated N.L. */

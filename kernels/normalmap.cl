@@ -33,15 +33,25 @@ __kernel void shade_normalmap(__global const ulong *vis, __global const float4 *
                               __global const float4 *lights, __global const float4 *normal_map, int hw, int hh,
                               int width, int height, float ox, float oy, float albedo, float ambient,
                               float intensity, float background, float weight, __global float *out) {
-    PIXEL_OR_RETURN(width, height)
-    Hit hit;
-    if (!visible_hit(vis, local_edges, faces, c, r, width, ox, oy, &hit)) {
-        put_pixel(out, i, background, weight);
-        return;
+    Run run; /* eight pixels at a time (clbump.h) */
+    if (!run_at(vis, width, height, &run)) return;
+    float8 value = background;
+    uint t;
+    int8 lanes;
+    while (run_next(&run, &t, &lanes)) {
+        int4 f = faces[t];
+        Bary8 b = run_barycentrics(local_edges, t, &run, ox, oy, lanes);
+        float side = local_edges[3 * t + 2].w;
+        Vec3x8 L = unit3x8(interp3x8(lights[f.x], lights[f.y], lights[f.z], b));
+        Vec3x8 n = {0.0f, 0.0f, 1.0f};
+        if (f.w == 0) { /* UV-degenerate triangles: no P_u, P_v, so no bump (n = N, as blinn) */
+            float2 uv0 = uvs[f.x], uv1 = uvs[f.y], uv2 = uvs[f.z];
+            Vec4x8 m = sample_bilinear8_4(normal_map, hw, hh, interp8(uv0.x, uv1.x, uv2.x, b),
+                                          interp8(uv0.y, uv1.y, uv2.y, b));
+            Vec3x8 mn = {m.x, m.y, m.z};
+            n = unit3x8(mn);
+        }
+        value = lanes ? shade_value8(dot3x8(n, L) * side, albedo, ambient, intensity) : value;
     }
-    float3 L = unit3(INTERP(lights, hit).xyz);
-    /* UV-degenerate triangles: no P_u, P_v, so no bump (n = N, as blinn) */
-    float3 n = hit.f.w == 0 ? unit3(sample_bilinear4(normal_map, hw, hh, INTERP(uvs, hit)).xyz)
-                                       : (float3)(0.0f, 0.0f, 1.0f);
-    put_pixel(out, i, shade_value(dot3(n, L) * hit.side, albedo, ambient, intensity), weight);
+    run_store(out, &run, value, weight);
 }

@@ -6,28 +6,32 @@
  */
 #include "clbump.h"
 
-/* Interpolated unit shading normal N^; where the three vertex normals cancel,
- * the triangle's geometric normal (never NaN). */
-inline float3 shading_normal(float3 b, float3 n0, float3 n1, float3 n2, __global const float4 *pos, int4 f) {
-    float3 n = n0 * b.x + n1 * b.y + n2 * b.z;
-    float len2 = dot3(n, n);
-    if (len2 > 1e-12f) return n * (1.0f / SQRT(len2));
+/* The triangle's unit geometric normal (for shading_normal's fallback; never NaN). */
+inline float3 geometric_normal(__global const float4 *pos, int4 f) {
     float3 g = cross3(pos[f.y].xyz - pos[f.x].xyz, pos[f.z].xyz - pos[f.x].xyz);
     float g2 = dot3(g, g);
     return g2 > 0.0f ? g * (1.0f / SQRT(g2)) : (float3)(0.0f, 0.0f, 1.0f);
 }
 
-/* Unit vector toward the light at local point P (light.xyz: direction, or
- * position relative to the mesh centre for a point light). */
-inline float3 light_vector(float4 light, float3 P) {
-#ifdef LIGHT_POINT
-    float3 d = light.xyz - P;
-    float len2 = dot3(d, d);
-    /* a point light on the surface: no direction, so no light (n.L = 0) */
-    return len2 > 0.0f ? d * (1.0f / SQRT(len2)) : (float3)(0.0f, 0.0f, 0.0f);
-#else
-    return light.xyz;
-#endif
+/* Interpolated unit shading normal N^, eight lanes; where the three vertex normals
+ * cancel, the triangle's geometric normal g. */
+inline Vec3x8 shading_normal8(Bary8 b, float4 n0, float4 n1, float4 n2, float3 g) {
+    Vec3x8 n = interp3x8(n0, n1, n2, b);
+    float8 len2 = dot3x8(n, n);
+    float8 inv = 1.0f / sqrt8(len2);
+    int8 ok = len2 > 1e-12f;
+    Vec3x8 r = {ok ? n.x * inv : g.x, ok ? n.y * inv : g.y, ok ? n.z * inv : g.z};
+    return r;
+}
+
+/* a x B and A x b, lane by lane, with one side the same in every lane */
+inline Vec3x8 cross3x8_left(Vec3x8 a, float3 B) {
+    Vec3x8 r = {a.y * B.z - a.z * B.y, a.z * B.x - a.x * B.z, a.x * B.y - a.y * B.x};
+    return r;
+}
+inline Vec3x8 cross3x8_right(float3 A, Vec3x8 b) {
+    Vec3x8 r = {A.y * b.z - A.z * b.y, A.z * b.x - A.x * b.z, A.x * b.y - A.y * b.x};
+    return r;
 }
 
 __kernel void shade_blinn(__global const ulong *vis, __global const float4 *local_edges, __global const int4 *faces,
@@ -36,32 +40,49 @@ __kernel void shade_blinn(__global const ulong *vis, __global const float4 *loca
                           int hw, int hh, float bump_scale, int width, int height, float ox, float oy,
                           float4 light, float albedo, float ambient, float intensity, float background,
                           float weight, __global float *out) {
-    PIXEL_OR_RETURN(width, height)
-    Hit hit;
-    if (!visible_hit(vis, local_edges, faces, c, r, width, ox, oy, &hit)) {
-        put_pixel(out, i, background, weight);
-        return;
-    }
-    float3 N = shading_normal(hit.b, normals[hit.f.x].xyz, normals[hit.f.y].xyz, normals[hit.f.z].xyz, pos, hit.f);
-    float3 n = N;
+    Run run; /* eight pixels at a time (clbump.h) */
+    if (!run_at(vis, width, height, &run)) return;
+    float8 value = background;
+    uint t;
+    int8 lanes;
+    while (run_next(&run, &t, &lanes)) {
+        int4 f = faces[t];
+        Bary8 b = run_barycentrics(local_edges, t, &run, ox, oy, lanes);
+        float side = local_edges[3 * t + 2].w;
+        Vec3x8 N = shading_normal8(b, normals[f.x], normals[f.y], normals[f.z], geometric_normal(pos, f));
+        Vec3x8 n = N;
 #ifdef HAS_BUMP
-    if (hit.f.w == 0) { /* P_u, P_v exist: the triangle's UV area is not (near) zero */
-        float4 pu = tri_pu[hit.t], pv = tri_pv[hit.t];
-        float2 F = height_gradient_fast(hdiff, hw, hh, INTERP(uvs, hit)) * bump_scale; /* (F_u, F_v) */
-        float3 Pu = pu.xyz, Pv = pv.xyz;
-        float sigma = dot3(cross3(Pu, Pv), N) < 0.0f ? -1.0f : 1.0f; /* -1 where UVs are mirrored */
-        /* Blinn 1978 with the shading normal:
-         * N' = |P_u x P_v| N^ + sigma (F_u (N^ x P_v) + F_v (P_u x N^)).
-         * Every term scales as |P|^2, so float32 holds at any scene scale. */
-        float3 Np = N * pv.w + (cross3(N, Pv) * F.x + cross3(Pu, N) * F.y) * sigma;
-        n = unit3(Np);
-    }
+        if (f.w == 0) { /* P_u, P_v exist: the triangle's UV area is not (near) zero */
+            float4 pu = tri_pu[t], pv = tri_pv[t];
+            float2 uv0 = uvs[f.x], uv1 = uvs[f.y], uv2 = uvs[f.z];
+            Vec4x8 D = sample_bilinear8_2(hdiff, hw, hh, interp8(uv0.x, uv1.x, uv2.x, b),
+                                          interp8(uv0.y, uv1.y, uv2.y, b)); /* height_gradient_fast */
+            float8 Fu = D.x * bump_scale, Fv = D.y * bump_scale;             /* (F_u, F_v) */
+            float3 Pu = pu.xyz, Pv = pv.xyz, PuxPv = cross3(Pu, Pv);
+            Vec3x8 puxpv = {PuxPv.x, PuxPv.y, PuxPv.z};
+            float8 sigma = dot3x8(puxpv, N) < 0.0f ? -1.0f : 1.0f; /* -1 where UVs are mirrored */
+            /* Blinn 1978 with the shading normal:
+             * N' = |P_u x P_v| N^ + sigma (F_u (N^ x P_v) + F_v (P_u x N^)).
+             * Every term scales as |P|^2, so float32 holds at any scene scale. */
+            Vec3x8 a = cross3x8_left(N, Pv), c = cross3x8_right(Pu, N);
+            Vec3x8 Np = {N.x * pv.w + (a.x * Fu + c.x * Fv) * sigma, N.y * pv.w + (a.y * Fu + c.y * Fv) * sigma,
+                         N.z * pv.w + (a.z * Fu + c.z * Fv) * sigma};
+            n = unit3x8(Np);
+        }
 #endif
 #ifdef LIGHT_POINT
-    float3 L = light_vector(light, INTERP(pos, hit).xyz);
+        /* unit vector toward a point light at each lane's surface point (light.xyz: its
+         * position relative to the mesh centre); a light on the surface gives no light */
+        Vec3x8 P = interp3x8(pos[f.x], pos[f.y], pos[f.z], b);
+        Vec3x8 d = {light.x - P.x, light.y - P.y, light.z - P.z};
+        float8 len2 = dot3x8(d, d);
+        float8 inv = 1.0f / sqrt8(len2);
+        int8 lit = len2 > 0.0f;
+        Vec3x8 L = {lit ? d.x * inv : 0.0f, lit ? d.y * inv : 0.0f, lit ? d.z * inv : 0.0f};
 #else
-    float3 L = light.xyz;
+        Vec3x8 L = {light.x, light.y, light.z};
 #endif
-    float ndotl = dot3(n, L) * hit.side;
-    put_pixel(out, i, shade_value(ndotl, albedo, ambient, intensity), weight);
+        value = lanes ? shade_value8(dot3x8(n, L) * side, albedo, ambient, intensity) : value;
+    }
+    run_store(out, &run, value, weight);
 }

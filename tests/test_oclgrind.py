@@ -85,6 +85,13 @@ def _scenes() -> dict:
     }
     for name, (mesh, h, tables) in special.items():
         scenes[name] = (mesh, h, tables, (32, 32))
+    # widths that are not a multiple of the shading kernels' 8-pixel runs: the last run of
+    # each row is short, and must read and write only its own pixels
+    for method in ("blinn", "emboss", "normalmap"):
+        for wrap in ("repeat", "clamp"):
+            scenes[f"odd size 21x13 {method} {wrap}"] = (MATRIX_MESH, "heights", {
+                "render": {"method": method, "normalize": method == "emboss"}, "bump": {"wrap": wrap},
+                "camera": {"eye": [0.5, 1.0, 3.0]}}, (21, 13))
     return scenes
 
 
