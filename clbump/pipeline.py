@@ -132,6 +132,7 @@ class Frame:
         self.image = rt.buffer(4 * n)
         self.buffers = {}  # method-specific: accumulation buffers, built when a pass needs them
         self.visibility_of = None  # (camera, 1) whose visibility vis holds, or None
+        self.lanes = shading_lanes(width, height, n_faces)  # the shading kernels' -DLANES
 
     def grow_bins(self, rt: Runtime, capacity: int):
         """(Re)allocate the triangle bins for ``capacity`` (triangle, tile) pairs."""
@@ -229,6 +230,19 @@ def common_defines(scene) -> dict:
     }
 
 
+# Shading lanes (clbump.h, "runs"): 8 pixels of a row per work-item in float8 where
+# triangles are large on screen, one pixel per work-item where they are pixel-sized
+# (then a run would hold several triangles, each costing a whole vector's work). The
+# crossover, measured on the bench scenes (cylinder, sphere, torus, plane at 256 to
+# 2048): about 64 image pixels per triangle.
+LANE_PIXELS_PER_TRIANGLE = 64
+
+
+def shading_lanes(width: int, height: int, n_faces: int) -> int:
+    """8 or 1: the ``-DLANES`` the shading kernels are built with for this frame."""
+    return 8 if width * height > LANE_PIXELS_PER_TRIANGLE * n_faces else 1
+
+
 TEX_PAD = 3  # border texels on every side of a device texture (clbump.h)
 
 
@@ -270,12 +284,11 @@ class HeightTexture:
 
 def shade_blinn(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: Frame, offset, out, weight, ev):
     """Blinn pass: perturbed normal per pixel from the visibility buffer."""
-    defines = common_defines(scene)
-    defines["HAS_BUMP"] = tex is not None
+    defines = dict(common_defines(scene), HAS_BUMP=tex is not None, LANES=frame.lanes)
     k = rt.kernel("shade.cl", "shade_blinn", defines)
     dummy = frame.get(rt, "dummy", 16)
     ev.add("shade", rt.launch_runs(
-        k, frame.width, frame.height, frame.vis, frame.local_edges, dm.faces, dm.pos, dm.normals,
+        k, frame.lanes, frame.width, frame.height, frame.vis, frame.local_edges, dm.faces, dm.pos, dm.normals,
         dm.uvs_for(scene),
         dm.tri_pu or dummy, dm.tri_pv or dummy, tex.differences(scene.bump.wrap) if tex else dummy,
         np.int32(tex.width if tex else 1), np.int32(tex.height if tex else 1),
@@ -411,8 +424,8 @@ def emboss_passes(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: F
                np.float32(scene.background), np.float32(weight), out)
     passes = (EMBOSS_PASSES[:2] if bumped else []) + [EMBOSS_PASSES[2]] + ([EMBOSS_PASSES[3]] if normalize else [])
     if fused:
-        k = rt.kernel("emboss.cl", "emboss_fused", dict(defines, BUMP=bumped, NORMALIZE=normalize))
-        ev.add("passes (fused)", rt.launch_runs(k, *wh, *common, shifts, hmap, nm, hw, hh, w, *shading))
+        k = rt.kernel("emboss.cl", "emboss_fused", dict(defines, BUMP=bumped, NORMALIZE=normalize, LANES=frame.lanes))
+        ev.add("passes (fused)", rt.launch_runs(k, frame.lanes, *wh, *common, shifts, hmap, nm, hw, hh, w, *shading))
         return [p + " (fused)" for p in passes] + ["return (fused)"]
     acc = frame.get(rt, "accum", 4 * n)
     if bumped:
@@ -450,8 +463,8 @@ def shade_normalmap(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame:
             flat[..., 2:] = 1.0
             nm = frame.buffers["flat_normal"] = rt.buffer(flat)
         hw = hh = 1
-    k = rt.kernel("normalmap.cl", "shade_normalmap", common_defines(scene))
-    ev.add("shade", rt.launch_runs(k, frame.width, frame.height, frame.vis, frame.local_edges,
+    k = rt.kernel("normalmap.cl", "shade_normalmap", dict(common_defines(scene), LANES=frame.lanes))
+    ev.add("shade", rt.launch_runs(k, frame.lanes, frame.width, frame.height, frame.vis, frame.local_edges,
                                    dm.faces, dm.uvs_for(scene), lights, nm,
                               np.int32(hw), np.int32(hh), np.int32(frame.width), np.int32(frame.height),
                               np.float32(offset[0]), np.float32(offset[1]), np.float32(scene.albedo),

@@ -107,11 +107,19 @@ class Renderer:
         sample per pixel) skips setup, binning and rasterization and shades the
         visibility buffer it already has: an animated light costs only the shading.
         The image is the same bits either way.
+    lanes : {None, 1, 8}
+        Pixels each work-item of the shading kernels takes, in float8 lanes or one
+        at a time. None (default) chooses per frame (``pipeline.shading_lanes``: 8
+        where triangles are large on screen). The image is the same bits either way.
     """
 
-    def __init__(self, runtime: Runtime | None = None, fused: bool = True, reuse_visibility: bool = True):
+    def __init__(self, runtime: Runtime | None = None, fused: bool = True, reuse_visibility: bool = True,
+                 lanes: int | None = None):
+        if lanes not in (None, 1, 8):
+            raise ValueError(f"lanes must be None, 1 or 8, got {lanes!r}")
         self.rt = runtime or get_runtime()
         self.fused = fused  # emboss: all passes in one kernel (same bits as separate passes)
+        self.lanes = lanes
         self.reuse_visibility = reuse_visibility
         self.reused_visibility = False
         self._meshes: dict = {}
@@ -177,6 +185,8 @@ class Renderer:
             if len(frames) >= 4:
                 frames.clear()
             fr = frames[width, height] = P.Frame(self.rt, dm.n_vertices, dm.n_faces, width, height)
+        if self.lanes is not None:
+            fr.lanes = self.lanes
         return fr
 
     # -- the render ---------------------------------------------------------

@@ -108,10 +108,10 @@ class Runtime:
         gsize = (-(-int(width) // 8) * 8, -(-int(height) // 8) * 8)
         return self.cl.enqueue_nd_range_kernel(self.queue, kernel, gsize, (8, 8))
 
-    def launch_runs(self, kernel, width: int, height: int, *args):
-        """Enqueue an image-space kernel whose work-items take runs of 8 pixels of a row
-        (``RUN`` in clbump.h): a 2D grid of (width / 8) x height items, 8 x 8 work-groups."""
-        return self.launch_image(kernel, -(-int(width) // 8), height, *args)
+    def launch_runs(self, kernel, lanes: int, width: int, height: int, *args):
+        """Enqueue an image-space kernel whose work-items take runs of ``lanes`` pixels of
+        a row (``RUN`` in clbump.h): a 2D grid of (width / lanes) x height items."""
+        return self.launch_image(kernel, -(-int(width) // lanes), height, *args)
 
     def launch(self, kernel, n_items: int, *args):
         """Enqueue a 1-D kernel over ``n_items`` (padded to the work-group size)."""

@@ -16,15 +16,9 @@
 #ifdef CHECKER
 #define SQRT(x) sqrt(x)
 #define FLOOR(x) floor(x)
-#define FLOOR8(x) floor(x)
-#define TO_INT8(x) convert_int8(x)
-#define TO_FLOAT8(x) convert_float8(x)
 #else
 #define SQRT(x) __builtin_sqrtf(x)
 #define FLOOR(x) __builtin_floorf(x)
-#define FLOOR8(x) __builtin_elementwise_floor(x) /* float8 floor, inline (the builtin floor is a call) */
-#define TO_INT8(x) __builtin_convertvector((x), int8) /* truncation, like (int) on each lane */
-#define TO_FLOAT8(x) __builtin_convertvector((x), float8)
 #endif
 
 #define MINF(a, b) ((a) < (b) ? (a) : (b))
@@ -187,23 +181,68 @@ inline void put_pixel(__global float *out, int i, float value, float weight) {
 #endif
 }
 
-/* ---- runs: image-space shading eight pixels at a time -------------------------------
+/* ---- runs: image-space shading, several pixels at a time ---------------------------
  * PoCL does not vectorise the shading kernels across work-items (their texture taps
- * are gathers: POCL-NOTES), so they vectorise themselves. A work-item takes a run of
- * RUN = 8 pixels of a row and shades, for each distinct triangle in it (most runs hold
- * one or two), all its lanes at once in float8: the triangle's data is loaded once,
- * and only the texture taps stay scalar loads. Each lane computes the same floats in
- * the same order as the one-pixel code (IEEE operations lane by lane, no contraction),
- * so the glAccum-style one-pass-per-kernel emboss gives the same bits.
+ * are gathers: POCL-NOTES), so they vectorise themselves. With -DLANES=8 a work-item
+ * takes a run of 8 pixels of a row and shades, for each distinct triangle in it, all
+ * its lanes at once in float8: the triangle's data is loaded once, and only the
+ * texture taps stay scalar loads. That pays where triangles cover many pixels; where
+ * they are pixel-sized, most runs hold several triangles, each costing a whole
+ * vector's work, so the host builds the same source with -DLANES=1 (one pixel per
+ * work-item, plain floats) instead (pipeline.shading_lanes).
+ * Each lane computes the same floats in the same order as one pixel does with
+ * LANES=1 (IEEE operations lane by lane, no contraction): both give the same bits,
+ * and so do the glAccum-style one-pass-per-kernel emboss passes.
  * Lanes of other triangles are computed too, with barycentrics set to 0 (so their
  * texture coordinates are 0, a safe fetch), and then ignored. */
-#define RUN 8
+#ifndef LANES
+#define LANES 8
+#endif
+#if LANES == 8
+typedef float8 lanef;
+typedef int8 lanei;
+typedef uint8 laneu;
+#define LANE_INDEX (int8)(0, 1, 2, 3, 4, 5, 6, 7)
 #define LANE_BITS (int8)(1, 2, 4, 8, 16, 32, 64, 128)
+#define LANES_OR(b) ((b).s0 | (b).s1 | (b).s2 | (b).s3 | (b).s4 | (b).s5 | (b).s6 | (b).s7)
+/* lanes of type T (lanef, laneu) whose lane k is a[k] FIELD (an array of scalars, or of
+ * vectors and a component) */
+#define FROM_ARRAY(T, a, FIELD) \
+    (T)(a[0] FIELD, a[1] FIELD, a[2] FIELD, a[3] FIELD, a[4] FIELD, a[5] FIELD, a[6] FIELD, a[7] FIELD)
+#define TO_ARRAY(v) {v.s0, v.s1, v.s2, v.s3, v.s4, v.s5, v.s6, v.s7}
+#define LANE_OFFSETS(i, off) {i.s0 + (off), i.s1 + (off), i.s2 + (off), i.s3 + (off), \
+                              i.s4 + (off), i.s5 + (off), i.s6 + (off), i.s7 + (off)}
+#ifdef CHECKER
+#define FLOOR_LANES(x) floor(x)
+#define TO_INT_LANES(x) convert_int8(x)
+#define TO_FLOAT_LANES(x) convert_float8(x)
+#else
+#define FLOOR_LANES(x) __builtin_elementwise_floor(x) /* inline (the builtin floor is a call) */
+#define TO_INT_LANES(x) __builtin_convertvector((x), int8) /* truncation, like (int) on each lane */
+#define TO_FLOAT_LANES(x) __builtin_convertvector((x), float8)
+#endif
+#elif LANES == 1
+typedef float lanef;
+typedef int lanei;
+typedef uint laneu;
+#define LANE_INDEX 0
+#define LANE_BITS 1
+#define LANES_OR(b) (b)
+#define FROM_ARRAY(T, a, FIELD) ((T)(a[0] FIELD))
+#define TO_ARRAY(v) {v}
+#define LANE_OFFSETS(i, off) {(i) + (off)}
+#define FLOOR_LANES(x) FLOOR(x)
+#define TO_INT_LANES(x) ((int)(x))
+#define TO_FLOAT_LANES(x) ((float)(x))
+#else
+#error "LANES must be 1 or 8"
+#endif
+#define RUN LANES
 
 typedef struct {
     int c0, r, i0, n; /* first pixel (c0, r) and its index; n pixels (fewer at the right edge) */
     uint tri[RUN];    /* each pixel's triangle */
-    uint8 tri8;       /* the same, as a vector */
+    laneu tri_lanes;  /* the same, in lanes */
     int todo;         /* bit k: pixel k is covered and its triangle not yet shaded */
 } Run;
 
@@ -221,155 +260,124 @@ inline bool run_at(__global const ulong *vis, int width, int height, Run *run) {
         run->tri[k] = (uint)key;
         if (key != NO_TRIANGLE) run->todo |= 1 << k;
     }
-    run->tri8 = (uint8)(run->tri[0], run->tri[1], run->tri[2], run->tri[3], run->tri[4], run->tri[5], run->tri[6],
-                        run->tri[7]);
+    run->tri_lanes = FROM_ARRAY(laneu, run->tri, );
     return true;
 }
 
-/* The next triangle of the run, and its lanes (-1 in an int8 mask); false when none is left. */
-inline bool run_next(Run *run, uint *t, int8 *lanes) {
+/* The next triangle of the run and its lanes (a mask: nonzero in them); false when
+ * every covered pixel is shaded. */
+inline bool run_next(Run *run, uint *t, lanei *lanes) {
     if (!run->todo) return false;
     int k = 0;
     while (!(run->todo & (1 << k))) ++k;
     *t = run->tri[k];
-    int8 mine = (run->tri8 == (uint8)(*t)) & ((run->todo & LANE_BITS) != 0);
-    int8 bits = mine & LANE_BITS;
-    run->todo &= ~(bits.s0 | bits.s1 | bits.s2 | bits.s3 | bits.s4 | bits.s5 | bits.s6 | bits.s7);
+    lanei mine = (run->tri_lanes == (laneu)(*t)) & ((run->todo & LANE_BITS) != 0);
+    lanei bits = mine & LANE_BITS;
+    run->todo &= ~LANES_OR(bits);
     *lanes = mine;
     return true;
 }
 
-/* Perspective-correct barycentrics of triangle t at the run's samples: edge_values and
- * barycentrics above, lane by lane; 0 in the lanes that are not t's. */
+/* Perspective-correct barycentrics of triangle t at the run's samples (edge_values
+ * and barycentrics above, lane by lane); 0 in the lanes that are not t's. */
 typedef struct {
-    float8 x, y, z;
-} Bary8;
+    lanef x, y, z;
+} Bary;
 
-inline Bary8 run_barycentrics(__global const float4 *local_edges, uint t, const Run *run, float ox, float oy,
-                              int8 lanes) {
+inline Bary run_barycentrics(__global const float4 *local_edges, uint t, const Run *run, float ox, float oy,
+                             lanei lanes) {
     float4 e0 = local_edges[3 * t], e1 = local_edges[3 * t + 1], e2 = local_edges[3 * t + 2];
-    float8 px = (TO_FLOAT8((int8)(run->c0) + (int8)(0, 1, 2, 3, 4, 5, 6, 7)) + ox) - e0.w;
+    lanef px = (TO_FLOAT_LANES(run->c0 + LANE_INDEX) + ox) - e0.w;
     float py = ((float)run->r + oy) - e1.w;
-    float8 E0 = e0.x * px + e0.y * py + e0.z, E1 = e1.x * px + e1.y * py + e1.z, E2 = e2.x * px + e2.y * py + e2.z;
-    float8 inv = 1.0f / (E0 + E1 + E2);
-    Bary8 b = {lanes ? E0 * inv : 0.0f, lanes ? E1 * inv : 0.0f, lanes ? E2 * inv : 0.0f};
+    lanef E0 = e0.x * px + e0.y * py + e0.z, E1 = e1.x * px + e1.y * py + e1.z, E2 = e2.x * px + e2.y * py + e2.z;
+    lanef inv = 1.0f / (E0 + E1 + E2);
+    Bary b = {lanes ? E0 * inv : 0.0f, lanes ? E1 * inv : 0.0f, lanes ? E2 * inv : 0.0f};
     return b;
 }
 
-/* a0 b.x + a1 b.y + a2 b.z, as INTERP does it for one component */
-inline float8 interp8(float a0, float a1, float a2, Bary8 b) { return a0 * b.x + a1 * b.y + a2 * b.z; }
+/* a0 b.x + a1 b.y + a2 b.z of one component of three corners (INTERP, lane by lane) */
+inline lanef interp_lanes(float a0, float a1, float a2, Bary b) { return a0 * b.x + a1 * b.y + a2 * b.z; }
 
-/* texel_position and the bilinear fetch of a float texture, eight lanes at once (the
- * same operations as DEFINE_SAMPLE_BILINEAR); the four taps are gathered lane by lane.
- * FIELD picks a component of a vector texel (.w of the normal map), or nothing. */
-#define GATHER8(tex, i, off, FIELD)                                                                  \
-    (float8)(tex[i.s0 + (off)] FIELD, tex[i.s1 + (off)] FIELD, tex[i.s2 + (off)] FIELD, tex[i.s3 + (off)] FIELD, \
-             tex[i.s4 + (off)] FIELD, tex[i.s5 + (off)] FIELD, tex[i.s6 + (off)] FIELD, tex[i.s7 + (off)] FIELD)
-
-#ifdef WRAP_CLAMP
-#define TEXEL_POSITION8(u, v, W, H, x, y)                                   \
-    float8 x = CLAMPF((u) * (float)(W) - 0.5f, -1.5f, (float)(W) + 0.5f); \
-    float8 y = CLAMPF((1.0f - (v)) * (float)(H) - 0.5f, -1.5f, (float)(H) + 0.5f);
-#else
-#define TEXEL_POSITION8(u, v, W, H, x, y)                              \
-    float8 x = ((u) - FLOOR8(u)) * (float)(W) - 0.5f;                  \
-    float8 y = (1.0f - ((v) - FLOOR8(v))) * (float)(H) - 0.5f;
-#endif
-
-#define DEFINE_SAMPLE_BILINEAR8(NAME, T, FIELD)                                                     \
-    inline float8 NAME(__global const T *tex, int W, int H, float8 u, float8 v) {                   \
-        TEXEL_POSITION8(u, v, W, H, x, y)                                                           \
-        float8 x0f = FLOOR8(x), y0f = FLOOR8(y);                                                    \
-        float8 fx = x - x0f, fy = y - y0f;                                                          \
-        int stride = W + 2 * TEX_PAD;                                                               \
-        int8 i = (TO_INT8(y0f) + TEX_PAD) * stride + TO_INT8(x0f) + TEX_PAD;                        \
-        float8 top = GATHER8(tex, i, 0, FIELD) * (1.0f - fx) + GATHER8(tex, i, 1, FIELD) * fx;      \
-        float8 bot = GATHER8(tex, i, stride, FIELD) * (1.0f - fx) + GATHER8(tex, i, stride + 1, FIELD) * fx; \
-        return top * (1.0f - fy) + bot * fy;                                                        \
-    }
-DEFINE_SAMPLE_BILINEAR8(sample_bilinear8, float, )
-DEFINE_SAMPLE_BILINEAR8(sample_bilinear8_w, float4, .w) /* the .w of a float4 texture */
-
-/* Three-component vectors, eight lanes: what the one-pixel code does on float3. */
+/* Three-component vectors in lanes: what one pixel does on float3. */
 typedef struct {
-    float8 x, y, z;
-} Vec3x8;
+    lanef x, y, z;
+} Lanes3;
 
-/* a0 b.x + a1 b.y + a2 b.z of three corners' .xyz (INTERP, lane by lane) */
-inline Vec3x8 interp3x8(float4 a0, float4 a1, float4 a2, Bary8 b) {
-    Vec3x8 r = {interp8(a0.x, a1.x, a2.x, b), interp8(a0.y, a1.y, a2.y, b), interp8(a0.z, a1.z, a2.z, b)};
+inline Lanes3 interp3_lanes(float4 a0, float4 a1, float4 a2, Bary b) {
+    Lanes3 r = {interp_lanes(a0.x, a1.x, a2.x, b), interp_lanes(a0.y, a1.y, a2.y, b), interp_lanes(a0.z, a1.z, a2.z, b)};
     return r;
 }
 
-inline float8 dot3x8(Vec3x8 a, Vec3x8 b) { return a.x * b.x + a.y * b.y + a.z * b.z; }
+inline lanef dot3_lanes(Lanes3 a, Lanes3 b) { return a.x * b.x + a.y * b.y + a.z * b.z; }
 
-inline float8 sqrt8(float8 x) {
-#ifdef CHECKER
-    return sqrt(x);
+inline lanef sqrt_lanes(lanef x) {
+#if LANES == 1 || defined(CHECKER)
+    return SQRT(x);
 #else
     return (float8)(SQRT(x.s0), SQRT(x.s1), SQRT(x.s2), SQRT(x.s3), SQRT(x.s4), SQRT(x.s5), SQRT(x.s6), SQRT(x.s7));
 #endif
 }
 
 /* unit3, lane by lane: a zero vector stays zero */
-inline Vec3x8 unit3x8(Vec3x8 a) {
-    float8 len2 = dot3x8(a, a);
-    float8 inv = 1.0f / sqrt8(len2);
-    int8 ok = len2 > 0.0f;
-    Vec3x8 r = {ok ? a.x * inv : a.x, ok ? a.y * inv : a.y, ok ? a.z * inv : a.z};
+inline Lanes3 unit3_lanes(Lanes3 a) {
+    lanef len2 = dot3_lanes(a, a);
+    lanef inv = 1.0f / sqrt_lanes(len2);
+    lanei ok = len2 > 0.0f;
+    Lanes3 r = {ok ? a.x * inv : a.x, ok ? a.y * inv : a.y, ok ? a.z * inv : a.z};
     return r;
 }
 
-/* The bilinear fetch of a float2 or float4 texture, eight lanes: each tap is one vector
- * load per lane, transposed into a float8 per component. */
+/* texel_position, lane by lane */
+#ifdef WRAP_CLAMP
+#define TEXEL_POSITION_LANES(u, v, W, H, x, y)                             \
+    lanef x = CLAMPF((u) * (float)(W) - 0.5f, -1.5f, (float)(W) + 0.5f);  \
+    lanef y = CLAMPF((1.0f - (v)) * (float)(H) - 0.5f, -1.5f, (float)(H) + 0.5f);
+#else
+#define TEXEL_POSITION_LANES(u, v, W, H, x, y)                   \
+    lanef x = ((u) - FLOOR_LANES(u)) * (float)(W) - 0.5f;        \
+    lanef y = (1.0f - ((v) - FLOOR_LANES(v))) * (float)(H) - 0.5f;
+#endif
+
+/* The bilinear fetch of DEFINE_SAMPLE_BILINEAR, lane by lane: the weights in lanes, each
+ * tap one load per lane (of a float, float2 or float4 texel), the taps' components
+ * gathered into lanes. Returns every component the texel has (the rest 0). */
 typedef struct {
-    float8 x, y, z, w;
-} Vec4x8;
+    lanef x, y, z, w;
+} Lanes4;
 
-#define TRANSPOSE8(t, c) (float8)(t[0].c, t[1].c, t[2].c, t[3].c, t[4].c, t[5].c, t[6].c, t[7].c)
-
-#define DEFINE_TAPS8(NAME, T)                                                                    \
-    inline void NAME(__global const T *tex, int8 i, int off, T *t) {                             \
-        t[0] = tex[i.s0 + off]; t[1] = tex[i.s1 + off]; t[2] = tex[i.s2 + off]; t[3] = tex[i.s3 + off]; \
-        t[4] = tex[i.s4 + off]; t[5] = tex[i.s5 + off]; t[6] = tex[i.s6 + off]; t[7] = tex[i.s7 + off]; \
+#define DEFINE_SAMPLE_BILINEAR_LANES(NAME, T, X, Y, Z, W_)                                           \
+    inline Lanes4 NAME(__global const T *tex, int W, int H, lanef u, lanef v) {                      \
+        TEXEL_POSITION_LANES(u, v, W, H, x, y)                                                       \
+        lanef x0f = FLOOR_LANES(x), y0f = FLOOR_LANES(y);                                            \
+        lanef fx = x - x0f, fy = y - y0f;                                                            \
+        int stride = W + 2 * TEX_PAD;                                                                \
+        lanei i = (TO_INT_LANES(y0f) + TEX_PAD) * stride + TO_INT_LANES(x0f) + TEX_PAD;              \
+        int i00[RUN] = LANE_OFFSETS(i, 0), i01[RUN] = LANE_OFFSETS(i, 1);                            \
+        int i10[RUN] = LANE_OFFSETS(i, stride), i11[RUN] = LANE_OFFSETS(i, stride + 1);              \
+        T t00[RUN], t01[RUN], t10[RUN], t11[RUN];                                                    \
+        for (int k = 0; k < RUN; ++k) {                                                              \
+            t00[k] = tex[i00[k]];                                                                    \
+            t01[k] = tex[i01[k]];                                                                    \
+            t10[k] = tex[i10[k]];                                                                    \
+            t11[k] = tex[i11[k]];                                                                    \
+        }                                                                                            \
+        Lanes4 r = {X, Y, Z, W_};                                                                    \
+        return r;                                                                                    \
     }
-DEFINE_TAPS8(taps8_2, float2)
-DEFINE_TAPS8(taps8_4, float4)
+#define LERP2D_LANES(c)                                                                            \
+    ((FROM_ARRAY(lanef, t00, c) * (1.0f - fx) + FROM_ARRAY(lanef, t01, c) * fx) * (1.0f - fy) +    \
+     (FROM_ARRAY(lanef, t10, c) * (1.0f - fx) + FROM_ARRAY(lanef, t11, c) * fx) * fy)
+DEFINE_SAMPLE_BILINEAR_LANES(sample_bilinear_lanes, float, LERP2D_LANES(), 0.0f, 0.0f, 0.0f)
+DEFINE_SAMPLE_BILINEAR_LANES(sample_bilinear2_lanes, float2, LERP2D_LANES(.x), LERP2D_LANES(.y), 0.0f, 0.0f)
+DEFINE_SAMPLE_BILINEAR_LANES(sample_bilinear4_lanes, float4, LERP2D_LANES(.x), LERP2D_LANES(.y), LERP2D_LANES(.z),
+                             LERP2D_LANES(.w))
 
-/* bilinear weights and the index of the top-left tap, as DEFINE_SAMPLE_BILINEAR */
-#define BILINEAR_SETUP8(u, v, W, H)                                         \
-    TEXEL_POSITION8(u, v, W, H, x, y)                                       \
-    float8 x0f = FLOOR8(x), y0f = FLOOR8(y);                                \
-    float8 fx = x - x0f, fy = y - y0f;                                      \
-    int stride = W + 2 * TEX_PAD;                                           \
-    int8 i = (TO_INT8(y0f) + TEX_PAD) * stride + TO_INT8(x0f) + TEX_PAD;
-
-#define LERP2D8(c) \
-    ((TRANSPOSE8(t00, c) * (1.0f - fx) + TRANSPOSE8(t01, c) * fx) * (1.0f - fy) + \
-     (TRANSPOSE8(t10, c) * (1.0f - fx) + TRANSPOSE8(t11, c) * fx) * fy)
-
-inline Vec4x8 sample_bilinear8_2(__global const float2 *tex, int W, int H, float8 u, float8 v) {
-    BILINEAR_SETUP8(u, v, W, H)
-    float2 t00[RUN], t01[RUN], t10[RUN], t11[RUN];
-    taps8_2(tex, i, 0, t00); taps8_2(tex, i, 1, t01); taps8_2(tex, i, stride, t10); taps8_2(tex, i, stride + 1, t11);
-    Vec4x8 r = {LERP2D8(x), LERP2D8(y), 0.0f, 0.0f};
-    return r;
-}
-
-inline Vec4x8 sample_bilinear8_4(__global const float4 *tex, int W, int H, float8 u, float8 v) {
-    BILINEAR_SETUP8(u, v, W, H)
-    float4 t00[RUN], t01[RUN], t10[RUN], t11[RUN];
-    taps8_4(tex, i, 0, t00); taps8_4(tex, i, 1, t01); taps8_4(tex, i, stride, t10); taps8_4(tex, i, stride + 1, t11);
-    Vec4x8 r = {LERP2D8(x), LERP2D8(y), LERP2D8(z), LERP2D8(w)};
-    return r;
-}
-
-inline float8 shade_value8(float8 ndotl, float albedo, float ambient, float intensity) {
+inline lanef shade_value_lanes(lanef ndotl, float albedo, float ambient, float intensity) {
     return CLAMPF(albedo * (ambient + intensity * MAXF(0.0f, ndotl)), 0.0f, 1.0f);
 }
 
 /* put_pixel for the run's n pixels */
-inline void run_store(__global float *out, const Run *run, float8 value, float weight) {
-    float v[RUN] = {value.s0, value.s1, value.s2, value.s3, value.s4, value.s5, value.s6, value.s7};
+inline void run_store(__global float *out, const Run *run, lanef value, float weight) {
+    float v[RUN] = TO_ARRAY(value);
     for (int k = 0; k < run->n; ++k) put_pixel(out, run->i0 + k, v[k], weight);
 }

@@ -112,34 +112,34 @@ __kernel void emboss_fused(EMBOSS_ARGS, __global const float4 *shifts,
                            float out_weight, __global float *out) {
     Run run;
     if (!run_at(vis, width, height, &run)) return;
-    float8 value = background;
+    lanef value = background;
     uint t;
-    int8 lanes;
+    lanei lanes;
     while (run_next(&run, &t, &lanes)) {
         int4 f = faces[t];
-        Bary8 b = run_barycentrics(local_edges, t, &run, ox, oy, lanes);
+        Bary b = run_barycentrics(local_edges, t, &run, ox, oy, lanes);
         float side = local_edges[3 * t + 2].w;
         float4 s0 = shifts[f.x], s1 = shifts[f.y], s2 = shifts[f.z];
-        float8 acc = 0.0f, u = 0.0f, v = 0.0f;
+        lanef acc = 0.0f, u = 0.0f, v = 0.0f;
 #ifdef BUMP
         bool bump = f.w == 0; /* has_bump */
         if (bump) {
             float2 uv0 = uvs[f.x], uv1 = uvs[f.y], uv2 = uvs[f.z];
-            u = interp8(uv0.x, uv1.x, uv2.x, b);
-            v = interp8(uv0.y, uv1.y, uv2.y, b);
-            acc = side * weight * sample_bilinear8(hmap, hw, hh, u, v);                   /* GL_LOAD */
+            u = interp_lanes(uv0.x, uv1.x, uv2.x, b);
+            v = interp_lanes(uv0.y, uv1.y, uv2.y, b);
+            acc = side * weight * sample_bilinear_lanes(hmap, hw, hh, u, v).x;                   /* GL_LOAD */
             float2 d0 = s0.z * side > 0.0f ? s0.xy : (float2)(0.0f, 0.0f); /* visible_shift */
             float2 d1 = s1.z * side > 0.0f ? s1.xy : (float2)(0.0f, 0.0f);
             float2 d2 = s2.z * side > 0.0f ? s2.xy : (float2)(0.0f, 0.0f);
-            float8 su = interp8(d0.x, d1.x, d2.x, b), sv = interp8(d0.y, d1.y, d2.y, b);
-            acc = acc + side * -weight * sample_bilinear8(hmap, hw, hh, u + su, v + sv); /* GL_ACCUM */
+            lanef su = interp_lanes(d0.x, d1.x, d2.x, b), sv = interp_lanes(d0.y, d1.y, d2.y, b);
+            acc = acc + side * -weight * sample_bilinear_lanes(hmap, hw, hh, u + su, v + sv).x; /* GL_ACCUM */
         }
 #endif
-        acc = acc + side * interp8(s0.z, s1.z, s2.z, b);                                  /* GL_ACCUM */
+        acc = acc + side * interp_lanes(s0.z, s1.z, s2.z, b);                                  /* GL_ACCUM */
 #if defined(BUMP) && defined(NORMALIZE)
-        if (bump) acc = acc * sample_bilinear8_w(normal_map, hw, hh, u, v);               /* GL_MULT */
+        if (bump) acc = acc * sample_bilinear4_lanes(normal_map, hw, hh, u, v).w;               /* GL_MULT */
 #endif
-        value = lanes ? shade_value8(acc, albedo, ambient, intensity) : value;           /* GL_RETURN */
+        value = lanes ? shade_value_lanes(acc, albedo, ambient, intensity) : value;           /* GL_RETURN */
     }
     run_store(out, &run, value, out_weight);
 }

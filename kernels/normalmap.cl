@@ -35,23 +35,23 @@ __kernel void shade_normalmap(__global const ulong *vis, __global const float4 *
                               float intensity, float background, float weight, __global float *out) {
     Run run; /* eight pixels at a time (clbump.h) */
     if (!run_at(vis, width, height, &run)) return;
-    float8 value = background;
+    lanef value = background;
     uint t;
-    int8 lanes;
+    lanei lanes;
     while (run_next(&run, &t, &lanes)) {
         int4 f = faces[t];
-        Bary8 b = run_barycentrics(local_edges, t, &run, ox, oy, lanes);
+        Bary b = run_barycentrics(local_edges, t, &run, ox, oy, lanes);
         float side = local_edges[3 * t + 2].w;
-        Vec3x8 L = unit3x8(interp3x8(lights[f.x], lights[f.y], lights[f.z], b));
-        Vec3x8 n = {0.0f, 0.0f, 1.0f};
+        Lanes3 L = unit3_lanes(interp3_lanes(lights[f.x], lights[f.y], lights[f.z], b));
+        Lanes3 n = {0.0f, 0.0f, 1.0f};
         if (f.w == 0) { /* UV-degenerate triangles: no P_u, P_v, so no bump (n = N, as blinn) */
             float2 uv0 = uvs[f.x], uv1 = uvs[f.y], uv2 = uvs[f.z];
-            Vec4x8 m = sample_bilinear8_4(normal_map, hw, hh, interp8(uv0.x, uv1.x, uv2.x, b),
-                                          interp8(uv0.y, uv1.y, uv2.y, b));
-            Vec3x8 mn = {m.x, m.y, m.z};
-            n = unit3x8(mn);
+            Lanes4 m = sample_bilinear4_lanes(normal_map, hw, hh, interp_lanes(uv0.x, uv1.x, uv2.x, b),
+                                          interp_lanes(uv0.y, uv1.y, uv2.y, b));
+            Lanes3 mn = {m.x, m.y, m.z};
+            n = unit3_lanes(mn);
         }
-        value = lanes ? shade_value8(dot3x8(n, L) * side, albedo, ambient, intensity) : value;
+        value = lanes ? shade_value_lanes(dot3_lanes(n, L) * side, albedo, ambient, intensity) : value;
     }
     run_store(out, &run, value, weight);
 }

@@ -15,22 +15,22 @@ inline float3 geometric_normal(__global const float4 *pos, int4 f) {
 
 /* Interpolated unit shading normal N^, eight lanes; where the three vertex normals
  * cancel, the triangle's geometric normal g. */
-inline Vec3x8 shading_normal8(Bary8 b, float4 n0, float4 n1, float4 n2, float3 g) {
-    Vec3x8 n = interp3x8(n0, n1, n2, b);
-    float8 len2 = dot3x8(n, n);
-    float8 inv = 1.0f / sqrt8(len2);
-    int8 ok = len2 > 1e-12f;
-    Vec3x8 r = {ok ? n.x * inv : g.x, ok ? n.y * inv : g.y, ok ? n.z * inv : g.z};
+inline Lanes3 shading_normal_lanes(Bary b, float4 n0, float4 n1, float4 n2, float3 g) {
+    Lanes3 n = interp3_lanes(n0, n1, n2, b);
+    lanef len2 = dot3_lanes(n, n);
+    lanef inv = 1.0f / sqrt_lanes(len2);
+    lanei ok = len2 > 1e-12f;
+    Lanes3 r = {ok ? n.x * inv : g.x, ok ? n.y * inv : g.y, ok ? n.z * inv : g.z};
     return r;
 }
 
 /* a x B and A x b, lane by lane, with one side the same in every lane */
-inline Vec3x8 cross3x8_left(Vec3x8 a, float3 B) {
-    Vec3x8 r = {a.y * B.z - a.z * B.y, a.z * B.x - a.x * B.z, a.x * B.y - a.y * B.x};
+inline Lanes3 cross3_lanes_left(Lanes3 a, float3 B) {
+    Lanes3 r = {a.y * B.z - a.z * B.y, a.z * B.x - a.x * B.z, a.x * B.y - a.y * B.x};
     return r;
 }
-inline Vec3x8 cross3x8_right(float3 A, Vec3x8 b) {
-    Vec3x8 r = {A.y * b.z - A.z * b.y, A.z * b.x - A.x * b.z, A.x * b.y - A.y * b.x};
+inline Lanes3 cross3_lanes_right(float3 A, Lanes3 b) {
+    Lanes3 r = {A.y * b.z - A.z * b.y, A.z * b.x - A.x * b.z, A.x * b.y - A.y * b.x};
     return r;
 }
 
@@ -42,47 +42,47 @@ __kernel void shade_blinn(__global const ulong *vis, __global const float4 *loca
                           float weight, __global float *out) {
     Run run; /* eight pixels at a time (clbump.h) */
     if (!run_at(vis, width, height, &run)) return;
-    float8 value = background;
+    lanef value = background;
     uint t;
-    int8 lanes;
+    lanei lanes;
     while (run_next(&run, &t, &lanes)) {
         int4 f = faces[t];
-        Bary8 b = run_barycentrics(local_edges, t, &run, ox, oy, lanes);
+        Bary b = run_barycentrics(local_edges, t, &run, ox, oy, lanes);
         float side = local_edges[3 * t + 2].w;
-        Vec3x8 N = shading_normal8(b, normals[f.x], normals[f.y], normals[f.z], geometric_normal(pos, f));
-        Vec3x8 n = N;
+        Lanes3 N = shading_normal_lanes(b, normals[f.x], normals[f.y], normals[f.z], geometric_normal(pos, f));
+        Lanes3 n = N;
 #ifdef HAS_BUMP
         if (f.w == 0) { /* P_u, P_v exist: the triangle's UV area is not (near) zero */
             float4 pu = tri_pu[t], pv = tri_pv[t];
             float2 uv0 = uvs[f.x], uv1 = uvs[f.y], uv2 = uvs[f.z];
-            Vec4x8 D = sample_bilinear8_2(hdiff, hw, hh, interp8(uv0.x, uv1.x, uv2.x, b),
-                                          interp8(uv0.y, uv1.y, uv2.y, b)); /* height_gradient_fast */
-            float8 Fu = D.x * bump_scale, Fv = D.y * bump_scale;             /* (F_u, F_v) */
+            Lanes4 D = sample_bilinear2_lanes(hdiff, hw, hh, interp_lanes(uv0.x, uv1.x, uv2.x, b),
+                                          interp_lanes(uv0.y, uv1.y, uv2.y, b)); /* height_gradient_fast */
+            lanef Fu = D.x * bump_scale, Fv = D.y * bump_scale;             /* (F_u, F_v) */
             float3 Pu = pu.xyz, Pv = pv.xyz, PuxPv = cross3(Pu, Pv);
-            Vec3x8 puxpv = {PuxPv.x, PuxPv.y, PuxPv.z};
-            float8 sigma = dot3x8(puxpv, N) < 0.0f ? -1.0f : 1.0f; /* -1 where UVs are mirrored */
+            Lanes3 puxpv = {PuxPv.x, PuxPv.y, PuxPv.z};
+            lanef sigma = dot3_lanes(puxpv, N) < 0.0f ? -1.0f : 1.0f; /* -1 where UVs are mirrored */
             /* Blinn 1978 with the shading normal:
              * N' = |P_u x P_v| N^ + sigma (F_u (N^ x P_v) + F_v (P_u x N^)).
              * Every term scales as |P|^2, so float32 holds at any scene scale. */
-            Vec3x8 a = cross3x8_left(N, Pv), c = cross3x8_right(Pu, N);
-            Vec3x8 Np = {N.x * pv.w + (a.x * Fu + c.x * Fv) * sigma, N.y * pv.w + (a.y * Fu + c.y * Fv) * sigma,
+            Lanes3 a = cross3_lanes_left(N, Pv), c = cross3_lanes_right(Pu, N);
+            Lanes3 Np = {N.x * pv.w + (a.x * Fu + c.x * Fv) * sigma, N.y * pv.w + (a.y * Fu + c.y * Fv) * sigma,
                          N.z * pv.w + (a.z * Fu + c.z * Fv) * sigma};
-            n = unit3x8(Np);
+            n = unit3_lanes(Np);
         }
 #endif
 #ifdef LIGHT_POINT
         /* unit vector toward a point light at each lane's surface point (light.xyz: its
          * position relative to the mesh centre); a light on the surface gives no light */
-        Vec3x8 P = interp3x8(pos[f.x], pos[f.y], pos[f.z], b);
-        Vec3x8 d = {light.x - P.x, light.y - P.y, light.z - P.z};
-        float8 len2 = dot3x8(d, d);
-        float8 inv = 1.0f / sqrt8(len2);
-        int8 lit = len2 > 0.0f;
-        Vec3x8 L = {lit ? d.x * inv : 0.0f, lit ? d.y * inv : 0.0f, lit ? d.z * inv : 0.0f};
+        Lanes3 P = interp3_lanes(pos[f.x], pos[f.y], pos[f.z], b);
+        Lanes3 d = {light.x - P.x, light.y - P.y, light.z - P.z};
+        lanef len2 = dot3_lanes(d, d);
+        lanef inv = 1.0f / sqrt_lanes(len2);
+        lanei lit = len2 > 0.0f;
+        Lanes3 L = {lit ? d.x * inv : 0.0f, lit ? d.y * inv : 0.0f, lit ? d.z * inv : 0.0f};
 #else
-        Vec3x8 L = {light.x, light.y, light.z};
+        Lanes3 L = {light.x, light.y, light.z};
 #endif
-        value = lanes ? shade_value8(dot3x8(n, L) * side, albedo, ambient, intensity) : value;
+        value = lanes ? shade_value_lanes(dot3_lanes(n, L) * side, albedo, ambient, intensity) : value;
     }
     run_store(out, &run, value, weight);
 }
