@@ -210,8 +210,6 @@ typedef uint8 laneu;
 #define FROM_ARRAY(T, a, FIELD) \
     (T)(a[0] FIELD, a[1] FIELD, a[2] FIELD, a[3] FIELD, a[4] FIELD, a[5] FIELD, a[6] FIELD, a[7] FIELD)
 #define TO_ARRAY(v) {v.s0, v.s1, v.s2, v.s3, v.s4, v.s5, v.s6, v.s7}
-#define LANE_OFFSETS(i, off) {i.s0 + (off), i.s1 + (off), i.s2 + (off), i.s3 + (off), \
-                              i.s4 + (off), i.s5 + (off), i.s6 + (off), i.s7 + (off)}
 #ifdef CHECKER
 #define FLOOR_LANES(x) floor(x)
 #define TO_INT_LANES(x) convert_int8(x)
@@ -230,7 +228,6 @@ typedef uint laneu;
 #define LANES_OR(b) (b)
 #define FROM_ARRAY(T, a, FIELD) ((T)(a[0] FIELD))
 #define TO_ARRAY(v) {v}
-#define LANE_OFFSETS(i, off) {(i) + (off)}
 #define FLOOR_LANES(x) FLOOR(x)
 #define TO_INT_LANES(x) ((int)(x))
 #define TO_FLOAT_LANES(x) ((float)(x))
@@ -339,38 +336,63 @@ inline Lanes3 unit3_lanes(Lanes3 a) {
 #endif
 
 /* The bilinear fetch of DEFINE_SAMPLE_BILINEAR, lane by lane: the weights in lanes, each
- * tap one load per lane (of a float, float2 or float4 texel), the taps' components
- * gathered into lanes. Returns every component the texel has (the rest 0). */
+ * tap one load per lane (of a float, float2 or float4 texel), then the taps' components
+ * transposed into lanes. Returns every component the texel has (the rest 0). */
 typedef struct {
     lanef x, y, z, w;
 } Lanes4;
 
-#define DEFINE_SAMPLE_BILINEAR_LANES(NAME, T, X, Y, Z, W_)                                           \
+/* Components of RUN texels, in lanes. With 8 lanes the transposes are written as the
+ * even/odd shuffles they are (one shuffle per 8 values), not as 8 extracts each. */
+inline Lanes4 lanes_of_float(const float *t) {
+    Lanes4 r = {FROM_ARRAY(lanef, t, ), 0.0f, 0.0f, 0.0f};
+    return r;
+}
+inline Lanes4 lanes_of_float2(const float2 *t) {
+#if LANES == 8
+    float8 a = (float8)(t[0], t[1], t[2], t[3]), b = (float8)(t[4], t[5], t[6], t[7]);
+    Lanes4 r = {(float8)(a.even, b.even), (float8)(a.odd, b.odd), 0.0f, 0.0f};
+#else
+    Lanes4 r = {t[0].x, t[0].y, 0.0f, 0.0f};
+#endif
+    return r;
+}
+inline Lanes4 lanes_of_float4(const float4 *t) {
+#if LANES == 8
+    float16 a = (float16)(t[0], t[1], t[2], t[3]), b = (float16)(t[4], t[5], t[6], t[7]);
+    float8 ae = a.even, ao = a.odd, be = b.even, bo = b.odd; /* (x, z) and (y, w) interleaved */
+    Lanes4 r = {(float8)(ae.even, be.even), (float8)(ao.even, bo.even), (float8)(ae.odd, be.odd),
+                (float8)(ao.odd, bo.odd)};
+#else
+    Lanes4 r = {t[0].x, t[0].y, t[0].z, t[0].w};
+#endif
+    return r;
+}
+
+#define LERP2D_LANES(c) ((a.c * (1.0f - fx) + b.c * fx) * (1.0f - fy) + (d.c * (1.0f - fx) + e.c * fx) * fy)
+#define DEFINE_SAMPLE_BILINEAR_LANES(NAME, T)                                                        \
     inline Lanes4 NAME(__global const T *tex, int W, int H, lanef u, lanef v) {                      \
         TEXEL_POSITION_LANES(u, v, W, H, x, y)                                                       \
         lanef x0f = FLOOR_LANES(x), y0f = FLOOR_LANES(y);                                            \
         lanef fx = x - x0f, fy = y - y0f;                                                            \
         int stride = W + 2 * TEX_PAD;                                                                \
         lanei i = (TO_INT_LANES(y0f) + TEX_PAD) * stride + TO_INT_LANES(x0f) + TEX_PAD;              \
-        int i00[RUN] = LANE_OFFSETS(i, 0), i01[RUN] = LANE_OFFSETS(i, 1);                            \
-        int i10[RUN] = LANE_OFFSETS(i, stride), i11[RUN] = LANE_OFFSETS(i, stride + 1);              \
+        int at[RUN] = TO_ARRAY(i);                                                                   \
+        __global const T *below = tex + stride; /* the taps' second row */                          \
         T t00[RUN], t01[RUN], t10[RUN], t11[RUN];                                                    \
         for (int k = 0; k < RUN; ++k) {                                                              \
-            t00[k] = tex[i00[k]];                                                                    \
-            t01[k] = tex[i01[k]];                                                                    \
-            t10[k] = tex[i10[k]];                                                                    \
-            t11[k] = tex[i11[k]];                                                                    \
+            t00[k] = tex[at[k]];                                                                     \
+            t01[k] = tex[at[k] + 1];                                                                 \
+            t10[k] = below[at[k]];                                                                   \
+            t11[k] = below[at[k] + 1];                                                               \
         }                                                                                            \
-        Lanes4 r = {X, Y, Z, W_};                                                                    \
+        Lanes4 a = lanes_of_##T(t00), b = lanes_of_##T(t01), d = lanes_of_##T(t10), e = lanes_of_##T(t11); \
+        Lanes4 r = {LERP2D_LANES(x), LERP2D_LANES(y), LERP2D_LANES(z), LERP2D_LANES(w)};             \
         return r;                                                                                    \
     }
-#define LERP2D_LANES(c)                                                                            \
-    ((FROM_ARRAY(lanef, t00, c) * (1.0f - fx) + FROM_ARRAY(lanef, t01, c) * fx) * (1.0f - fy) +    \
-     (FROM_ARRAY(lanef, t10, c) * (1.0f - fx) + FROM_ARRAY(lanef, t11, c) * fx) * fy)
-DEFINE_SAMPLE_BILINEAR_LANES(sample_bilinear_lanes, float, LERP2D_LANES(), 0.0f, 0.0f, 0.0f)
-DEFINE_SAMPLE_BILINEAR_LANES(sample_bilinear2_lanes, float2, LERP2D_LANES(.x), LERP2D_LANES(.y), 0.0f, 0.0f)
-DEFINE_SAMPLE_BILINEAR_LANES(sample_bilinear4_lanes, float4, LERP2D_LANES(.x), LERP2D_LANES(.y), LERP2D_LANES(.z),
-                             LERP2D_LANES(.w))
+DEFINE_SAMPLE_BILINEAR_LANES(sample_bilinear_lanes, float)
+DEFINE_SAMPLE_BILINEAR_LANES(sample_bilinear2_lanes, float2)
+DEFINE_SAMPLE_BILINEAR_LANES(sample_bilinear4_lanes, float4)
 
 inline lanef shade_value_lanes(lanef ndotl, float albedo, float ambient, float intensity) {
     return CLAMPF(albedo * (ambient + intensity * MAXF(0.0f, ndotl)), 0.0f, 1.0f);
