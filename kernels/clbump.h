@@ -16,9 +16,15 @@
 #ifdef CHECKER
 #define SQRT(x) sqrt(x)
 #define FLOOR(x) floor(x)
+#define FLOOR8(x) floor(x)
+#define TO_INT8(x) convert_int8(x)
+#define TO_FLOAT8(x) convert_float8(x)
 #else
 #define SQRT(x) __builtin_sqrtf(x)
 #define FLOOR(x) __builtin_floorf(x)
+#define FLOOR8(x) __builtin_elementwise_floor(x) /* float8 floor, inline (the builtin is a call) */
+#define TO_INT8(x) __builtin_convertvector((x), int8) /* truncation, like (int) on each lane */
+#define TO_FLOAT8(x) __builtin_convertvector((x), float8)
 #endif
 
 #define MINF(a, b) ((a) < (b) ? (a) : (b))
@@ -210,15 +216,9 @@ typedef uint8 laneu;
 #define FROM_ARRAY(T, a, FIELD) \
     (T)(a[0] FIELD, a[1] FIELD, a[2] FIELD, a[3] FIELD, a[4] FIELD, a[5] FIELD, a[6] FIELD, a[7] FIELD)
 #define TO_ARRAY(v) {v.s0, v.s1, v.s2, v.s3, v.s4, v.s5, v.s6, v.s7}
-#ifdef CHECKER
-#define FLOOR_LANES(x) floor(x)
-#define TO_INT_LANES(x) convert_int8(x)
-#define TO_FLOAT_LANES(x) convert_float8(x)
-#else
-#define FLOOR_LANES(x) __builtin_elementwise_floor(x) /* inline (the builtin floor is a call) */
-#define TO_INT_LANES(x) __builtin_convertvector((x), int8) /* truncation, like (int) on each lane */
-#define TO_FLOAT_LANES(x) __builtin_convertvector((x), float8)
-#endif
+#define FLOOR_LANES(x) FLOOR8(x)
+#define TO_INT_LANES(x) TO_INT8(x)
+#define TO_FLOAT_LANES(x) TO_FLOAT8(x)
 #elif LANES == 1
 typedef float lanef;
 typedef int lanei;

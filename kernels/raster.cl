@@ -223,6 +223,12 @@ __kernel void bin_fill(__global const float4 *bbox, __global const float4 *edges
         }
 }
 
+/* One work-item per tile, the tile's rows in float8 lanes (PoCL does not vectorise
+ * across work-items here either): per binned triangle and row, the same edge values,
+ * 1/w and tests as sample_key, lane by lane (the terms that do not change along a row
+ * computed once per triangle; the sums in the same order, so the same bits). The
+ * nearest key per sample is kept as its two halves, (~bits(1/w), triangle), compared
+ * lexicographically like the 64-bit key. */
 __kernel void raster_tiles(__global const float4 *edges, __global const float4 *local_edges,
                            __global const float4 *depth_planes, __global const int *tile_offsets,
                            __global const uint *bins, int capacity, int width, int height, int tiles_x, int n_tiles,
@@ -232,21 +238,37 @@ __kernel void raster_tiles(__global const float4 *edges, __global const float4 *
     int x0 = (tile % tiles_x) * TILE, y0 = (tile / tiles_x) * TILE;
     int begin = tile_offsets[tile], end = tile_offsets[tile + 1];
     end = end < capacity ? end : capacity;
-    ulong best[TILE * TILE];
-    for (int k = 0; k < TILE * TILE; ++k) best[k] = NO_TRIANGLE;
+    uint8 depth[TILE], tri[TILE]; /* NO_TRIANGLE's halves where nothing was hit */
+    for (int r = 0; r < TILE; ++r) depth[r] = tri[r] = (uint8)(0xffffffffu);
+    float8 px = TO_FLOAT8(x0 + (int8)(0, 1, 2, 3, 4, 5, 6, 7)) + ox;
     for (int j = begin; j < end; ++j) {
         uint t = bins[j];
         float4 e0 = edges[3 * t], e1 = edges[3 * t + 1], e2 = edges[3 * t + 2], q = depth_planes[t];
         float qx = local_edges[3 * t].w, qy = local_edges[3 * t + 1].w;
-        for (int k = 0; k < TILE * TILE; ++k) { /* the vectorised loop */
-            float px = (float)(x0 + (k % TILE)) + ox, py = (float)(y0 + k / TILE) + oy;
-            ulong key = sample_key(e0, e1, e2, q, qx, qy, px, py, inv_near, t);
-            best[k] = key < best[k] ? key : best[k];
+        /* inside_edge's top-left rule, decided per edge: E >= 0 on a top or left edge, else E > 0 */
+        bool tl0 = e0.x > 0.0f || (e0.x == 0.0f && e0.y > 0.0f), tl1 = e1.x > 0.0f || (e1.x == 0.0f && e1.y > 0.0f),
+             tl2 = e2.x > 0.0f || (e2.x == 0.0f && e2.y > 0.0f);
+        float8 a0 = e0.x * px, a1 = e1.x * px, a2 = e2.x * px, aw = q.x * (px - qx);
+        for (int r = 0; r < TILE; ++r) {
+            float py = (float)(y0 + r) + oy;
+            float8 E0 = (a0 + e0.y * py) + e0.z, E1 = (a1 + e1.y * py) + e1.z, E2 = (a2 + e2.y * py) + e2.z;
+            float8 inv_w = (aw + q.y * (py - qy)) + q.z;
+            int8 in = (tl0 ? E0 >= 0.0f : E0 > 0.0f) & (tl1 ? E1 >= 0.0f : E1 > 0.0f) &
+                      (tl2 ? E2 >= 0.0f : E2 > 0.0f) & (inv_w > 0.0f) & (inv_w <= inv_near);
+            uint8 d = ~as_uint8(inv_w);
+            int8 nearer = in & ((d < depth[r]) | ((d == depth[r]) & ((uint8)(t) < tri[r])));
+            depth[r] = nearer ? d : depth[r];
+            tri[r] = nearer ? (uint8)(t) : tri[r];
         }
     }
-    for (int k = 0; k < TILE * TILE; ++k) {
-        int c = x0 + k % TILE, r = y0 + k / TILE;
-        if (c < width && r < height) vis[r * width + c] = best[k];
+    for (int r = 0; r < TILE; ++r) {
+        uint dr[TILE] = {depth[r].s0, depth[r].s1, depth[r].s2, depth[r].s3, depth[r].s4, depth[r].s5, depth[r].s6,
+                         depth[r].s7};
+        uint tr[TILE] = {tri[r].s0, tri[r].s1, tri[r].s2, tri[r].s3, tri[r].s4, tri[r].s5, tri[r].s6, tri[r].s7};
+        for (int k = 0; k < TILE; ++k) {
+            int c = x0 + k, row = y0 + r;
+            if (c < width && row < height) vis[row * width + c] = ((ulong)dr[k] << 32) | (ulong)tr[k];
+        }
     }
 }
 
