@@ -49,15 +49,19 @@ MODEL = {
     # ~22 operations), the triangle's 64 B (1 B per sample); rasterize_small the same
     # per sample of a small triangle's box; per pixel an 8 B key out (not counted)
     "rasterize": ("tested samples", 1, 22),
-    # emboss_fused, per covered pixel: key 8, corners 16, local edges 48, uvs 24,
-    # shifts 48, flag 16, 8 height taps 32 = 192 B; ~100 operations; 4 B out per pixel
-    "passes (fused)": ("covered pixels", 196, 100),
-    # shade_blinn: key 8, corners 16, local edges 48, uvs 24, normals 48, P_u and P_v
-    # 32, 4 difference taps 32 = 208 B; ~125 operations
-    "shade:blinn": ("covered pixels", 212, 125),
-    # shade_normalmap: key 8, corners 16, local edges 48, uvs 24, lights 48, flag 16,
-    # 4 normal-map taps 64 = 224 B; ~95 operations
-    "shade:normalmap": ("covered pixels", 228, 95),
+    # The shading passes, per covered pixel: its key 8 B in, 4 B out, its texture taps,
+    # plus the triangle's data once per (run, triangle) visit (shading_visits: once per
+    # pixel with LANES=1, once per distinct triangle of an 8-pixel run with LANES=8).
+    # Entries: (unit, bytes per pixel, bytes per visit, operations per pixel).
+    # emboss_fused: 8 height taps 32 B; visit: corners 16, local edges 48, uvs 24,
+    # shifts 48 = 136 B; ~100 operations
+    "passes (fused)": ("covered pixels", 44, 136, 100),
+    # shade_blinn: 4 difference taps 32 B; visit: corners 16, local edges 48, uvs 24,
+    # normals 48, positions 48 (the fallback normal), P_u and P_v 32 = 216 B; ~125 operations
+    "shade:blinn": ("covered pixels", 44, 216, 125),
+    # shade_normalmap: 4 normal-map taps 64 B; visit: corners 16, local edges 48, uvs 24,
+    # lights 48 = 136 B; ~95 operations
+    "shade:normalmap": ("covered pixels", 76, 136, 95),
     # the image, read from the device buffer and written into numpy
     "readback": ("pixels", 8, 0),
 }
@@ -104,6 +108,19 @@ def small_box_samples(renderer, scene, mesh) -> int:
     return int(np.sum(np.ceil(w[small]) * np.ceil(h[small])))
 
 
+def shading_visits(ids: np.ndarray, lanes: int) -> int:
+    """(run, triangle) pairs the shading kernels load a triangle's data for: one per
+    covered pixel with one lane, one per distinct triangle of each 8-pixel run with eight."""
+    if lanes == 1:
+        return int(np.sum(ids >= 0))
+    h, w = ids.shape
+    runs = np.full((h, -(-w // lanes) * lanes), -1, np.int64)
+    runs[:, :w] = ids
+    runs = np.sort(runs.reshape(-1, lanes), axis=1)
+    distinct = (runs[:, 1:] != runs[:, :-1]) & (runs[:, 1:] >= 0)
+    return int(np.sum(distinct) + np.sum(runs[:, 0] >= 0))
+
+
 def stage_items(stage, method, report, covered, n_tiles, small_samples=0):
     if stage == "setup":
         return report.triangles
@@ -144,7 +161,11 @@ def main(argv=None):
                 a = 2 * np.pi * k / args.frames
                 img, rep = renderer.render(sc.with_(to_light=(np.cos(a), np.sin(a), 1.0)), mesh=mesh)
                 stages.append(rep.stage_ms)
-            covered = int(np.sum(renderer.triangle_ids(sc, mesh=mesh) >= 0))
+            ids = renderer.triangle_ids(sc, mesh=mesh)
+            covered = int(np.sum(ids >= 0))
+            dm = renderer.device_mesh(mesh, False) if mesh is not None else renderer.mesh_for(sc, False)
+            lanes = renderer.frame_for(dm, sc.camera.width, sc.camera.height).lanes
+            visits = shading_visits(ids, lanes)
             small = small_box_samples(renderer, sc, mesh)
             n_tiles = -(-sc.camera.width // 8) * -(-sc.camera.height // 8)
             for stage in stages[0]:
@@ -156,9 +177,15 @@ def main(argv=None):
                 if key not in MODEL or items is None:
                     print(f"| {name} | {method} | {stage} | {ms:.2f} | | | | | |")
                     continue
-                _, b, f = MODEL[key]
-                mb, mflop = items * b / 1e6, items * f / 1e6
-                floor = max(items * b / bandwidth, items * f / rate) * 1e3
+                if len(MODEL[key]) == 4:  # a shading pass: per pixel, and per triangle visit
+                    _, b_pixel, b_visit, f = MODEL[key]
+                    nbytes = items * b_pixel + visits * b_visit * report.samples ** 2
+                    stage = f"{stage} ({lanes} lane{'s' if lanes > 1 else ''})"
+                else:
+                    _, b, f = MODEL[key]
+                    nbytes = items * b
+                mb, mflop = nbytes / 1e6, items * f / 1e6
+                floor = max(nbytes / bandwidth, items * f / rate) * 1e3
                 print(f"| {name} | {method} | {stage} | {ms:.2f} | {items} | {mb:.1f} | {mflop:.1f} | "
                       f"{floor:.2f} | {ms / floor:.1f} |")
 

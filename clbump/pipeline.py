@@ -268,8 +268,8 @@ class HeightTexture:
     def differences(self, wrap: str):
         """Central differences of h one texel apart, scaled to derivatives, padded:
         (H + 2 TEX_PAD, W + 2 TEX_PAD, 2) float32 of ((h[i+1] - h[i-1]) W/2, (h[j-1] - h[j+1]) H/2),
-        computed in float64 from h padded by the wrap mode, pads included (clbump.h:
-        height_gradient_fast)."""
+        computed in float64 from h padded by the wrap mode, pads included (why this is the
+        contract's gradient: shade.cl)."""
         key = ("diff", wrap)
         buf = self._padded.get(key)
         if buf is None:

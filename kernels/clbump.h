@@ -39,12 +39,6 @@ inline float3 cross3(float3 a, float3 b) {
     return (float3)(a.y * b.z - a.z * b.y, a.z * b.x - a.x * b.z, a.x * b.y - a.y * b.x);
 }
 
-/* Unit vector; a zero vector stays zero (callers fall back before it matters). */
-inline float3 unit3(float3 a) {
-    float len2 = dot3(a, a);
-    return len2 > 0.0f ? a * (1.0f / SQRT(len2)) : a;
-}
-
 /* ---- accumulation buffer (glAccum's operations, see accum.cl) ------------- */
 
 /* acc[i] += v with a compare-and-swap loop: PoCL has no float atomics
@@ -98,8 +92,9 @@ inline float2 texel_position(float2 uv, int W, int H) {
 #endif
 }
 
-/* Bilinear value at (u, v) of a padded texture of T: float (the height map), float2
- * (its difference texture), float4 (a derived normal map). One definition for the three. */
+/* Bilinear value at (u, v) of a padded texture of T, one pixel: float (the height map),
+ * float4 (the derived normal map), for the separate emboss passes (the shading kernels
+ * use the lane-wise fetch below, which does the same operations). */
 #define DEFINE_SAMPLE_BILINEAR(NAME, T)                                         \
     inline T NAME(__global const T *tex, int W, int H, float2 uv) {             \
         float2 t = texel_position(uv, W, H);                                    \
@@ -112,18 +107,7 @@ inline float2 texel_position(float2 uv, int W, int H) {
         return top * (1.0f - fy) + bot * fy;                                    \
     }
 DEFINE_SAMPLE_BILINEAR(sample_bilinear, float)
-DEFINE_SAMPLE_BILINEAR(sample_bilinear2, float2)
 DEFINE_SAMPLE_BILINEAR(sample_bilinear4, float4)
-
-/* (dh/du, dh/dv) from the height-difference texture D (pipeline.HeightTexture.differences):
- * D[j][i] = ((h[j][i+1] - h[j][i-1]) W / 2, (h[j-1][i] - h[j+1][i]) H / 2). The bilinear
- * height at x + 1 and at x - 1 has the same weights on shifted texels, so the contract's
- * central difference h(u + 1/W) - h(u - 1/W) (times W/2) IS the bilinear of D at (u, v):
- * 4 taps instead of 12, the same function (float32 rounding apart). float32 is enough: h
- * is 16-bit at most, and the differences of texels one apart lose nothing beyond that. */
-inline float2 height_gradient_fast(__global const float2 *diff, int W, int H, float2 uv) {
-    return sample_bilinear2(diff, W, H, uv);
-}
 
 /* ---- visibility buffer -> barycentrics ------------------------------------ */
 
@@ -261,35 +245,44 @@ inline bool run_at(__global const ulong *vis, int width, int height, Run *run) {
     return true;
 }
 
-/* The next triangle of the run and its lanes (a mask: nonzero in them); false when
- * every covered pixel is shaded. */
-inline bool run_next(Run *run, uint *t, lanei *lanes) {
-    if (!run->todo) return false;
-    int k = 0;
-    while (!(run->todo & (1 << k))) ++k;
-    *t = run->tri[k];
-    lanei mine = (run->tri_lanes == (laneu)(*t)) & ((run->todo & LANE_BITS) != 0);
-    lanei bits = mine & LANE_BITS;
-    run->todo &= ~LANES_OR(bits);
-    *lanes = mine;
-    return true;
-}
-
-/* Perspective-correct barycentrics of triangle t at the run's samples (edge_values
- * and barycentrics above, lane by lane); 0 in the lanes that are not t's. */
+/* Perspective-correct barycentrics of one triangle at a run's samples. */
 typedef struct {
     lanef x, y, z;
 } Bary;
 
-inline Bary run_barycentrics(__global const float4 *local_edges, uint t, const Run *run, float ox, float oy,
-                             lanei lanes) {
+/* The visible surface of a run, one triangle at a time (Hit, in lanes). */
+typedef struct {
+    uint t;      /* triangle index */
+    int4 f;      /* its vertex indices; f.w = 1 where its UV area is (near) zero */
+    lanei lanes; /* the run's pixels it covers: nonzero in those lanes */
+    Bary b;      /* barycentrics there (edge_values and barycentrics, lane by lane); 0 elsewhere */
+    float side;  /* +1 front face, -1 back face */
+} RunHit;
+
+/* The next triangle of the run; false when every covered pixel is shaded. */
+inline bool run_next(Run *run, __global const float4 *local_edges, __global const int4 *faces, float ox, float oy,
+                     RunHit *hit) {
+    if (!run->todo) return false;
+    int k = 0;
+    while (!(run->todo & (1 << k))) ++k;
+    uint t = run->tri[k];
+    lanei mine = (run->tri_lanes == (laneu)(t)) & ((run->todo & LANE_BITS) != 0);
+    lanei bits = mine & LANE_BITS;
+    run->todo &= ~LANES_OR(bits);
+
     float4 e0 = local_edges[3 * t], e1 = local_edges[3 * t + 1], e2 = local_edges[3 * t + 2];
     lanef px = (TO_FLOAT_LANES(run->c0 + LANE_INDEX) + ox) - e0.w;
     float py = ((float)run->r + oy) - e1.w;
     lanef E0 = e0.x * px + e0.y * py + e0.z, E1 = e1.x * px + e1.y * py + e1.z, E2 = e2.x * px + e2.y * py + e2.z;
     lanef inv = 1.0f / (E0 + E1 + E2);
-    Bary b = {lanes ? E0 * inv : 0.0f, lanes ? E1 * inv : 0.0f, lanes ? E2 * inv : 0.0f};
-    return b;
+    hit->t = t;
+    hit->f = faces[t];
+    hit->lanes = mine;
+    hit->b.x = mine ? E0 * inv : 0.0f;
+    hit->b.y = mine ? E1 * inv : 0.0f;
+    hit->b.z = mine ? E2 * inv : 0.0f;
+    hit->side = e2.w; /* the facing, kept with the local edges by setup */
+    return true;
 }
 
 /* a0 b.x + a1 b.y + a2 b.z of one component of three corners (INTERP, lane by lane) */
@@ -315,7 +308,7 @@ inline lanef sqrt_lanes(lanef x) {
 #endif
 }
 
-/* unit3, lane by lane: a zero vector stays zero */
+/* Unit vectors, lane by lane; a zero vector stays zero (callers fall back before it matters). */
 inline Lanes3 unit3_lanes(Lanes3 a) {
     lanef len2 = dot3_lanes(a, a);
     lanef inv = 1.0f / sqrt_lanes(len2);

@@ -19,7 +19,7 @@
  * cancel to the bump term; the accumulator keeps ~1e-7 of that, far below the 8-bit
  * output's 4e-3 (the seed's glAccum buffer had 16 bits).
  *
- * Options: -DWRAP_CLAMP, -DOUT_ACCUM (supersampling), as in shade.cl.
+ * Options: -DWRAP_CLAMP, -DOUT_ACCUM (supersampling), -DLANES (emboss_fused), as in shade.cl.
  */
 #include "clbump.h"
 
@@ -101,10 +101,10 @@ __kernel void emboss_normalize(EMBOSS_ARGS, __global const float4 *normal_map, i
     acc[i] = acc[i] * pass_normalize(hit, uvs, normal_map, hw, hh);
 }
 
-/* All passes in one kernel, the accumulator in a register, eight pixels at a time (the
- * runs of clbump.h): the same loads, adds and multiply as the separate passes, in the
+/* All passes in one kernel, the accumulator in a register, a run of pixels at a time
+ * (clbump.h, -DLANES): the same loads, adds and multiply as the separate passes, in the
  * same order, lane by lane, so the same bits; what it saves is three trips through the
- * visibility buffer, the compare-and-swap loops, and (the lanes) most instructions.
+ * visibility buffer, the compare-and-swap loops, and (with 8 lanes) most instructions.
  * -DBUMP: passes 1 and 2 (a height map and scale != 0); -DNORMALIZE: pass 4. */
 __kernel void emboss_fused(EMBOSS_ARGS, __global const float4 *shifts,
                            __global const float *hmap, __global const float4 *normal_map, int hw, int hh,
@@ -113,33 +113,28 @@ __kernel void emboss_fused(EMBOSS_ARGS, __global const float4 *shifts,
     Run run;
     if (!run_at(vis, width, height, &run)) return;
     lanef value = background;
-    uint t;
-    lanei lanes;
-    while (run_next(&run, &t, &lanes)) {
-        int4 f = faces[t];
-        Bary b = run_barycentrics(local_edges, t, &run, ox, oy, lanes);
-        float side = local_edges[3 * t + 2].w;
-        float4 s0 = shifts[f.x], s1 = shifts[f.y], s2 = shifts[f.z];
+    RunHit hit;
+    while (run_next(&run, local_edges, faces, ox, oy, &hit)) {
+        float4 s0 = shifts[hit.f.x], s1 = shifts[hit.f.y], s2 = shifts[hit.f.z];
         lanef acc = 0.0f, u = 0.0f, v = 0.0f;
 #ifdef BUMP
-        bool bump = f.w == 0; /* has_bump */
+        bool bump = hit.f.w == 0; /* has_bump */
         if (bump) {
-            float2 uv0 = uvs[f.x], uv1 = uvs[f.y], uv2 = uvs[f.z];
-            u = interp_lanes(uv0.x, uv1.x, uv2.x, b);
-            v = interp_lanes(uv0.y, uv1.y, uv2.y, b);
-            acc = side * weight * sample_bilinear_lanes(hmap, hw, hh, u, v).x;                   /* GL_LOAD */
-            float2 d0 = s0.z * side > 0.0f ? s0.xy : (float2)(0.0f, 0.0f); /* visible_shift */
-            float2 d1 = s1.z * side > 0.0f ? s1.xy : (float2)(0.0f, 0.0f);
-            float2 d2 = s2.z * side > 0.0f ? s2.xy : (float2)(0.0f, 0.0f);
-            lanef su = interp_lanes(d0.x, d1.x, d2.x, b), sv = interp_lanes(d0.y, d1.y, d2.y, b);
-            acc = acc + side * -weight * sample_bilinear_lanes(hmap, hw, hh, u + su, v + sv).x; /* GL_ACCUM */
+            float2 uv0 = uvs[hit.f.x], uv1 = uvs[hit.f.y], uv2 = uvs[hit.f.z];
+            u = interp_lanes(uv0.x, uv1.x, uv2.x, hit.b);
+            v = interp_lanes(uv0.y, uv1.y, uv2.y, hit.b);
+            acc = hit.side * weight * sample_bilinear_lanes(hmap, hw, hh, u, v).x;                  /* GL_LOAD */
+            float2 d0 = visible_shift(shifts, hit.f.x, hit.side), d1 = visible_shift(shifts, hit.f.y, hit.side),
+                   d2 = visible_shift(shifts, hit.f.z, hit.side);
+            lanef su = interp_lanes(d0.x, d1.x, d2.x, hit.b), sv = interp_lanes(d0.y, d1.y, d2.y, hit.b);
+            acc = acc + hit.side * -weight * sample_bilinear_lanes(hmap, hw, hh, u + su, v + sv).x; /* GL_ACCUM */
         }
 #endif
-        acc = acc + side * interp_lanes(s0.z, s1.z, s2.z, b);                                  /* GL_ACCUM */
+        acc = acc + hit.side * interp_lanes(s0.z, s1.z, s2.z, hit.b);                               /* GL_ACCUM */
 #if defined(BUMP) && defined(NORMALIZE)
-        if (bump) acc = acc * sample_bilinear4_lanes(normal_map, hw, hh, u, v).w;               /* GL_MULT */
+        if (bump) acc = acc * sample_bilinear4_lanes(normal_map, hw, hh, u, v).w;                   /* GL_MULT */
 #endif
-        value = lanes ? shade_value_lanes(acc, albedo, ambient, intensity) : value;           /* GL_RETURN */
+        value = hit.lanes ? shade_value_lanes(acc, albedo, ambient, intensity) : value;             /* GL_RETURN */
     }
     run_store(out, &run, value, out_weight);
 }

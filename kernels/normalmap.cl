@@ -9,7 +9,7 @@
  * there are (h[x+1] - h[x-1]) W / 2 exactly.
  *
  * shade_normalmap is the one pass: the interpolated tangent-space light, normalised,
- * dotted with the fetched (bilinear, renormalised) normal.
+ * dotted with the fetched (bilinear, renormalised) normal; -DLANES as in shade.cl.
  */
 #include "clbump.h"
 
@@ -33,25 +33,21 @@ __kernel void shade_normalmap(__global const ulong *vis, __global const float4 *
                               __global const float4 *lights, __global const float4 *normal_map, int hw, int hh,
                               int width, int height, float ox, float oy, float albedo, float ambient,
                               float intensity, float background, float weight, __global float *out) {
-    Run run; /* eight pixels at a time (clbump.h) */
+    Run run; /* LANES pixels of a row at a time (clbump.h) */
     if (!run_at(vis, width, height, &run)) return;
     lanef value = background;
-    uint t;
-    lanei lanes;
-    while (run_next(&run, &t, &lanes)) {
-        int4 f = faces[t];
-        Bary b = run_barycentrics(local_edges, t, &run, ox, oy, lanes);
-        float side = local_edges[3 * t + 2].w;
-        Lanes3 L = unit3_lanes(interp3_lanes(lights[f.x], lights[f.y], lights[f.z], b));
+    RunHit hit;
+    while (run_next(&run, local_edges, faces, ox, oy, &hit)) {
+        Lanes3 L = unit3_lanes(interp3_lanes(lights[hit.f.x], lights[hit.f.y], lights[hit.f.z], hit.b));
         Lanes3 n = {0.0f, 0.0f, 1.0f};
-        if (f.w == 0) { /* UV-degenerate triangles: no P_u, P_v, so no bump (n = N, as blinn) */
-            float2 uv0 = uvs[f.x], uv1 = uvs[f.y], uv2 = uvs[f.z];
-            Lanes4 m = sample_bilinear4_lanes(normal_map, hw, hh, interp_lanes(uv0.x, uv1.x, uv2.x, b),
-                                          interp_lanes(uv0.y, uv1.y, uv2.y, b));
+        if (hit.f.w == 0) { /* UV-degenerate triangles: no P_u, P_v, so no bump (n = N, as blinn) */
+            float2 uv0 = uvs[hit.f.x], uv1 = uvs[hit.f.y], uv2 = uvs[hit.f.z];
+            Lanes4 m = sample_bilinear4_lanes(normal_map, hw, hh, interp_lanes(uv0.x, uv1.x, uv2.x, hit.b),
+                                              interp_lanes(uv0.y, uv1.y, uv2.y, hit.b));
             Lanes3 mn = {m.x, m.y, m.z};
             n = unit3_lanes(mn);
         }
-        value = lanes ? shade_value_lanes(dot3_lanes(n, L) * side, albedo, ambient, intensity) : value;
+        value = hit.lanes ? shade_value_lanes(dot3_lanes(n, L) * hit.side, albedo, ambient, intensity) : value;
     }
     run_store(out, &run, value, weight);
 }

@@ -2,11 +2,12 @@
  *
  * Options: -DHAS_BUMP (a height map; without it plain Lambert of N^),
  * -DLIGHT_POINT (else directional), -DWRAP_CLAMP (else repeat),
- * -DOUT_ACCUM (supersampling: add value / k^2 into an accumulation buffer).
+ * -DOUT_ACCUM (supersampling: add value / k^2 into an accumulation buffer),
+ * -DLANES=8 or 1 (pixels per work-item, clbump.h "runs").
  */
 #include "clbump.h"
 
-/* The triangle's unit geometric normal (for shading_normal's fallback; never NaN). */
+/* The triangle's unit geometric normal (shading_normal_lanes' fallback; never NaN). */
 inline float3 geometric_normal(__global const float4 *pos, int4 f) {
     float3 g = cross3(pos[f.y].xyz - pos[f.x].xyz, pos[f.z].xyz - pos[f.x].xyz);
     float g2 = dot3(g, g);
@@ -40,24 +41,27 @@ __kernel void shade_blinn(__global const ulong *vis, __global const float4 *loca
                           int hw, int hh, float bump_scale, int width, int height, float ox, float oy,
                           float4 light, float albedo, float ambient, float intensity, float background,
                           float weight, __global float *out) {
-    Run run; /* eight pixels at a time (clbump.h) */
+    Run run; /* LANES pixels of a row at a time (clbump.h) */
     if (!run_at(vis, width, height, &run)) return;
     lanef value = background;
-    uint t;
-    lanei lanes;
-    while (run_next(&run, &t, &lanes)) {
-        int4 f = faces[t];
-        Bary b = run_barycentrics(local_edges, t, &run, ox, oy, lanes);
-        float side = local_edges[3 * t + 2].w;
-        Lanes3 N = shading_normal_lanes(b, normals[f.x], normals[f.y], normals[f.z], geometric_normal(pos, f));
+    RunHit hit;
+    while (run_next(&run, local_edges, faces, ox, oy, &hit)) {
+        Lanes3 N = shading_normal_lanes(hit.b, normals[hit.f.x], normals[hit.f.y], normals[hit.f.z],
+                                        geometric_normal(pos, hit.f));
         Lanes3 n = N;
 #ifdef HAS_BUMP
-        if (f.w == 0) { /* P_u, P_v exist: the triangle's UV area is not (near) zero */
-            float4 pu = tri_pu[t], pv = tri_pv[t];
-            float2 uv0 = uvs[f.x], uv1 = uvs[f.y], uv2 = uvs[f.z];
-            Lanes4 D = sample_bilinear2_lanes(hdiff, hw, hh, interp_lanes(uv0.x, uv1.x, uv2.x, b),
-                                          interp_lanes(uv0.y, uv1.y, uv2.y, b)); /* height_gradient_fast */
-            lanef Fu = D.x * bump_scale, Fv = D.y * bump_scale;             /* (F_u, F_v) */
+        if (hit.f.w == 0) { /* P_u, P_v exist: the triangle's UV area is not (near) zero */
+            float4 pu = tri_pu[hit.t], pv = tri_pv[hit.t];
+            float2 uv0 = uvs[hit.f.x], uv1 = uvs[hit.f.y], uv2 = uvs[hit.f.z];
+            /* (dh/du, dh/dv) from the height-difference texture D (pipeline.HeightTexture.differences):
+             * D[j][i] = ((h[j][i+1] - h[j][i-1]) W / 2, (h[j-1][i] - h[j+1][i]) H / 2). The bilinear
+             * height at x + 1 and at x - 1 has the same weights on shifted texels, so the contract's
+             * central difference h(u + 1/W) - h(u - 1/W) (times W/2) IS the bilinear of D at (u, v):
+             * 4 taps instead of 12, the same function (float32 rounding apart). float32 is enough: h
+             * is 16-bit at most, and the differences of texels one apart lose nothing beyond that. */
+            Lanes4 D = sample_bilinear2_lanes(hdiff, hw, hh, interp_lanes(uv0.x, uv1.x, uv2.x, hit.b),
+                                              interp_lanes(uv0.y, uv1.y, uv2.y, hit.b));
+            lanef Fu = D.x * bump_scale, Fv = D.y * bump_scale; /* (F_u, F_v) */
             float3 Pu = pu.xyz, Pv = pv.xyz, PuxPv = cross3(Pu, Pv);
             Lanes3 puxpv = {PuxPv.x, PuxPv.y, PuxPv.z};
             lanef sigma = dot3_lanes(puxpv, N) < 0.0f ? -1.0f : 1.0f; /* -1 where UVs are mirrored */
@@ -73,7 +77,7 @@ __kernel void shade_blinn(__global const ulong *vis, __global const float4 *loca
 #ifdef LIGHT_POINT
         /* unit vector toward a point light at each lane's surface point (light.xyz: its
          * position relative to the mesh centre); a light on the surface gives no light */
-        Lanes3 P = interp3_lanes(pos[f.x], pos[f.y], pos[f.z], b);
+        Lanes3 P = interp3_lanes(pos[hit.f.x], pos[hit.f.y], pos[hit.f.z], hit.b);
         Lanes3 d = {light.x - P.x, light.y - P.y, light.z - P.z};
         lanef len2 = dot3_lanes(d, d);
         lanef inv = 1.0f / sqrt_lanes(len2);
@@ -82,7 +86,7 @@ __kernel void shade_blinn(__global const ulong *vis, __global const float4 *loca
 #else
         Lanes3 L = {light.x, light.y, light.z};
 #endif
-        value = lanes ? shade_value_lanes(dot3_lanes(n, L) * side, albedo, ambient, intensity) : value;
+        value = hit.lanes ? shade_value_lanes(dot3_lanes(n, L) * hit.side, albedo, ambient, intensity) : value;
     }
     run_store(out, &run, value, weight);
 }

@@ -127,3 +127,18 @@ def test_numpy_baseline_reuses_visibility_only_for_the_same_camera(numpy_baselin
         for k, light in enumerate(((1.0, 1.0, 1.0), (-0.6, 0.3, 1.0))):
             s = scene.with_(method=method, to_light=light, eye=(0.0, 0.2 * k, 4.0) if method == "emboss" else (0, 0, 4))
             assert np.array_equal(cached.render(s), fresh.render(s)), (method, light)
+
+
+def test_floors_count_a_triangle_visit_per_run_and_triangle():
+    """bench/floors.py charges a shading pass the triangle's data once per (8-pixel run,
+    triangle) with eight lanes, once per pixel with one."""
+    sys.path.insert(0, BENCH)
+    try:
+        import floors
+    finally:
+        sys.path.remove(BENCH)
+    ids = np.array([[0, 0, 0, 0, 0, 0, 0, 0, 1, 1, 2, 2, -1, -1, 3, 3, 5, 5],
+                    [-1] * 8 + [4] * 8 + [-1, 4]])
+    # row 0: {0}, {1, 2, 3}, {5} (a short run); row 1: {}, {4}, {4}
+    assert floors.shading_visits(ids, 8) == 1 + 3 + 1 + 0 + 1 + 1
+    assert floors.shading_visits(ids, 1) == int(np.sum(ids >= 0)) == 25
