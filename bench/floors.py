@@ -179,7 +179,7 @@ def main(argv=None):
                     continue
                 if len(MODEL[key]) == 4:  # a shading pass: per pixel, and per triangle visit
                     _, b_pixel, b_visit, f = MODEL[key]
-                    nbytes = items * b_pixel + visits * b_visit * report.samples ** 2
+                    nbytes = items * b_pixel + visits * b_visit * rep.samples ** 2
                     stage = f"{stage} ({lanes} lane{'s' if lanes > 1 else ''})"
                 else:
                     _, b, f = MODEL[key]
