@@ -263,12 +263,18 @@ typedef struct {
 inline bool run_next(Run *run, __global const float4 *local_edges, __global const int4 *faces, float ox, float oy,
                      RunHit *hit) {
     if (!run->todo) return false;
-    int k = 0;
+#if LANES == 1 /* one pixel, covered: its triangle, once (no loop left for the compiler to keep) */
+    uint t = run->tri[0];
+    lanei mine = 1;
+    run->todo = 0;
+#else
+    int k = 0; /* the first pixel not yet shaded */
     while (!(run->todo & (1 << k))) ++k;
     uint t = run->tri[k];
     lanei mine = (run->tri_lanes == (laneu)(t)) & ((run->todo & LANE_BITS) != 0);
     lanei bits = mine & LANE_BITS;
     run->todo &= ~LANES_OR(bits);
+#endif
 
     float4 e0 = local_edges[3 * t], e1 = local_edges[3 * t + 1], e2 = local_edges[3 * t + 2];
     lanef px = (TO_FLOAT_LANES(run->c0 + LANE_INDEX) + ox) - e0.w;
@@ -294,7 +300,12 @@ typedef struct {
 } Lanes3;
 
 inline Lanes3 interp3_lanes(float4 a0, float4 a1, float4 a2, Bary b) {
+#if LANES == 1 /* the same operations on a float4 at once */
+    float4 a = a0 * b.x + a1 * b.y + a2 * b.z;
+    Lanes3 r = {a.x, a.y, a.z};
+#else
     Lanes3 r = {interp_lanes(a0.x, a1.x, a2.x, b), interp_lanes(a0.y, a1.y, a2.y, b), interp_lanes(a0.z, a1.z, a2.z, b)};
+#endif
     return r;
 }
 
@@ -379,10 +390,21 @@ inline Lanes4 lanes_of_float4(const float4 *t) {
             t10[k] = below[at[k]];                                                                   \
             t11[k] = below[at[k] + 1];                                                               \
         }                                                                                            \
-        Lanes4 a = lanes_of_##T(t00), b = lanes_of_##T(t01), d = lanes_of_##T(t10), e = lanes_of_##T(t11); \
-        Lanes4 r = {LERP2D_LANES(x), LERP2D_LANES(y), LERP2D_LANES(z), LERP2D_LANES(w)};             \
-        return r;                                                                                    \
+        LERP_TAPS_##T                                                                                \
     }
+#if LANES == 1 /* one pixel: the lerps on the texel type at once (a float4 in one go), then split */
+#define LERP_TAPS(T)                                                                               \
+    T r[1] = {(t00[0] * (1.0f - fx) + t01[0] * fx) * (1.0f - fy) + (t10[0] * (1.0f - fx) + t11[0] * fx) * fy}; \
+    return lanes_of_##T(r);
+#else /* the taps' components into lanes, then the lerps on each */
+#define LERP_TAPS(T)                                                                                   \
+    Lanes4 a = lanes_of_##T(t00), b = lanes_of_##T(t01), d = lanes_of_##T(t10), e = lanes_of_##T(t11); \
+    Lanes4 r = {LERP2D_LANES(x), LERP2D_LANES(y), LERP2D_LANES(z), LERP2D_LANES(w)};                   \
+    return r;
+#endif
+#define LERP_TAPS_float LERP_TAPS(float)
+#define LERP_TAPS_float2 LERP_TAPS(float2)
+#define LERP_TAPS_float4 LERP_TAPS(float4)
 DEFINE_SAMPLE_BILINEAR_LANES(sample_bilinear_lanes, float)
 DEFINE_SAMPLE_BILINEAR_LANES(sample_bilinear2_lanes, float2)
 DEFINE_SAMPLE_BILINEAR_LANES(sample_bilinear4_lanes, float4)
@@ -393,6 +415,10 @@ inline lanef shade_value_lanes(lanef ndotl, float albedo, float ambient, float i
 
 /* put_pixel for the run's n pixels */
 inline void run_store(__global float *out, const Run *run, lanef value, float weight) {
+#if LANES == 1
+    put_pixel(out, run->i0, value, weight);
+#else
     float v[RUN] = TO_ARRAY(value);
     for (int k = 0; k < run->n; ++k) put_pixel(out, run->i0 + k, v[k], weight);
+#endif
 }

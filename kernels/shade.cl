@@ -14,14 +14,22 @@ inline float3 geometric_normal(__global const float4 *pos, int4 f) {
     return g2 > 0.0f ? g * (1.0f / SQRT(g2)) : (float3)(0.0f, 0.0f, 1.0f);
 }
 
-/* Interpolated unit shading normal N^, eight lanes; where the three vertex normals
- * cancel, the triangle's geometric normal g. */
-inline Lanes3 shading_normal_lanes(Bary b, float4 n0, float4 n1, float4 n2, float3 g) {
-    Lanes3 n = interp3_lanes(n0, n1, n2, b);
+/* Interpolated unit shading normal N^ in the triangle's lanes; where the three vertex
+ * normals cancel, the triangle's geometric normal (computed only then). */
+inline Lanes3 shading_normal_lanes(Bary b, lanei lanes, __global const float4 *normals, __global const float4 *pos,
+                                   int4 f) {
+    Lanes3 n = interp3_lanes(normals[f.x], normals[f.y], normals[f.z], b);
     lanef len2 = dot3_lanes(n, n);
     lanef inv = 1.0f / sqrt_lanes(len2);
     lanei ok = len2 > 1e-12f;
-    Lanes3 r = {ok ? n.x * inv : g.x, ok ? n.y * inv : g.y, ok ? n.z * inv : g.z};
+    Lanes3 r = {n.x * inv, n.y * inv, n.z * inv};
+    lanei bad = (!ok) & lanes;
+    if (LANES_OR(bad)) {
+        float3 g = geometric_normal(pos, f);
+        r.x = ok ? r.x : g.x;
+        r.y = ok ? r.y : g.y;
+        r.z = ok ? r.z : g.z;
+    }
     return r;
 }
 
@@ -46,8 +54,7 @@ __kernel void shade_blinn(__global const ulong *vis, __global const float4 *loca
     lanef value = background;
     RunHit hit;
     while (run_next(&run, local_edges, faces, ox, oy, &hit)) {
-        Lanes3 N = shading_normal_lanes(hit.b, normals[hit.f.x], normals[hit.f.y], normals[hit.f.z],
-                                        geometric_normal(pos, hit.f));
+        Lanes3 N = shading_normal_lanes(hit.b, hit.lanes, normals, pos, hit.f);
         Lanes3 n = N;
 #ifdef HAS_BUMP
         if (hit.f.w == 0) { /* P_u, P_v exist: the triangle's UV area is not (near) zero */
