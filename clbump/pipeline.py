@@ -47,6 +47,7 @@ class DeviceMesh:
     tri_pu: object | None = None  # (nf, 4): P_u (w unused; faces.w flags UV-degenerate triangles)
     tri_pv: object | None = None  # (nf, 4): P_v, w = |P_u x P_v|
     degenerate_uv: int = 0
+    vertex_order: np.ndarray | None = None  # device vertex i is mesh vertex vertex_order[i] (upload_mesh)
     extras: dict = field(default_factory=dict)  # per-method data, built on first use
 
     @property
@@ -69,22 +70,52 @@ def _f4(a3: np.ndarray, w=0.0) -> np.ndarray:
     return out
 
 
+def first_use_order(faces: np.ndarray, n_vertices: int) -> np.ndarray:
+    """Vertices in the order the faces first use them, then the unused ones.
+
+    Parameters
+    ----------
+    faces : (nf, 3) int array
+    n_vertices : int
+
+    Returns
+    -------
+    order : (n_vertices,) int64
+        A permutation: position i holds the vertex that comes i-th.
+    """
+    used, first = np.unique(np.asarray(faces).ravel(), return_index=True)
+    unused = np.setdiff1d(np.arange(n_vertices), used, assume_unique=True)
+    return np.concatenate([used[np.argsort(first, kind="stable")], unused]).astype(np.int64)
+
+
 def upload_mesh(rt: Runtime, mesh: Mesh, need_derivatives: bool) -> DeviceMesh:
     """Copy a mesh to the device; with ``need_derivatives`` also P_u, P_v per triangle
-    (``upload_derivatives`` adds them later to a mesh uploaded without)."""
+    (``upload_derivatives`` adds them later to a mesh uploaded without).
+
+    On the device the vertices are in the order the faces first use them
+    (``DeviceMesh.vertex_order``), so a triangle's corners, and the triangles next to it,
+    sit close together in every per-vertex buffer. Meshes from subdivision or from files
+    often list them far apart: the corners of a triangle of the million-triangle torus were
+    a median of 300,000 vertices apart, a cache miss each, in setup and in every pixel's
+    shading. The order changes no result: every kernel reads a vertex through the faces,
+    and per-vertex sums are order-independent (tangent.cl). Triangles keep their order
+    and indices."""
     centre, radius = mesh.bounding_sphere()
-    local = mesh.positions - centre
+    order = first_use_order(mesh.faces, mesh.n_vertices)
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))  # mesh vertex -> device vertex
     pu, pv, degenerate = triangle_derivatives(mesh.positions, mesh.uvs, mesh.faces)
     faces4 = np.zeros((mesh.n_faces, 4), dtype=np.int32)
-    faces4[:, :3] = mesh.faces
+    faces4[:, :3] = rank[mesh.faces]
     faces4[:, 3] = degenerate  # the UV-degenerate flag, read with the corners (Hit.f.w)
     dm = DeviceMesh(
         mesh, centre, radius,
-        pos=rt.buffer(_f4(local), write=False),
-        normals=rt.buffer(_f4(mesh.normals), write=False),
-        uvs=rt.buffer(mesh.uvs.astype(np.float32), write=False),
+        pos=rt.buffer(_f4(mesh.positions[order] - centre), write=False),
+        normals=rt.buffer(_f4(mesh.normals[order]), write=False),
+        uvs=rt.buffer(mesh.uvs[order].astype(np.float32), write=False),
         faces=rt.buffer(faces4, write=False),
         derivatives=(pu, pv, degenerate),
+        vertex_order=order,
     )
     dm.degenerate_uv = int(degenerate.sum())
     # Repeat does not see an integer shift of the UVs, so for it they go up less the integer
@@ -93,7 +124,7 @@ def upload_mesh(rt: Runtime, mesh: Mesh, need_derivatives: bool) -> DeviceMesh:
     # UVs as they are: far outside [0, 1] it clamps to the edge whatever the fraction.
     if mesh.n_vertices:
         k = np.floor((mesh.uvs.min(axis=0) + mesh.uvs.max(axis=0)) / 2)
-        dm.uvs_repeat = rt.buffer((mesh.uvs - k).astype(np.float32), write=False) if k.any() else dm.uvs
+        dm.uvs_repeat = rt.buffer((mesh.uvs[order] - k).astype(np.float32), write=False) if k.any() else dm.uvs
     else:
         dm.uvs_repeat = dm.uvs
     if need_derivatives:
@@ -333,8 +364,8 @@ def tangent_frames(rt: Runtime, dm: DeviceMesh) -> TangentFrames:
     counts = rt.buffer(np.zeros(1, dtype=np.int32))
     frames = TangentFrames(rt.buffer(16 * nv), rt.buffer(16 * nv), rt.buffer(8 * nv), 0)
     real = np.float64 if rt.has_fp64 else np.float32
-    pos = rt.buffer((m.positions - dm.centre).astype(real), write=False)  # for this kernel only
-    uvs = rt.buffer(m.uvs.astype(real), write=False)
+    pos = rt.buffer((m.positions[dm.vertex_order] - dm.centre).astype(real), write=False)  # for this kernel only
+    uvs = rt.buffer(m.uvs[dm.vertex_order].astype(real), write=False)
     rt.launch(rt.kernel("tangent.cl", "triangle_tangents", tangent_defines(rt)),
               dm.n_faces, dm.faces, pos, uvs, np.int32(dm.n_faces), len_scale, acc)
     rt.launch(rt.kernel("tangent.cl", "vertex_frames", tangent_defines(rt)), nv, acc, dm.normals, np.int32(nv), len_scale,
@@ -346,13 +377,19 @@ def tangent_frames(rt: Runtime, dm: DeviceMesh) -> TangentFrames:
     return frames
 
 
-def read_frames(rt: Runtime, frames: TangentFrames, nv: int):
-    """(T, sign, B, lengths) as numpy arrays, for tests."""
+def read_frames(rt: Runtime, dm: DeviceMesh):
+    """The mesh's tangent frames (T, sign, B, lengths) as numpy arrays in the mesh's vertex
+    order, for tests: (nv, 3), (nv,), (nv, 3), (nv, 2) float32."""
+    frames = tangent_frames(rt, dm)
+    nv = dm.n_vertices
     T = np.empty((nv, 4), np.float32)
     B = np.empty((nv, 4), np.float32)
     L = np.empty((nv, 2), np.float32)
     for dst, src in ((T, frames.tangents), (B, frames.bitangents), (L, frames.lengths)):
         rt.cl.enqueue_copy(rt.queue, dst, src, is_blocking=True)
+    back = np.empty_like(dm.vertex_order)
+    back[dm.vertex_order] = np.arange(nv)  # mesh vertex -> device vertex
+    T, B, L = T[back], B[back], L[back]
     return T[:, :3], T[:, 3], B[:, :3], L
 
 

@@ -36,7 +36,7 @@ def test_tangent_frames_match_float64(renderer, name, mesh):
     rt = renderer.rt
     dm = renderer.device_mesh(mesh)
     frames = pipeline.tangent_frames(rt, dm)
-    T, sign, B, lengths = pipeline.read_frames(rt, frames, mesh.n_vertices)
+    T, sign, B, lengths = pipeline.read_frames(rt, dm)
     Tr, Br, sr, lr, frameless = reference.tangent_frames(mesh)
     assert frames.frameless == int(frameless.sum())
     assert np.abs(T - Tr).max() <= 1e-5 and np.abs(B - Br).max() <= 1e-5
@@ -59,8 +59,9 @@ def test_tangent_frames_of_real_meshes(shared_dir, renderer):
     """Mirrored islands (spot, fuze), all-mirrored (icosphere), degenerate UVs (tube)."""
     for name in ("spot/spot_triangulated.obj", "icosphere_uv/sphere-ico.obj", "fuze/fuze.obj", "tube/tube.obj"):
         mesh = clbump.load_mesh(os.path.join(shared_dir, "meshes", name))
-        frames = pipeline.tangent_frames(renderer.rt, renderer.device_mesh(mesh))
-        T, sign, B, lengths = pipeline.read_frames(renderer.rt, frames, mesh.n_vertices)
+        dm = renderer.device_mesh(mesh)
+        frames = pipeline.tangent_frames(renderer.rt, dm)
+        T, sign, B, lengths = pipeline.read_frames(renderer.rt, dm)
         Tr, Br, sr, lr, frameless = reference.tangent_frames(mesh)
         # well-conditioned vertices (tangent sums that did not nearly cancel) match to 1e-5
         assert frames.frameless == int(frameless.sum()), name
@@ -83,7 +84,7 @@ def test_frameless_vertices_get_valid_frames_and_are_counted(renderer):
     assert report.frameless_vertices == 4
     assert report.degenerate_uv == 2
     assert np.all(np.isfinite(img))
-    T, sign, B, _ = pipeline.read_frames(renderer.rt, pipeline.tangent_frames(renderer.rt, renderer.device_mesh(flat)), 4)
+    T, sign, B, _ = pipeline.read_frames(renderer.rt, renderer.device_mesh(flat))
     assert np.allclose(np.einsum("ij,ij->i", T, quad.normals), 0, atol=1e-6)
     assert np.allclose(np.linalg.norm(T, axis=1), 1, atol=1e-6)
 
