@@ -66,8 +66,8 @@ inline int4 pixel_range(float4 box, float ox, float oy, int width, int height) {
  * The image is cut in 8 x 8 tiles. A triangle whose box holds more than SMALL pixels
  * is binned into the tiles it may touch (count, scan, fill) and drawn by
  * raster_tiles: one work-item per tile runs through the tile's list, testing all 64
- * samples of each triangle in a loop the compiler vectorises, the nearest keys in
- * private memory; it writes every pixel, so no clearing pass. Then rasterize_small
+ * samples of each triangle as 8 rows of float8 lanes, the nearest keys in private
+ * memory; it writes every pixel, so no clearing pass. Then rasterize_small
  * draws the small triangles, one work-item each over its box, with a 64-bit
  * atomic_min (64 tests per tiny triangle would waste most of them). The key of every
  * pixel is the minimum over all triangles either way: the order of work never shows.
