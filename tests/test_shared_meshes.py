@@ -105,3 +105,17 @@ def test_mtl_bump_map_is_used(shared_dir, tmp_path):
 def test_fuze_texture_name_with_space_is_not_a_bump(shared_dir):
     mesh = clbump.load_mesh(os.path.join(shared_dir, "meshes", "fuze", "fuze.obj"))
     assert mesh.bump_path is None  # its MTL has only map_Kd "fuze uv.jpg"
+
+
+@pytest.mark.parametrize("name", [n for n, e in EXPECT.items() if e[0] == "render"])
+def test_shared_mesh_same_bits_at_both_lane_counts(shared_dir, renderer, name):
+    """The 8-lane and one-lane shading builds (clbump.h, "runs") agree bit for bit on every
+    real mesh and method, hard cases included (at 64x64, whatever each would choose)."""
+    path = os.path.join(shared_dir, "meshes", name)
+    mesh = clbump.load_mesh(path)
+    for method in ("blinn", "emboss", "normalmap"):
+        scene = scene_for(path, mesh, size=64).with_(method=method)
+        wide, report = clbump.Renderer(renderer.rt, lanes=8).render(scene, mesh=mesh)
+        narrow, _ = clbump.Renderer(renderer.rt, lanes=1).render(scene, mesh=mesh)
+        assert report.drawn > 0 and np.isfinite(wide).all()
+        assert wide.tobytes() == narrow.tobytes(), method
