@@ -39,14 +39,20 @@ class _Parser(argparse.ArgumentParser):
 
 # ---------------------------------------------------------------- option value types
 
-def _side(text: str) -> int:
+def _whole(text: str, top: int, unit: str = "") -> int:
+    """A whole number in 1..top; ``unit`` ("pixels") names what it counts in the messages."""
+    of, per = (f" of {unit}", f" {unit}") if unit else ("", "")
     try:
         n = int(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number of pixels, got {text!r}") from None
-    if not 1 <= n <= MAX_SIDE:
-        raise argparse.ArgumentTypeError(f"must be between 1 and {MAX_SIDE} pixels, got {n}")
+        raise argparse.ArgumentTypeError(f"expected a whole number{of}, got {text!r}") from None
+    if not 1 <= n <= top:
+        raise argparse.ArgumentTypeError(f"must be between 1 and {top}{per}, got {n}")
     return n
+
+
+def _side(text: str) -> int:
+    return _whole(text, MAX_SIDE, "pixels")
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -63,13 +69,7 @@ def _size(text: str) -> tuple[int, int]:
 
 
 def _samples(text: str) -> int:
-    try:
-        k = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if not 1 <= k <= MAX_SAMPLES:
-        raise argparse.ArgumentTypeError(f"must be between 1 and {MAX_SAMPLES}, got {k}")
-    return k
+    return _whole(text, MAX_SAMPLES)
 
 
 def _finite(text: str) -> float:

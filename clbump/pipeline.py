@@ -144,7 +144,8 @@ def upload_derivatives(rt: Runtime, dm: DeviceMesh) -> DeviceMesh:
 class Frame:
     """Per-image-size working buffers, reused across frames of the same size."""
 
-    def __init__(self, rt: Runtime, n_vertices: int, n_faces: int, width: int, height: int):
+    def __init__(self, rt: Runtime, n_vertices: int, n_faces: int, width: int, height: int,
+                 lanes: int | None = None):
         self.width, self.height = width, height
         n = width * height
         self.edges = rt.buffer(3 * 16 * n_faces)
@@ -163,7 +164,7 @@ class Frame:
         self.image = rt.buffer(4 * n)
         self.buffers = {}  # method-specific: accumulation buffers, built when a pass needs them
         self.visibility_of = None  # (camera, 1) whose visibility vis holds, or None
-        self.lanes = shading_lanes(width, height, n_faces)  # the shading kernels' -DLANES
+        self.lanes = lanes or shading_lanes(width, height, n_faces)  # the shading kernels' -DLANES
 
     def grow_bins(self, rt: Runtime, capacity: int):
         """(Re)allocate the triangle bins for ``capacity`` (triangle, tile) pairs."""
@@ -465,17 +466,18 @@ def emboss_passes(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: F
         ev.add("passes (fused)", rt.launch_runs(k, frame.lanes, *wh, *common, shifts, hmap, nm, hw, hh, w, *shading))
         return [p + " (fused)" for p in passes] + ["return (fused)"]
     acc = frame.get(rt, "accum", 4 * n)
+    one = dict(defines, LANES=1)  # the separate passes: one pixel per work-item (emboss.cl)
     if bumped:
-        ev.add("pass1 height", rt.launch_image(rt.kernel("emboss.cl", "emboss_height", defines), *wh, *common,
+        ev.add("pass1 height", rt.launch_image(rt.kernel("emboss.cl", "emboss_height", one), *wh, *common,
                                                hmap, hw, hh, w, acc))
-        ev.add("pass2 shifted", rt.launch_image(rt.kernel("emboss.cl", "emboss_shifted", defines), *wh, *common,
+        ev.add("pass2 shifted", rt.launch_image(rt.kernel("emboss.cl", "emboss_shifted", one), *wh, *common,
                                                 shifts, hmap, hw, hh, -w, acc))
     else:
         ev.add("accum", rt.launch(rt.kernel("accum.cl", "accum_clear"), n, acc, np.int32(n)))
-    ev.add("pass3 diffuse", rt.launch_image(rt.kernel("emboss.cl", "emboss_diffuse", defines), *wh, *common,
+    ev.add("pass3 diffuse", rt.launch_image(rt.kernel("emboss.cl", "emboss_diffuse", one), *wh, *common,
                                             shifts, acc))
     if normalize:
-        ev.add("pass4 normalize", rt.launch_image(rt.kernel("emboss.cl", "emboss_normalize", defines), *wh, *common,
+        ev.add("pass4 normalize", rt.launch_image(rt.kernel("emboss.cl", "emboss_normalize", one), *wh, *common,
                                                   nm, hw, hh, acc))
     ev.add("return", rt.launch(rt.kernel("emboss.cl", "emboss_return", defines), n, frame.vis, acc, np.int32(n),
                                *shading))

@@ -76,90 +76,12 @@ inline int wrap_texel(int i, int n) {
 #endif
 }
 
-/* Texel-space position of (u, v): x = u W - 0.5, y = (1 - v) H - 0.5 (SCENE.md),
- * brought where every tap of a fetch (x - 1 .. x + 2) falls in the padded texture.
- * Repeat: u and v are reduced to [0, 1) first, which also keeps float32's fraction
- * of u W for far-off UVs (u = 1e4). Clamp: x is clamped to [-1.5, W + 0.5]; past
- * that, every tap of the true position reads the edge texel anyway, so nothing changes. */
-inline float2 texel_position(float2 uv, int W, int H) {
-#ifdef WRAP_CLAMP
-    float x = CLAMPF(uv.x * (float)W - 0.5f, -1.5f, (float)W + 0.5f);
-    float y = CLAMPF((1.0f - uv.y) * (float)H - 0.5f, -1.5f, (float)H + 0.5f);
-    return (float2)(x, y);
-#else
-    uv = uv - (float2)(FLOOR(uv.x), FLOOR(uv.y));
-    return (float2)(uv.x * (float)W - 0.5f, (1.0f - uv.y) * (float)H - 0.5f);
-#endif
-}
+/* ---- shading values -------------------------------------------------------------- */
 
-/* Bilinear value at (u, v) of a padded texture of T, one pixel: float (the height map),
- * float4 (the derived normal map), for the separate emboss passes (the shading kernels
- * use the lane-wise fetch below, which does the same operations). */
-#define DEFINE_SAMPLE_BILINEAR(NAME, T)                                         \
-    inline T NAME(__global const T *tex, int W, int H, float2 uv) {             \
-        float2 t = texel_position(uv, W, H);                                    \
-        float x0f = FLOOR(t.x), y0f = FLOOR(t.y);                               \
-        float fx = t.x - x0f, fy = t.y - y0f;                                   \
-        int stride = W + 2 * TEX_PAD;                                           \
-        int i = ((int)y0f + TEX_PAD) * stride + (int)x0f + TEX_PAD;             \
-        T top = tex[i] * (1.0f - fx) + tex[i + 1] * fx;                         \
-        T bot = tex[i + stride] * (1.0f - fx) + tex[i + stride + 1] * fx;       \
-        return top * (1.0f - fy) + bot * fy;                                    \
-    }
-DEFINE_SAMPLE_BILINEAR(sample_bilinear, float)
-DEFINE_SAMPLE_BILINEAR(sample_bilinear4, float4)
-
-/* ---- visibility buffer -> barycentrics ------------------------------------ */
-
-/* Edge values of triangle t at sample point (px, py), from setup's local edges:
- * E_i = e_i . (px - o.x, py - o.y, 1), the sign-normalised homogeneous edge
- * functions measured from the triangle's own origin o (precision: raster.cl). */
-inline float3 edge_values(__global const float4 *local_edges, uint t, float px, float py) {
-    float4 e0 = local_edges[3 * t], e1 = local_edges[3 * t + 1], e2 = local_edges[3 * t + 2];
-    px -= e0.w;
-    py -= e1.w;
-    return (float3)(e0.x * px + e0.y * py + e0.z, e1.x * px + e1.y * py + e1.z, e2.x * px + e2.y * py + e2.z);
-}
-
-/* Perspective-correct barycentrics: in homogeneous rasterization E_i / sum E
- * already is the barycentric of the 3D point hit, no 1/w interpolation needed. */
-inline float3 barycentrics(float3 E) {
-    float inv = 1.0f / (E.x + E.y + E.z);
-    return E * inv;
-}
-
-/* Image-space kernels run on a 2D grid of 8 x 8 work-groups, padded to cover the
- * image (PoCL has no non-uniform work-groups): pixel (c, r), index i, no division. */
-#define PIXEL_OR_RETURN(width, height)                           \
-    int c = get_global_id(0), r = get_global_id(1);               \
-    if (c >= (width) || r >= (height)) return;                    \
-    int i = r * (width) + c;
-
-/* The visible surface at pixel (c, r): triangle, corners, barycentrics, side. */
-typedef struct {
-    uint t;      /* triangle index */
-    int4 f;      /* its vertex indices; f.w = 1 where its UV area is (near) zero */
-    float3 b;    /* perspective-correct barycentrics */
-    float side;  /* +1 front face, -1 back face (SCENE.md: n is negated on back faces) */
-} Hit;
-
-inline bool visible_hit(__global const ulong *vis, __global const float4 *local_edges, __global const int4 *faces,
-                        int c, int r, int width, float ox, float oy, Hit *hit) {
-    ulong key = vis[r * width + c];
-    if (key == NO_TRIANGLE) return false;
-    hit->t = (uint)key;
-    hit->f = faces[hit->t];
-    hit->b = barycentrics(edge_values(local_edges, hit->t, (float)c + ox, (float)r + oy));
-    hit->side = local_edges[3 * hit->t + 2].w; /* the facing, kept with the local edges by setup */
-    return true;
-}
-
-#define INTERP(a, h) ((a)[(h).f.x] * (h).b.x + (a)[(h).f.y] * (h).b.y + (a)[(h).f.z] * (h).b.z)
-
-/* Shading value of the contract: albedo (ambient + intensity max(0, n.L)), in [0, 1]. */
-inline float shade_value(float ndotl, float albedo, float ambient, float intensity) {
-    return CLAMPF(albedo * (ambient + intensity * MAXF(0.0f, ndotl)), 0.0f, 1.0f);
-}
+/* Shading value of the contract: albedo (ambient + intensity max(0, n.L)), in [0, 1];
+ * a macro, for one value or a vector of lanes alike. */
+#define SHADE_VALUE(ndotl, albedo, ambient, intensity) \
+    CLAMPF((albedo) * ((ambient) + (intensity) * MAXF(0.0f, (ndotl))), 0.0f, 1.0f)
 
 /* Write a pixel's value: straight into the image, or (-DOUT_ACCUM) into the
  * supersampling accumulation buffer with weight 1/k^2. */
@@ -250,12 +172,12 @@ typedef struct {
     lanef x, y, z;
 } Bary;
 
-/* The visible surface of a run, one triangle at a time (Hit, in lanes). */
+/* The visible surface of a run, one triangle at a time. */
 typedef struct {
     uint t;      /* triangle index */
     int4 f;      /* its vertex indices; f.w = 1 where its UV area is (near) zero */
     lanei lanes; /* the run's pixels it covers: nonzero in those lanes */
-    Bary b;      /* barycentrics there (edge_values and barycentrics, lane by lane); 0 elsewhere */
+    Bary b;      /* perspective-correct barycentrics there (run_next); 0 elsewhere */
     float side;  /* +1 front face, -1 back face */
 } RunHit;
 
@@ -276,6 +198,10 @@ inline bool run_next(Run *run, __global const float4 *local_edges, __global cons
     run->todo &= ~LANES_OR(bits);
 #endif
 
+    /* Edge values at the samples, from setup's local edges: E_i = e_i . (px - o.x, py - o.y, 1),
+     * the sign-normalised homogeneous edge functions measured from the triangle's own origin
+     * o (precision: raster.cl). In homogeneous rasterization E_i / sum E already is the
+     * perspective-correct barycentric of the 3D point hit: no 1/w interpolation needed. */
     float4 e0 = local_edges[3 * t], e1 = local_edges[3 * t + 1], e2 = local_edges[3 * t + 2];
     lanef px = (TO_FLOAT_LANES(run->c0 + LANE_INDEX) + ox) - e0.w;
     float py = ((float)run->r + oy) - e1.w;
@@ -291,7 +217,7 @@ inline bool run_next(Run *run, __global const float4 *local_edges, __global cons
     return true;
 }
 
-/* a0 b.x + a1 b.y + a2 b.z of one component of three corners (INTERP, lane by lane) */
+/* a0 b.x + a1 b.y + a2 b.z of one component of three corners, lane by lane */
 inline lanef interp_lanes(float a0, float a1, float a2, Bary b) { return a0 * b.x + a1 * b.y + a2 * b.z; }
 
 /* Three-component vectors in lanes: what one pixel does on float3. */
@@ -328,7 +254,11 @@ inline Lanes3 unit3_lanes(Lanes3 a) {
     return r;
 }
 
-/* texel_position, lane by lane */
+/* Texel-space position of (u, v), lane by lane: x = u W - 0.5, y = (1 - v) H - 0.5 (SCENE.md),
+ * brought where every tap of a fetch (x - 1 .. x + 2) falls in the padded texture.
+ * Repeat: u and v are reduced to [0, 1) first, which also keeps float32's fraction
+ * of u W for far-off UVs (u = 1e4). Clamp: x is clamped to [-1.5, W + 0.5]; past
+ * that, every tap of the true position reads the edge texel anyway, so nothing changes. */
 #ifdef WRAP_CLAMP
 #define TEXEL_POSITION_LANES(u, v, W, H, x, y)                             \
     lanef x = CLAMPF((u) * (float)(W) - 0.5f, -1.5f, (float)(W) + 0.5f);  \
@@ -339,9 +269,10 @@ inline Lanes3 unit3_lanes(Lanes3 a) {
     lanef y = (1.0f - ((v) - FLOOR_LANES(v))) * (float)(H) - 0.5f;
 #endif
 
-/* The bilinear fetch of DEFINE_SAMPLE_BILINEAR, lane by lane: the weights in lanes, each
- * tap one load per lane (of a float, float2 or float4 texel), then the taps' components
- * transposed into lanes. Returns every component the texel has (the rest 0). */
+/* Bilinear value at (u, v) of a padded texture of float (the height map), float2 (its
+ * difference texture) or float4 (the derived normal map), lane by lane: the weights in
+ * lanes, each tap one load per lane, then the taps' components transposed into lanes.
+ * Returns every component the texel has (the rest 0). */
 typedef struct {
     lanef x, y, z, w;
 } Lanes4;
@@ -410,7 +341,7 @@ DEFINE_SAMPLE_BILINEAR_LANES(sample_bilinear2_lanes, float2)
 DEFINE_SAMPLE_BILINEAR_LANES(sample_bilinear4_lanes, float4)
 
 inline lanef shade_value_lanes(lanef ndotl, float albedo, float ambient, float intensity) {
-    return CLAMPF(albedo * (ambient + intensity * MAXF(0.0f, ndotl)), 0.0f, 1.0f);
+    return SHADE_VALUE(ndotl, albedo, ambient, intensity);
 }
 
 /* put_pixel for the run's n pixels */

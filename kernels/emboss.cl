@@ -19,7 +19,8 @@
  * cancel to the bump term; the accumulator keeps ~1e-7 of that, far below the 8-bit
  * output's 4e-3 (the seed's glAccum buffer had 16 bits).
  *
- * Options: -DWRAP_CLAMP, -DOUT_ACCUM (supersampling), -DLANES (emboss_fused), as in shade.cl.
+ * Options: -DWRAP_CLAMP, -DOUT_ACCUM (supersampling), -DLANES as in shade.cl (the separate
+ * passes exist in the one-lane build only).
  */
 #include "clbump.h"
 
@@ -37,74 +38,98 @@ inline float2 visible_shift(__global const float4 *shifts, int v, float side) {
 /* Triangles with (near) zero UV area have no P_u, P_v: like blinn's n = N^ there, they
  * get no bump term (their texture coordinates do not move across them, but a shift
  * would still read another height). The host's flag rides in the corners' .w. */
-inline bool has_bump(Hit hit) { return hit.f.w == 0; }
+inline bool has_bump(RunHit hit) { return hit.f.w == 0; }
 
-/* What each pass contributes at a visible pixel (shared by the separate-pass kernels
- * and the fused one, so the two compute the same floats in the same order). */
+/* What each pass contributes at the triangle's pixels of a run, shared by the
+ * separate-pass kernels and the fused one, so the two compute the same floats in the
+ * same order. (u, v): the interpolated texture coordinates. */
 
 /* pass 1: side F(s, t) / eps, with weight = scale / eps */
-inline float pass_height(Hit hit, __global const float2 *uvs, __global const float *hmap, int hw, int hh, float weight) {
-    return hit.side * weight * sample_bilinear(hmap, hw, hh, INTERP(uvs, hit));
+inline lanef pass_height(RunHit hit, lanef u, lanef v, __global const float *hmap, int hw, int hh, float weight) {
+    return hit.side * weight * sample_bilinear_lanes(hmap, hw, hh, u, v).x;
 }
 
 /* pass 2: the height at the shifted coordinates, the per-vertex shifts interpolated
  * like texture coordinates; weight = -scale / eps */
-inline float pass_shifted(Hit hit, __global const float2 *uvs, __global const float4 *shifts,
-                          __global const float *hmap, int hw, int hh, float weight) {
-    float2 shift = visible_shift(shifts, hit.f.x, hit.side) * hit.b.x + visible_shift(shifts, hit.f.y, hit.side) * hit.b.y
-                 + visible_shift(shifts, hit.f.z, hit.side) * hit.b.z;
-    return hit.side * weight * sample_bilinear(hmap, hw, hh, INTERP(uvs, hit) + shift);
+inline lanef pass_shifted(RunHit hit, lanef u, lanef v, __global const float4 *shifts, __global const float *hmap,
+                          int hw, int hh, float weight) {
+    float2 d0 = visible_shift(shifts, hit.f.x, hit.side), d1 = visible_shift(shifts, hit.f.y, hit.side),
+           d2 = visible_shift(shifts, hit.f.z, hit.side);
+    lanef su = interp_lanes(d0.x, d1.x, d2.x, hit.b), sv = interp_lanes(d0.y, d1.y, d2.y, hit.b);
+    return hit.side * weight * sample_bilinear_lanes(hmap, hw, hh, u + su, v + sv).x;
 }
 
 /* pass 3: Gouraud diffuse, per-vertex L_z = N.L interpolated */
-inline float pass_diffuse(Hit hit, __global const float4 *shifts) {
-    return hit.side * (shifts[hit.f.x].z * hit.b.x + shifts[hit.f.y].z * hit.b.y + shifts[hit.f.z].z * hit.b.z);
+inline lanef pass_diffuse(RunHit hit, __global const float4 *shifts) {
+    return hit.side * interp_lanes(shifts[hit.f.x].z, shifts[hit.f.y].z, shifts[hit.f.z].z, hit.b);
 }
 
 /* pass 4: 1 / |N'| from the .w of the derived normal map (normalmap.cl) */
-inline float pass_normalize(Hit hit, __global const float2 *uvs, __global const float4 *normal_map, int hw, int hh) {
-    return sample_bilinear4(normal_map, hw, hh, INTERP(uvs, hit)).w;
+inline lanef pass_normalize(lanef u, lanef v, __global const float4 *normal_map, int hw, int hh) {
+    return sample_bilinear4_lanes(normal_map, hw, hh, u, v).w;
 }
+
+inline void texture_coords(RunHit hit, __global const float2 *uvs, lanef *u, lanef *v) {
+    float2 uv0 = uvs[hit.f.x], uv1 = uvs[hit.f.y], uv2 = uvs[hit.f.z];
+    *u = interp_lanes(uv0.x, uv1.x, uv2.x, hit.b);
+    *v = interp_lanes(uv0.y, uv1.y, uv2.y, hit.b);
+}
+
+#if LANES == 1
+/* The glAccum-style passes, one kernel each, one pixel per work-item (the host builds
+ * them with -DLANES=1), each into the accumulation buffer. */
 
 /* Pass 1, GL_LOAD: acc = side F(s, t) / eps. */
 __kernel void emboss_height(EMBOSS_ARGS, __global const float *hmap, int hw, int hh,
                             float weight, __global float *acc) {
-    PIXEL_OR_RETURN(width, height)
-    Hit hit;
-    bool bump = visible_hit(vis, local_edges, faces, c, r, width, ox, oy, &hit) && has_bump(hit);
-    acc[i] = bump ? pass_height(hit, uvs, hmap, hw, hh, weight) : 0.0f;
+    Run run;
+    if (!run_at(vis, width, height, &run)) return;
+    RunHit hit;
+    lanef u, v, value = 0.0f;
+    if (run_next(&run, local_edges, faces, ox, oy, &hit) && has_bump(hit)) {
+        texture_coords(hit, uvs, &u, &v);
+        value = pass_height(hit, u, v, hmap, hw, hh, weight);
+    }
+    acc[run.i0] = value;
 }
 
 /* Pass 2, GL_ACCUM with weight -scale / eps. */
 __kernel void emboss_shifted(EMBOSS_ARGS, __global const float4 *shifts,
                              __global const float *hmap, int hw, int hh, float weight, __global float *acc) {
-    PIXEL_OR_RETURN(width, height)
-    Hit hit;
-    if (!visible_hit(vis, local_edges, faces, c, r, width, ox, oy, &hit) || !has_bump(hit)) return;
-    accum_add((volatile __global float *)acc, i, pass_shifted(hit, uvs, shifts, hmap, hw, hh, weight));
+    Run run;
+    RunHit hit;
+    if (!run_at(vis, width, height, &run) || !run_next(&run, local_edges, faces, ox, oy, &hit) || !has_bump(hit))
+        return;
+    lanef u, v;
+    texture_coords(hit, uvs, &u, &v);
+    accum_add((volatile __global float *)acc, run.i0, pass_shifted(hit, u, v, shifts, hmap, hw, hh, weight));
 }
 
 /* Pass 3, GL_ACCUM with weight 1: Gouraud diffuse. */
 __kernel void emboss_diffuse(EMBOSS_ARGS, __global const float4 *shifts, __global float *acc) {
-    PIXEL_OR_RETURN(width, height)
-    Hit hit;
-    if (!visible_hit(vis, local_edges, faces, c, r, width, ox, oy, &hit)) return;
-    accum_add((volatile __global float *)acc, i, pass_diffuse(hit, shifts));
+    Run run;
+    RunHit hit;
+    if (!run_at(vis, width, height, &run) || !run_next(&run, local_edges, faces, ox, oy, &hit)) return;
+    accum_add((volatile __global float *)acc, run.i0, pass_diffuse(hit, shifts));
 }
 
 /* Pass 4 (--normalize), GL_MULT by a texture: acc *= 1 / |N'|. */
 __kernel void emboss_normalize(EMBOSS_ARGS, __global const float4 *normal_map, int hw,
                                int hh, __global float *acc) {
-    PIXEL_OR_RETURN(width, height)
-    Hit hit;
-    if (!visible_hit(vis, local_edges, faces, c, r, width, ox, oy, &hit) || !has_bump(hit)) return;
-    acc[i] = acc[i] * pass_normalize(hit, uvs, normal_map, hw, hh);
+    Run run;
+    RunHit hit;
+    if (!run_at(vis, width, height, &run) || !run_next(&run, local_edges, faces, ox, oy, &hit) || !has_bump(hit))
+        return;
+    lanef u, v;
+    texture_coords(hit, uvs, &u, &v);
+    acc[run.i0] = acc[run.i0] * pass_normalize(u, v, normal_map, hw, hh);
 }
+#endif
 
 /* All passes in one kernel, the accumulator in a register, a run of pixels at a time
- * (clbump.h, -DLANES): the same loads, adds and multiply as the separate passes, in the
- * same order, lane by lane, so the same bits; what it saves is three trips through the
- * visibility buffer, the compare-and-swap loops, and (with 8 lanes) most instructions.
+ * (clbump.h, -DLANES): the same pass functions as the separate kernels, so the same
+ * bits; what it saves is three trips through the visibility buffer, the
+ * compare-and-swap loops, and (with 8 lanes) most instructions.
  * -DBUMP: passes 1 and 2 (a height map and scale != 0); -DNORMALIZE: pass 4. */
 __kernel void emboss_fused(EMBOSS_ARGS, __global const float4 *shifts,
                            __global const float *hmap, __global const float4 *normal_map, int hw, int hh,
@@ -115,26 +140,19 @@ __kernel void emboss_fused(EMBOSS_ARGS, __global const float4 *shifts,
     lanef value = background;
     RunHit hit;
     while (run_next(&run, local_edges, faces, ox, oy, &hit)) {
-        float4 s0 = shifts[hit.f.x], s1 = shifts[hit.f.y], s2 = shifts[hit.f.z];
         lanef acc = 0.0f, u = 0.0f, v = 0.0f;
 #ifdef BUMP
-        bool bump = hit.f.w == 0; /* has_bump */
-        if (bump) {
-            float2 uv0 = uvs[hit.f.x], uv1 = uvs[hit.f.y], uv2 = uvs[hit.f.z];
-            u = interp_lanes(uv0.x, uv1.x, uv2.x, hit.b);
-            v = interp_lanes(uv0.y, uv1.y, uv2.y, hit.b);
-            acc = hit.side * weight * sample_bilinear_lanes(hmap, hw, hh, u, v).x;                  /* GL_LOAD */
-            float2 d0 = visible_shift(shifts, hit.f.x, hit.side), d1 = visible_shift(shifts, hit.f.y, hit.side),
-                   d2 = visible_shift(shifts, hit.f.z, hit.side);
-            lanef su = interp_lanes(d0.x, d1.x, d2.x, hit.b), sv = interp_lanes(d0.y, d1.y, d2.y, hit.b);
-            acc = acc + hit.side * -weight * sample_bilinear_lanes(hmap, hw, hh, u + su, v + sv).x; /* GL_ACCUM */
+        if (has_bump(hit)) {
+            texture_coords(hit, uvs, &u, &v);
+            acc = pass_height(hit, u, v, hmap, hw, hh, weight);                          /* GL_LOAD */
+            acc = acc + pass_shifted(hit, u, v, shifts, hmap, hw, hh, -weight);          /* GL_ACCUM */
         }
 #endif
-        acc = acc + hit.side * interp_lanes(s0.z, s1.z, s2.z, hit.b);                               /* GL_ACCUM */
+        acc = acc + pass_diffuse(hit, shifts);                                           /* GL_ACCUM */
 #if defined(BUMP) && defined(NORMALIZE)
-        if (bump) acc = acc * sample_bilinear4_lanes(normal_map, hw, hh, u, v).w;                   /* GL_MULT */
+        if (has_bump(hit)) acc = acc * pass_normalize(u, v, normal_map, hw, hh);         /* GL_MULT */
 #endif
-        value = hit.lanes ? shade_value_lanes(acc, albedo, ambient, intensity) : value;             /* GL_RETURN */
+        value = hit.lanes ? shade_value_lanes(acc, albedo, ambient, intensity) : value; /* GL_RETURN */
     }
     run_store(out, &run, value, out_weight);
 }
@@ -144,6 +162,6 @@ __kernel void emboss_return(__global const ulong *vis, __global const float *acc
                             float intensity, float background, float weight, __global float *out) {
     int i = get_global_id(0);
     if (i >= n) return;
-    float value = vis[i] == NO_TRIANGLE ? background : shade_value(acc[i], albedo, ambient, intensity);
+    float value = vis[i] == NO_TRIANGLE ? background : SHADE_VALUE(acc[i], albedo, ambient, intensity);
     put_pixel(out, i, value, weight);
 }

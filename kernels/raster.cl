@@ -33,9 +33,9 @@ inline float3 project(float4 p, float4 m0, float4 m1, float4 m2) {
 /* Top-left rule: a sample exactly on an edge belongs to the triangle for which
  * the edge's coefficients (a, b) satisfy a > 0, or a == 0 and b > 0. The
  * neighbour across the edge has (-a, -b), so exactly one of them takes it. */
-inline bool inside_edge(float E, float4 e) {
-    return E > 0.0f || (E == 0.0f && (e.x > 0.0f || (e.x == 0.0f && e.y > 0.0f)));
-}
+inline bool top_left(float4 e) { return e.x > 0.0f || (e.x == 0.0f && e.y > 0.0f); }
+
+inline bool inside_edge(float E, float4 e) { return E > 0.0f || (E == 0.0f && top_left(e)); }
 
 /* Visibility key of triangle t at sample (px, py): (~bits of 1/w_p) << 32 | t, or
  * NO_TRIANGLE where the sample is outside it or before the near plane. 1/w_p > 0,
@@ -245,9 +245,8 @@ __kernel void raster_tiles(__global const float4 *edges, __global const float4 *
         uint t = bins[j];
         float4 e0 = edges[3 * t], e1 = edges[3 * t + 1], e2 = edges[3 * t + 2], q = depth_planes[t];
         float qx = local_edges[3 * t].w, qy = local_edges[3 * t + 1].w;
-        /* inside_edge's top-left rule, decided per edge: E >= 0 on a top or left edge, else E > 0 */
-        bool tl0 = e0.x > 0.0f || (e0.x == 0.0f && e0.y > 0.0f), tl1 = e1.x > 0.0f || (e1.x == 0.0f && e1.y > 0.0f),
-             tl2 = e2.x > 0.0f || (e2.x == 0.0f && e2.y > 0.0f);
+        /* inside_edge, decided per edge: E >= 0 on a top or left edge, else E > 0 */
+        bool tl0 = top_left(e0), tl1 = top_left(e1), tl2 = top_left(e2);
         float8 a0 = e0.x * px, a1 = e1.x * px, a2 = e2.x * px, aw = q.x * (px - qx);
         for (int r = 0; r < TILE; ++r) {
             float py = (float)(y0 + r) + oy;
