@@ -79,6 +79,12 @@ inline void texture_coords(RunHit hit, __global const float2 *uvs, lanef *u, lan
 /* The glAccum-style passes, one kernel each, one pixel per work-item (the host builds
  * them with -DLANES=1), each into the accumulation buffer. */
 
+/* The work-item's pixel and the triangle visible there; false outside the image or on the background. */
+inline bool pixel_hit(__global const ulong *vis, __global const float4 *local_edges, __global const int4 *faces,
+                      int width, int height, float ox, float oy, Run *run, RunHit *hit) {
+    return run_at(vis, width, height, run) && run_next(run, local_edges, faces, ox, oy, hit);
+}
+
 /* Pass 1, GL_LOAD: acc = side F(s, t) / eps. */
 __kernel void emboss_height(EMBOSS_ARGS, __global const float *hmap, int hw, int hh,
                             float weight, __global float *acc) {
@@ -98,8 +104,7 @@ __kernel void emboss_shifted(EMBOSS_ARGS, __global const float4 *shifts,
                              __global const float *hmap, int hw, int hh, float weight, __global float *acc) {
     Run run;
     RunHit hit;
-    if (!run_at(vis, width, height, &run) || !run_next(&run, local_edges, faces, ox, oy, &hit) || !has_bump(hit))
-        return;
+    if (!pixel_hit(vis, local_edges, faces, width, height, ox, oy, &run, &hit) || !has_bump(hit)) return;
     lanef u, v;
     texture_coords(hit, uvs, &u, &v);
     accum_add((volatile __global float *)acc, run.i0, pass_shifted(hit, u, v, shifts, hmap, hw, hh, weight));
@@ -109,7 +114,7 @@ __kernel void emboss_shifted(EMBOSS_ARGS, __global const float4 *shifts,
 __kernel void emboss_diffuse(EMBOSS_ARGS, __global const float4 *shifts, __global float *acc) {
     Run run;
     RunHit hit;
-    if (!run_at(vis, width, height, &run) || !run_next(&run, local_edges, faces, ox, oy, &hit)) return;
+    if (!pixel_hit(vis, local_edges, faces, width, height, ox, oy, &run, &hit)) return;
     accum_add((volatile __global float *)acc, run.i0, pass_diffuse(hit, shifts));
 }
 
@@ -118,8 +123,7 @@ __kernel void emboss_normalize(EMBOSS_ARGS, __global const float4 *normal_map, i
                                int hh, __global float *acc) {
     Run run;
     RunHit hit;
-    if (!run_at(vis, width, height, &run) || !run_next(&run, local_edges, faces, ox, oy, &hit) || !has_bump(hit))
-        return;
+    if (!pixel_hit(vis, local_edges, faces, width, height, ox, oy, &run, &hit) || !has_bump(hit)) return;
     lanef u, v;
     texture_coords(hit, uvs, &u, &v);
     acc[run.i0] = acc[run.i0] * pass_normalize(u, v, normal_map, hw, hh);
