@@ -19,12 +19,21 @@
 #define FLOOR8(x) floor(x)
 #define TO_INT8(x) convert_int8(x)
 #define TO_FLOAT8(x) convert_float8(x)
+#define TO_UINT8(x) convert_uint8(x)
+#define LOAD_UNALIGNED(v, p) ((v) = vload8(0, (p)))
+#define STORE_UNALIGNED(p, v) vstore8((v), 0, (p))
 #else
 #define SQRT(x) __builtin_sqrtf(x)
 #define FLOOR(x) __builtin_floorf(x)
 #define FLOOR8(x) __builtin_elementwise_floor(x) /* float8 floor, inline (the builtin is a call) */
 #define TO_INT8(x) __builtin_convertvector((x), int8) /* truncation, like (int) on each lane */
 #define TO_FLOAT8(x) __builtin_convertvector((x), float8)
+#define TO_UINT8(x) __builtin_convertvector((x), uint8) /* ulong8 -> low halves */
+/* 8-element loads and stores at any element alignment. Not vload8/vstore8: those are
+ * calls into PoCL's builtin library, built for another target (POCL-NOTES), and with
+ * 64-byte vectors the two disagree on how to pass them (a wrong ulong8, a crash). */
+#define LOAD_UNALIGNED(v, p) __builtin_memcpy(&(v), (p), sizeof(v))
+#define STORE_UNALIGNED(p, v) __builtin_memcpy((p), &(v), sizeof(v))
 #endif
 
 #define MINF(a, b) ((a) < (b) ? (a) : (b))
@@ -158,6 +167,19 @@ inline bool run_at(__global const ulong *vis, int width, int height, Run *run) {
     run->i0 = r * width + c0;
     run->n = width - c0 < RUN ? width - c0 : RUN;
     run->todo = 0;
+#if LANES == 8
+    if (run->n == RUN) { /* a whole run: its 8 keys in one load (64 B), not 8 */
+        ulong8 keys;
+        LOAD_UNALIGNED(keys, vis + run->i0);
+        run->tri_lanes = TO_UINT8(keys); /* the key's low half: the triangle */
+        int8 covered = TO_INT8(keys != (ulong8)(NO_TRIANGLE));
+        int8 bits = covered & LANE_BITS;
+        run->todo = LANES_OR(bits);
+        uint tri[RUN] = TO_ARRAY(run->tri_lanes);
+        for (int k = 0; k < RUN; ++k) run->tri[k] = tri[k];
+        return true;
+    }
+#endif
     for (int k = 0; k < RUN; ++k) {
         ulong key = k < run->n ? vis[run->i0 + k] : NO_TRIANGLE;
         run->tri[k] = (uint)key;
@@ -335,7 +357,29 @@ inline Lanes4 lanes_of_float4(const float4 *t) {
 #endif
 #define LERP_TAPS_float LERP_TAPS(float)
 #define LERP_TAPS_float2 LERP_TAPS(float2)
+#if LANES == 8
+/* float4 texels are lerped as they are, two lanes' texels to a float8 (xyzw xyzw), and only
+ * the result is moved into lanes: one transpose instead of one per tap. The same
+ * operations on each component as LERP2D_LANES, so the same bits. */
+#define LERP_TAPS_float4 return lerp_taps_pairs(t00, t01, t10, t11, fx, fy);
+#define PAIR_OF(a, k) (float8)((float4)(a[k]), (float4)(a[(k) + 1]))
+inline Lanes4 lerp_taps_pairs(const float4 *t00, const float4 *t01, const float4 *t10, const float4 *t11, lanef fx,
+                              lanef fy) {
+    float gx[RUN] = TO_ARRAY((1.0f - fx)), hx[RUN] = TO_ARRAY(fx);
+    float gy[RUN] = TO_ARRAY((1.0f - fy)), hy[RUN] = TO_ARRAY(fy);
+    float8 r[RUN / 2];
+    for (int k = 0; k < RUN; k += 2) {
+        float8 a = (float8)(t00[k], t00[k + 1]), b = (float8)(t01[k], t01[k + 1]);
+        float8 d = (float8)(t10[k], t10[k + 1]), e = (float8)(t11[k], t11[k + 1]);
+        float8 wx = PAIR_OF(gx, k), vx = PAIR_OF(hx, k);
+        r[k / 2] = (a * wx + b * vx) * PAIR_OF(gy, k) + (d * wx + e * vx) * PAIR_OF(hy, k);
+    }
+    float4 texels[RUN] = {r[0].lo, r[0].hi, r[1].lo, r[1].hi, r[2].lo, r[2].hi, r[3].lo, r[3].hi};
+    return lanes_of_float4(texels);
+}
+#else
 #define LERP_TAPS_float4 LERP_TAPS(float4)
+#endif
 DEFINE_SAMPLE_BILINEAR_LANES(sample_bilinear_lanes, float)
 DEFINE_SAMPLE_BILINEAR_LANES(sample_bilinear2_lanes, float2)
 DEFINE_SAMPLE_BILINEAR_LANES(sample_bilinear4_lanes, float4)
@@ -349,6 +393,12 @@ inline void run_store(__global float *out, const Run *run, lanef value, float we
 #if LANES == 1
     put_pixel(out, run->i0, value, weight);
 #else
+#ifndef OUT_ACCUM
+    if (run->n == RUN) { /* a whole run: one 32-byte store */
+        STORE_UNALIGNED(out + run->i0, value);
+        return;
+    }
+#endif
     float v[RUN] = TO_ARRAY(value);
     for (int k = 0; k < run->n; ++k) put_pixel(out, run->i0 + k, v[k], weight);
 #endif
