@@ -80,7 +80,9 @@ class Runtime:
         prog = self._programs.get(key)
         if prog is None:
             t0 = time.perf_counter()
-            prog = self.cl.Program(self.ctx, kernel_source(name)).build(options=list(opts) + ["-cl-std=CL1.2"])
+            # arg info: the kernels' scalar parameter types, for scalar_arg_dtypes (kernel())
+            prog = self.cl.Program(self.ctx, kernel_source(name)).build(
+                options=list(opts) + ["-cl-std=CL1.2", "-cl-kernel-arg-info"])
             self.build_seconds += time.perf_counter() - t0
             self._programs[key] = prog
         return prog
@@ -90,7 +92,12 @@ class Runtime:
         prog = self.program(name, defines)
         k = self._kernels.get((id(prog), entry))
         if k is None:
-            k = self._kernels[id(prog), entry] = self.cl.Kernel(prog, entry)
+            k = self.cl.Kernel(prog, entry)
+            # With its scalar types declared, pyopencl packs a kernel's arguments in one
+            # generated function: ~1 us for 20 arguments, where its generic path takes
+            # ~5 us per numpy scalar, 0.1 ms of a 1 ms frame at 256 x 256.
+            k.set_scalar_arg_dtypes(scalar_arg_dtypes(self.cl, k))
+            self._kernels[id(prog), entry] = k
         return k
 
     def buffer(self, array_or_nbytes, write: bool = True):
@@ -118,6 +125,25 @@ class Runtime:
         kernel.set_args(*args)
         gsize = max(LOCAL_SIZE, -(-int(n_items) // LOCAL_SIZE) * LOCAL_SIZE)
         return self.cl.enqueue_nd_range_kernel(self.queue, kernel, (gsize,), (LOCAL_SIZE,))
+
+
+def scalar_arg_dtypes(cl, kernel) -> list:
+    """numpy dtypes of a kernel's by-value parameters, None for its buffers (from the
+    program's arg info: ``-cl-kernel-arg-info``)."""
+    from pyopencl import cltypes
+
+    types = {"float": np.float32, "int": np.int32, "uint": np.uint32, "float2": cltypes.float2,
+             "float4": cltypes.float4}
+    dtypes = []
+    for i in range(kernel.num_args):
+        if kernel.get_arg_info(i, cl.kernel_arg_info.ADDRESS_QUALIFIER) != cl.kernel_arg_address_qualifier.PRIVATE:
+            dtypes.append(None)  # a buffer
+            continue
+        name = kernel.get_arg_info(i, cl.kernel_arg_info.TYPE_NAME).rstrip("\0").strip()
+        if name not in types:
+            raise TypeError(f"kernel {kernel.function_name}: parameter {i} has type {name!r}, not in scalar_arg_dtypes")
+        dtypes.append(types[name])
+    return dtypes
 
 
 def _pick_device(cl):
