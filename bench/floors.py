@@ -164,7 +164,7 @@ def main(argv=None):
             ids = renderer.triangle_ids(sc, mesh=mesh)
             covered = int(np.sum(ids >= 0))
             dm = renderer.device_mesh(mesh, False) if mesh is not None else renderer.mesh_for(sc, False)
-            lanes = renderer.frame_for(dm, sc.camera.width, sc.camera.height).lanes
+            lanes = renderer.frame_for(dm, sc.camera.width, sc.camera.height).lanes_for(sc.method)
             visits = shading_visits(ids, lanes)
             small = small_box_samples(renderer, sc, mesh)
             n_tiles = -(-sc.camera.width // 8) * -(-sc.camera.height // 8)

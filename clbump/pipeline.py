@@ -164,7 +164,12 @@ class Frame:
         self.image = rt.buffer(4 * n)
         self.buffers = {}  # method-specific: accumulation buffers, built when a pass needs them
         self.visibility_of = None  # (camera, 1) whose visibility vis holds, or None
-        self.lanes = lanes or shading_lanes(width, height, n_faces)  # the shading kernels' -DLANES
+        self.n_faces = n_faces
+        self.lanes = lanes  # the shading kernels' -DLANES if forced, else None: see lanes_for
+
+    def lanes_for(self, method: str) -> int:
+        """The shading kernels' -DLANES for this method's frames: forced, or shading_lanes."""
+        return self.lanes or shading_lanes(self.width, self.height, self.n_faces, method)
 
     def grow_bins(self, rt: Runtime, capacity: int):
         """(Re)allocate the triangle bins for ``capacity`` (triangle, tile) pairs."""
@@ -264,15 +269,18 @@ def common_defines(scene) -> dict:
 
 # Shading lanes (clbump.h, "runs"): 8 pixels of a row per work-item in float8 where
 # triangles are large on screen, one pixel per work-item where they are pixel-sized
-# (then a run would hold several triangles, each costing a whole vector's work). The
-# crossover, measured on the bench scenes (cylinder, sphere, torus, plane at 256 to
-# 2048): about 64 image pixels per triangle.
-LANE_PIXELS_PER_TRIANGLE = 64
+# (then a run would hold several triangles, each costing a whole vector's work). Where
+# the two cross depends on how much arithmetic the method's pixels share in the lanes.
+# Measured on the bench scenes (cylinder, sphere, torus at 128 to 512, the 1M torus at
+# 1024 and 2048), image pixels per triangle: emboss and normalmap lose with 8 lanes at
+# 16-37, tie at 48 and win from 64 up; blinn, with the most arithmetic per pixel, loses
+# at 1 and wins from 4 up.
+LANE_PIXELS_PER_TRIANGLE = {"blinn": 2, "emboss": 48, "normalmap": 48}
 
 
-def shading_lanes(width: int, height: int, n_faces: int) -> int:
-    """8 or 1: the ``-DLANES`` the shading kernels are built with for this frame."""
-    return 8 if width * height > LANE_PIXELS_PER_TRIANGLE * n_faces else 1
+def shading_lanes(width: int, height: int, n_faces: int, method: str) -> int:
+    """8 or 1: the ``-DLANES`` the method's shading kernels are built with for this frame."""
+    return 8 if width * height > LANE_PIXELS_PER_TRIANGLE[method] * n_faces else 1
 
 
 TEX_PAD = 3  # border texels on every side of a device texture (clbump.h)
@@ -316,11 +324,12 @@ class HeightTexture:
 
 def shade_blinn(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: Frame, offset, out, weight, ev):
     """Blinn pass: perturbed normal per pixel from the visibility buffer."""
-    defines = dict(common_defines(scene), HAS_BUMP=tex is not None, LANES=frame.lanes)
+    lanes = frame.lanes_for("blinn")
+    defines = dict(common_defines(scene), HAS_BUMP=tex is not None, LANES=lanes)
     k = rt.kernel("shade.cl", "shade_blinn", defines)
     dummy = frame.get(rt, "dummy", 16)
     ev.add("shade", rt.launch_runs(
-        k, frame.lanes, frame.width, frame.height, frame.vis, frame.local_edges, dm.faces, dm.pos, dm.normals,
+        k, lanes, frame.width, frame.height, frame.vis, frame.local_edges, dm.faces, dm.pos, dm.normals,
         dm.uvs_for(scene),
         dm.tri_pu or dummy, dm.tri_pv or dummy, tex.differences(scene.bump.wrap) if tex else dummy,
         np.int32(tex.width if tex else 1), np.int32(tex.height if tex else 1),
@@ -462,8 +471,9 @@ def emboss_passes(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: F
                np.float32(scene.background), np.float32(weight), out)
     passes = (EMBOSS_PASSES[:2] if bumped else []) + [EMBOSS_PASSES[2]] + ([EMBOSS_PASSES[3]] if normalize else [])
     if fused:
-        k = rt.kernel("emboss.cl", "emboss_fused", dict(defines, BUMP=bumped, NORMALIZE=normalize, LANES=frame.lanes))
-        ev.add("passes (fused)", rt.launch_runs(k, frame.lanes, *wh, *common, shifts, hmap, nm, hw, hh, w, *shading))
+        lanes = frame.lanes_for("emboss")
+        k = rt.kernel("emboss.cl", "emboss_fused", dict(defines, BUMP=bumped, NORMALIZE=normalize, LANES=lanes))
+        ev.add("passes (fused)", rt.launch_runs(k, lanes, *wh, *common, shifts, hmap, nm, hw, hh, w, *shading))
         return [p + " (fused)" for p in passes] + ["return (fused)"]
     acc = frame.get(rt, "accum", 4 * n)
     one = dict(defines, LANES=1)  # the separate passes: one pixel per work-item (emboss.cl)
@@ -502,8 +512,9 @@ def shade_normalmap(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame:
             flat[..., 2:] = 1.0
             nm = frame.buffers["flat_normal"] = rt.buffer(flat)
         hw = hh = 1
-    k = rt.kernel("normalmap.cl", "shade_normalmap", dict(common_defines(scene), LANES=frame.lanes))
-    ev.add("shade", rt.launch_runs(k, frame.lanes, frame.width, frame.height, frame.vis, frame.local_edges,
+    lanes = frame.lanes_for("normalmap")
+    k = rt.kernel("normalmap.cl", "shade_normalmap", dict(common_defines(scene), LANES=lanes))
+    ev.add("shade", rt.launch_runs(k, lanes, frame.width, frame.height, frame.vis, frame.local_edges,
                                    dm.faces, dm.uvs_for(scene), lights, nm,
                               np.int32(hw), np.int32(hh), np.int32(frame.width), np.int32(frame.height),
                               np.float32(offset[0]), np.float32(offset[1]), np.float32(scene.albedo),

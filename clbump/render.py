@@ -109,8 +109,8 @@ class Renderer:
         The image is the same bits either way.
     lanes : {None, 1, 8}
         Pixels each work-item of the shading kernels takes, in float8 lanes or one
-        at a time. None (default) chooses per frame (``pipeline.shading_lanes``: 8
-        where triangles are large on screen). The image is the same bits either way.
+        at a time. None (default) chooses per frame and method (``pipeline.shading_lanes``:
+        8 where triangles are large on screen). The image is the same bits either way.
     """
 
     def __init__(self, runtime: Runtime | None = None, fused: bool = True, reuse_visibility: bool = True,

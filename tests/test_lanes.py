@@ -57,14 +57,21 @@ def test_runs_with_many_triangles_give_the_same_bits(renderer):
 
 
 def test_lanes_are_chosen_by_pixels_per_triangle(renderer):
-    assert pipeline.shading_lanes(1024, 1024, 1024) == 8
-    assert pipeline.shading_lanes(1024, 1024, 1 << 20) == 1
-    k = pipeline.LANE_PIXELS_PER_TRIANGLE
-    assert pipeline.shading_lanes(k * 100, 1, 100) == 1 and pipeline.shading_lanes(k * 100 + 1, 1, 100) == 8
-    scene = make_scene("cylinder.obj", "bricks.png", size=(512, 512), method="emboss")  # 256 px per triangle
+    for method, k in pipeline.LANE_PIXELS_PER_TRIANGLE.items():
+        assert pipeline.shading_lanes(1024, 1024, 1024, method) == 8
+        assert pipeline.shading_lanes(1024, 1024, 1 << 20, method) == 1
+        assert pipeline.shading_lanes(k * 100, 1, 100, method) == 1
+        assert pipeline.shading_lanes(k * 100 + 1, 1, 100, method) == 8
+    # the cylinder at 128 x 128, 16 px per triangle: blinn in lanes, the others one pixel at a time
+    scene = make_scene("cylinder.obj", "bricks.png", size=(128, 128), method="emboss")
     r = clbump.Renderer(renderer.rt)
     r.render(scene)
     (dm,) = r._meshes.values()
-    assert dm.extras["frame_buffers"][512, 512].lanes == 8
+    frame = dm.extras["frame_buffers"][128, 128]
+    assert [frame.lanes_for(m) for m in ("blinn", "emboss", "normalmap")] == [8, 1, 1]
+    forced = clbump.Renderer(renderer.rt, lanes=8)
+    forced.render(scene)
+    (dm,) = forced._meshes.values()
+    assert dm.extras["frame_buffers"][128, 128].lanes_for("emboss") == 8
     with pytest.raises(ValueError, match="lanes"):
         clbump.Renderer(renderer.rt, lanes=4)
