@@ -22,6 +22,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import math
+
 import numpy as np
 
 from .camera import NEAR_FRACTION, pixel_projection
@@ -252,11 +254,13 @@ def rasterize(rt: Runtime, dm: DeviceMesh, frame: Frame, offset, ev: Events):
 def light_vector(scene, dm: DeviceMesh) -> np.ndarray:
     """float4 for the kernels: unit direction to the light, or its position relative
     to the mesh centre (w = 1 for a point light)."""
-    L = scene.light
+    L = scene.light  # in Python floats (float64): numpy's per-call cost is most of this on small arrays
     if L.type == "point":
-        return np.array([*(np.asarray(L.position) - dm.centre), 1.0], dtype=np.float32)
-    d = np.asarray(L.to_light, dtype=np.float64)
-    return np.array([*(d / np.linalg.norm(d)), 0.0], dtype=np.float32)
+        c = dm.centre
+        return np.array([L.position[i] - float(c[i]) for i in range(3)] + [1.0], dtype=np.float32)
+    x, y, z = (float(a) for a in L.to_light)
+    n = math.sqrt(x * x + y * y + z * z)
+    return np.array([x / n, y / n, z / n, 0.0], dtype=np.float32)
 
 
 def common_defines(scene) -> dict:
