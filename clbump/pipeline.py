@@ -278,8 +278,8 @@ def common_defines(scene) -> dict:
 # Measured on the bench scenes (cylinder, sphere, torus at 128 to 512, the 1M torus at
 # 1024 and 2048), image pixels per triangle: emboss and normalmap lose with 8 lanes at
 # 16-37, tie at 48 and win from 64 up; blinn, with the most arithmetic per pixel, loses
-# at 1 and wins from 4 up.
-LANE_PIXELS_PER_TRIANGLE = {"blinn": 2, "emboss": 48, "normalmap": 48}
+# at 1 (by 27 %), ties at 4 and 8 and wins from 16 up.
+LANE_PIXELS_PER_TRIANGLE = {"blinn": 8, "emboss": 48, "normalmap": 48}
 
 
 def shading_lanes(width: int, height: int, n_faces: int, method: str) -> int:

@@ -95,7 +95,7 @@ class Runtime:
             k = self.cl.Kernel(prog, entry)
             # With its scalar types declared, pyopencl packs a kernel's arguments in one
             # generated function: ~1 us for 20 arguments, where its generic path takes
-            # ~5 us per numpy scalar, 0.1 ms of a 1 ms frame at 256 x 256.
+            # ~10 us per numpy scalar: 0.1 ms of a 1 ms frame at 256 x 256.
             k.set_scalar_arg_dtypes(scalar_arg_dtypes(self.cl, k))
             self._kernels[id(prog), entry] = k
         return k
