@@ -246,7 +246,8 @@ def rasterize(rt: Runtime, dm: DeviceMesh, frame: Frame, offset, ev: Events):
                                   frame.local_edges, frame.depth_planes, frame.tile_offsets, frame.bins,
                                   np.int32(frame.bin_capacity), *size, np.int32(frame.tiles_x),
                                   np.int32(frame.n_tiles), ox, oy, inv_near, frame.vis))
-    ev.add("rasterize", rt.launch(rt.kernel("raster.cl", "rasterize_small"), dm.n_faces, frame.edges,
+    # rasterize_small: eight triangles per work-item, one per lane
+    ev.add("rasterize", rt.launch(rt.kernel("raster.cl", "rasterize_small"), -(-dm.n_faces // 8), frame.edges,
                                   frame.local_edges, frame.depth_planes, frame.bbox, np.int32(dm.n_faces), *size,
                                   ox, oy, inv_near, frame.vis))
 

@@ -35,23 +35,24 @@ inline float3 project(float4 p, float4 m0, float4 m1, float4 m2) {
  * neighbour across the edge has (-a, -b), so exactly one of them takes it. */
 inline bool top_left(float4 e) { return e.x > 0.0f || (e.x == 0.0f && e.y > 0.0f); }
 
-inline bool inside_edge(float E, float4 e) { return E > 0.0f || (E == 0.0f && top_left(e)); }
+/* The same, lane by lane, for edges that differ per lane (a mask: -1 where true). */
+inline int8 top_left_lanes(float8 ex, float8 ey) { return (ex > 0.0f) | ((ex == 0.0f) & (ey > 0.0f)); }
 
-/* Visibility key of triangle t at sample (px, py): (~bits of 1/w_p) << 32 | t, or
- * NO_TRIANGLE where the sample is outside it or before the near plane. 1/w_p > 0,
- * so its float bits order like the floats, and inverted they make the nearest
- * surface the smallest key (no division per sample); equal depths go to the lower
- * triangle index, whatever order work runs in. inv_near = 1 / near.
- * The edges are evaluated directly, never stepped: stepping would round
- * differently in the two triangles of an edge and break the fill rule. */
-inline ulong sample_key(float4 e0, float4 e1, float4 e2, float4 q, float qx, float qy, float px, float py,
-                        float inv_near, uint t) {
-    float E0 = e0.x * px + e0.y * py + e0.z;
-    float E1 = e1.x * px + e1.y * py + e1.z;
-    float E2 = e2.x * px + e2.y * py + e2.z;
-    float inv_w = q.x * (px - qx) + q.y * (py - qy) + q.z; /* from the triangle's own origin */
-    bool in = inside_edge(E0, e0) && inside_edge(E1, e1) && inside_edge(E2, e2) && inv_w > 0.0f && inv_w <= inv_near;
-    return in ? ((ulong)(~as_uint(inv_w)) << 32) | (ulong)t : NO_TRIANGLE;
+/* Which of 8 samples are inside a triangle and in front of the near plane, from the
+ * edge values E_i and 1/w there (tl_i: the edges' top-left masks): every E_i > 0, or
+ * E_i == 0 on a top-left edge, and 0 < 1/w <= 1/near.
+ * Both rasterizers evaluate E_i = (e_i.x px + e_i.y py) + e_i.z and
+ * 1/w = (q.x (px - o.x) + q.y (py - o.y)) + q.z at each sample directly, in this order
+ * (never stepped: stepping would round differently in the two triangles of an edge
+ * and break the fill rule), so the two give the same bits.
+ * The visibility key of an inside sample is (~bits of 1/w) << 32 | t: 1/w > 0, so its
+ * float bits order like the floats, and inverted they make the nearest surface the
+ * smallest key (no division per sample); equal depths go to the lower triangle index,
+ * whatever order work runs in. NO_TRIANGLE is the key of no surface. */
+inline int8 inside_lanes(float8 E0, float8 E1, float8 E2, float8 inv_w, int8 tl0, int8 tl1, int8 tl2,
+                         float inv_near) {
+    return ((tl0 & (E0 >= 0.0f)) | (E0 > 0.0f)) & ((tl1 & (E1 >= 0.0f)) | (E1 > 0.0f)) &
+           ((tl2 & (E2 >= 0.0f)) | (E2 > 0.0f)) & (inv_w > 0.0f) & (inv_w <= inv_near);
 }
 
 /* Pixel columns c0..c1 and rows r0..r1 whose samples (c + ox, r + oy) can fall in the
@@ -68,9 +69,10 @@ inline int4 pixel_range(float4 box, float ox, float oy, int width, int height) {
  * raster_tiles: one work-item per tile runs through the tile's list, testing all 64
  * samples of each triangle as 8 rows of float8 lanes, the nearest keys in private
  * memory; it writes every pixel, so no clearing pass. Then rasterize_small
- * draws the small triangles, one work-item each over its box, with a 64-bit
- * atomic_min (64 tests per tiny triangle would waste most of them). The key of every
- * pixel is the minimum over all triangles either way: the order of work never shows.
+ * draws the small triangles, eight to a work-item, each lane over its own triangle's
+ * box, with a 64-bit atom_min (64 tests per tiny triangle would waste most of them).
+ * The key of every pixel is the minimum over all triangles either way: the order of
+ * work never shows.
  * Per frame: setup_triangles (which counts), bin_offsets, bin_fill once; the two
  * rasterizers per sample offset. */
 #define TILE 8
@@ -225,7 +227,7 @@ __kernel void bin_fill(__global const float4 *bbox, __global const float4 *edges
 
 /* One work-item per tile, the tile's rows in float8 lanes (PoCL does not vectorise
  * across work-items here either): per binned triangle and row, the same edge values,
- * 1/w and tests as sample_key, lane by lane (the terms that do not change along a row
+ * 1/w and tests as inside_lanes says, lane by lane (the terms that do not change along a row
  * computed once per triangle; the sums in the same order, so the same bits). The
  * nearest key per sample is kept as its two halves, (~bits(1/w), triangle), compared
  * lexicographically like the 64-bit key. */
@@ -245,15 +247,13 @@ __kernel void raster_tiles(__global const float4 *edges, __global const float4 *
         uint t = bins[j];
         float4 e0 = edges[3 * t], e1 = edges[3 * t + 1], e2 = edges[3 * t + 2], q = depth_planes[t];
         float qx = local_edges[3 * t].w, qy = local_edges[3 * t + 1].w;
-        /* inside_edge, decided per edge: E >= 0 on a top or left edge, else E > 0 */
-        bool tl0 = top_left(e0), tl1 = top_left(e1), tl2 = top_left(e2);
+        int8 tl0 = top_left(e0) ? -1 : 0, tl1 = top_left(e1) ? -1 : 0, tl2 = top_left(e2) ? -1 : 0;
         float8 a0 = e0.x * px, a1 = e1.x * px, a2 = e2.x * px, aw = q.x * (px - qx);
         for (int r = 0; r < TILE; ++r) {
             float py = (float)(y0 + r) + oy;
             float8 E0 = (a0 + e0.y * py) + e0.z, E1 = (a1 + e1.y * py) + e1.z, E2 = (a2 + e2.y * py) + e2.z;
             float8 inv_w = (aw + q.y * (py - qy)) + q.z;
-            int8 in = (tl0 ? E0 >= 0.0f : E0 > 0.0f) & (tl1 ? E1 >= 0.0f : E1 > 0.0f) &
-                      (tl2 ? E2 >= 0.0f : E2 > 0.0f) & (inv_w > 0.0f) & (inv_w <= inv_near);
+            int8 in = inside_lanes(E0, E1, E2, inv_w, tl0, tl1, tl2, inv_near);
             uint8 d = ~as_uint8(inv_w);
             int8 nearer = in & ((d < depth[r]) | ((d == depth[r]) & ((uint8)(t) < tri[r])));
             depth[r] = nearer ? d : depth[r];
@@ -271,20 +271,67 @@ __kernel void raster_tiles(__global const float4 *edges, __global const float4 *
     }
 }
 
+/* A lane mask as bits (bit k: lane k), and the lowest set bit of such bits. raster.cl
+ * uses clbump.h's 8-lane helpers: it is always built with the default LANES = 8. */
+#define MASK_BITS(m) LANES_OR((m) & LANE_BITS)
+#ifdef CHECKER
+#define NEXT_BIT(bits) next_bit_loop(bits)
+inline int next_bit_loop(int bits) { int k = 0; while (!(bits & (1 << k))) ++k; return k; }
+#else
+#define NEXT_BIT(bits) __builtin_ctz(bits)
+#endif
+
+/* Eight small triangles per work-item, one per float8 lane (PoCL does not vectorise
+ * across work-items here: each triangle's loop over its box has its own length; one
+ * triangle's 2-3 pixel-wide box would fill few lanes of a row). Lane k walks the pixels
+ * of its own triangle's box, row by row; the loop runs as long as the largest box. */
 __kernel void rasterize_small(__global const float4 *edges, __global const float4 *local_edges,
                               __global const float4 *depth_planes, __global const float4 *bbox, int nf, int width,
                               int height, float ox, float oy, float inv_near, __global ulong *vis) {
-    int t = get_global_id(0);
-    if (t >= nf) return;
-    float4 box = bbox[t];
-    if (!(box.x <= box.z) || !is_small(box)) return;
-    float4 e0 = edges[3 * t], e1 = edges[3 * t + 1], e2 = edges[3 * t + 2];
-    float4 q = depth_planes[t];
-    float qx = local_edges[3 * t].w, qy = local_edges[3 * t + 1].w; /* its origin */
-    int4 p = pixel_range(box, ox, oy, width, height);
-    for (int r = p.y; r <= p.w; ++r)
-        for (int c = p.x; c <= p.z; ++c) {
-            ulong key = sample_key(e0, e1, e2, q, qx, qy, (float)c + ox, (float)r + oy, inv_near, (uint)t);
-            if (key != NO_TRIANGLE) atom_min(&vis[r * width + c], key);
+    int t0 = get_global_id(0) * 8;
+    if (t0 >= nf) return;
+    float4 a[8], b[8], c[8], q[8];
+    float qx[8], qy[8];
+    int col0[8], row0[8], cols[8], area[8];
+    for (int k = 0; k < 8; ++k) {
+        int t = t0 + k < nf ? t0 + k : t0; /* past the end: a valid triangle, with no samples */
+        float4 box = bbox[t];
+        a[k] = edges[3 * t], b[k] = edges[3 * t + 1], c[k] = edges[3 * t + 2], q[k] = depth_planes[t];
+        qx[k] = local_edges[3 * t].w, qy[k] = local_edges[3 * t + 1].w; /* its origin */
+        int4 p = pixel_range(box, ox, oy, width, height);
+        bool drawn = t0 + k < nf && box.x <= box.z && is_small(box) && p.x <= p.z && p.y <= p.w;
+        col0[k] = p.x, row0[k] = p.y, cols[k] = p.z - p.x + 1;
+        area[k] = drawn ? (p.z - p.x + 1) * (p.w - p.y + 1) : 0;
+    }
+    int n = 0;
+    for (int k = 0; k < 8; ++k) n = area[k] > n ? area[k] : n;
+    Lanes4 e0 = lanes_of_float4(a), e1 = lanes_of_float4(b), e2 = lanes_of_float4(c), dq = lanes_of_float4(q);
+    float8 qox = FROM_ARRAY(float8, qx, ), qoy = FROM_ARRAY(float8, qy, );
+    int8 tl0 = top_left_lanes(e0.x, e0.y), tl1 = top_left_lanes(e1.x, e1.y), tl2 = top_left_lanes(e2.x, e2.y);
+    int8 c0 = FROM_ARRAY(int8, col0, ), r0 = FROM_ARRAY(int8, row0, ), w = FROM_ARRAY(int8, cols, );
+    int8 samples = FROM_ARRAY(int8, area, );
+    int8 dx = 0, dy = 0; /* each lane's sample in its box */
+    for (int s = 0; s < n; ++s) {
+        int8 col = c0 + dx, row = r0 + dy;
+        float8 px = TO_FLOAT8(col) + ox, py = TO_FLOAT8(row) + oy;
+        float8 E0 = (e0.x * px + e0.y * py) + e0.z, E1 = (e1.x * px + e1.y * py) + e1.z,
+               E2 = (e2.x * px + e2.y * py) + e2.z;
+        float8 inv_w = (dq.x * (px - qox) + dq.y * (py - qoy)) + dq.z;
+        int bits = MASK_BITS(((int8)(s) < samples) & inside_lanes(E0, E1, E2, inv_w, tl0, tl1, tl2, inv_near));
+        if (bits) {
+            uint8 d = ~as_uint8(inv_w);
+            int8 at = row * width + col;
+            uint dk[8] = TO_ARRAY(d);
+            int ak[8] = TO_ARRAY(at);
+            while (bits) {
+                int k = NEXT_BIT(bits);
+                bits &= bits - 1;
+                atom_min(&vis[ak[k]], ((ulong)dk[k] << 32) | (ulong)(t0 + k));
+            }
         }
+        dx += 1; /* the next pixel of the box, row by row */
+        int8 wrap = dx >= w;
+        dx = wrap ? 0 : dx;
+        dy -= wrap; /* wrap is -1 where true */
+    }
 }
