@@ -217,8 +217,8 @@ def setup(rt: Runtime, dm: DeviceMesh, camera, frame: Frame, ev: Events):
     first binning step (counting the tiles each large triangle may touch)."""
     M = pixel_projection(camera, dm.centre).astype(np.float32)
     rt.cl.enqueue_copy(rt.queue, frame.counts, ZEROS4)  # not fill_buffer: PoCL compiles a kernel for it
-    k = rt.kernel("raster.cl", "setup_triangles")
-    ev.add("setup", rt.launch(k, dm.n_faces, dm.faces, dm.pos, M[0], M[1], M[2], np.int32(dm.n_faces),
+    k = rt.kernel("raster.cl", "setup_triangles")  # eight triangles per work-item, one per lane
+    ev.add("setup", rt.launch(k, -(-dm.n_faces // 8), dm.faces, dm.pos, M[0], M[1], M[2], np.int32(dm.n_faces),
                               np.float32(near_plane(dm)), np.int32(frame.width), np.int32(frame.height),
                               np.int32(frame.tiles_x), frame.edges, frame.local_edges, frame.depth_planes,
                               frame.bbox, frame.counts, frame.tile_counts))

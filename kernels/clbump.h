@@ -326,6 +326,21 @@ inline Lanes4 lanes_of_float4(const float4 *t) {
     return r;
 }
 
+#if LANES == 8
+/* Lanes (x, y, z, w) back to 8 float4s, float4 k = (x_k, y_k, z_k, w_k): the inverse of
+ * lanes_of_float4, as interleaving shuffles (extracting the 32 values one by one cost
+ * raster.cl's setup more than all its arithmetic). */
+#define INTERLEAVE_LO(a, b) __builtin_shufflevector((a), (b), 0, 8, 1, 9, 2, 10, 3, 11)
+#define INTERLEAVE_HI(a, b) __builtin_shufflevector((a), (b), 4, 12, 5, 13, 6, 14, 7, 15)
+inline void float4_of_lanes(float8 x, float8 y, float8 z, float8 w, float4 *t) {
+    float8 xz_lo = INTERLEAVE_LO(x, z), xz_hi = INTERLEAVE_HI(x, z); /* x0 z0 x1 z1 ... */
+    float8 yw_lo = INTERLEAVE_LO(y, w), yw_hi = INTERLEAVE_HI(y, w); /* y0 w0 y1 w1 ... */
+    float8 r0 = INTERLEAVE_LO(xz_lo, yw_lo), r1 = INTERLEAVE_HI(xz_lo, yw_lo); /* x0 y0 z0 w0 x1 ... */
+    float8 r2 = INTERLEAVE_LO(xz_hi, yw_hi), r3 = INTERLEAVE_HI(xz_hi, yw_hi);
+    t[0] = r0.lo, t[1] = r0.hi, t[2] = r1.lo, t[3] = r1.hi, t[4] = r2.lo, t[5] = r2.hi, t[6] = r3.lo, t[7] = r3.hi;
+}
+#endif
+
 #define LERP2D_LANES(c) ((a.c * (1.0f - fx) + b.c * fx) * (1.0f - fy) + (d.c * (1.0f - fx) + e.c * fx) * fy)
 #define DEFINE_SAMPLE_BILINEAR_LANES(NAME, T)                                                        \
     inline Lanes4 NAME(__global const T *tex, int W, int H, lanef u, lanef v) {                      \

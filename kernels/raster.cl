@@ -19,17 +19,6 @@
  */
 #include "clbump.h"
 
-/* V = M (p, 1): a local position (relative to the mesh centre) -> homogeneous pixel
- * coordinates. M (3x4, rows m0..m2) is formed on the host in float64; in float32 the
- * relative error of V is ~1e-7 of (|p| + distance to the eye) times the focal
- * length, a small fraction of a pixel at any scene scale. Setup projects each
- * triangle's corners itself: a shared vertex gets the same bits in every triangle
- * (the same operations on the same inputs), which the fill rule relies on. */
-inline float3 project(float4 p, float4 m0, float4 m1, float4 m2) {
-    return (float3)(m0.x * p.x + m0.y * p.y + m0.z * p.z + m0.w, m1.x * p.x + m1.y * p.y + m1.z * p.z + m1.w,
-                    m2.x * p.x + m2.y * p.y + m2.z * p.z + m2.w);
-}
-
 /* Top-left rule: a sample exactly on an edge belongs to the triangle for which
  * the edge's coefficients (a, b) satisfy a > 0, or a == 0 and b > 0. The
  * neighbour across the edge has (-a, -b), so exactly one of them takes it. */
@@ -103,6 +92,35 @@ inline bool tile_touched(float4 e0, float4 e1, float4 e2, int tx, int ty) {
     return true;
 }
 
+/* a x b, lane by lane (cross3's operations) */
+inline Lanes3 cross3_lanes(Lanes3 a, Lanes3 b) {
+    Lanes3 r = {a.y * b.z - a.z * b.y, a.z * b.x - a.x * b.z, a.x * b.y - a.y * b.x};
+    return r;
+}
+/* V = M (p, 1), lane by lane: a local position (relative to the mesh centre) -> homogeneous pixel
+ * coordinates. M (3x4, rows m0..m2) is formed on the host in float64; in float32 the
+ * relative error of V is ~1e-7 of (|p| + distance to the eye) times the focal
+ * length, a small fraction of a pixel at any scene scale. Setup projects each
+ * triangle's corners itself: a shared vertex gets the same bits in every triangle
+ * (the same operations on the same inputs), which the fill rule relies on. */
+inline Lanes3 project_lanes(Lanes4 p, float4 m0, float4 m1, float4 m2) {
+    Lanes3 r = {m0.x * p.x + m0.y * p.y + m0.z * p.z + m0.w, m1.x * p.x + m1.y * p.y + m1.z * p.z + m1.w,
+                m2.x * p.x + m2.y * p.y + m2.z * p.z + m2.w};
+    return r;
+}
+#define FINITE_LANES(x) ((x) - (x) == 0.0f) /* isfinite: inf - inf and NaN - NaN are NaN */
+
+/* out[stride (t0 + k) + offset] = (X, Y, Z, W) of lane k, for k < n */
+#define STORE_LANES(out, stride, offset, t0, n, X, Y, Z, W)                          \
+    {                                                                                \
+        float4 texels[8];                                                            \
+        float4_of_lanes((X), (Y), (Z), (W), texels);                                 \
+        if ((n) == 8)                                                                \
+            for (int k = 0; k < 8; ++k) (out)[(stride) * ((t0) + k) + (offset)] = texels[k]; \
+        else                                                                         \
+            for (int k = 0; k < (n); ++k) (out)[(stride) * ((t0) + k) + (offset)] = texels[k]; \
+    }
+
 /* Per triangle: edge functions, depth plane, screen bounding box, facing, counts.
  *   edges[3t + i] = sign(det) (V_j x V_k), image-wide pixel coordinates: for the
  *                   coverage test only, watertight (see the top).
@@ -121,72 +139,86 @@ inline bool tile_touched(float4 e0, float4 e1, float4 e2, int tx, int ty) {
  *                   area on screen, wholly before the near plane, or off-screen).
  *   tile_counts: see the binning below.
  */
+/* Eight triangles per work-item, one per float8 lane (PoCL does not vectorise this
+ * kernel across work-items): the same operations as per triangle, lane by lane. */
 __kernel void setup_triangles(__global const int4 *faces, __global const float4 *pos, float4 m0, float4 m1,
                               float4 m2, int nf, float near, int width, int height, int tiles_x,
                               __global float4 *edges, __global float4 *local_edges, __global float4 *depth_planes,
                               __global float4 *bbox, volatile __global int *counts,
                               volatile __global int *tile_counts) {
-    int t = get_global_id(0);
-    if (t < nf) {
-        int4 f = faces[t];
-        float3 v[3] = {project(pos[f.x], m0, m1, m2), project(pos[f.y], m0, m1, m2), project(pos[f.z], m0, m1, m2)};
+    int t0 = get_global_id(0) * 8;
+    if (t0 >= nf) return;
+    int n = nf - t0 < 8 ? nf - t0 : 8;
+    float4 c0[8], c1[8], c2[8];
+    for (int k = 0; k < 8; ++k) {
+        int4 f = faces[k < n ? t0 + k : t0];
+        c0[k] = pos[f.x], c1[k] = pos[f.y], c2[k] = pos[f.z];
+    }
+    Lanes3 v[3] = {project_lanes(lanes_of_float4(c0), m0, m1, m2), project_lanes(lanes_of_float4(c1), m0, m1, m2),
+                   project_lanes(lanes_of_float4(c2), m0, m1, m2)};
 
-        /* Bounding box of the part with w >= near: clip the polygon against the
-         * near plane (Sutherland-Hodgman, at most 4 points), then project. */
-        float xmin = INFINITY, ymin = INFINITY, xmax = -INFINITY, ymax = -INFINITY;
-        int n_in = 0;
-        for (int a = 0; a < 3; ++a) {
-            float3 A = v[a], B = v[(a + 1) % 3];
-            bool a_in = A.z >= near, b_in = B.z >= near;
-            if (a_in) {
-                ++n_in;
-                float x = A.x / A.z, y = A.y / A.z;
-                xmin = MINF(xmin, x); xmax = MAXF(xmax, x); ymin = MINF(ymin, y); ymax = MAXF(ymax, y);
-            }
-            if (a_in != b_in) {
-                float s = (near - A.z) / (B.z - A.z);
-                float3 C = A + (B - A) * s;
-                float x = C.x / near, y = C.y / near;
-                xmin = MINF(xmin, x); xmax = MAXF(xmax, x); ymin = MINF(ymin, y); ymax = MAXF(ymax, y);
-            }
-        }
-        float4 box = (float4)(MAXF(xmin, 0.0f), MAXF(ymin, 0.0f), MINF(xmax, (float)width), MINF(ymax, (float)height));
+    /* Bounding box of the part with w >= near: clip the polygon against the
+     * near plane (Sutherland-Hodgman, at most 4 points), then project. */
+    float8 xmin = INFINITY, ymin = INFINITY, xmax = -INFINITY, ymax = -INFINITY;
+    int8 n_in = 0;
+    for (int a = 0; a < 3; ++a) {
+        Lanes3 A = v[a], B = v[(a + 1) % 3];
+        int8 a_in = A.z >= near, b_in = B.z >= near;
+        n_in -= a_in; /* -1 where true */
+        float8 x = A.x / A.z, y = A.y / A.z;
+        xmin = a_in ? MINF(xmin, x) : xmin, xmax = a_in ? MAXF(xmax, x) : xmax;
+        ymin = a_in ? MINF(ymin, y) : ymin, ymax = a_in ? MAXF(ymax, y) : ymax;
+        int8 crosses = a_in != b_in;
+        float8 s = (near - A.z) / (B.z - A.z);
+        float8 cx = (A.x + (B.x - A.x) * s) / near, cy = (A.y + (B.y - A.y) * s) / near;
+        xmin = crosses ? MINF(xmin, cx) : xmin, xmax = crosses ? MAXF(xmax, cx) : xmax;
+        ymin = crosses ? MINF(ymin, cy) : ymin, ymax = crosses ? MAXF(ymax, cy) : ymax;
+    }
+    Lanes4 box = {MAXF(xmin, 0.0f), MAXF(ymin, 0.0f), MINF(xmax, (float)width), MINF(ymax, (float)height)};
 
-        /* local origin: vertex 0 on screen when it is in front, else the box centre */
-        float2 o = v[0].z >= near ? (float2)(v[0].x / v[0].z, v[0].y / v[0].z)
-                                  : (float2)(0.5f * (box.x + box.z), 0.5f * (box.y + box.w));
-        if (!isfinite(o.x) || !isfinite(o.y)) o = (float2)(0.0f, 0.0f);
-        float3 u[3];
-        for (int a = 0; a < 3; ++a) u[a] = (float3)(v[a].x - o.x * v[a].z, v[a].y - o.y * v[a].z, v[a].z);
-        float3 l0 = cross3(u[1], u[2]), l1 = cross3(u[2], u[0]), l2 = cross3(u[0], u[1]);
-        float det = dot3(u[0], l0); /* = det(V): the shift of origin has determinant 1 */
+    /* local origin: vertex 0 on screen when it is in front, else the box centre */
+    int8 front = v[0].z >= near;
+    float8 ox = front ? v[0].x / v[0].z : 0.5f * (box.x + box.z), oy = front ? v[0].y / v[0].z : 0.5f * (box.y + box.w);
+    int8 finite = FINITE_LANES(ox) & FINITE_LANES(oy);
+    ox = finite ? ox : 0.0f, oy = finite ? oy : 0.0f;
+    Lanes3 u[3];
+    for (int a = 0; a < 3; ++a) {
+        Lanes3 w = {v[a].x - ox * v[a].z, v[a].y - oy * v[a].z, v[a].z};
+        u[a] = w;
+    }
+    Lanes3 l0 = cross3_lanes(u[1], u[2]), l1 = cross3_lanes(u[2], u[0]), l2 = cross3_lanes(u[0], u[1]);
+    float8 det = u[0].x * l0.x + u[0].y * l0.y + u[0].z * l0.z; /* = det(V): the shift of origin has determinant 1 */
 
-        int status = 0; /* 0 drawn, 1 clipped, 2 culled */
-        if (!(det != 0.0f) || !isfinite(det) || n_in == 0 || !(box.x <= box.z && box.y <= box.w)) {
-            status = 2;
-            box = (float4)(1.0f, 1.0f, 0.0f, 0.0f);
-        } else {
-            status = n_in < 3 ? 1 : 0;
-        }
-        float s = det < 0.0f ? -1.0f : 1.0f;
-        /* det < 0 is a front face: det(V) = fpix^2 (p0 - eye) . n_geo, with n_geo the
-         * counter-clockwise geometric normal, and it is negative when n_geo faces the eye. */
-        edges[3 * t] = (float4)(s * cross3(v[1], v[2]), 0.0f);
-        edges[3 * t + 1] = (float4)(s * cross3(v[2], v[0]), 0.0f);
-        edges[3 * t + 2] = (float4)(s * cross3(v[0], v[1]), 0.0f);
-        local_edges[3 * t] = (float4)(s * l0, o.x);
-        local_edges[3 * t + 1] = (float4)(s * l1, o.y);
-        local_edges[3 * t + 2] = (float4)(s * l2, det < 0.0f ? 1.0f : -1.0f); /* the facing */
-        float inv_absdet = 1.0f / (s * det);
-        depth_planes[t] = (float4)((l0 + l1 + l2) * (s * inv_absdet), 0.0f);
-        bbox[t] = box;
+    int8 culled = !(det != 0.0f) | !FINITE_LANES(det) | (n_in == 0) | !((box.x <= box.z) & (box.y <= box.w));
+    box.x = culled ? 1.0f : box.x, box.y = culled ? 1.0f : box.y, box.z = culled ? 0.0f : box.z;
+    box.w = culled ? 0.0f : box.w;
+    float8 s = det < 0.0f ? -1.0f : 1.0f;
+    /* det < 0 is a front face: det(V) = fpix^2 (p0 - eye) . n_geo, with n_geo the
+     * counter-clockwise geometric normal, and it is negative when n_geo faces the eye. */
+    Lanes3 g0 = cross3_lanes(v[1], v[2]), g1 = cross3_lanes(v[2], v[0]), g2 = cross3_lanes(v[0], v[1]);
+    STORE_LANES(edges, 3, 0, t0, n, s * g0.x, s * g0.y, s * g0.z, 0.0f)
+    STORE_LANES(edges, 3, 1, t0, n, s * g1.x, s * g1.y, s * g1.z, 0.0f)
+    STORE_LANES(edges, 3, 2, t0, n, s * g2.x, s * g2.y, s * g2.z, 0.0f)
+    STORE_LANES(local_edges, 3, 0, t0, n, s * l0.x, s * l0.y, s * l0.z, ox)
+    STORE_LANES(local_edges, 3, 1, t0, n, s * l1.x, s * l1.y, s * l1.z, oy)
+    STORE_LANES(local_edges, 3, 2, t0, n, s * l2.x, s * l2.y, s * l2.z, det < 0.0f ? 1.0f : -1.0f) /* the facing */
+    float8 k_depth = s * (1.0f / (s * det));
+    STORE_LANES(depth_planes, 1, 0, t0, n, ((l0.x + l1.x) + l2.x) * k_depth, ((l0.y + l1.y) + l2.y) * k_depth,
+                ((l0.z + l1.z) + l2.z) * k_depth, 0.0f)
+    STORE_LANES(bbox, 1, 0, t0, n, box.x, box.y, box.z, box.w)
+
+    int cull[8] = TO_ARRAY(culled), inside[8] = TO_ARRAY(n_in);
+    float bx[8] = TO_ARRAY(box.x), by[8] = TO_ARRAY(box.y), bz[8] = TO_ARRAY(box.z), bw[8] = TO_ARRAY(box.w);
+    for (int k = 0; k < n; ++k) {
+        int t = t0 + k;
         /* counts[1], counts[2] += clipped, culled; drawn = nf - both (host). Only the
          * rare cases touch the shared counters, so they are seldom contended. */
+        int status = cull[k] ? 2 : (inside[k] < 3 ? 1 : 0); /* 0 drawn, 1 clipped, 2 culled */
         if (status) atomic_inc(&counts[status]);
-
         /* binning, first step: tile_counts[tile] += large triangles that may touch it
          * (it starts at 0, and bin_fill counts it back down to 0 for the next frame) */
-        int4 tr = tile_range(box, width, height);
+        int4 tr = tile_range((float4)(bx[k], by[k], bz[k], bw[k]), width, height);
+        if (tr.x > tr.z) continue;
         float4 e0 = edges[3 * t], e1 = edges[3 * t + 1], e2 = edges[3 * t + 2];
         for (int ty = tr.y; ty <= tr.w; ++ty)
             for (int tx = tr.x; tx <= tr.z; ++tx)
