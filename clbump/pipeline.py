@@ -167,11 +167,11 @@ class Frame:
         self.buffers = {}  # method-specific: accumulation buffers, built when a pass needs them
         self.visibility_of = None  # (camera, 1) whose visibility vis holds, or None
         self.n_faces = n_faces
-        self.lanes = lanes  # the shading kernels' -DLANES if forced, else None: see lanes_for
+        self.forced_lanes = lanes  # the shading kernels' -DLANES if forced, else None: see lanes_for
 
     def lanes_for(self, method: str) -> int:
         """The shading kernels' -DLANES for this method's frames: forced, or shading_lanes."""
-        return self.lanes or shading_lanes(self.width, self.height, self.n_faces, method)
+        return self.forced_lanes or shading_lanes(self.width, self.height, self.n_faces, method)
 
     def grow_bins(self, rt: Runtime, capacity: int):
         """(Re)allocate the triangle bins for ``capacity`` (triangle, tile) pairs."""
@@ -211,14 +211,22 @@ def near_plane(dm: DeviceMesh) -> float:
     return float(NEAR_FRACTION * max(dm.radius, 1e-30))
 
 
+TRIANGLES_PER_ITEM = 8  # setup_triangles and rasterize_small: a triangle per float8 lane (raster.cl)
+
+
+def triangle_items(dm: DeviceMesh) -> int:
+    """Work-items of the per-triangle raster.cl kernels for this mesh."""
+    return -(-dm.n_faces // TRIANGLES_PER_ITEM)
+
+
 def setup(rt: Runtime, dm: DeviceMesh, camera, frame: Frame, ev: Events):
     """Stages 1-2: corners to homogeneous pixel coordinates, then per triangle edge
     functions, depth plane, bounding box, facing, drawn/clipped/culled counts, and the
     first binning step (counting the tiles each large triangle may touch)."""
     M = pixel_projection(camera, dm.centre).astype(np.float32)
     rt.cl.enqueue_copy(rt.queue, frame.counts, ZEROS4)  # not fill_buffer: PoCL compiles a kernel for it
-    k = rt.kernel("raster.cl", "setup_triangles")  # eight triangles per work-item, one per lane
-    ev.add("setup", rt.launch(k, -(-dm.n_faces // 8), dm.faces, dm.pos, M[0], M[1], M[2], np.int32(dm.n_faces),
+    k = rt.kernel("raster.cl", "setup_triangles")
+    ev.add("setup", rt.launch(k, triangle_items(dm), dm.faces, dm.pos, M[0], M[1], M[2], np.int32(dm.n_faces),
                               np.float32(near_plane(dm)), np.int32(frame.width), np.int32(frame.height),
                               np.int32(frame.tiles_x), frame.edges, frame.local_edges, frame.depth_planes,
                               frame.bbox, frame.counts, frame.tile_counts))
@@ -246,8 +254,7 @@ def rasterize(rt: Runtime, dm: DeviceMesh, frame: Frame, offset, ev: Events):
                                   frame.local_edges, frame.depth_planes, frame.tile_offsets, frame.bins,
                                   np.int32(frame.bin_capacity), *size, np.int32(frame.tiles_x),
                                   np.int32(frame.n_tiles), ox, oy, inv_near, frame.vis))
-    # rasterize_small: eight triangles per work-item, one per lane
-    ev.add("rasterize", rt.launch(rt.kernel("raster.cl", "rasterize_small"), -(-dm.n_faces // 8), frame.edges,
+    ev.add("rasterize", rt.launch(rt.kernel("raster.cl", "rasterize_small"), triangle_items(dm), frame.edges,
                                   frame.local_edges, frame.depth_planes, frame.bbox, np.int32(dm.n_faces), *size,
                                   ox, oy, inv_near, frame.vis))
 

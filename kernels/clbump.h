@@ -151,6 +151,20 @@ typedef uint laneu;
 #endif
 #define RUN LANES
 
+/* A lane mask (nonzero: true) as bits, bit k for lane k, and the lowest set bit of such
+ * bits (a loop where the checker has no ctz). */
+#define MASK_BITS(m) LANES_OR((m) & LANE_BITS)
+#ifdef CHECKER
+#define NEXT_BIT(bits) next_bit_loop(bits)
+inline int next_bit_loop(int bits) {
+    int k = 0;
+    while (!(bits & (1 << k))) ++k;
+    return k;
+}
+#else
+#define NEXT_BIT(bits) __builtin_ctz(bits)
+#endif
+
 typedef struct {
     int c0, r, i0, n; /* first pixel (c0, r) and its index; n pixels (fewer at the right edge) */
     uint tri[RUN];    /* each pixel's triangle */
@@ -172,9 +186,7 @@ inline bool run_at(__global const ulong *vis, int width, int height, Run *run) {
         ulong8 keys;
         LOAD_UNALIGNED(keys, vis + run->i0);
         run->tri_lanes = TO_UINT8(keys); /* the key's low half: the triangle */
-        int8 covered = TO_INT8(keys != (ulong8)(NO_TRIANGLE));
-        int8 bits = covered & LANE_BITS;
-        run->todo = LANES_OR(bits);
+        run->todo = MASK_BITS(TO_INT8(keys != (ulong8)(NO_TRIANGLE)));
         uint tri[RUN] = TO_ARRAY(run->tri_lanes);
         for (int k = 0; k < RUN; ++k) run->tri[k] = tri[k];
         return true;
@@ -212,12 +224,9 @@ inline bool run_next(Run *run, __global const float4 *local_edges, __global cons
     lanei mine = 1;
     run->todo = 0;
 #else
-    int k = 0; /* the first pixel not yet shaded */
-    while (!(run->todo & (1 << k))) ++k;
-    uint t = run->tri[k];
+    uint t = run->tri[NEXT_BIT(run->todo)]; /* the first pixel not yet shaded */
     lanei mine = (run->tri_lanes == (laneu)(t)) & ((run->todo & LANE_BITS) != 0);
-    lanei bits = mine & LANE_BITS;
-    run->todo &= ~LANES_OR(bits);
+    run->todo &= ~MASK_BITS(mine);
 #endif
 
     /* Edge values at the samples, from setup's local edges: E_i = e_i . (px - o.x, py - o.y, 1),
@@ -257,7 +266,19 @@ inline Lanes3 interp3_lanes(float4 a0, float4 a1, float4 a2, Bary b) {
     return r;
 }
 
+/* The same vector in every lane */
+inline Lanes3 splat3_lanes(float3 a) {
+    Lanes3 r = {a.x, a.y, a.z};
+    return r;
+}
+
 inline lanef dot3_lanes(Lanes3 a, Lanes3 b) { return a.x * b.x + a.y * b.y + a.z * b.z; }
+
+/* a x b, lane by lane (cross3's operations) */
+inline Lanes3 cross3_lanes(Lanes3 a, Lanes3 b) {
+    Lanes3 r = {a.y * b.z - a.z * b.y, a.z * b.x - a.x * b.z, a.x * b.y - a.y * b.x};
+    return r;
+}
 
 inline lanef sqrt_lanes(lanef x) {
 #if LANES == 1 || defined(CHECKER)

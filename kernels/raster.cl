@@ -92,11 +92,6 @@ inline bool tile_touched(float4 e0, float4 e1, float4 e2, int tx, int ty) {
     return true;
 }
 
-/* a x b, lane by lane (cross3's operations) */
-inline Lanes3 cross3_lanes(Lanes3 a, Lanes3 b) {
-    Lanes3 r = {a.y * b.z - a.z * b.y, a.z * b.x - a.x * b.z, a.x * b.y - a.y * b.x};
-    return r;
-}
 /* V = M (p, 1), lane by lane: a local position (relative to the mesh centre) -> homogeneous pixel
  * coordinates. M (3x4, rows m0..m2) is formed on the host in float64; in float32 the
  * relative error of V is ~1e-7 of (|p| + distance to the eye) times the focal
@@ -110,7 +105,8 @@ inline Lanes3 project_lanes(Lanes4 p, float4 m0, float4 m1, float4 m2) {
 }
 #define FINITE_LANES(x) ((x) - (x) == 0.0f) /* isfinite: inf - inf and NaN - NaN are NaN */
 
-/* out[stride (t0 + k) + offset] = (X, Y, Z, W) of lane k, for k < n */
+/* out[stride (t0 + k) + offset] = (X, Y, Z, W) of lane k, for k < n; a whole group's
+ * loop has a constant count, which the compiler unrolls (2-5 % of setup, A/B) */
 #define STORE_LANES(out, stride, offset, t0, n, X, Y, Z, W)                          \
     {                                                                                \
         float4 texels[8];                                                            \
@@ -187,7 +183,7 @@ __kernel void setup_triangles(__global const int4 *faces, __global const float4 
         u[a] = w;
     }
     Lanes3 l0 = cross3_lanes(u[1], u[2]), l1 = cross3_lanes(u[2], u[0]), l2 = cross3_lanes(u[0], u[1]);
-    float8 det = u[0].x * l0.x + u[0].y * l0.y + u[0].z * l0.z; /* = det(V): the shift of origin has determinant 1 */
+    float8 det = dot3_lanes(u[0], l0); /* = det(V): the shift of origin has determinant 1 */
 
     int8 culled = !(det != 0.0f) | !FINITE_LANES(det) | (n_in == 0) | !((box.x <= box.z) & (box.y <= box.w));
     box.x = culled ? 1.0f : box.x, box.y = culled ? 1.0f : box.y, box.z = culled ? 0.0f : box.z;
@@ -303,15 +299,7 @@ __kernel void raster_tiles(__global const float4 *edges, __global const float4 *
     }
 }
 
-/* A lane mask as bits (bit k: lane k), and the lowest set bit of such bits. raster.cl
- * uses clbump.h's 8-lane helpers: it is always built with the default LANES = 8. */
-#define MASK_BITS(m) LANES_OR((m) & LANE_BITS)
-#ifdef CHECKER
-#define NEXT_BIT(bits) next_bit_loop(bits)
-inline int next_bit_loop(int bits) { int k = 0; while (!(bits & (1 << k))) ++k; return k; }
-#else
-#define NEXT_BIT(bits) __builtin_ctz(bits)
-#endif
+/* raster.cl is built with clbump.h's default LANES = 8: its lane helpers are float8 ones. */
 
 /* Eight small triangles per work-item, one per float8 lane (PoCL does not vectorise
  * across work-items here: each triangle's loop over its box has its own length; one

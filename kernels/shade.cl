@@ -33,16 +33,6 @@ inline Lanes3 shading_normal_lanes(Bary b, lanei lanes, __global const float4 *n
     return r;
 }
 
-/* a x B and A x b, lane by lane, with one side the same in every lane */
-inline Lanes3 cross3_lanes_left(Lanes3 a, float3 B) {
-    Lanes3 r = {a.y * B.z - a.z * B.y, a.z * B.x - a.x * B.z, a.x * B.y - a.y * B.x};
-    return r;
-}
-inline Lanes3 cross3_lanes_right(float3 A, Lanes3 b) {
-    Lanes3 r = {A.y * b.z - A.z * b.y, A.z * b.x - A.x * b.z, A.x * b.y - A.y * b.x};
-    return r;
-}
-
 __kernel void shade_blinn(__global const ulong *vis, __global const float4 *local_edges, __global const int4 *faces,
                           __global const float4 *pos, __global const float4 *normals, __global const float2 *uvs,
                           __global const float4 *tri_pu, __global const float4 *tri_pv, __global const float2 *hdiff,
@@ -69,13 +59,12 @@ __kernel void shade_blinn(__global const ulong *vis, __global const float4 *loca
             Lanes4 D = sample_bilinear2_lanes(hdiff, hw, hh, interp_lanes(uv0.x, uv1.x, uv2.x, hit.b),
                                               interp_lanes(uv0.y, uv1.y, uv2.y, hit.b));
             lanef Fu = D.x * bump_scale, Fv = D.y * bump_scale; /* (F_u, F_v) */
-            float3 Pu = pu.xyz, Pv = pv.xyz, PuxPv = cross3(Pu, Pv);
-            Lanes3 puxpv = {PuxPv.x, PuxPv.y, PuxPv.z};
-            lanef sigma = dot3_lanes(puxpv, N) < 0.0f ? -1.0f : 1.0f; /* -1 where UVs are mirrored */
+            Lanes3 Pu = splat3_lanes(pu.xyz), Pv = splat3_lanes(pv.xyz), PuxPv = splat3_lanes(cross3(pu.xyz, pv.xyz));
+            lanef sigma = dot3_lanes(PuxPv, N) < 0.0f ? -1.0f : 1.0f; /* -1 where UVs are mirrored */
             /* Blinn 1978 with the shading normal:
              * N' = |P_u x P_v| N^ + sigma (F_u (N^ x P_v) + F_v (P_u x N^)).
              * Every term scales as |P|^2, so float32 holds at any scene scale. */
-            Lanes3 a = cross3_lanes_left(N, Pv), c = cross3_lanes_right(Pu, N);
+            Lanes3 a = cross3_lanes(N, Pv), c = cross3_lanes(Pu, N);
             Lanes3 Np = {N.x * pv.w + (a.x * Fu + c.x * Fv) * sigma, N.y * pv.w + (a.y * Fu + c.y * Fv) * sigma,
                          N.z * pv.w + (a.z * Fu + c.z * Fv) * sigma};
             n = unit3_lanes(Np);
@@ -91,7 +80,7 @@ __kernel void shade_blinn(__global const ulong *vis, __global const float4 *loca
         lanei lit = len2 > 0.0f;
         Lanes3 L = {lit ? d.x * inv : 0.0f, lit ? d.y * inv : 0.0f, lit ? d.z * inv : 0.0f};
 #else
-        Lanes3 L = {light.x, light.y, light.z};
+        Lanes3 L = splat3_lanes(light.xyz);
 #endif
         value = hit.lanes ? shade_value_lanes(dot3_lanes(n, L) * hit.side, albedo, ambient, intensity) : value;
     }
