@@ -167,8 +167,7 @@ inline int next_bit_loop(int bits) {
 
 typedef struct {
     int c0, r, i0, n; /* first pixel (c0, r) and its index; n pixels (fewer at the right edge) */
-    uint tri[RUN];    /* each pixel's triangle */
-    laneu tri_lanes;  /* the same, in lanes */
+    laneu tri_lanes;  /* each pixel's triangle, in lanes */
     int todo;         /* bit k: pixel k is covered and its triangle not yet shaded */
 } Run;
 
@@ -187,17 +186,16 @@ inline bool run_at(__global const ulong *vis, int width, int height, Run *run) {
         LOAD_UNALIGNED(keys, vis + run->i0);
         run->tri_lanes = TO_UINT8(keys); /* the key's low half: the triangle */
         run->todo = MASK_BITS(TO_INT8(keys != (ulong8)(NO_TRIANGLE)));
-        uint tri[RUN] = TO_ARRAY(run->tri_lanes);
-        for (int k = 0; k < RUN; ++k) run->tri[k] = tri[k];
         return true;
     }
 #endif
+    uint tri[RUN];
     for (int k = 0; k < RUN; ++k) {
         ulong key = k < run->n ? vis[run->i0 + k] : NO_TRIANGLE;
-        run->tri[k] = (uint)key;
+        tri[k] = (uint)key;
         if (key != NO_TRIANGLE) run->todo |= 1 << k;
     }
-    run->tri_lanes = FROM_ARRAY(laneu, run->tri, );
+    run->tri_lanes = FROM_ARRAY(laneu, tri, );
     return true;
 }
 
@@ -220,11 +218,12 @@ inline bool run_next(Run *run, __global const float4 *local_edges, __global cons
                      RunHit *hit) {
     if (!run->todo) return false;
 #if LANES == 1 /* one pixel, covered: its triangle, once (no loop left for the compiler to keep) */
-    uint t = run->tri[0];
+    uint t = run->tri_lanes;
     lanei mine = 1;
     run->todo = 0;
 #else
-    uint t = run->tri[NEXT_BIT(run->todo)]; /* the first pixel not yet shaded */
+    uint tri[RUN] = TO_ARRAY(run->tri_lanes);
+    uint t = tri[NEXT_BIT(run->todo)]; /* the first pixel not yet shaded */
     lanei mine = (run->tri_lanes == (laneu)(t)) & ((run->todo & LANE_BITS) != 0);
     run->todo &= ~MASK_BITS(mine);
 #endif
