@@ -146,7 +146,7 @@ def upload_derivatives(rt: Runtime, dm: DeviceMesh) -> DeviceMesh:
 class Frame:
     """Per-image-size working buffers, reused across frames of the same size."""
 
-    def __init__(self, rt: Runtime, n_vertices: int, n_faces: int, width: int, height: int,
+    def __init__(self, rt: Runtime, n_faces: int, width: int, height: int,
                  lanes: int | None = None):
         self.width, self.height = width, height
         n = width * height

@@ -184,7 +184,7 @@ class Renderer:
         if fr is None:
             if len(frames) >= 4:
                 frames.clear()
-            fr = frames[width, height] = P.Frame(self.rt, dm.n_vertices, dm.n_faces, width, height, self.lanes)
+            fr = frames[width, height] = P.Frame(self.rt, dm.n_faces, width, height, self.lanes)
         return fr
 
     # -- the render ---------------------------------------------------------
