@@ -59,9 +59,9 @@ MODEL = {
     # shade_blinn: 4 difference taps 32 B; visit: corners 16, local edges 48, uvs 24,
     # normals 48, positions 48 (the fallback normal), P_u and P_v 32 = 216 B; ~125 operations
     "shade:blinn": ("covered pixels", 44, 216, 125),
-    # shade_normalmap: 4 normal-map taps 64 B; visit: corners 16, local edges 48, uvs 24,
-    # lights 48 = 136 B; ~95 operations
-    "shade:normalmap": ("covered pixels", 76, 136, 95),
+    # shade_normalmap: 4 normal-map taps (two slopes each) 32 B; visit: corners 16, local
+    # edges 48, uvs 24, lights 48 = 136 B; ~70 operations
+    "shade:normalmap": ("covered pixels", 44, 136, 70),
     # the image, read from the device buffer and written into numpy
     "readback": ("pixels", 8, 0),
 }

@@ -19,7 +19,8 @@ allocator), in bytes:
 - per vertex: about 100 on the device (position, normal, UV, transformed position, tangent
   frame, shifts) and 64 on the host (float64 positions, normals, UVs);
 - per height-map texel: the height (4, padded), and, by method, the height-difference
-  texture of blinn (8) or the derived normal map of normalmap / emboss ``normalize`` (16);
+  texture of blinn (8), the derived normal map of normalmap (8) or the 1/|N'| texture of
+  emboss ``normalize`` (4);
   and the float64 host copy made while loading (8).
 """
 
@@ -69,10 +70,10 @@ def estimate_render_bytes(scene, n_vertices: int, n_faces: int, tex_shape=None) 
         texels = h * w
         padded = (h + 2 * TEX_PAD) * (w + 2 * TEX_PAD)
         per_padded = 4
-        if scene.method == "blinn":
+        if scene.method in ("blinn", "normalmap"):
             per_padded += 8
-        elif scene.method == "normalmap" or scene.normalize:
-            per_padded += 16
+        elif scene.normalize:
+            per_padded += 4
         total += padded * per_padded + texels * 8
     return int(total)
 

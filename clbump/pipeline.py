@@ -284,10 +284,11 @@ def common_defines(scene) -> dict:
 # (then a run would hold several triangles, each costing a whole vector's work). Where
 # the two cross depends on how much arithmetic the method's pixels share in the lanes.
 # Measured on the bench scenes (cylinder, sphere, torus at 128 to 512, the 1M torus at
-# 1024 and 2048), image pixels per triangle: emboss and normalmap lose with 8 lanes at
-# 16-37, tie at 48 and win from 64 up; blinn, with the most arithmetic per pixel, loses
-# at 1 (by 27 %), ties at 4 and 8 and wins from 16 up.
-LANE_PIXELS_PER_TRIANGLE = {"blinn": 8, "emboss": 48, "normalmap": 48}
+# 1024 and 2048), image pixels per triangle: emboss, whose pixels share least, loses with
+# 8 lanes at 16-37, ties at 48 and wins from 64 up; blinn, with the most arithmetic per
+# pixel, loses at 1 (by 27 %), ties at 4 and 8 and wins from 16 up; normalmap (its
+# normal map of slopes) loses at 1 (by 32 %), ties at 4 and wins from 9 up.
+LANE_PIXELS_PER_TRIANGLE = {"blinn": 8, "emboss": 48, "normalmap": 8}
 
 
 def shading_lanes(width: int, height: int, n_faces: int, method: str) -> int:
@@ -432,21 +433,23 @@ def shift_coords(rt, scene, dm: DeviceMesh, frames: TangentFrames, eps: float, f
     return shifts
 
 
-def derived_normal_map(rt, scene, dm: DeviceMesh, tex: HeightTexture):
-    """(H W, 4) float32 texture (n, 1/|N'|) derived once per (height map, mesh, scale, wrap)."""
+def derived_map(rt, scene, dm: DeviceMesh, tex: HeightTexture, kind: str):
+    """A texture derived from the height map once per (height map, mesh, scale, wrap),
+    padded like it (normalmap.cl): ``"normal_map"``, the normal map's slopes
+    (N'.x, N'.y), (H W, 2) float32; or ``"inverse_length"``, 1/|N'|, (H W,) float32."""
     mpu, mpv = dm.extras.get("mean_lengths") or mean_derivative_lengths(dm.mesh, dm.derivatives)
     dm.extras["mean_lengths"] = (mpu, mpv)
     # kept with the texture (it dies with it), keyed by every value it depends on
-    key = ("normal_map", mpu, mpv, scene.bump.scale, scene.bump.wrap)
-    nm = tex._padded.get(key)
-    if nm is None:
+    key = (kind, mpu, mpv, scene.bump.scale, scene.bump.wrap)
+    buf = tex._padded.get(key)
+    if buf is None:
         n_padded = (tex.width + 2 * TEX_PAD) * (tex.height + 2 * TEX_PAD)
-        nm = rt.buffer(16 * n_padded)
-        k = rt.kernel("normalmap.cl", "derive_normal_map", {"WRAP_CLAMP": scene.bump.wrap == "clamp"})
+        buf = rt.buffer({"normal_map": 8, "inverse_length": 4}[kind] * n_padded)
+        k = rt.kernel("normalmap.cl", "derive_" + kind, {"WRAP_CLAMP": scene.bump.wrap == "clamp"})
         rt.launch(k, n_padded, tex.padded(scene.bump.wrap), np.int32(tex.width), np.int32(tex.height),
-                  np.float32(scene.bump.scale), np.float32(mpu), np.float32(mpv), nm)
-        tex._padded[key] = nm
-    return nm
+                  np.float32(scene.bump.scale), np.float32(mpu), np.float32(mpv), buf)
+        tex._padded[key] = buf
+    return buf
 
 
 EMBOSS_PASSES = ["height F(s,t) [load]", "shifted F(s+ds,t+dt) [accum -]", "Gouraud diffuse L_z [accum +]",
@@ -477,7 +480,7 @@ def emboss_passes(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: F
     dummy = frame.get(rt, "dummy", 16)
     hmap = tex.padded(scene.bump.wrap) if bumped else dummy
     hw, hh = np.int32(tex.width if bumped else 1), np.int32(tex.height if bumped else 1)
-    nm = derived_normal_map(rt, scene, dm, tex) if normalize else dummy
+    inverse_length = derived_map(rt, scene, dm, tex, "inverse_length") if normalize else dummy
     w = np.float32(scene.bump.scale / eps if bumped else 0.0)
     shading = (np.float32(scene.albedo), np.float32(scene.ambient), np.float32(scene.light.intensity),
                np.float32(scene.background), np.float32(weight), out)
@@ -485,7 +488,8 @@ def emboss_passes(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: F
     if fused:
         lanes = frame.lanes_for("emboss")
         k = rt.kernel("emboss.cl", "emboss_fused", dict(defines, BUMP=bumped, NORMALIZE=normalize, LANES=lanes))
-        ev.add("passes (fused)", rt.launch_runs(k, lanes, *wh, *common, shifts, hmap, nm, hw, hh, w, *shading))
+        ev.add("passes (fused)", rt.launch_runs(k, lanes, *wh, *common, shifts, hmap, inverse_length, hw, hh, w,
+                                             *shading))
         return [p + " (fused)" for p in passes] + ["return (fused)"]
     acc = frame.get(rt, "accum", 4 * n)
     one = dict(defines, LANES=1)  # the separate passes: one pixel per work-item (emboss.cl)
@@ -500,7 +504,7 @@ def emboss_passes(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: F
                                             shifts, acc))
     if normalize:
         ev.add("pass4 normalize", rt.launch_image(rt.kernel("emboss.cl", "emboss_normalize", one), *wh, *common,
-                                                  nm, hw, hh, acc))
+                                                  inverse_length, hw, hh, acc))
     ev.add("return", rt.launch(rt.kernel("emboss.cl", "emboss_return", defines), n, frame.vis, acc, np.int32(n),
                                *shading))
     return passes + ["return"]
@@ -516,13 +520,11 @@ def shade_normalmap(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame:
                               frames.tangents, frames.bitangents, np.int32(dm.n_vertices),
                               light_vector(scene, dm), lights))
     if tex is not None:
-        nm, hw, hh = derived_normal_map(rt, scene, dm, tex), tex.width, tex.height
-    else:  # a flat normal map: (0, 0, 1) everywhere (padded: 1 + 2 TEX_PAD texels a side)
+        nm, hw, hh = derived_map(rt, scene, dm, tex, "normal_map"), tex.width, tex.height
+    else:  # a flat normal map: slopes 0, n = (0, 0, 1), everywhere (padded: 1 + 2 TEX_PAD texels a side)
         nm = frame.buffers.get("flat_normal")
         if nm is None:
-            flat = np.zeros((1 + 2 * TEX_PAD, 1 + 2 * TEX_PAD, 4), np.float32)
-            flat[..., 2:] = 1.0
-            nm = frame.buffers["flat_normal"] = rt.buffer(flat)
+            nm = frame.buffers["flat_normal"] = rt.buffer(np.zeros((1 + 2 * TEX_PAD, 1 + 2 * TEX_PAD, 2), np.float32))
         hw = hh = 1
     lanes = frame.lanes_for("normalmap")
     k = rt.kernel("normalmap.cl", "shade_normalmap", dict(common_defines(scene), LANES=lanes))

@@ -247,18 +247,17 @@ def tangent_space_light(scene, mesh: Mesh, T, B) -> np.ndarray:
                      np.einsum("ij,ij->i", L, mesh.normals)], axis=1)
 
 
-def derived_normal_map(h: np.ndarray, mesh: Mesh, scale: float, wrap: str) -> np.ndarray:
-    """(H, W, 4): unit (-F_u/|P_u|, -F_v/|P_v|, 1) at texel centres, and 1/|N'|, with the
-    mesh's mean |P_u|, |P_v| (SCENE.md, "Normal map")."""
+def tangent_normals(h: np.ndarray, mesh: Mesh, scale: float, wrap: str) -> np.ndarray:
+    """(H, W, 3): Blinn's N' = (-F_u/|P_u|, -F_v/|P_v|, 1) in the tangent frame at texel
+    centres, with the mesh's mean |P_u|, |P_v| (SCENE.md, "Normal map"). The normal map
+    stores its first two components (the slopes; normalmap.cl), emboss ``normalize`` 1/|N'|."""
     H, W = h.shape
     y, x = np.mgrid[0:H, 0:W]
     h = h.astype(np.float64)
     Fu = (h[y, _wrap(x + 1, W, wrap)] - h[y, _wrap(x - 1, W, wrap)]) * W / 2 * scale
     Fv = (h[_wrap(y - 1, H, wrap), x] - h[_wrap(y + 1, H, wrap), x]) * H / 2 * scale
     mpu, mpv = mean_derivative_lengths(mesh)
-    N = np.stack([-Fu / mpu, -Fv / mpv, np.ones_like(Fu)], axis=-1)
-    norm = np.linalg.norm(N, axis=-1, keepdims=True)
-    return np.concatenate([N / norm, 1.0 / norm], axis=-1)
+    return np.stack([-Fu / mpu, -Fv / mpv, np.ones_like(Fu)], axis=-1)
 
 
 def render_emboss(scene, mesh: Mesh, h: np.ndarray | None = None) -> np.ndarray:
@@ -284,8 +283,8 @@ def render_emboss(scene, mesh: Mesh, h: np.ndarray | None = None) -> np.ndarray:
         bump = np.where(degenerate[t], 0.0, side * (F1 - F2) / eps)
         ndotl = ndotl + bump
         if scene.normalize:
-            nm = derived_normal_map(h, mesh, scene.bump.scale, scene.bump.wrap)
-            inv_norm = sample_height(nm, st[..., 0], st[..., 1], scene.bump.wrap)[..., 3]
+            inv_length = 1.0 / np.linalg.norm(tangent_normals(h, mesh, scene.bump.scale, scene.bump.wrap), axis=-1)
+            inv_norm = sample_height(inv_length, st[..., 0], st[..., 1], scene.bump.wrap)
             ndotl = np.where(degenerate[t], ndotl, ndotl * inv_norm)
     value = np.where(hit, shade(scene, ndotl), scene.background)
     return value.mean(axis=0)
@@ -299,9 +298,10 @@ def render_normalmap(scene, mesh: Mesh, h: np.ndarray | None = None) -> np.ndarr
     n = np.zeros(L.shape)
     n[..., 2] = 1.0
     if h is not None:
-        nm = derived_normal_map(h, mesh, scene.bump.scale, scene.bump.wrap)
+        slopes = tangent_normals(h, mesh, scene.bump.scale, scene.bump.wrap)[..., :2]
         st = interpolate(mesh.uvs, mesh.faces, t, bary)
-        fetched = _unit(sample_height(nm, st[..., 0], st[..., 1], scene.bump.wrap)[..., :3])
+        s = sample_height(slopes, st[..., 0], st[..., 1], scene.bump.wrap)
+        fetched = _unit(np.concatenate([s, np.ones(s.shape[:-1] + (1,))], axis=-1))
         _, _, degenerate = triangle_derivatives(mesh.positions, mesh.uvs, mesh.faces)
         n = np.where(degenerate[t][..., None], n, fetched)
     ndotl = side * np.einsum("...i,...i->...", n, L)

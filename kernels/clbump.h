@@ -311,10 +311,10 @@ inline Lanes3 unit3_lanes(Lanes3 a) {
     lanef y = (1.0f - ((v) - FLOOR_LANES(v))) * (float)(H) - 0.5f;
 #endif
 
-/* Bilinear value at (u, v) of a padded texture of float (the height map), float2 (its
- * difference texture) or float4 (the derived normal map), lane by lane: the weights in
- * lanes, each tap one load per lane, then the taps' components transposed into lanes.
- * Returns every component the texel has (the rest 0). */
+/* Bilinear value at (u, v) of a padded texture of float (the height map, 1/|N'|) or
+ * float2 (the height-difference texture, the normal map's slopes), lane by lane: the
+ * weights in lanes, each tap one load per lane, then the taps' components transposed
+ * into lanes. Returns every component the texel has (the rest 0). */
 typedef struct {
     lanef x, y, z, w;
 } Lanes4;
@@ -378,9 +378,9 @@ inline void float4_of_lanes(float8 x, float8 y, float8 z, float8 w, float4 *t) {
             t10[k] = below[at[k]];                                                                   \
             t11[k] = below[at[k] + 1];                                                               \
         }                                                                                            \
-        LERP_TAPS_##T                                                                                \
+        LERP_TAPS(T)                                                                                 \
     }
-#if LANES == 1 /* one pixel: the lerps on the texel type at once (a float4 in one go), then split */
+#if LANES == 1 /* one pixel: the lerps on the texel type at once (a float2 in one go), then split */
 #define LERP_TAPS(T)                                                                               \
     T r[1] = {(t00[0] * (1.0f - fx) + t01[0] * fx) * (1.0f - fy) + (t10[0] * (1.0f - fx) + t11[0] * fx) * fy}; \
     return lanes_of_##T(r);
@@ -390,34 +390,8 @@ inline void float4_of_lanes(float8 x, float8 y, float8 z, float8 w, float4 *t) {
     Lanes4 r = {LERP2D_LANES(x), LERP2D_LANES(y), LERP2D_LANES(z), LERP2D_LANES(w)};                   \
     return r;
 #endif
-#define LERP_TAPS_float LERP_TAPS(float)
-#define LERP_TAPS_float2 LERP_TAPS(float2)
-#if LANES == 8
-/* float4 texels are lerped as they are, two lanes' texels to a float8 (xyzw xyzw), and only
- * the result is moved into lanes: one transpose instead of one per tap. The same
- * operations on each component as LERP2D_LANES, so the same bits. */
-#define LERP_TAPS_float4 return lerp_taps_pairs(t00, t01, t10, t11, fx, fy);
-#define PAIR_OF(a, k) (float8)((float4)(a[k]), (float4)(a[(k) + 1]))
-inline Lanes4 lerp_taps_pairs(const float4 *t00, const float4 *t01, const float4 *t10, const float4 *t11, lanef fx,
-                              lanef fy) {
-    float gx[RUN] = TO_ARRAY((1.0f - fx)), hx[RUN] = TO_ARRAY(fx);
-    float gy[RUN] = TO_ARRAY((1.0f - fy)), hy[RUN] = TO_ARRAY(fy);
-    float8 r[RUN / 2];
-    for (int k = 0; k < RUN; k += 2) {
-        float8 a = (float8)(t00[k], t00[k + 1]), b = (float8)(t01[k], t01[k + 1]);
-        float8 d = (float8)(t10[k], t10[k + 1]), e = (float8)(t11[k], t11[k + 1]);
-        float8 wx = PAIR_OF(gx, k), vx = PAIR_OF(hx, k);
-        r[k / 2] = (a * wx + b * vx) * PAIR_OF(gy, k) + (d * wx + e * vx) * PAIR_OF(hy, k);
-    }
-    float4 texels[RUN] = {r[0].lo, r[0].hi, r[1].lo, r[1].hi, r[2].lo, r[2].hi, r[3].lo, r[3].hi};
-    return lanes_of_float4(texels);
-}
-#else
-#define LERP_TAPS_float4 LERP_TAPS(float4)
-#endif
 DEFINE_SAMPLE_BILINEAR_LANES(sample_bilinear_lanes, float)
 DEFINE_SAMPLE_BILINEAR_LANES(sample_bilinear2_lanes, float2)
-DEFINE_SAMPLE_BILINEAR_LANES(sample_bilinear4_lanes, float4)
 
 inline lanef shade_value_lanes(lanef ndotl, float albedo, float ambient, float intensity) {
     return SHADE_VALUE(ndotl, albedo, ambient, intensity);

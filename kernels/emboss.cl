@@ -64,9 +64,9 @@ inline lanef pass_diffuse(RunHit hit, __global const float4 *shifts) {
     return hit.side * interp_lanes(shifts[hit.f.x].z, shifts[hit.f.y].z, shifts[hit.f.z].z, hit.b);
 }
 
-/* pass 4: 1 / |N'| from the .w of the derived normal map (normalmap.cl) */
-inline lanef pass_normalize(lanef u, lanef v, __global const float4 *normal_map, int hw, int hh) {
-    return sample_bilinear4_lanes(normal_map, hw, hh, u, v).w;
+/* pass 4: 1 / |N'| from its derived texture (normalmap.cl, derive_inverse_length) */
+inline lanef pass_normalize(lanef u, lanef v, __global const float *inverse_length, int hw, int hh) {
+    return sample_bilinear_lanes(inverse_length, hw, hh, u, v).x;
 }
 
 inline void texture_coords(RunHit hit, __global const float2 *uvs, lanef *u, lanef *v) {
@@ -119,14 +119,14 @@ __kernel void emboss_diffuse(EMBOSS_ARGS, __global const float4 *shifts, __globa
 }
 
 /* Pass 4 (--normalize), GL_MULT by a texture: acc *= 1 / |N'|. */
-__kernel void emboss_normalize(EMBOSS_ARGS, __global const float4 *normal_map, int hw,
+__kernel void emboss_normalize(EMBOSS_ARGS, __global const float *inverse_length, int hw,
                                int hh, __global float *acc) {
     Run run;
     RunHit hit;
     if (!pixel_hit(vis, local_edges, faces, width, height, ox, oy, &run, &hit) || !has_bump(hit)) return;
     lanef u, v;
     texture_coords(hit, uvs, &u, &v);
-    acc[run.i0] = acc[run.i0] * pass_normalize(u, v, normal_map, hw, hh);
+    acc[run.i0] = acc[run.i0] * pass_normalize(u, v, inverse_length, hw, hh);
 }
 #endif
 
@@ -136,7 +136,7 @@ __kernel void emboss_normalize(EMBOSS_ARGS, __global const float4 *normal_map, i
  * compare-and-swap loops, and (with 8 lanes) most instructions.
  * -DBUMP: passes 1 and 2 (a height map and scale != 0); -DNORMALIZE: pass 4. */
 __kernel void emboss_fused(EMBOSS_ARGS, __global const float4 *shifts,
-                           __global const float *hmap, __global const float4 *normal_map, int hw, int hh,
+                           __global const float *hmap, __global const float *inverse_length, int hw, int hh,
                            float weight, float albedo, float ambient, float intensity, float background,
                            float out_weight, __global float *out) {
     Run run;
@@ -154,7 +154,7 @@ __kernel void emboss_fused(EMBOSS_ARGS, __global const float4 *shifts,
 #endif
         acc = acc + pass_diffuse(hit, shifts);                                           /* GL_ACCUM */
 #if defined(BUMP) && defined(NORMALIZE)
-        if (has_bump(hit)) acc = acc * pass_normalize(u, v, normal_map, hw, hh);         /* GL_MULT */
+        if (has_bump(hit)) acc = acc * pass_normalize(u, v, inverse_length, hw, hh);     /* GL_MULT */
 #endif
         value = hit.lanes ? shade_value_lanes(acc, albedo, ambient, intensity) : value; /* GL_RETURN */
     }

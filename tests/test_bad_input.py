@@ -383,9 +383,11 @@ def test_memory_estimate_follows_the_model():
     assert vert == 1000 * memory.PER_VERTEX and memory.PER_VERTEX >= 100
     tex = memory.estimate_render_bytes(s, 0, 0, (320, 1024)) - base
     assert tex == 326 * 1030 * 4 + 320 * 1024 * 8
-    # the normal map (normalmap, or emboss normalize) costs 16 bytes a texel more
+    # the normal map's slopes (normalmap) cost 8 bytes a padded texel more, emboss normalize's 1/|N'| 4
     nm = memory.estimate_render_bytes(s.with_(method="normalmap"), 0, 0, (320, 1024))
-    assert nm - memory.estimate_render_bytes(s.with_(method="normalmap"), 0, 0) == tex + 326 * 1030 * 16
+    assert nm - memory.estimate_render_bytes(s.with_(method="normalmap"), 0, 0) == tex + 326 * 1030 * 8
+    inv = memory.estimate_render_bytes(s.with_(normalize=True), 0, 0, (320, 1024))
+    assert inv - memory.estimate_render_bytes(s.with_(normalize=True), 0, 0) == tex + 326 * 1030 * 4
     # the issue's example: 16384 x 16384, samples 16, a million triangles: gigabytes
     big = memory.estimate_render_bytes(_scene(16384, 16384, samples=16), 2**19, 2**20, (320, 1024))
     assert 5 * 2**30 < big < 8 * 2**30

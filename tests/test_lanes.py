@@ -62,13 +62,13 @@ def test_lanes_are_chosen_by_pixels_per_triangle(renderer):
         assert pipeline.shading_lanes(1024, 1024, 1 << 20, method) == 1
         assert pipeline.shading_lanes(k * 100, 1, 100, method) == 1
         assert pipeline.shading_lanes(k * 100 + 1, 1, 100, method) == 8
-    # the cylinder at 128 x 128, 16 px per triangle: blinn in lanes, the others one pixel at a time
+    # the cylinder at 128 x 128, 16 px per triangle: blinn and normalmap in lanes, emboss one pixel at a time
     scene = make_scene("cylinder.obj", "bricks.png", size=(128, 128), method="emboss")
     r = clbump.Renderer(renderer.rt)
     r.render(scene)
     (dm,) = r._meshes.values()
     frame = dm.extras["frame_buffers"][128, 128]
-    assert [frame.lanes_for(m) for m in ("blinn", "emboss", "normalmap")] == [8, 1, 1]
+    assert [frame.lanes_for(m) for m in ("blinn", "emboss", "normalmap")] == [8, 1, 8]
     forced = clbump.Renderer(renderer.rt, lanes=8)
     forced.render(scene)
     (dm,) = forced._meshes.values()

@@ -11,16 +11,18 @@ from conftest import make_scene
 
 @pytest.mark.parametrize("texture", ["bricks.png", "dimples.png"])
 def test_on_the_plane_normalmap_matches_blinn(renderer, texture):
-    """Uniform parameterization: the mean |P_u|, |P_v| are every triangle's, so the derived
-    normals are Blinn's up to interpolating them instead of the heights (issue: <= 1e-2)."""
+    """Uniform parameterization: the mean |P_u|, |P_v| are every triangle's, and the map's
+    slopes filter as Blinn's height differences do, so the images agree to float32 rounding
+    (the issue asked <= 1e-2 mean; a map of unit normals, filtered then renormalised, was
+    0.054 off at most on bricks)."""
     for light in ((1.0, 1.0, 1.0), (-0.7, 0.2, 0.6)):
         scene = make_scene("plane16.obj", texture, size=(256, 256), method="normalmap",
                            camera={"eye": [0.4, -0.3, 3.0]}, light={"to_light": list(light)})
         nm, report = renderer.render(scene)
         blinn, _ = renderer.render(scene.with_(method="blinn"))
         m = compare_images(nm, blinn)
-        assert m["mean_abs"] <= 1e-2, (texture, light, m)
-        assert m["ssim"] >= 0.99
+        assert m["max_abs"] <= 1e-5, (texture, light, m)
+        assert m["ssim"] >= 0.9999
         assert report.passes == ["normal map"]
 
 
