@@ -105,7 +105,10 @@ def test_opencl_matches_float64_reference(renderer, method, normalize):
         tri, _ = reference.visibility(m, scene.camera, reference.sample_points(40, 32, 1))
         same = (ids == tri[0]) & (ids >= 0)
         assert same.sum() > 300
-        assert np.abs(img - ref)[same].max() <= 1e-3, (method, mesh)
+        # float32 against float64: measured 4e-7 to 5e-5 (emboss's / eps amplifies rounding);
+        # the other normal-map encoding (unit normals, filtered) in either: 2.6e-3-3.1e-3 on the
+        # cylinder and the torus
+        assert np.abs(img - ref)[same].max() <= 2e-4, (method, mesh)
 
 
 def _emboss_vs_blinn(renderer, mesh_name, texture, shift=1.0, size=512, **tables):
