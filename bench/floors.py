@@ -51,7 +51,7 @@ MODEL = {
     "rasterize": ("tested samples", 1, 22),
     # The shading passes, per covered pixel: its key 8 B in, 4 B out, its texture taps,
     # plus the triangle's data once per (run, triangle) visit (shading_visits: once per
-    # pixel with LANES=1, once per distinct triangle of an 8-pixel run with LANES=8).
+    # pixel with LANES=1 or GATHER, once per distinct triangle of an 8-pixel run with LANES=8).
     # Entries: (unit, bytes per pixel, bytes per visit, operations per pixel).
     # emboss_fused: 8 height taps 32 B; visit: corners 16, local edges 48, uvs 24,
     # shifts 48 = 136 B; ~100 operations
@@ -108,11 +108,16 @@ def small_box_samples(renderer, scene, mesh) -> int:
     return int(np.sum(np.ceil(w[small]) * np.ceil(h[small])))
 
 
-def shading_visits(ids: np.ndarray, lanes: int) -> int:
+BUILD_NAMES = {1: "1 lane", 8: "8 lanes", "gather": "8 lanes, gathered"}
+
+
+def shading_visits(ids: np.ndarray, build) -> int:
     """(run, triangle) pairs the shading kernels load a triangle's data for: one per
-    covered pixel with one lane, one per distinct triangle of each 8-pixel run with eight."""
-    if lanes == 1:
+    covered pixel with one lane or gathering (each lane loads its own), one per distinct
+    triangle of each 8-pixel run with eight one-triangle lanes."""
+    if build in (1, "gather"):
         return int(np.sum(ids >= 0))
+    lanes = 8
     h, w = ids.shape
     runs = np.full((h, -(-w // lanes) * lanes), -1, np.int64)
     runs[:, :w] = ids
@@ -180,7 +185,7 @@ def main(argv=None):
                 if len(MODEL[key]) == 4:  # a shading pass: per pixel, and per triangle visit
                     _, b_pixel, b_visit, f = MODEL[key]
                     nbytes = items * b_pixel + visits * b_visit * rep.samples ** 2
-                    stage = f"{stage} ({lanes} lane{'s' if lanes > 1 else ''})"
+                    stage = f"{stage} ({BUILD_NAMES[lanes]})"
                 else:
                     _, b, f = MODEL[key]
                     nbytes = items * b

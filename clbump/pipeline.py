@@ -167,10 +167,11 @@ class Frame:
         self.buffers = {}  # method-specific: accumulation buffers, built when a pass needs them
         self.visibility_of = None  # (camera, 1) whose visibility vis holds, or None
         self.n_faces = n_faces
-        self.forced_lanes = lanes  # the shading kernels' -DLANES if forced, else None: see lanes_for
+        self.forced_lanes = lanes  # the shading kernels' build (SHADING_BUILDS) if forced, else None
 
-    def lanes_for(self, method: str) -> int:
-        """The shading kernels' -DLANES for this method's frames: forced, or shading_lanes."""
+    def lanes_for(self, method: str):
+        """The shading kernels' build for this method's frames (a key of SHADING_BUILDS):
+        forced, or shading_lanes."""
         return self.forced_lanes or shading_lanes(self.width, self.height, self.n_faces, method)
 
     def grow_bins(self, rt: Runtime, capacity: int):
@@ -279,21 +280,38 @@ def common_defines(scene) -> dict:
     }
 
 
-# Shading lanes (clbump.h, "runs"): 8 pixels of a row per work-item in float8 where
-# triangles are large on screen, one pixel per work-item where they are pixel-sized
-# (then a run would hold several triangles, each costing a whole vector's work). Where
-# the two cross depends on how much arithmetic the method's pixels share in the lanes.
-# Measured on the bench scenes (cylinder, sphere, torus at 128 to 512, the 1M torus at
-# 1024 and 2048), image pixels per triangle: emboss, whose pixels share least, loses with
-# 8 lanes at 16-37, ties at 48 and wins from 64 up; blinn, with the most arithmetic per
-# pixel, loses at 1 (by 27 %), ties at 4 and 8 and wins from 16 up; normalmap (its
-# normal map of slopes) loses at 1 (by 32 %), ties at 4 and wins from 9 up.
-LANE_PIXELS_PER_TRIANGLE = {"blinn": 8, "emboss": 48, "normalmap": 8}
+# Shading builds (clbump.h, "runs"): 1, one pixel per work-item; 8, a run of 8 pixels of a
+# row per work-item in float8 lanes, visiting one triangle's lanes at a time (where
+# triangles are large on screen, most runs hold one); "gather", the same runs visited once,
+# each lane loading its own triangle (where triangles are pixel-sized, a run holds several,
+# and a visit each would cost a whole vector's work per triangle). Their -D options:
+SHADING_BUILDS = {1: {"LANES": 1}, 8: {"LANES": 8}, "gather": {"LANES": 8, "GATHER": True}}
 
 
-def shading_lanes(width: int, height: int, n_faces: int, method: str) -> int:
-    """8 or 1: the ``-DLANES`` the method's shading kernels are built with for this frame."""
-    return 8 if width * height > LANE_PIXELS_PER_TRIANGLE[method] * n_faces else 1
+def build_lanes(build) -> int:
+    """Pixels per work-item of a shading build."""
+    return SHADING_BUILDS[build]["LANES"]
+
+
+# Where the builds cross depends on how much arithmetic the method's pixels share in the
+# lanes, and on how much data each pixel's own triangle costs. Measured on the bench scenes
+# (sphere and torus at 128 to 512, the cylinder, the 1M torus at 1024 and 2048; the three
+# builds alternating frame by frame), in image pixels per triangle: "gather" beats one
+# pixel per work-item for blinn and normalmap at every density (0.67-0.98 of its time) and
+# 8 one-triangle lanes up to 16 (0.60-0.84), losing from 17 up (1.02-1.42); for emboss it
+# wins at 1 (0.855), ties at 4 (0.85-1.04), and one pixel per work-item wins from 16 to
+# 48 (0.99-1.19 in gather's favour), 8 lanes from 64.
+# (gather up to, one pixel up to) image pixels per triangle; more: 8 lanes
+SHADING_CROSSOVERS = {"blinn": (16, 16), "emboss": (4, 48), "normalmap": (16, 16)}
+
+
+def shading_lanes(width: int, height: int, n_faces: int, method: str):
+    """The build (a key of SHADING_BUILDS) of the method's shading kernels for this frame."""
+    gather_max, one_max = SHADING_CROSSOVERS[method]
+    pixels = width * height
+    if pixels > one_max * n_faces:
+        return 8
+    return 1 if pixels > gather_max * n_faces else "gather"
 
 
 TEX_PAD = 3  # border texels on every side of a device texture (clbump.h)
@@ -337,12 +355,12 @@ class HeightTexture:
 
 def shade_blinn(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: Frame, offset, out, weight, ev):
     """Blinn pass: perturbed normal per pixel from the visibility buffer."""
-    lanes = frame.lanes_for("blinn")
-    defines = dict(common_defines(scene), HAS_BUMP=tex is not None, LANES=lanes)
+    build = frame.lanes_for("blinn")
+    defines = dict(common_defines(scene), HAS_BUMP=tex is not None, **SHADING_BUILDS[build])
     k = rt.kernel("shade.cl", "shade_blinn", defines)
     dummy = frame.get(rt, "dummy", 16)
     ev.add("shade", rt.launch_runs(
-        k, lanes, frame.width, frame.height, frame.vis, frame.local_edges, dm.faces, dm.pos, dm.normals,
+        k, build_lanes(build), frame.width, frame.height, frame.vis, frame.local_edges, dm.faces, dm.pos, dm.normals,
         dm.uvs_for(scene),
         dm.tri_pu or dummy, dm.tri_pv or dummy, tex.differences(scene.bump.wrap) if tex else dummy,
         np.int32(tex.width if tex else 1), np.int32(tex.height if tex else 1),
@@ -486,9 +504,10 @@ def emboss_passes(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: F
                np.float32(scene.background), np.float32(weight), out)
     passes = (EMBOSS_PASSES[:2] if bumped else []) + [EMBOSS_PASSES[2]] + ([EMBOSS_PASSES[3]] if normalize else [])
     if fused:
-        lanes = frame.lanes_for("emboss")
-        k = rt.kernel("emboss.cl", "emboss_fused", dict(defines, BUMP=bumped, NORMALIZE=normalize, LANES=lanes))
-        ev.add("passes (fused)", rt.launch_runs(k, lanes, *wh, *common, shifts, hmap, inverse_length, hw, hh, w,
+        build = frame.lanes_for("emboss")
+        k = rt.kernel("emboss.cl", "emboss_fused", dict(defines, BUMP=bumped, NORMALIZE=normalize,
+                                                        **SHADING_BUILDS[build]))
+        ev.add("passes (fused)", rt.launch_runs(k, build_lanes(build), *wh, *common, shifts, hmap, inverse_length, hw, hh, w,
                                              *shading))
         return [p + " (fused)" for p in passes] + ["return (fused)"]
     acc = frame.get(rt, "accum", 4 * n)
@@ -526,9 +545,9 @@ def shade_normalmap(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame:
         if nm is None:
             nm = frame.buffers["flat_normal"] = rt.buffer(np.zeros((1 + 2 * TEX_PAD, 1 + 2 * TEX_PAD, 2), np.float32))
         hw = hh = 1
-    lanes = frame.lanes_for("normalmap")
-    k = rt.kernel("normalmap.cl", "shade_normalmap", dict(common_defines(scene), LANES=lanes))
-    ev.add("shade", rt.launch_runs(k, lanes, frame.width, frame.height, frame.vis, frame.local_edges,
+    build = frame.lanes_for("normalmap")
+    k = rt.kernel("normalmap.cl", "shade_normalmap", dict(common_defines(scene), **SHADING_BUILDS[build]))
+    ev.add("shade", rt.launch_runs(k, build_lanes(build), frame.width, frame.height, frame.vis, frame.local_edges,
                                    dm.faces, dm.uvs_for(scene), lights, nm,
                               np.int32(hw), np.int32(hh), np.int32(frame.width), np.int32(frame.height),
                               np.float32(offset[0]), np.float32(offset[1]), np.float32(scene.albedo),

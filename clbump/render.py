@@ -107,16 +107,18 @@ class Renderer:
         sample per pixel) skips setup, binning and rasterization and shades the
         visibility buffer it already has: an animated light costs only the shading.
         The image is the same bits either way.
-    lanes : {None, 1, 8}
-        Pixels each work-item of the shading kernels takes, in float8 lanes or one
-        at a time. None (default) chooses per frame and method (``pipeline.shading_lanes``:
-        8 where triangles are large on screen). The image is the same bits either way.
+    lanes : {None, 1, 8, "gather"}
+        How the shading kernels are built (``pipeline.SHADING_BUILDS``): one pixel per
+        work-item; 8 pixels of a row in float8 lanes, one triangle's lanes at a time; or
+        "gather", those 8 at once, each lane loading its own triangle. None (default)
+        chooses per frame and method (``pipeline.shading_lanes``: 8 where triangles are
+        large on screen, "gather" where they are small). The image is the same bits either way.
     """
 
     def __init__(self, runtime: Runtime | None = None, fused: bool = True, reuse_visibility: bool = True,
                  lanes: int | None = None):
-        if lanes not in (None, 1, 8):
-            raise ValueError(f"lanes must be None, 1 or 8, got {lanes!r}")
+        if lanes not in (None, *P.SHADING_BUILDS):
+            raise ValueError(f"lanes must be None, 1, 8 or 'gather', got {lanes!r}")
         self.rt = runtime or get_runtime()
         self.fused = fused  # emboss: all passes in one kernel (same bits as separate passes)
         self.lanes = lanes

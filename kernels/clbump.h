@@ -109,13 +109,15 @@ inline void put_pixel(__global float *out, int i, float value, float weight) {
  * its lanes at once in float8: the triangle's data is loaded once, and only the
  * texture taps stay scalar loads. That pays where triangles cover many pixels; where
  * they are pixel-sized, most runs hold several triangles, each costing a whole
- * vector's work, so the host builds the same source with -DLANES=1 (one pixel per
- * work-item, plain floats) instead (pipeline.shading_lanes).
+ * vector's work. There the host builds the same source with -DGATHER: a run's lanes are
+ * shaded in one visit, each lane loading its own triangle's and vertices' data (more
+ * loads in flight, the arithmetic still 8-wide); or with -DLANES=1, one pixel per
+ * work-item in plain floats (pipeline.shading_lanes picks per method and frame).
  * Each lane computes the same floats in the same order as one pixel does with
- * LANES=1 (IEEE operations lane by lane, no contraction): both give the same bits,
+ * LANES=1 (IEEE operations lane by lane, no contraction): all three give the same bits,
  * and so do the glAccum-style one-pass-per-kernel emboss passes.
- * Lanes of other triangles are computed too, with barycentrics set to 0 (so their
- * texture coordinates are 0, a safe fetch), and then ignored. */
+ * Lanes of other triangles (or of the background) are computed too, with barycentrics
+ * set to 0 (so their texture coordinates are 0, a safe fetch), and then ignored. */
 #ifndef LANES
 #define LANES 8
 #endif
@@ -204,64 +206,191 @@ typedef struct {
     lanef x, y, z;
 } Bary;
 
-/* The visible surface of a run, one triangle at a time. */
 typedef struct {
-    uint t;      /* triangle index */
-    int4 f;      /* its vertex indices; f.w = 1 where its UV area is (near) zero */
-    lanei lanes; /* the run's pixels it covers: nonzero in those lanes */
+    lanef x, y, z, w;
+} Lanes4;
+
+/* Components of RUN texels, in lanes. With 8 lanes the transposes are written as the
+ * even/odd shuffles they are (one shuffle per 8 values), not as 8 extracts each. */
+inline Lanes4 lanes_of_float(const float *t) {
+    Lanes4 r = {FROM_ARRAY(lanef, t, ), 0.0f, 0.0f, 0.0f};
+    return r;
+}
+inline Lanes4 lanes_of_float2(const float2 *t) {
+#if LANES == 8
+    float8 a = (float8)(t[0], t[1], t[2], t[3]), b = (float8)(t[4], t[5], t[6], t[7]);
+    Lanes4 r = {(float8)(a.even, b.even), (float8)(a.odd, b.odd), 0.0f, 0.0f};
+#else
+    Lanes4 r = {t[0].x, t[0].y, 0.0f, 0.0f};
+#endif
+    return r;
+}
+inline Lanes4 lanes_of_float4(const float4 *t) {
+#if LANES == 8
+    float16 a = (float16)(t[0], t[1], t[2], t[3]), b = (float16)(t[4], t[5], t[6], t[7]);
+    float8 ae = a.even, ao = a.odd, be = b.even, bo = b.odd; /* (x, z) and (y, w) interleaved */
+    Lanes4 r = {(float8)(ae.even, be.even), (float8)(ao.even, bo.even), (float8)(ae.odd, be.odd),
+                (float8)(ao.odd, bo.odd)};
+#else
+    Lanes4 r = {t[0].x, t[0].y, t[0].z, t[0].w};
+#endif
+    return r;
+}
+
+/* Per-triangle and per-vertex data as a visit of a run holds it: with one triangle per
+ * visit, in its own types (one load; the arithmetic broadcasts it to the lanes, and with one
+ * lane stays whole-vector); with -DGATHER, each lane its own, in lanes. */
+#ifdef GATHER
+#if LANES != 8
+#error "GATHER needs LANES=8"
+#endif
+typedef Lanes4 Attr4;
+typedef struct {
+    lanef x, y;
+} Attr2;
+typedef lanef Attr1;
+typedef lanei AttrI;
+#else
+typedef float4 Attr4;
+typedef float2 Attr2;
+typedef float Attr1;
+typedef int AttrI;
+#endif
+
+/* The visible surface of a run, a visit at a time: the lanes of one triangle, or with
+ * -DGATHER all the run's covered lanes at once, each with its own triangle. Gathering pays
+ * where triangles are pixel-sized: a run then holds several, and a visit for each would
+ * cost a whole vector's work per triangle (the host picks the build:
+ * pipeline.shading_lanes). */
+typedef struct {
+    lanei lanes; /* the run's pixels this visit shades: nonzero in those lanes */
     Bary b;      /* perspective-correct barycentrics there (run_next); 0 elsewhere */
-    float side;  /* +1 front face, -1 back face */
+    Attr1 side;  /* +1 front face, -1 back face */
+    AttrI bump;  /* true where the triangle has P_u, P_v (its UV area is not near zero) */
+    AttrI t;     /* the triangle */
+    AttrI v[3];  /* its corners' vertex indices */
 } RunHit;
 
-/* The next triangle of the run; false when every covered pixel is shaded. */
+/* Edge values at the samples, from setup's local edges: E_i = e_i . (px - o.x, py - o.y, 1),
+ * the sign-normalised homogeneous edge functions measured from the triangle's own origin
+ * o (precision: raster.cl). In homogeneous rasterization E_i / sum E already is the
+ * perspective-correct barycentric of the 3D point hit: no 1/w interpolation needed. */
+inline void visit_barycentrics(const Run *run, RunHit *hit, Attr4 e0, Attr4 e1, Attr4 e2, float ox, float oy) {
+    lanef px = (TO_FLOAT_LANES(run->c0 + LANE_INDEX) + ox) - e0.w;
+    Attr1 py = ((float)run->r + oy) - e1.w;
+    lanef E0 = e0.x * px + e0.y * py + e0.z, E1 = e1.x * px + e1.y * py + e1.z, E2 = e2.x * px + e2.y * py + e2.z;
+    lanef inv = 1.0f / (E0 + E1 + E2);
+    hit->b.x = hit->lanes ? E0 * inv : 0.0f;
+    hit->b.y = hit->lanes ? E1 * inv : 0.0f;
+    hit->b.z = hit->lanes ? E2 * inv : 0.0f;
+    hit->side = e2.w; /* the facing, kept with the local edges by setup */
+}
+
+/* The next visit of the run; false when every covered pixel is shaded. */
 inline bool run_next(Run *run, __global const float4 *local_edges, __global const int4 *faces, float ox, float oy,
                      RunHit *hit) {
     if (!run->todo) return false;
+#ifdef GATHER /* every covered lane at once, each loading its own triangle */
+    hit->lanes = (run->todo & LANE_BITS) != 0;
+    uint tri[RUN] = TO_ARRAY(run->tri_lanes);
+    /* a real triangle in every lane, for safe loads: the background's lanes take the first one's */
+    hit->t = as_int8(hit->lanes ? run->tri_lanes : (laneu)(tri[NEXT_BIT(run->todo)]));
+    run->todo = 0;
+    int at[RUN] = TO_ARRAY(hit->t);
+    float4 a0[RUN], a1[RUN], a2[RUN], f[RUN];
+    for (int k = 0; k < RUN; ++k) {
+        a0[k] = local_edges[3 * at[k]];
+        a1[k] = local_edges[3 * at[k] + 1];
+        a2[k] = local_edges[3 * at[k] + 2];
+        f[k] = as_float4(faces[at[k]]);
+    }
+    Lanes4 e0 = lanes_of_float4(a0), e1 = lanes_of_float4(a1), e2 = lanes_of_float4(a2), fl = lanes_of_float4(f);
+    hit->v[0] = as_int8(fl.x), hit->v[1] = as_int8(fl.y), hit->v[2] = as_int8(fl.z);
+    hit->bump = as_int8(fl.w) == 0;
+#else
 #if LANES == 1 /* one pixel, covered: its triangle, once (no loop left for the compiler to keep) */
     uint t = run->tri_lanes;
-    lanei mine = 1;
+    hit->lanes = 1;
     run->todo = 0;
 #else
     uint tri[RUN] = TO_ARRAY(run->tri_lanes);
     uint t = tri[NEXT_BIT(run->todo)]; /* the first pixel not yet shaded */
-    lanei mine = (run->tri_lanes == (laneu)(t)) & ((run->todo & LANE_BITS) != 0);
-    run->todo &= ~MASK_BITS(mine);
+    hit->lanes = (run->tri_lanes == (laneu)(t)) & ((run->todo & LANE_BITS) != 0);
+    run->todo &= ~MASK_BITS(hit->lanes);
 #endif
-
-    /* Edge values at the samples, from setup's local edges: E_i = e_i . (px - o.x, py - o.y, 1),
-     * the sign-normalised homogeneous edge functions measured from the triangle's own origin
-     * o (precision: raster.cl). In homogeneous rasterization E_i / sum E already is the
-     * perspective-correct barycentric of the 3D point hit: no 1/w interpolation needed. */
     float4 e0 = local_edges[3 * t], e1 = local_edges[3 * t + 1], e2 = local_edges[3 * t + 2];
-    lanef px = (TO_FLOAT_LANES(run->c0 + LANE_INDEX) + ox) - e0.w;
-    float py = ((float)run->r + oy) - e1.w;
-    lanef E0 = e0.x * px + e0.y * py + e0.z, E1 = e1.x * px + e1.y * py + e1.z, E2 = e2.x * px + e2.y * py + e2.z;
-    lanef inv = 1.0f / (E0 + E1 + E2);
+    int4 f = faces[t];
     hit->t = t;
-    hit->f = faces[t];
-    hit->lanes = mine;
-    hit->b.x = mine ? E0 * inv : 0.0f;
-    hit->b.y = mine ? E1 * inv : 0.0f;
-    hit->b.z = mine ? E2 * inv : 0.0f;
-    hit->side = e2.w; /* the facing, kept with the local edges by setup */
+    hit->v[0] = f.x, hit->v[1] = f.y, hit->v[2] = f.z;
+    hit->bump = f.w == 0;
+#endif
+    visit_barycentrics(run, hit, e0, e1, e2, ox, oy);
     return true;
 }
 
-/* a0 b.x + a1 b.y + a2 b.z of one component of three corners, lane by lane */
-inline lanef interp_lanes(float a0, float a1, float a2, Bary b) { return a0 * b.x + a1 * b.y + a2 * b.z; }
+/* Whether any lane of the visit has a bump (P_u, P_v) */
+#ifdef GATHER
+#define ANY_BUMP(hit) LANES_OR((hit).bump & (hit).lanes)
+#else
+#define ANY_BUMP(hit) ((hit).bump)
+#endif
+
+/* A float4 or float2 attribute of the visit's corners or triangle, as Attr4 / Attr2. */
+inline Attr4 fetch4(__global const float4 *a, AttrI idx) {
+#ifdef GATHER
+    int at[RUN] = TO_ARRAY(idx);
+    float4 t[RUN];
+    for (int k = 0; k < RUN; ++k) t[k] = a[at[k]];
+    return lanes_of_float4(t);
+#else
+    return a[idx];
+#endif
+}
+
+inline Attr2 fetch2(__global const float2 *a, AttrI idx) {
+#ifdef GATHER
+    int at[RUN] = TO_ARRAY(idx);
+    float2 t[RUN];
+    for (int k = 0; k < RUN; ++k) t[k] = a[at[k]];
+    Lanes4 l = lanes_of_float2(t);
+    Attr2 r = {l.x, l.y};
+    return r;
+#else
+    return a[idx];
+#endif
+}
+
+/* corner c's (0, 1, 2) attribute from a per-vertex array; the triangle's from a per-triangle one */
+#define CORNER4(a, hit, c) fetch4((a), (hit)->v[c])
+#define CORNER2(a, hit, c) fetch2((a), (hit)->v[c])
+#define TRIANGLE4(a, hit) fetch4((a), (hit)->t)
 
 /* Three-component vectors in lanes: what one pixel does on float3. */
 typedef struct {
     lanef x, y, z;
 } Lanes3;
 
-inline Lanes3 interp3_lanes(float4 a0, float4 a1, float4 a2, Bary b) {
+/* a0 b.x + a1 b.y + a2 b.z of one component of three corners, lane by lane */
+inline lanef interp_lanes(Attr1 a0, Attr1 a1, Attr1 a2, Bary b) { return a0 * b.x + a1 * b.y + a2 * b.z; }
+
+/* The same of an attribute's first three components. */
+inline Lanes3 interp3_lanes(Attr4 a0, Attr4 a1, Attr4 a2, Bary b) {
 #if LANES == 1 /* the same operations on a float4 at once */
     float4 a = a0 * b.x + a1 * b.y + a2 * b.z;
     Lanes3 r = {a.x, a.y, a.z};
 #else
     Lanes3 r = {interp_lanes(a0.x, a1.x, a2.x, b), interp_lanes(a0.y, a1.y, a2.y, b), interp_lanes(a0.z, a1.z, a2.z, b)};
 #endif
+    return r;
+}
+
+/* The three corners' attribute, interpolated (its first three components) */
+#define INTERP3_CORNERS(a, hit) \
+    interp3_lanes(CORNER4(a, hit, 0), CORNER4(a, hit, 1), CORNER4(a, hit, 2), (hit)->b)
+
+/* An attribute's first three components */
+inline Lanes3 xyz_lanes(Attr4 a) {
+    Lanes3 r = {a.x, a.y, a.z};
     return r;
 }
 
@@ -315,37 +444,6 @@ inline Lanes3 unit3_lanes(Lanes3 a) {
  * float2 (the height-difference texture, the normal map's slopes), lane by lane: the
  * weights in lanes, each tap one load per lane, then the taps' components transposed
  * into lanes. Returns every component the texel has (the rest 0). */
-typedef struct {
-    lanef x, y, z, w;
-} Lanes4;
-
-/* Components of RUN texels, in lanes. With 8 lanes the transposes are written as the
- * even/odd shuffles they are (one shuffle per 8 values), not as 8 extracts each. */
-inline Lanes4 lanes_of_float(const float *t) {
-    Lanes4 r = {FROM_ARRAY(lanef, t, ), 0.0f, 0.0f, 0.0f};
-    return r;
-}
-inline Lanes4 lanes_of_float2(const float2 *t) {
-#if LANES == 8
-    float8 a = (float8)(t[0], t[1], t[2], t[3]), b = (float8)(t[4], t[5], t[6], t[7]);
-    Lanes4 r = {(float8)(a.even, b.even), (float8)(a.odd, b.odd), 0.0f, 0.0f};
-#else
-    Lanes4 r = {t[0].x, t[0].y, 0.0f, 0.0f};
-#endif
-    return r;
-}
-inline Lanes4 lanes_of_float4(const float4 *t) {
-#if LANES == 8
-    float16 a = (float16)(t[0], t[1], t[2], t[3]), b = (float16)(t[4], t[5], t[6], t[7]);
-    float8 ae = a.even, ao = a.odd, be = b.even, bo = b.odd; /* (x, z) and (y, w) interleaved */
-    Lanes4 r = {(float8)(ae.even, be.even), (float8)(ao.even, bo.even), (float8)(ae.odd, be.odd),
-                (float8)(ao.odd, bo.odd)};
-#else
-    Lanes4 r = {t[0].x, t[0].y, t[0].z, t[0].w};
-#endif
-    return r;
-}
-
 #if LANES == 8
 /* Lanes (x, y, z, w) back to 8 float4s, float4 k = (x_k, y_k, z_k, w_k): the inverse of
  * lanes_of_float4, as interleaving shuffles (extracting the 32 values one by one cost

@@ -28,21 +28,21 @@
     __global const ulong *vis, __global const float4 *local_edges,                               \
         __global const int4 *faces, __global const float2 *uvs, int width, int height, float ox, float oy
 
-/* Shift of vertex v as seen from `side`: zero where the light is below the visible
- * side of the surface at that vertex (L_z <= 0 seen from the front, >= 0 from the back). */
-inline float2 visible_shift(__global const float4 *shifts, int v, float side) {
-    float4 s = shifts[v];
-    return s.z * side > 0.0f ? s.xy : (float2)(0.0f, 0.0f);
+/* A corner's shift as seen from `side`: zero where the light is below the visible side of
+ * the surface at that vertex (L_z <= 0 seen from the front, >= 0 from the back). */
+inline Attr2 visible_shift(Attr4 s, Attr1 side) {
+    Attr2 r = {s.z * side > 0.0f ? s.x : 0.0f, s.z * side > 0.0f ? s.y : 0.0f};
+    return r;
 }
 
 /* Triangles with (near) zero UV area have no P_u, P_v: like blinn's n = N^ there, they
  * get no bump term (their texture coordinates do not move across them, but a shift
  * would still read another height). The host's flag rides in the corners' .w. */
-inline bool has_bump(RunHit hit) { return hit.f.w == 0; }
+inline AttrI has_bump(RunHit hit) { return hit.bump; }
 
-/* What each pass contributes at the triangle's pixels of a run, shared by the
- * separate-pass kernels and the fused one, so the two compute the same floats in the
- * same order. (u, v): the interpolated texture coordinates. */
+/* What each pass contributes at the visit's pixels of a run, shared by the separate-pass
+ * kernels and the fused one, so the two compute the same floats in the same order.
+ * (u, v): the interpolated texture coordinates. */
 
 /* pass 1: side F(s, t) / eps, with weight = scale / eps */
 inline lanef pass_height(RunHit hit, lanef u, lanef v, __global const float *hmap, int hw, int hh, float weight) {
@@ -53,15 +53,16 @@ inline lanef pass_height(RunHit hit, lanef u, lanef v, __global const float *hma
  * like texture coordinates; weight = -scale / eps */
 inline lanef pass_shifted(RunHit hit, lanef u, lanef v, __global const float4 *shifts, __global const float *hmap,
                           int hw, int hh, float weight) {
-    float2 d0 = visible_shift(shifts, hit.f.x, hit.side), d1 = visible_shift(shifts, hit.f.y, hit.side),
-           d2 = visible_shift(shifts, hit.f.z, hit.side);
+    Attr2 d0 = visible_shift(CORNER4(shifts, &hit, 0), hit.side), d1 = visible_shift(CORNER4(shifts, &hit, 1), hit.side),
+          d2 = visible_shift(CORNER4(shifts, &hit, 2), hit.side);
     lanef su = interp_lanes(d0.x, d1.x, d2.x, hit.b), sv = interp_lanes(d0.y, d1.y, d2.y, hit.b);
     return hit.side * weight * sample_bilinear_lanes(hmap, hw, hh, u + su, v + sv).x;
 }
 
 /* pass 3: Gouraud diffuse, per-vertex L_z = N.L interpolated */
 inline lanef pass_diffuse(RunHit hit, __global const float4 *shifts) {
-    return hit.side * interp_lanes(shifts[hit.f.x].z, shifts[hit.f.y].z, shifts[hit.f.z].z, hit.b);
+    return hit.side * interp_lanes(CORNER4(shifts, &hit, 0).z, CORNER4(shifts, &hit, 1).z, CORNER4(shifts, &hit, 2).z,
+                                   hit.b);
 }
 
 /* pass 4: 1 / |N'| from its derived texture (normalmap.cl, derive_inverse_length) */
@@ -70,7 +71,7 @@ inline lanef pass_normalize(lanef u, lanef v, __global const float *inverse_leng
 }
 
 inline void texture_coords(RunHit hit, __global const float2 *uvs, lanef *u, lanef *v) {
-    float2 uv0 = uvs[hit.f.x], uv1 = uvs[hit.f.y], uv2 = uvs[hit.f.z];
+    Attr2 uv0 = CORNER2(uvs, &hit, 0), uv1 = CORNER2(uvs, &hit, 1), uv2 = CORNER2(uvs, &hit, 2);
     *u = interp_lanes(uv0.x, uv1.x, uv2.x, hit.b);
     *v = interp_lanes(uv0.y, uv1.y, uv2.y, hit.b);
 }
@@ -145,16 +146,21 @@ __kernel void emboss_fused(EMBOSS_ARGS, __global const float4 *shifts,
     RunHit hit;
     while (run_next(&run, local_edges, faces, ox, oy, &hit)) {
         lanef acc = 0.0f, u = 0.0f, v = 0.0f;
+        /* the bump passes where the visit has a bumped lane; lanes without acc keep 0 */
+        bool bumped = false;
 #ifdef BUMP
-        if (has_bump(hit)) {
+        AttrI bump = has_bump(hit);
+        bumped = ANY_BUMP(hit);
+        if (bumped) {
             texture_coords(hit, uvs, &u, &v);
-            acc = pass_height(hit, u, v, hmap, hw, hh, weight);                          /* GL_LOAD */
-            acc = acc + pass_shifted(hit, u, v, shifts, hmap, hw, hh, -weight);          /* GL_ACCUM */
+            lanef load = pass_height(hit, u, v, hmap, hw, hh, weight);                   /* GL_LOAD */
+            load = load + pass_shifted(hit, u, v, shifts, hmap, hw, hh, -weight);        /* GL_ACCUM */
+            acc = bump ? load : 0.0f;
         }
 #endif
         acc = acc + pass_diffuse(hit, shifts);                                           /* GL_ACCUM */
 #if defined(BUMP) && defined(NORMALIZE)
-        if (has_bump(hit)) acc = acc * pass_normalize(u, v, inverse_length, hw, hh);     /* GL_MULT */
+        if (bumped) acc = bump ? acc * pass_normalize(u, v, inverse_length, hw, hh) : acc; /* GL_MULT */
 #endif
         value = hit.lanes ? shade_value_lanes(acc, albedo, ambient, intensity) : value; /* GL_RETURN */
     }

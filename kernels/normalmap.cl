@@ -63,14 +63,14 @@ __kernel void shade_normalmap(__global const ulong *vis, __global const float4 *
     lanef value = background;
     RunHit hit;
     while (run_next(&run, local_edges, faces, ox, oy, &hit)) {
-        Lanes3 L = interp3_lanes(lights[hit.f.x], lights[hit.f.y], lights[hit.f.z], hit.b);
+        Lanes3 L = INTERP3_CORNERS(lights, &hit);
         Lanes3 n = {0.0f, 0.0f, 1.0f};
-        if (hit.f.w == 0) { /* UV-degenerate triangles: no P_u, P_v, so no bump (n = N, as blinn) */
-            float2 uv0 = uvs[hit.f.x], uv1 = uvs[hit.f.y], uv2 = uvs[hit.f.z];
+        if (ANY_BUMP(hit)) { /* UV-degenerate triangles: no P_u, P_v, so no bump (n = N, as blinn) */
+            Attr2 uv0 = CORNER2(uvs, &hit, 0), uv1 = CORNER2(uvs, &hit, 1), uv2 = CORNER2(uvs, &hit, 2);
             Lanes4 m = sample_bilinear2_lanes(normal_map, hw, hh, interp_lanes(uv0.x, uv1.x, uv2.x, hit.b),
                                               interp_lanes(uv0.y, uv1.y, uv2.y, hit.b));
-            n.x = m.x;
-            n.y = m.y;
+            n.x = hit.bump ? m.x : 0.0f;
+            n.y = hit.bump ? m.y : 0.0f;
         }
         /* n^.L^ = n.L / sqrt(|n|^2 |L|^2): one square root for both normalisations. |n| >= 1
          * (its z is 1); |L| is ~1 (unit corners interpolated), 0 only where the corners cancel,

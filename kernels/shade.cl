@@ -7,25 +7,30 @@
  */
 #include "clbump.h"
 
-/* The triangle's unit geometric normal (shading_normal_lanes' fallback; never NaN). */
-inline float3 geometric_normal(__global const float4 *pos, int4 f) {
-    float3 g = cross3(pos[f.y].xyz - pos[f.x].xyz, pos[f.z].xyz - pos[f.x].xyz);
-    float g2 = dot3(g, g);
-    return g2 > 0.0f ? g * (1.0f / SQRT(g2)) : (float3)(0.0f, 0.0f, 1.0f);
+/* The triangle's unit geometric normal in the visit's lanes (shading_normal_lanes'
+ * fallback; never NaN). */
+inline Lanes3 geometric_normal_lanes(__global const float4 *pos, const RunHit *hit) {
+    Lanes3 p0 = xyz_lanes(CORNER4(pos, hit, 0)), p1 = xyz_lanes(CORNER4(pos, hit, 1)), p2 = xyz_lanes(CORNER4(pos, hit, 2));
+    Lanes3 d1 = {p1.x - p0.x, p1.y - p0.y, p1.z - p0.z}, d2 = {p2.x - p0.x, p2.y - p0.y, p2.z - p0.z};
+    Lanes3 g = cross3_lanes(d1, d2);
+    lanef g2 = dot3_lanes(g, g);
+    lanef inv = 1.0f / sqrt_lanes(g2);
+    lanei ok = g2 > 0.0f;
+    Lanes3 r = {ok ? g.x * inv : 0.0f, ok ? g.y * inv : 0.0f, ok ? g.z * inv : 1.0f};
+    return r;
 }
 
-/* Interpolated unit shading normal N^ in the triangle's lanes; where the three vertex
+/* Interpolated unit shading normal N^ in the visit's lanes; where the three vertex
  * normals cancel, the triangle's geometric normal (computed only then). */
-inline Lanes3 shading_normal_lanes(Bary b, lanei lanes, __global const float4 *normals, __global const float4 *pos,
-                                   int4 f) {
-    Lanes3 n = interp3_lanes(normals[f.x], normals[f.y], normals[f.z], b);
+inline Lanes3 shading_normal_lanes(const RunHit *hit, __global const float4 *normals, __global const float4 *pos) {
+    Lanes3 n = INTERP3_CORNERS(normals, hit);
     lanef len2 = dot3_lanes(n, n);
     lanef inv = 1.0f / sqrt_lanes(len2);
     lanei ok = len2 > 1e-12f;
     Lanes3 r = {n.x * inv, n.y * inv, n.z * inv};
-    lanei bad = (!ok) & lanes;
+    lanei bad = (!ok) & hit->lanes;
     if (LANES_OR(bad)) {
-        float3 g = geometric_normal(pos, f);
+        Lanes3 g = geometric_normal_lanes(pos, hit);
         r.x = ok ? r.x : g.x;
         r.y = ok ? r.y : g.y;
         r.z = ok ? r.z : g.z;
@@ -44,12 +49,12 @@ __kernel void shade_blinn(__global const ulong *vis, __global const float4 *loca
     lanef value = background;
     RunHit hit;
     while (run_next(&run, local_edges, faces, ox, oy, &hit)) {
-        Lanes3 N = shading_normal_lanes(hit.b, hit.lanes, normals, pos, hit.f);
+        Lanes3 N = shading_normal_lanes(&hit, normals, pos);
         Lanes3 n = N;
 #ifdef HAS_BUMP
-        if (hit.f.w == 0) { /* P_u, P_v exist: the triangle's UV area is not (near) zero */
-            float4 pu = tri_pu[hit.t], pv = tri_pv[hit.t];
-            float2 uv0 = uvs[hit.f.x], uv1 = uvs[hit.f.y], uv2 = uvs[hit.f.z];
+        if (ANY_BUMP(hit)) { /* P_u, P_v exist where the UV area is not (near) zero */
+            Attr4 pu = TRIANGLE4(tri_pu, &hit), pv = TRIANGLE4(tri_pv, &hit);
+            Attr2 uv0 = CORNER2(uvs, &hit, 0), uv1 = CORNER2(uvs, &hit, 1), uv2 = CORNER2(uvs, &hit, 2);
             /* (dh/du, dh/dv) from the height-difference texture D (pipeline.HeightTexture.differences):
              * D[j][i] = ((h[j][i+1] - h[j][i-1]) W / 2, (h[j-1][i] - h[j+1][i]) H / 2). The bilinear
              * height at x + 1 and at x - 1 has the same weights on shifted texels, so the contract's
@@ -59,7 +64,7 @@ __kernel void shade_blinn(__global const ulong *vis, __global const float4 *loca
             Lanes4 D = sample_bilinear2_lanes(hdiff, hw, hh, interp_lanes(uv0.x, uv1.x, uv2.x, hit.b),
                                               interp_lanes(uv0.y, uv1.y, uv2.y, hit.b));
             lanef Fu = D.x * bump_scale, Fv = D.y * bump_scale; /* (F_u, F_v) */
-            Lanes3 Pu = splat3_lanes(pu.xyz), Pv = splat3_lanes(pv.xyz), PuxPv = splat3_lanes(cross3(pu.xyz, pv.xyz));
+            Lanes3 Pu = xyz_lanes(pu), Pv = xyz_lanes(pv), PuxPv = cross3_lanes(Pu, Pv);
             lanef sigma = dot3_lanes(PuxPv, N) < 0.0f ? -1.0f : 1.0f; /* -1 where UVs are mirrored */
             /* Blinn 1978 with the shading normal:
              * N' = |P_u x P_v| N^ + sigma (F_u (N^ x P_v) + F_v (P_u x N^)).
@@ -67,13 +72,16 @@ __kernel void shade_blinn(__global const ulong *vis, __global const float4 *loca
             Lanes3 a = cross3_lanes(N, Pv), c = cross3_lanes(Pu, N);
             Lanes3 Np = {N.x * pv.w + (a.x * Fu + c.x * Fv) * sigma, N.y * pv.w + (a.y * Fu + c.y * Fv) * sigma,
                          N.z * pv.w + (a.z * Fu + c.z * Fv) * sigma};
-            n = unit3_lanes(Np);
+            Lanes3 bumped = unit3_lanes(Np);
+            n.x = hit.bump ? bumped.x : N.x;
+            n.y = hit.bump ? bumped.y : N.y;
+            n.z = hit.bump ? bumped.z : N.z;
         }
 #endif
 #ifdef LIGHT_POINT
         /* unit vector toward a point light at each lane's surface point (light.xyz: its
          * position relative to the mesh centre); a light on the surface gives no light */
-        Lanes3 P = interp3_lanes(pos[hit.f.x], pos[hit.f.y], pos[hit.f.z], hit.b);
+        Lanes3 P = INTERP3_CORNERS(pos, &hit);
         Lanes3 d = {light.x - P.x, light.y - P.y, light.z - P.z};
         lanef len2 = dot3_lanes(d, d);
         lanef inv = 1.0f / sqrt_lanes(len2);

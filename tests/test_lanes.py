@@ -1,7 +1,9 @@
-"""The shading kernels' two builds: 8-pixel runs in float8 lanes (-DLANES=8) and one pixel
-per work-item (-DLANES=1) compute the same floats in the same order, so they must give
-the same bits, whatever the runs hold (one triangle, several, background, the short run
-at the right edge of an image whose width is not a multiple of 8)."""
+"""The shading kernels' three builds: 8-pixel runs in float8 lanes visiting one triangle at
+a time (-DLANES=8) or all their lanes at once, each gathering its own triangle
+(-DLANES=8 -DGATHER), and one pixel per work-item (-DLANES=1) compute the same floats in
+the same order, so they must give the same bits, whatever the runs hold (one triangle,
+several, background, the short run at the right edge of an image whose width is not a
+multiple of 8)."""
 
 from __future__ import annotations
 
@@ -32,9 +34,11 @@ def test_lanes_give_the_same_bits_as_one_pixel_per_work_item(renderer, method, m
     scene = make_scene(mesh, texture, size=size, method=method, **tables)
     wide, report = clbump.Renderer(renderer.rt, lanes=8).render(scene)
     narrow, _ = clbump.Renderer(renderer.rt, lanes=1).render(scene)
+    gathered, _ = clbump.Renderer(renderer.rt, lanes="gather").render(scene)
     assert np.isfinite(wide).all()
     assert report.drawn > 0 and (wide != scene.background).mean() > 0.1  # something was shaded
     assert wide.tobytes() == narrow.tobytes()
+    assert gathered.tobytes() == narrow.tobytes()
     if method == "emboss":  # and both are the glAccum passes' bits
         separate, _ = clbump.Renderer(renderer.rt, fused=False).render(scene)
         assert wide.tobytes() == separate.tobytes()
@@ -53,25 +57,30 @@ def test_runs_with_many_triangles_give_the_same_bits(renderer):
         s = scene.with_(method=method)
         wide, _ = clbump.Renderer(renderer.rt, lanes=8).render(s, mesh=mesh)
         narrow, _ = clbump.Renderer(renderer.rt, lanes=1).render(s, mesh=mesh)
-        assert wide.tobytes() == narrow.tobytes(), method
+        gathered, _ = clbump.Renderer(renderer.rt, lanes="gather").render(s, mesh=mesh)
+        assert wide.tobytes() == narrow.tobytes() == gathered.tobytes(), method
 
 
 def test_lanes_are_chosen_by_pixels_per_triangle(renderer):
-    for method, k in pipeline.LANE_PIXELS_PER_TRIANGLE.items():
+    for method, (g, k) in pipeline.SHADING_CROSSOVERS.items():
         assert pipeline.shading_lanes(1024, 1024, 1024, method) == 8
-        assert pipeline.shading_lanes(1024, 1024, 1 << 20, method) == 1
-        assert pipeline.shading_lanes(k * 100, 1, 100, method) == 1
+        assert pipeline.shading_lanes(1024, 1024, 1 << 20, method) == "gather"
+        assert pipeline.shading_lanes(k * 100, 1, 100, method) == (1 if k > g else "gather")
         assert pipeline.shading_lanes(k * 100 + 1, 1, 100, method) == 8
-    # the cylinder at 128 x 128, 16 px per triangle: blinn and normalmap in lanes, emboss one pixel at a time
+        assert pipeline.shading_lanes(g * 100, 1, 100, method) == "gather"
+        assert pipeline.shading_lanes(g * 100 + 1, 1, 100, method) == (1 if k > g else 8)
+    # the cylinder at 128 x 128, 16 px per triangle: blinn and normalmap gather, emboss one pixel at a time
     scene = make_scene("cylinder.obj", "bricks.png", size=(128, 128), method="emboss")
     r = clbump.Renderer(renderer.rt)
     r.render(scene)
     (dm,) = r._meshes.values()
     frame = dm.extras["frame_buffers"][128, 128]
-    assert [frame.lanes_for(m) for m in ("blinn", "emboss", "normalmap")] == [8, 1, 8]
+    assert [frame.lanes_for(m) for m in ("blinn", "emboss", "normalmap")] == ["gather", 1, "gather"]
     forced = clbump.Renderer(renderer.rt, lanes=8)
     forced.render(scene)
     (dm,) = forced._meshes.values()
     assert dm.extras["frame_buffers"][128, 128].lanes_for("emboss") == 8
     with pytest.raises(ValueError, match="lanes"):
         clbump.Renderer(renderer.rt, lanes=4)
+    with pytest.raises(ValueError, match="lanes"):
+        clbump.Renderer(renderer.rt, lanes="8")

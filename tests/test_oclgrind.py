@@ -86,12 +86,12 @@ def _scenes() -> dict:
     for name, (mesh, h, tables) in special.items():
         scenes[name] = (mesh, h, tables, (32, 32))
     # widths that are not a multiple of the shading kernels' 8-pixel runs: the last run of
-    # each row is short, and must read and write only its own pixels. Both lane counts
-    # ("lanes=8" in a name makes the child force 8 lanes; the small scenes above mostly get
-    # one, having few pixels per triangle).
+    # each row is short, and must read and write only its own pixels. All three shading
+    # builds ("lanes=8" at the end of a name makes the child force that build; the small
+    # scenes above mostly get "gather" or one lane, having few pixels per triangle).
     for method in ("blinn", "emboss", "normalmap"):
         for wrap in ("repeat", "clamp"):
-            for lanes in (1, 8):
+            for lanes in (1, 8, "gather"):
                 scenes[f"odd size 21x13 {method} {wrap} lanes={lanes}"] = (MATRIX_MESH, "heights", {
                     "render": {"method": method, "normalize": method == "emboss"}, "bump": {"wrap": wrap},
                     "camera": {"eye": [0.5, 1.0, 3.0]}}, (21, 13))
@@ -127,7 +127,7 @@ def child() -> int:
     from conftest import make_scene
 
     renderer = clbump.Renderer()
-    renderers = {1: clbump.Renderer(renderer.rt, lanes=1), 8: clbump.Renderer(renderer.rt, lanes=8)}
+    renderers = {lanes: clbump.Renderer(renderer.rt, lanes=lanes) for lanes in (1, 8, "gather")}
     print(f"device: {renderer.rt.describe()}", flush=True)
     if not renderer.rt.checker:
         print("not running on Oclgrind", file=sys.stderr, flush=True)
@@ -142,7 +142,7 @@ def child() -> int:
             mesh = meshes[mesh_name] = makers[mesh_name]()
         scene = make_scene("plane.obj", "dimples.png" if h else None, size=size, **tables)
         t0 = time.perf_counter()
-        r = renderers[8] if "lanes=8" in name else renderers[1] if "lanes=1" in name else renderer
+        r = next((rr for lanes, rr in renderers.items() if name.endswith(f"lanes={lanes}")), renderer)
         img, report = r.render(scene, mesh=mesh, height_map=heights if h else None)
         ok = bool(np.all(np.isfinite(img)) and img.min() >= 0.0 and img.max() <= 1.0)
         print(f"{'ok' if ok else 'BAD'} {name}: {time.perf_counter() - t0:.2f} s, "
