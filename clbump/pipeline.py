@@ -295,12 +295,13 @@ def build_lanes(build) -> int:
 
 # Where the builds cross depends on how much arithmetic the method's pixels share in the
 # lanes, and on how much data each pixel's own triangle costs. Measured on the bench scenes
-# (sphere and torus at 128 to 512, the cylinder, the 1M torus at 1024 and 2048; the three
-# builds alternating frame by frame), in image pixels per triangle: "gather" beats one
+# (sphere and torus at 128 to 512, the 1M torus at 1024 and 2048; the three builds
+# alternating frame by frame; emboss's one-lane / 8-lane crossover in an earlier sweep that
+# had the cylinder too), in image pixels per triangle: "gather" beats one
 # pixel per work-item for blinn and normalmap at every density (0.67-0.98 of its time) and
 # 8 one-triangle lanes up to 16 (0.60-0.84), losing from 17 up (1.02-1.42); for emboss it
 # wins at 1 (0.855), ties at 4 (0.85-1.04), and one pixel per work-item wins from 16 to
-# 48 (0.99-1.19 in gather's favour), 8 lanes from 64.
+# 48 (gather / one lane 0.99-1.19), 8 lanes from 64.
 # (gather up to, one pixel up to) image pixels per triangle; more: 8 lanes
 SHADING_CROSSOVERS = {"blinn": (16, 16), "emboss": (4, 48), "normalmap": (16, 16)}
 

@@ -245,9 +245,7 @@ inline Lanes4 lanes_of_float4(const float4 *t) {
 #error "GATHER needs LANES=8"
 #endif
 typedef Lanes4 Attr4;
-typedef struct {
-    lanef x, y;
-} Attr2;
+typedef Lanes4 Attr2; /* .x, .y (.z, .w are 0) */
 typedef lanef Attr1;
 typedef lanei AttrI;
 #else
@@ -336,29 +334,20 @@ inline bool run_next(Run *run, __global const float4 *local_edges, __global cons
 #endif
 
 /* A float4 or float2 attribute of the visit's corners or triangle, as Attr4 / Attr2. */
-inline Attr4 fetch4(__global const float4 *a, AttrI idx) {
 #ifdef GATHER
-    int at[RUN] = TO_ARRAY(idx);
-    float4 t[RUN];
-    for (int k = 0; k < RUN; ++k) t[k] = a[at[k]];
-    return lanes_of_float4(t);
+#define DEFINE_FETCH(NAME, T, ATTR)                                \
+    inline ATTR NAME(__global const T *a, AttrI idx) {            \
+        int at[RUN] = TO_ARRAY(idx);                              \
+        T t[RUN];                                                 \
+        for (int k = 0; k < RUN; ++k) t[k] = a[at[k]];            \
+        return lanes_of_##T(t);                                   \
+    }
 #else
-    return a[idx];
+#define DEFINE_FETCH(NAME, T, ATTR) \
+    inline ATTR NAME(__global const T *a, AttrI idx) { return a[idx]; }
 #endif
-}
-
-inline Attr2 fetch2(__global const float2 *a, AttrI idx) {
-#ifdef GATHER
-    int at[RUN] = TO_ARRAY(idx);
-    float2 t[RUN];
-    for (int k = 0; k < RUN; ++k) t[k] = a[at[k]];
-    Lanes4 l = lanes_of_float2(t);
-    Attr2 r = {l.x, l.y};
-    return r;
-#else
-    return a[idx];
-#endif
-}
+DEFINE_FETCH(fetch4, float4, Attr4)
+DEFINE_FETCH(fetch2, float2, Attr2)
 
 /* corner c's (0, 1, 2) attribute from a per-vertex array; the triangle's from a per-triangle one */
 #define CORNER4(a, hit, c) fetch4((a), (hit)->v[c])
