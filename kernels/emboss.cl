@@ -146,7 +146,7 @@ __kernel void emboss_fused(EMBOSS_ARGS, __global const float4 *shifts,
     RunHit hit;
     while (run_next(&run, local_edges, faces, ox, oy, &hit)) {
         lanef acc = 0.0f, u = 0.0f, v = 0.0f;
-        /* the bump passes where the visit has a bumped lane; lanes without acc keep 0 */
+        /* the bump passes where a lane of the visit has a bump; the others keep acc = 0 */
         bool bumped = false;
 #ifdef BUMP
         AttrI bump = has_bump(hit);
