@@ -206,6 +206,7 @@ typedef struct {
     lanef x, y, z;
 } Bary;
 
+/* Four-component vectors in lanes (a float4 texel or attribute per lane) */
 typedef struct {
     lanef x, y, z, w;
 } Lanes4;
@@ -237,6 +238,21 @@ inline Lanes4 lanes_of_float4(const float4 *t) {
     return r;
 }
 
+#if LANES == 8
+/* Lanes (x, y, z, w) back to 8 float4s, float4 k = (x_k, y_k, z_k, w_k): the inverse of
+ * lanes_of_float4, as interleaving shuffles (extracting the 32 values one by one cost
+ * raster.cl's setup more than all its arithmetic). */
+#define INTERLEAVE_LO(a, b) __builtin_shufflevector((a), (b), 0, 8, 1, 9, 2, 10, 3, 11)
+#define INTERLEAVE_HI(a, b) __builtin_shufflevector((a), (b), 4, 12, 5, 13, 6, 14, 7, 15)
+inline void float4_of_lanes(float8 x, float8 y, float8 z, float8 w, float4 *t) {
+    float8 xz_lo = INTERLEAVE_LO(x, z), xz_hi = INTERLEAVE_HI(x, z); /* x0 z0 x1 z1 ... */
+    float8 yw_lo = INTERLEAVE_LO(y, w), yw_hi = INTERLEAVE_HI(y, w); /* y0 w0 y1 w1 ... */
+    float8 r0 = INTERLEAVE_LO(xz_lo, yw_lo), r1 = INTERLEAVE_HI(xz_lo, yw_lo); /* x0 y0 z0 w0 x1 ... */
+    float8 r2 = INTERLEAVE_LO(xz_hi, yw_hi), r3 = INTERLEAVE_HI(xz_hi, yw_hi);
+    t[0] = r0.lo, t[1] = r0.hi, t[2] = r1.lo, t[3] = r1.hi, t[4] = r2.lo, t[5] = r2.hi, t[6] = r3.lo, t[7] = r3.hi;
+}
+#endif
+
 /* Per-triangle and per-vertex data as a visit of a run holds it: with one triangle per
  * visit, in its own types (one load; the arithmetic broadcasts it to the lanes, and with one
  * lane stays whole-vector); with -DGATHER, each lane its own, in lanes. */
@@ -254,6 +270,23 @@ typedef float2 Attr2;
 typedef float Attr1;
 typedef int AttrI;
 #endif
+
+/* A[idx] for the visit's lanes as Attr4 / Attr2: one load, or (-DGATHER) a load per lane's
+ * own index, transposed into lanes. */
+#ifdef GATHER
+#define DEFINE_FETCH(NAME, T, ATTR)                                \
+    inline ATTR NAME(__global const T *a, AttrI idx) {            \
+        int at[RUN] = TO_ARRAY(idx);                              \
+        T t[RUN];                                                 \
+        for (int k = 0; k < RUN; ++k) t[k] = a[at[k]];            \
+        return lanes_of_##T(t);                                   \
+    }
+#else
+#define DEFINE_FETCH(NAME, T, ATTR) \
+    inline ATTR NAME(__global const T *a, AttrI idx) { return a[idx]; }
+#endif
+DEFINE_FETCH(fetch4, float4, Attr4)
+DEFINE_FETCH(fetch2, float2, Attr2)
 
 /* The visible surface of a run, a visit at a time: the lanes of one triangle, or with
  * -DGATHER all the run's covered lanes at once, each with its own triangle. Gathering pays
@@ -294,17 +327,9 @@ inline bool run_next(Run *run, __global const float4 *local_edges, __global cons
     /* a real triangle in every lane, for safe loads: the background's lanes take the first one's */
     hit->t = as_int8(hit->lanes ? run->tri_lanes : (laneu)(tri[NEXT_BIT(run->todo)]));
     run->todo = 0;
-    int at[RUN] = TO_ARRAY(hit->t);
-    float4 a0[RUN], a1[RUN], a2[RUN], f[RUN];
-    for (int k = 0; k < RUN; ++k) {
-        a0[k] = local_edges[3 * at[k]];
-        a1[k] = local_edges[3 * at[k] + 1];
-        a2[k] = local_edges[3 * at[k] + 2];
-        f[k] = as_float4(faces[at[k]]);
-    }
-    Lanes4 e0 = lanes_of_float4(a0), e1 = lanes_of_float4(a1), e2 = lanes_of_float4(a2), fl = lanes_of_float4(f);
-    hit->v[0] = as_int8(fl.x), hit->v[1] = as_int8(fl.y), hit->v[2] = as_int8(fl.z);
-    hit->bump = as_int8(fl.w) == 0;
+    Lanes4 f = fetch4((__global const float4 *)faces, hit->t); /* the int4 faces' bits */
+    hit->v[0] = as_int8(f.x), hit->v[1] = as_int8(f.y), hit->v[2] = as_int8(f.z);
+    hit->bump = as_int8(f.w) == 0;
 #else
 #if LANES == 1 /* one pixel, covered: its triangle, once (no loop left for the compiler to keep) */
     uint t = run->tri_lanes;
@@ -316,13 +341,14 @@ inline bool run_next(Run *run, __global const float4 *local_edges, __global cons
     hit->lanes = (run->tri_lanes == (laneu)(t)) & ((run->todo & LANE_BITS) != 0);
     run->todo &= ~MASK_BITS(hit->lanes);
 #endif
-    float4 e0 = local_edges[3 * t], e1 = local_edges[3 * t + 1], e2 = local_edges[3 * t + 2];
     int4 f = faces[t];
     hit->t = t;
     hit->v[0] = f.x, hit->v[1] = f.y, hit->v[2] = f.z;
     hit->bump = f.w == 0;
 #endif
-    visit_barycentrics(run, hit, e0, e1, e2, ox, oy);
+    AttrI at = 3 * hit->t; /* the triangle's local edges */
+    visit_barycentrics(run, hit, fetch4(local_edges, at), fetch4(local_edges + 1, at), fetch4(local_edges + 2, at), ox,
+                       oy);
     return true;
 }
 
@@ -332,22 +358,6 @@ inline bool run_next(Run *run, __global const float4 *local_edges, __global cons
 #else
 #define ANY_BUMP(hit) ((hit).bump)
 #endif
-
-/* A float4 or float2 attribute of the visit's corners or triangle, as Attr4 / Attr2. */
-#ifdef GATHER
-#define DEFINE_FETCH(NAME, T, ATTR)                                \
-    inline ATTR NAME(__global const T *a, AttrI idx) {            \
-        int at[RUN] = TO_ARRAY(idx);                              \
-        T t[RUN];                                                 \
-        for (int k = 0; k < RUN; ++k) t[k] = a[at[k]];            \
-        return lanes_of_##T(t);                                   \
-    }
-#else
-#define DEFINE_FETCH(NAME, T, ATTR) \
-    inline ATTR NAME(__global const T *a, AttrI idx) { return a[idx]; }
-#endif
-DEFINE_FETCH(fetch4, float4, Attr4)
-DEFINE_FETCH(fetch2, float2, Attr2)
 
 /* corner c's (0, 1, 2) attribute from a per-vertex array; the triangle's from a per-triangle one */
 #define CORNER4(a, hit, c) fetch4((a), (hit)->v[c])
@@ -433,20 +443,6 @@ inline Lanes3 unit3_lanes(Lanes3 a) {
  * float2 (the height-difference texture, the normal map's slopes), lane by lane: the
  * weights in lanes, each tap one load per lane, then the taps' components transposed
  * into lanes. Returns every component the texel has (the rest 0). */
-#if LANES == 8
-/* Lanes (x, y, z, w) back to 8 float4s, float4 k = (x_k, y_k, z_k, w_k): the inverse of
- * lanes_of_float4, as interleaving shuffles (extracting the 32 values one by one cost
- * raster.cl's setup more than all its arithmetic). */
-#define INTERLEAVE_LO(a, b) __builtin_shufflevector((a), (b), 0, 8, 1, 9, 2, 10, 3, 11)
-#define INTERLEAVE_HI(a, b) __builtin_shufflevector((a), (b), 4, 12, 5, 13, 6, 14, 7, 15)
-inline void float4_of_lanes(float8 x, float8 y, float8 z, float8 w, float4 *t) {
-    float8 xz_lo = INTERLEAVE_LO(x, z), xz_hi = INTERLEAVE_HI(x, z); /* x0 z0 x1 z1 ... */
-    float8 yw_lo = INTERLEAVE_LO(y, w), yw_hi = INTERLEAVE_HI(y, w); /* y0 w0 y1 w1 ... */
-    float8 r0 = INTERLEAVE_LO(xz_lo, yw_lo), r1 = INTERLEAVE_HI(xz_lo, yw_lo); /* x0 y0 z0 w0 x1 ... */
-    float8 r2 = INTERLEAVE_LO(xz_hi, yw_hi), r3 = INTERLEAVE_HI(xz_hi, yw_hi);
-    t[0] = r0.lo, t[1] = r0.hi, t[2] = r1.lo, t[3] = r1.hi, t[4] = r2.lo, t[5] = r2.hi, t[6] = r3.lo, t[7] = r3.hi;
-}
-#endif
 
 #define LERP2D_LANES(c) ((a.c * (1.0f - fx) + b.c * fx) * (1.0f - fy) + (d.c * (1.0f - fx) + e.c * fx) * fy)
 #define DEFINE_SAMPLE_BILINEAR_LANES(NAME, T)                                                        \

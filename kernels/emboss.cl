@@ -51,23 +51,27 @@ inline lanef pass_height(RunHit hit, lanef u, lanef v, __global const float *hma
 
 /* pass 2: the height at the shifted coordinates, the per-vertex shifts interpolated
  * like texture coordinates; weight = -scale / eps */
-inline lanef pass_shifted(RunHit hit, lanef u, lanef v, __global const float4 *shifts, __global const float *hmap,
-                          int hw, int hh, float weight) {
-    Attr2 d0 = visible_shift(CORNER4(shifts, &hit, 0), hit.side), d1 = visible_shift(CORNER4(shifts, &hit, 1), hit.side),
-          d2 = visible_shift(CORNER4(shifts, &hit, 2), hit.side);
+inline lanef pass_shifted(RunHit hit, lanef u, lanef v, const Attr4 *shift, __global const float *hmap, int hw, int hh,
+                          float weight) {
+    Attr2 d0 = visible_shift(shift[0], hit.side), d1 = visible_shift(shift[1], hit.side),
+          d2 = visible_shift(shift[2], hit.side);
     lanef su = interp_lanes(d0.x, d1.x, d2.x, hit.b), sv = interp_lanes(d0.y, d1.y, d2.y, hit.b);
     return hit.side * weight * sample_bilinear_lanes(hmap, hw, hh, u + su, v + sv).x;
 }
 
 /* pass 3: Gouraud diffuse, per-vertex L_z = N.L interpolated */
-inline lanef pass_diffuse(RunHit hit, __global const float4 *shifts) {
-    return hit.side * interp_lanes(CORNER4(shifts, &hit, 0).z, CORNER4(shifts, &hit, 1).z, CORNER4(shifts, &hit, 2).z,
-                                   hit.b);
+inline lanef pass_diffuse(RunHit hit, const Attr4 *shift) {
+    return hit.side * interp_lanes(shift[0].z, shift[1].z, shift[2].z, hit.b);
 }
 
 /* pass 4: 1 / |N'| from its derived texture (normalmap.cl, derive_inverse_length) */
 inline lanef pass_normalize(lanef u, lanef v, __global const float *inverse_length, int hw, int hh) {
     return sample_bilinear_lanes(inverse_length, hw, hh, u, v).x;
+}
+
+/* The visit's corners' (ds, dt, L_z) from shift_coords, fetched once for passes 2 and 3 */
+inline void corner_shifts(RunHit hit, __global const float4 *shifts, Attr4 *shift) {
+    for (int c = 0; c < 3; ++c) shift[c] = CORNER4(shifts, &hit, c);
 }
 
 inline void texture_coords(RunHit hit, __global const float2 *uvs, lanef *u, lanef *v) {
@@ -107,8 +111,10 @@ __kernel void emboss_shifted(EMBOSS_ARGS, __global const float4 *shifts,
     RunHit hit;
     if (!pixel_hit(vis, local_edges, faces, width, height, ox, oy, &run, &hit) || !has_bump(hit)) return;
     lanef u, v;
+    Attr4 shift[3];
     texture_coords(hit, uvs, &u, &v);
-    accum_add((volatile __global float *)acc, run.i0, pass_shifted(hit, u, v, shifts, hmap, hw, hh, weight));
+    corner_shifts(hit, shifts, shift);
+    accum_add((volatile __global float *)acc, run.i0, pass_shifted(hit, u, v, shift, hmap, hw, hh, weight));
 }
 
 /* Pass 3, GL_ACCUM with weight 1: Gouraud diffuse. */
@@ -116,7 +122,9 @@ __kernel void emboss_diffuse(EMBOSS_ARGS, __global const float4 *shifts, __globa
     Run run;
     RunHit hit;
     if (!pixel_hit(vis, local_edges, faces, width, height, ox, oy, &run, &hit)) return;
-    accum_add((volatile __global float *)acc, run.i0, pass_diffuse(hit, shifts));
+    Attr4 shift[3];
+    corner_shifts(hit, shifts, shift);
+    accum_add((volatile __global float *)acc, run.i0, pass_diffuse(hit, shift));
 }
 
 /* Pass 4 (--normalize), GL_MULT by a texture: acc *= 1 / |N'|. */
@@ -146,6 +154,8 @@ __kernel void emboss_fused(EMBOSS_ARGS, __global const float4 *shifts,
     RunHit hit;
     while (run_next(&run, local_edges, faces, ox, oy, &hit)) {
         lanef acc = 0.0f, u = 0.0f, v = 0.0f;
+        Attr4 shift[3];
+        corner_shifts(hit, shifts, shift);
         /* the bump passes where a lane of the visit has a bump; the others keep acc = 0 */
         bool bumped = false;
 #ifdef BUMP
@@ -154,11 +164,11 @@ __kernel void emboss_fused(EMBOSS_ARGS, __global const float4 *shifts,
         if (bumped) {
             texture_coords(hit, uvs, &u, &v);
             lanef load = pass_height(hit, u, v, hmap, hw, hh, weight);                   /* GL_LOAD */
-            load = load + pass_shifted(hit, u, v, shifts, hmap, hw, hh, -weight);        /* GL_ACCUM */
+            load = load + pass_shifted(hit, u, v, shift, hmap, hw, hh, -weight);         /* GL_ACCUM */
             acc = bump ? load : 0.0f;
         }
 #endif
-        acc = acc + pass_diffuse(hit, shifts);                                           /* GL_ACCUM */
+        acc = acc + pass_diffuse(hit, shift);                                            /* GL_ACCUM */
 #if defined(BUMP) && defined(NORMALIZE)
         if (bumped) acc = bump ? acc * pass_normalize(u, v, inverse_length, hw, hh) : acc; /* GL_MULT */
 #endif

@@ -24,7 +24,9 @@
  * neighbour across the edge has (-a, -b), so exactly one of them takes it. */
 inline bool top_left(float4 e) { return e.x > 0.0f || (e.x == 0.0f && e.y > 0.0f); }
 
-/* The same, lane by lane, for edges that differ per lane (a mask: -1 where true). */
+/* The same, lane by lane, for edges that differ per lane (a mask: -1 where true). raster_tiles
+ * keeps the scalar form for its one triangle per loop: with this one on broadcast edges it
+ * was 10-14 % slower (A/B, paired). */
 inline int8 top_left_lanes(float8 ex, float8 ey) { return (ex > 0.0f) | ((ex == 0.0f) & (ey > 0.0f)); }
 
 /* Which of 8 samples are inside a triangle and in front of the near plane, from the
