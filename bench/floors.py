@@ -23,7 +23,7 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import clbump  # noqa: E402
-from clbump import shapes  # noqa: E402
+from clbump import pipeline, shapes  # noqa: E402
 from clbump.runtime import event_ms, get_runtime  # noqa: E402
 
 PROBE = r"""
@@ -117,7 +117,7 @@ def shading_visits(ids: np.ndarray, build) -> int:
     triangle of each 8-pixel run with eight one-triangle lanes."""
     if build in (1, "gather"):
         return int(np.sum(ids >= 0))
-    lanes = 8
+    lanes = pipeline.SHADING_BUILDS[build]["LANES"]
     h, w = ids.shape
     runs = np.full((h, -(-w // lanes) * lanes), -1, np.int64)
     runs[:, :w] = ids
@@ -169,8 +169,8 @@ def main(argv=None):
             ids = renderer.triangle_ids(sc, mesh=mesh)
             covered = int(np.sum(ids >= 0))
             dm = renderer.device_mesh(mesh, False) if mesh is not None else renderer.mesh_for(sc, False)
-            lanes = renderer.frame_for(dm, sc.camera.width, sc.camera.height).lanes_for(sc.method)
-            visits = shading_visits(ids, lanes)
+            build = renderer.frame_for(dm, sc.camera.width, sc.camera.height).lanes_for(sc.method)
+            visits = shading_visits(ids, build)
             small = small_box_samples(renderer, sc, mesh)
             n_tiles = -(-sc.camera.width // 8) * -(-sc.camera.height // 8)
             for stage in stages[0]:
@@ -185,7 +185,7 @@ def main(argv=None):
                 if len(MODEL[key]) == 4:  # a shading pass: per pixel, and per triangle visit
                     _, b_pixel, b_visit, f = MODEL[key]
                     nbytes = items * b_pixel + visits * b_visit * rep.samples ** 2
-                    stage = f"{stage} ({BUILD_NAMES[lanes]})"
+                    stage = f"{stage} ({BUILD_NAMES[build]})"
                 else:
                     _, b, f = MODEL[key]
                     nbytes = items * b

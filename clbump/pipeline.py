@@ -288,9 +288,12 @@ def common_defines(scene) -> dict:
 SHADING_BUILDS = {1: {"LANES": 1}, 8: {"LANES": 8}, "gather": {"LANES": 8, "GATHER": True}}
 
 
-def build_lanes(build) -> int:
-    """Pixels per work-item of a shading build."""
-    return SHADING_BUILDS[build]["LANES"]
+def launch_shading(rt, frame: Frame, method: str, source: str, entry: str, defines: dict, *args):
+    """Enqueue the method's image-space kernel ``entry`` of ``source``, built for this
+    frame's shading build (``Frame.lanes_for``, SHADING_BUILDS), over the image's runs."""
+    build = SHADING_BUILDS[frame.lanes_for(method)]
+    k = rt.kernel(source, entry, dict(defines, **build))
+    return rt.launch_runs(k, build["LANES"], frame.width, frame.height, *args)
 
 
 # Where the builds cross depends on how much arithmetic the method's pixels share in the
@@ -356,12 +359,10 @@ class HeightTexture:
 
 def shade_blinn(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: Frame, offset, out, weight, ev):
     """Blinn pass: perturbed normal per pixel from the visibility buffer."""
-    build = frame.lanes_for("blinn")
-    defines = dict(common_defines(scene), HAS_BUMP=tex is not None, **SHADING_BUILDS[build])
-    k = rt.kernel("shade.cl", "shade_blinn", defines)
+    defines = dict(common_defines(scene), HAS_BUMP=tex is not None)
     dummy = frame.get(rt, "dummy", 16)
-    ev.add("shade", rt.launch_runs(
-        k, build_lanes(build), frame.width, frame.height, frame.vis, frame.local_edges, dm.faces, dm.pos, dm.normals,
+    ev.add("shade", launch_shading(
+        rt, frame, "blinn", "shade.cl", "shade_blinn", defines, frame.vis, frame.local_edges, dm.faces, dm.pos, dm.normals,
         dm.uvs_for(scene),
         dm.tri_pu or dummy, dm.tri_pv or dummy, tex.differences(scene.bump.wrap) if tex else dummy,
         np.int32(tex.width if tex else 1), np.int32(tex.height if tex else 1),
@@ -505,11 +506,9 @@ def emboss_passes(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: F
                np.float32(scene.background), np.float32(weight), out)
     passes = (EMBOSS_PASSES[:2] if bumped else []) + [EMBOSS_PASSES[2]] + ([EMBOSS_PASSES[3]] if normalize else [])
     if fused:
-        build = frame.lanes_for("emboss")
-        k = rt.kernel("emboss.cl", "emboss_fused", dict(defines, BUMP=bumped, NORMALIZE=normalize,
-                                                        **SHADING_BUILDS[build]))
-        ev.add("passes (fused)", rt.launch_runs(k, build_lanes(build), *wh, *common, shifts, hmap, inverse_length, hw, hh, w,
-                                             *shading))
+        ev.add("passes (fused)", launch_shading(rt, frame, "emboss", "emboss.cl", "emboss_fused",
+                                                dict(defines, BUMP=bumped, NORMALIZE=normalize), *common, shifts,
+                                                hmap, inverse_length, hw, hh, w, *shading))
         return [p + " (fused)" for p in passes] + ["return (fused)"]
     acc = frame.get(rt, "accum", 4 * n)
     one = dict(defines, LANES=1)  # the separate passes: one pixel per work-item (emboss.cl)
@@ -546,12 +545,10 @@ def shade_normalmap(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame:
         if nm is None:
             nm = frame.buffers["flat_normal"] = rt.buffer(np.zeros((1 + 2 * TEX_PAD, 1 + 2 * TEX_PAD, 2), np.float32))
         hw = hh = 1
-    build = frame.lanes_for("normalmap")
-    k = rt.kernel("normalmap.cl", "shade_normalmap", dict(common_defines(scene), **SHADING_BUILDS[build]))
-    ev.add("shade", rt.launch_runs(k, build_lanes(build), frame.width, frame.height, frame.vis, frame.local_edges,
-                                   dm.faces, dm.uvs_for(scene), lights, nm,
-                              np.int32(hw), np.int32(hh), np.int32(frame.width), np.int32(frame.height),
-                              np.float32(offset[0]), np.float32(offset[1]), np.float32(scene.albedo),
-                              np.float32(scene.ambient), np.float32(scene.light.intensity),
-                              np.float32(scene.background), np.float32(weight), out))
+    ev.add("shade", launch_shading(rt, frame, "normalmap", "normalmap.cl", "shade_normalmap", common_defines(scene),
+                                   frame.vis, frame.local_edges, dm.faces, dm.uvs_for(scene), lights, nm,
+                                   np.int32(hw), np.int32(hh), np.int32(frame.width), np.int32(frame.height),
+                                   np.float32(offset[0]), np.float32(offset[1]), np.float32(scene.albedo),
+                                   np.float32(scene.ambient), np.float32(scene.light.intensity),
+                                   np.float32(scene.background), np.float32(weight), out))
     return ["normal map"]
