@@ -228,7 +228,7 @@ class Config:
 
 
 FULL = Config(scenes=["cylinder", "sphere", "plane", "torus", "torus-1M"], resolutions=[256, 512, 1024, 2048],
-              frames=11, error_frames=5, numpy_resolutions=[256, 512, 1024, 2048], numpy_scenes=["cylinder", "sphere",
+              frames=21, error_frames=5, numpy_resolutions=[256, 512, 1024, 2048], numpy_scenes=["cylinder", "sphere",
               "plane", "torus", "torus-1M"], numpy_frames=5, gl_resolutions=[256, 512, 1024, 2048], gl_frames=11)
 QUICK = Config(scenes=["cylinder", "sphere"], resolutions=[256], frames=3, error_frames=3,
                numpy_resolutions=[128], numpy_scenes=["cylinder", "sphere"], numpy_frames=3,
@@ -281,13 +281,23 @@ def _compare(a, b, ssim=True) -> dict:
     return {"mean_abs": float(d.mean()), "max_abs": float(d.max())}
 
 
+def _rotated(items: list, i: int) -> list:
+    k = i % len(items) if items else 0
+    return items[k:] + items[:k]
+
+
 def run(cfg: Config, gl: GLWorker | None, progress) -> tuple[list, list]:
     """Every scene and size; within one, the rows' frames are interleaved.
 
     Frame i of every method (and of each baseline measured at this setting) is rendered
-    before frame i + 1 of any, in an order that rotates from frame to frame, so a change
-    in the machine's load (it may be shared) reaches all rows alike and the side-by-side
-    ratios stay fair. Errors are computed right after the frames they compare.
+    before frame i + 1 of any, so a change in the machine's load (it may be shared)
+    reaches all rows alike and the side-by-side ratios stay fair. Within frame i the
+    clbump rows come first, then the baselines, each group in an order that rotates from
+    frame to frame. The clbump frames run back to back, as an animation's would: a frame
+    of 1-10 ms right after a numpy frame (up to a second of other work through the same
+    caches) runs 10-20 % slower, and when every clbump frame after a numpy frame was such
+    a frame, five of a row's eleven were, and its median fell between the two kinds
+    (RESULTS.md, optimisation log). Errors are computed right after the frames they compare.
     """
     rows, notes = [], []
     gl_on = gl is not None and gl.pool is not None
@@ -348,11 +358,12 @@ def run(cfg: Config, gl: GLWorker | None, progress) -> tuple[list, list]:
                 except Exception as exc:  # record and go on: one broken kernel must not lose the run
                     series.fail(exc)
             progress.update(1)
+            ours = [j for j in jobs if j[1] == "clbump"]
+            peers = [j for j in jobs if j[1] != "clbump"]
             for i, L in enumerate(lights):
                 progress.set_description(f"{bs.name} {res} frame {i + 1}/{len(lights)}")
-                k = i % len(jobs)
                 images = {}
-                for series, kind, scene in jobs[k:] + jobs[:k]:
+                for series, kind, scene in _rotated(ours, i) + _rotated(peers, i):
                     if series.failed or not wanted(kind, i):
                         continue
                     try:
@@ -432,6 +443,39 @@ def markdown_tables(rows) -> str:
                 f"| {r['scene']} | {r['resolution']} | {r['label']} | {r['renderer']} | {_f(r['median_ms'], '.2f')} | "
                 f"{_f(r['min_ms'], '.2f')}-{_f(r['max_ms'], '.2f')} | {_f(r.get('ratio'), '.2f')} | "
                 f"{_f(r.get('ssim'), '.4f')} | {_f(r.get('mean_abs'), '.4f')} | {_f(r.get('ssim_vs_clbump'), '.4f')} |")
+    return "\n".join(lines)
+
+
+PAIRS = [("normalmap", "blinn"), ("normalmap", "emboss 1"), ("blinn", "emboss 1")]
+
+
+def paired_ratios(rows) -> list[dict]:
+    """Per scene and size, the median over frames of one method's frame time over
+    another's in the same frame (``PAIRS``; emboss at the seed's shift 1).
+
+    The rows' frames are interleaved, so frame i of both ran within milliseconds of
+    each other: a burst of load on the machine slows both, and the ratio of the pair
+    keeps what the ratio of the two rows' medians can lose when it catches more of one
+    row's frames than of the other's."""
+    by = {}
+    for r in rows:
+        if r["renderer"] == "clbump" and "ms" in r:
+            by.setdefault((r["scene"], r["resolution"]), {})[r["label"]] = np.asarray(r["ms"])
+    out = []
+    for (scene, res), ms in by.items():
+        entry = {"scene": scene, "resolution": res}
+        for a, b in PAIRS:
+            if a in ms and b in ms and len(ms[a]) == len(ms[b]):
+                entry[f"{a} / {b}"] = float(np.median(ms[a] / ms[b]))
+        out.append(entry)
+    return out
+
+
+def paired_table(paired) -> str:
+    names = [f"{a} / {b}" for a, b in PAIRS]
+    lines = ["| scene | res | " + " | ".join(names) + " |", "|---|---:|" + "---:|" * len(names)]
+    for e in paired:
+        lines.append(f"| {e['scene']} | {e['resolution']} | " + " | ".join(_f(e.get(n), ".3f") for n in names) + " |")
     return "\n".join(lines)
 
 
@@ -688,6 +732,10 @@ def main(argv=None) -> int:
                      f"{code_end.get('commit')}, uncommitted {code.get('uncommitted')} -> {code_end.get('uncommitted')}")
 
     print(markdown_tables(rows))
+    paired = paired_ratios(rows)
+    if paired:
+        print("\nMethods frame by frame (median over frames of the ratio of two rows' times in the same frame):\n")
+        print(paired_table(paired))
     main_sizes = [s for s in cfg.resolutions]
     st = stage_table(rows, max(main_sizes))
     if st:
@@ -702,7 +750,7 @@ def main(argv=None) -> int:
     result = {"machine": machine, "code": code, "code_at_end": code_end,
               "command": ["bench/run.py"] + list(argv if argv is not None else sys.argv[1:]),
               "config": vars(cfg), "skipped": skipped, "notes": [numpy_note] + ([gl_note] if gl_note else []) + notes,
-              "rows": rows}
+              "rows": rows, "paired": paired}
     diff = code.pop("uncommitted_diff", None)
     code_end.pop("uncommitted_diff", None)
     if diff:

@@ -89,6 +89,50 @@ def test_quick_run_measures_the_numpy_baseline_side_by_side(quick_run):
         assert any(s.startswith("GL peer: skipped") for s in result["skipped"]), result["skipped"]
 
 
+def test_quick_run_pairs_the_methods_frame_by_frame(quick_run):
+    _, stdout, result = quick_run
+    clb = {(r["scene"], r["resolution"], r["label"]): np.asarray(r["ms"]) for r in result["rows"]
+           if r["renderer"] == "clbump"}
+    paired = result["paired"]
+    assert {(e["scene"], e["resolution"]) for e in paired} == {(s, res) for s, res, _ in clb}
+    for e in paired:
+        nm, bl = clb[e["scene"], e["resolution"], "normalmap"], clb[e["scene"], e["resolution"], "blinn"]
+        assert e["normalmap / blinn"] == pytest.approx(float(np.median(nm / bl)), rel=1e-12)
+        assert all(math.isfinite(e[k]) and e[k] > 0 for k in ("normalmap / emboss 1", "blinn / emboss 1"))
+    assert "| scene | res | normalmap / blinn | normalmap / emboss 1 | blinn / emboss 1 |" in stdout
+
+
+@pytest.fixture(scope="module")
+def bench_run():
+    sys.path.insert(0, BENCH)
+    try:
+        import run
+    finally:
+        sys.path.remove(BENCH)
+    return run
+
+
+def test_paired_ratios_keep_a_pair_through_a_burst(bench_run):
+    # normalmap takes 2/3 of blinn's time; a burst of load triples frames 2-4 of
+    # normalmap and frames 2-3 of blinn (it was over before blinn's frame 4): the rows'
+    # medians say normalmap is 2x slower, the frame pairs keep 2/3
+    nm = [2.0, 2.0, 6.0, 6.0, 6.0]
+    bl = [3.0, 3.0, 9.0, 9.0, 3.0]
+    rows = [{"scene": "s", "resolution": 64, "renderer": "clbump", "label": label, "ms": ms}
+            for label, ms in (("normalmap", nm), ("blinn", bl), ("emboss 1", bl))]
+    rows.append({"scene": "s", "resolution": 64, "renderer": "numpy", "label": "blinn", "ms": [50.0] * 5})
+    (entry,) = bench_run.paired_ratios(rows)
+    assert np.median(nm) / np.median(bl) == 2.0
+    assert entry["normalmap / blinn"] == pytest.approx(2 / 3)
+    assert entry["normalmap / emboss 1"] == pytest.approx(2 / 3) and entry["blinn / emboss 1"] == 1.0
+
+
+def test_frames_rotate_within_each_group(bench_run):
+    assert bench_run._rotated([1, 2, 3], 0) == [1, 2, 3]
+    assert bench_run._rotated([1, 2, 3], 4) == [2, 3, 1]
+    assert bench_run._rotated([], 5) == []
+
+
 @pytest.fixture(scope="module")
 def numpy_baseline():
     sys.path.insert(0, BENCH)
