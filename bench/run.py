@@ -6,7 +6,8 @@
 For every scene, resolution and method (blinn; emboss with shift 0.25, 0.5, 1, 2, 4;
 normalmap): one warm-up frame, then ``--frames`` frames with the light turning around
 the view axis (a new ``scene.with_(to_light=...)`` each frame), timed as the wall time
-of ``Renderer.render`` from the call to the numpy image (the readback included). One
+of ``Renderer.render`` from the call to the numpy image (the readback included), each
+right after an untimed frame of the same row and light (see ``run``). One
 ``clbump.Renderer`` per scene, so frames reuse its device buffers. Errors are against
 blinn at the same settings and the same light: SSIM (scikit-image, data range 1,
 ``clbump.compare.compare_images``), mean and max absolute error, on ``--error-frames``
@@ -293,11 +294,15 @@ def run(cfg: Config, gl: GLWorker | None, progress) -> tuple[list, list]:
     before frame i + 1 of any, so a change in the machine's load (it may be shared)
     reaches all rows alike and the side-by-side ratios stay fair. Within frame i the
     clbump rows come first, then the baselines, each group in an order that rotates from
-    frame to frame. The clbump frames run back to back, as an animation's would: a frame
-    of 1-10 ms right after a numpy frame (up to a second of other work through the same
-    caches) runs 10-20 % slower, and when every clbump frame after a numpy frame was such
-    a frame, five of a row's eleven were, and its median fell between the two kinds
-    (RESULTS.md, optimisation log). Errors are computed right after the frames they compare.
+    frame to frame.
+
+    Each timed frame comes right after an untimed frame of its own row (the same light),
+    so that it finds the caches as the frames of an animation of that row would, not as
+    the rows before it left them: a clbump frame of 1-10 ms right after a numpy frame
+    (up to a second of other work through the same caches) ran 10-20 % slower, and
+    emboss, with five rows sharing its height map, ran faster than with one, normalmap
+    slower (RESULTS.md, optimisation log). Errors are computed right after the frames
+    they compare.
     """
     rows, notes = [], []
     gl_on = gl is not None and gl.pool is not None
@@ -367,6 +372,7 @@ def run(cfg: Config, gl: GLWorker | None, progress) -> tuple[list, list]:
                     if series.failed or not wanted(kind, i):
                         continue
                     try:
+                        render(kind, scene.with_(to_light=L), series)  # untimed: this row's caches (below)
                         ms, img, rep = render(kind, scene.with_(to_light=L), series)
                     except Exception as exc:
                         series.fail(exc)
@@ -707,7 +713,8 @@ def main(argv=None) -> int:
                                                                           "kernels/" if dirty is not None else "")))
     print(f"- load average at start: {' '.join(f'{x:.2f}' for x in machine['loadavg_start'])}")
     print(f"- command: {' '.join(['python', 'bench/run.py'] + list(argv if argv is not None else sys.argv[1:]))}")
-    print(f"- frames: 1 warm-up + {cfg.frames} timed, light turning about the view axis; errors against blinn "
+    print(f"- frames: 1 warm-up + {cfg.frames} timed, light turning about the view axis, each timed frame right "
+          f"after an untimed one of its row and light; errors against blinn "
           f"(same light) on {cfg.error_frames} of them, spread over the turn")
     print(f"- {numpy_note}")
     if gl_note:

@@ -127,6 +127,40 @@ def test_paired_ratios_keep_a_pair_through_a_burst(bench_run):
     assert entry["normalmap / emboss 1"] == pytest.approx(2 / 3) and entry["blinn / emboss 1"] == 1.0
 
 
+def test_each_timed_frame_follows_an_untimed_frame_of_its_row(bench_run, monkeypatch):
+    calls = []
+    real = clbump.Renderer.render
+
+    def render(self, scene, *args, **kwargs):
+        calls.append((scene.method, scene.shift, scene.light.to_light))
+        return real(self, scene, *args, **kwargs)
+
+    monkeypatch.setattr(clbump.Renderer, "render", render)
+
+    class Quiet:
+        def set_description(self, text):
+            pass
+
+        def update(self, n):
+            pass
+
+    cfg = bench_run.Config(scenes=["plane"], resolutions=[32], frames=3, error_frames=2, numpy_resolutions=[],
+                           numpy_scenes=[], numpy_frames=0, gl_resolutions=[], gl_frames=0)
+    rows, _ = bench_run.run(cfg, None, Quiet())
+    n_rows = len(bench_run.METHODS)
+    assert len(rows) == n_rows and all(r["frames"] == 3 for r in rows)
+    warm_up, frames = calls[:n_rows], calls[n_rows:]
+    assert len(frames) == 2 * 3 * n_rows
+    pairs = list(zip(frames[0::2], frames[1::2]))  # (untimed, timed)
+    assert all(a == b for a, b in pairs)
+    for i in range(3):  # every row once per frame, a new light each frame, the first row rotating
+        group = pairs[i * n_rows:(i + 1) * n_rows]
+        assert len({p[0][:2] for p in group}) == n_rows and len({p[0][2] for p in group}) == 1
+        (method, shift, _), _ = group[0]
+        assert method == bench_run.METHODS[i][0] and bench_run.METHODS[i][1] in (None, shift)
+    assert len({pairs[i * n_rows][0][2] for i in range(3)}) == 3
+
+
 def test_frames_rotate_within_each_group(bench_run):
     assert bench_run._rotated([1, 2, 3], 0) == [1, 2, 3]
     assert bench_run._rotated([1, 2, 3], 4) == [2, 3, 1]
