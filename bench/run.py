@@ -299,7 +299,7 @@ def run(cfg: Config, gl: GLWorker | None, progress) -> tuple[list, list]:
     Each timed frame comes right after an untimed frame of its own row (the same light),
     so that it finds the caches as the frames of an animation of that row would, not as
     the rows before it left them: a clbump frame of 1-10 ms right after a numpy frame
-    (up to a second of other work through the same caches) ran 10-20 % slower, and
+    (9 ms to 1.5 s of other work through the same caches) ran 10-20 % slower, and
     emboss, with five rows sharing its height map, ran faster than with one, normalmap
     slower (RESULTS.md, optimisation log). Errors are computed right after the frames
     they compare.
