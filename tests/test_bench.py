@@ -128,14 +128,13 @@ def test_paired_ratios_keep_a_pair_through_a_burst(bench_run):
 
 
 def test_each_timed_frame_follows_an_untimed_frame_of_its_row(bench_run, monkeypatch):
-    calls = []
-    real = clbump.Renderer.render
+    calls = []  # (renderer, method, shift, to_light) of every frame, in order
+    for owner, name in ((clbump.Renderer, "clbump"), (bench_run.numpy_baseline.NumpyRenderer, "numpy")):
+        def render(self, scene, *args, _real=owner.render, _name=name, **kwargs):
+            calls.append((_name, scene.method, scene.shift, scene.light.to_light))
+            return _real(self, scene, *args, **kwargs)
 
-    def render(self, scene, *args, **kwargs):
-        calls.append((scene.method, scene.shift, scene.light.to_light))
-        return real(self, scene, *args, **kwargs)
-
-    monkeypatch.setattr(clbump.Renderer, "render", render)
+        monkeypatch.setattr(owner, "render", render)
 
     class Quiet:
         def set_description(self, text):
@@ -144,21 +143,24 @@ def test_each_timed_frame_follows_an_untimed_frame_of_its_row(bench_run, monkeyp
         def update(self, n):
             pass
 
-    cfg = bench_run.Config(scenes=["plane"], resolutions=[32], frames=3, error_frames=2, numpy_resolutions=[],
-                           numpy_scenes=[], numpy_frames=0, gl_resolutions=[], gl_frames=0)
+    cfg = bench_run.Config(scenes=["plane"], resolutions=[32], frames=3, error_frames=2, numpy_resolutions=[32],
+                           numpy_scenes=["plane"], numpy_frames=1, gl_resolutions=[], gl_frames=0)
     rows, _ = bench_run.run(cfg, None, Quiet())
-    n_rows = len(bench_run.METHODS)
-    assert len(rows) == n_rows and all(r["frames"] == 3 for r in rows)
-    warm_up, frames = calls[:n_rows], calls[n_rows:]
-    assert len(frames) == 2 * 3 * n_rows
+    n_ours = len(bench_run.METHODS)
+    n_numpy = sum(m in bench_run.numpy_baseline.METHODS for m, _ in bench_run.METHODS)  # blinn, emboss x 5
+    assert all(r["frames"] == (3 if r["renderer"] == "clbump" else 1) for r in rows)
+    frames = calls[n_ours + n_numpy:]  # after the warm-up frame of each row
+    assert len(frames) == 2 * (3 * n_ours + n_numpy)
     pairs = list(zip(frames[0::2], frames[1::2]))  # (untimed, timed)
     assert all(a == b for a, b in pairs)
-    for i in range(3):  # every row once per frame, a new light each frame, the first row rotating
-        group = pairs[i * n_rows:(i + 1) * n_rows]
-        assert len({p[0][:2] for p in group}) == n_rows and len({p[0][2] for p in group}) == 1
-        (method, shift, _), _ = group[0]
+    # frame 0: clbump's rows, then numpy's; every later frame, clbump's alone
+    assert [p[0][0] for p in pairs[:n_ours + n_numpy]] == ["clbump"] * n_ours + ["numpy"] * n_numpy
+    groups = [pairs[:n_ours], pairs[n_ours + n_numpy:2 * n_ours + n_numpy], pairs[2 * n_ours + n_numpy:]]
+    for i, group in enumerate(groups):  # every row once, one light, the first row rotating
+        assert len({p[0][1:3] for p in group}) == n_ours and len({p[0][3] for p in group}) == 1
+        (_, method, shift, _), _ = group[0]
         assert method == bench_run.METHODS[i][0] and bench_run.METHODS[i][1] in (None, shift)
-    assert len({pairs[i * n_rows][0][2] for i in range(3)}) == 3
+    assert len({g[0][0][3] for g in groups}) == 3
 
 
 def test_frames_rotate_within_each_group(bench_run):
