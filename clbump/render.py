@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import os
 import time
 from dataclasses import dataclass, field
@@ -125,7 +124,8 @@ class Renderer:
         self.reuse_visibility = reuse_visibility
         self.reused_visibility = False
         self._meshes: dict = {}
-        self._textures: dict = {}
+        self._textures: dict = {}        # of height-map files, by path and modification time
+        self._array_textures: list = []  # (heights, texture) of height arrays, the newest last
 
     # -- inputs -------------------------------------------------------------
     def mesh_for(self, scene: Scene, need_derivatives: bool) -> P.DeviceMesh:
@@ -165,17 +165,22 @@ class Renderer:
         return tex
 
     def texture_from_array(self, h) -> P.HeightTexture:
-        """The device texture of a height array, uploaded once per content (keyed by a
-        hash of its bytes, so an array changed in place is uploaded again)."""
+        """The device texture of a height array, uploaded once per content.
+
+        An array equal bit for bit to one of the last few given reuses its texture, so an
+        array changed in place is uploaded again. The texture keeps its own copy of the
+        heights to compare with (and to pad and derive maps from later), not the caller's
+        array. Comparing costs ~0.05 ms a frame for a 320 x 1024 map; hashing it, as
+        before, took ~1.8 ms.
+        """
         a = np.ascontiguousarray(h, dtype=np.float32)
+        for heights, tex in reversed(self._array_textures):
+            if heights.shape == a.shape and np.array_equal(heights.view(np.uint32), a.view(np.uint32)):
+                return tex
         if a.ndim != 2 or a.size == 0 or not np.isfinite(a).all():
             raise ValueError(f"height_map must be a finite, non-empty 2-D array, got shape {a.shape}")
-        key = ("<array>", a.shape, hashlib.blake2b(a.tobytes(), digest_size=16).hexdigest())
-        tex = self._textures.get(key)
-        if tex is None:
-            for old in [k for k in self._textures if k[0] == "<array>"][:-3]:
-                del self._textures[old]  # keep the last few arrays' textures
-            tex = self._textures[key] = P.HeightTexture(self.rt, a)
+        tex = P.HeightTexture(self.rt, a.copy())
+        self._array_textures = self._array_textures[-3:] + [(tex.data, tex)]  # the last few arrays' textures
         return tex
 
     def frame_for(self, dm: P.DeviceMesh, width: int, height: int) -> P.Frame:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -75,6 +77,31 @@ def test_ramp_gives_the_exact_constant_normal(renderer):
     inner = (ids >= 0) & inner_cols[None, :]
     assert inner.sum() > 1000
     assert np.abs(img[inner] - expected).max() <= 1e-4
+
+
+def test_height_array_changed_in_place_is_uploaded_again(renderer):
+    """A height array is compared bit for bit with the ones given before: an equal one
+    (even another object) reuses its texture, one changed in place gets a new one, and
+    a texture never reads the caller's array after the upload (the clamp wrap's padding
+    is built on first use, from the texture's own copy)."""
+    from clbump import Renderer
+    h = np.random.default_rng(3).random((48, 64)).astype(np.float32)
+    scene = make_scene("cylinder.obj", "bricks.png", size=(64, 64))
+    r = Renderer()
+    first, _ = r.render(scene, height_map=h)
+    tex = r.texture_from_array(h)
+    assert r.texture_from_array(h.copy()) is tex and r.texture_from_array(h.astype(np.float64)) is tex
+    before = h.copy()
+    h *= 0.25  # in place
+    changed, _ = r.render(scene, height_map=h)
+    assert r.texture_from_array(h) is not tex
+    fresh, _ = Renderer().render(scene, height_map=h)
+    assert changed.tobytes() == fresh.tobytes() and np.abs(changed - first).max() > 0.01
+    # the first texture kept its own heights: the clamp padding it builds now is of them
+    clamp = scene.with_(bump=dataclasses.replace(scene.bump, wrap="clamp"))
+    again, _ = r.render(clamp, height_map=before)
+    assert r.texture_from_array(before) is tex
+    assert again.tobytes() == Renderer().render(clamp, height_map=before)[0].tobytes()
 
 
 def test_scale_zero_is_plain_lambert(renderer):
