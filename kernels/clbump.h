@@ -372,6 +372,13 @@ typedef struct {
 /* a0 b.x + a1 b.y + a2 b.z of one component of three corners, lane by lane */
 inline lanef interp_lanes(Attr1 a0, Attr1 a1, Attr1 a2, Bary b) { return a0 * b.x + a1 * b.y + a2 * b.z; }
 
+/* The visit's interpolated texture coordinates (u, v) */
+inline void texture_coords(RunHit hit, __global const float2 *uvs, lanef *u, lanef *v) {
+    Attr2 uv0 = CORNER2(uvs, &hit, 0), uv1 = CORNER2(uvs, &hit, 1), uv2 = CORNER2(uvs, &hit, 2);
+    *u = interp_lanes(uv0.x, uv1.x, uv2.x, hit.b);
+    *v = interp_lanes(uv0.y, uv1.y, uv2.y, hit.b);
+}
+
 /* The same of an attribute's first three components. */
 inline Lanes3 interp3_lanes(Attr4 a0, Attr4 a1, Attr4 a2, Bary b) {
 #if LANES == 1 /* the same operations on a float4 at once */

@@ -35,10 +35,9 @@ inline Attr2 visible_shift(Attr4 s, Attr1 side) {
     return r;
 }
 
-/* Triangles with (near) zero UV area have no P_u, P_v: like blinn's n = N^ there, they
- * get no bump term (their texture coordinates do not move across them, but a shift
- * would still read another height). The host's flag rides in the corners' .w. */
-inline AttrI has_bump(RunHit hit) { return hit.bump; }
+/* Triangles with (near) zero UV area have no P_u, P_v (hit.bump false, from the host's
+ * flag in the faces' .w): like blinn's n = N^ there, they get no bump term (their texture
+ * coordinates do not move across them, but a shift would still read another height). */
 
 /* What each pass contributes at the visit's pixels of a run, shared by the separate-pass
  * kernels and the fused one, so the two compute the same floats in the same order.
@@ -74,12 +73,6 @@ inline void corner_shifts(RunHit hit, __global const float4 *shifts, Attr4 *shif
     for (int c = 0; c < 3; ++c) shift[c] = CORNER4(shifts, &hit, c);
 }
 
-inline void texture_coords(RunHit hit, __global const float2 *uvs, lanef *u, lanef *v) {
-    Attr2 uv0 = CORNER2(uvs, &hit, 0), uv1 = CORNER2(uvs, &hit, 1), uv2 = CORNER2(uvs, &hit, 2);
-    *u = interp_lanes(uv0.x, uv1.x, uv2.x, hit.b);
-    *v = interp_lanes(uv0.y, uv1.y, uv2.y, hit.b);
-}
-
 #if LANES == 1
 /* The glAccum-style passes, one kernel each, one pixel per work-item (the host builds
  * them with -DLANES=1), each into the accumulation buffer. */
@@ -97,7 +90,7 @@ __kernel void emboss_height(EMBOSS_ARGS, __global const float *hmap, int hw, int
     if (!run_at(vis, width, height, &run)) return;
     RunHit hit;
     lanef u, v, value = 0.0f;
-    if (run_next(&run, local_edges, faces, ox, oy, &hit) && has_bump(hit)) {
+    if (run_next(&run, local_edges, faces, ox, oy, &hit) && hit.bump) {
         texture_coords(hit, uvs, &u, &v);
         value = pass_height(hit, u, v, hmap, hw, hh, weight);
     }
@@ -109,7 +102,7 @@ __kernel void emboss_shifted(EMBOSS_ARGS, __global const float4 *shifts,
                              __global const float *hmap, int hw, int hh, float weight, __global float *acc) {
     Run run;
     RunHit hit;
-    if (!pixel_hit(vis, local_edges, faces, width, height, ox, oy, &run, &hit) || !has_bump(hit)) return;
+    if (!pixel_hit(vis, local_edges, faces, width, height, ox, oy, &run, &hit) || !hit.bump) return;
     lanef u, v;
     Attr4 shift[3];
     texture_coords(hit, uvs, &u, &v);
@@ -132,7 +125,7 @@ __kernel void emboss_normalize(EMBOSS_ARGS, __global const float *inverse_length
                                int hh, __global float *acc) {
     Run run;
     RunHit hit;
-    if (!pixel_hit(vis, local_edges, faces, width, height, ox, oy, &run, &hit) || !has_bump(hit)) return;
+    if (!pixel_hit(vis, local_edges, faces, width, height, ox, oy, &run, &hit) || !hit.bump) return;
     lanef u, v;
     texture_coords(hit, uvs, &u, &v);
     acc[run.i0] = acc[run.i0] * pass_normalize(u, v, inverse_length, hw, hh);
@@ -159,18 +152,17 @@ __kernel void emboss_fused(EMBOSS_ARGS, __global const float4 *shifts,
         /* the bump passes where a lane of the visit has a bump; the others keep acc = 0 */
         bool bumped = false;
 #ifdef BUMP
-        AttrI bump = has_bump(hit);
         bumped = ANY_BUMP(hit);
         if (bumped) {
             texture_coords(hit, uvs, &u, &v);
             lanef load = pass_height(hit, u, v, hmap, hw, hh, weight);                   /* GL_LOAD */
             load = load + pass_shifted(hit, u, v, shift, hmap, hw, hh, -weight);         /* GL_ACCUM */
-            acc = bump ? load : 0.0f;
+            acc = hit.bump ? load : 0.0f;
         }
 #endif
         acc = acc + pass_diffuse(hit, shift);                                            /* GL_ACCUM */
 #if defined(BUMP) && defined(NORMALIZE)
-        if (bumped) acc = bump ? acc * pass_normalize(u, v, inverse_length, hw, hh) : acc; /* GL_MULT */
+        if (bumped) acc = hit.bump ? acc * pass_normalize(u, v, inverse_length, hw, hh) : acc; /* GL_MULT */
 #endif
         value = hit.lanes ? shade_value_lanes(acc, albedo, ambient, intensity) : value; /* GL_RETURN */
     }

@@ -66,9 +66,9 @@ __kernel void shade_normalmap(__global const ulong *vis, __global const float4 *
         Lanes3 L = INTERP3_CORNERS(lights, &hit);
         Lanes3 n = {0.0f, 0.0f, 1.0f};
         if (ANY_BUMP(hit)) { /* UV-degenerate triangles: no P_u, P_v, so no bump (n = N, as blinn) */
-            Attr2 uv0 = CORNER2(uvs, &hit, 0), uv1 = CORNER2(uvs, &hit, 1), uv2 = CORNER2(uvs, &hit, 2);
-            Lanes4 m = sample_bilinear2_lanes(normal_map, hw, hh, interp_lanes(uv0.x, uv1.x, uv2.x, hit.b),
-                                              interp_lanes(uv0.y, uv1.y, uv2.y, hit.b));
+            lanef u, v;
+            texture_coords(hit, uvs, &u, &v);
+            Lanes4 m = sample_bilinear2_lanes(normal_map, hw, hh, u, v);
             n.x = hit.bump ? m.x : 0.0f;
             n.y = hit.bump ? m.y : 0.0f;
         }

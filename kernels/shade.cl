@@ -54,15 +54,15 @@ __kernel void shade_blinn(__global const ulong *vis, __global const float4 *loca
 #ifdef HAS_BUMP
         if (ANY_BUMP(hit)) { /* P_u, P_v exist where the UV area is not (near) zero */
             Attr4 pu = TRIANGLE4(tri_pu, &hit), pv = TRIANGLE4(tri_pv, &hit);
-            Attr2 uv0 = CORNER2(uvs, &hit, 0), uv1 = CORNER2(uvs, &hit, 1), uv2 = CORNER2(uvs, &hit, 2);
             /* (dh/du, dh/dv) from the height-difference texture D (pipeline.HeightTexture.differences):
              * D[j][i] = ((h[j][i+1] - h[j][i-1]) W / 2, (h[j-1][i] - h[j+1][i]) H / 2). The bilinear
              * height at x + 1 and at x - 1 has the same weights on shifted texels, so the contract's
              * central difference h(u + 1/W) - h(u - 1/W) (times W/2) IS the bilinear of D at (u, v):
              * 4 taps instead of 12, the same function (float32 rounding apart). float32 is enough: h
              * is 16-bit at most, and the differences of texels one apart lose nothing beyond that. */
-            Lanes4 D = sample_bilinear2_lanes(hdiff, hw, hh, interp_lanes(uv0.x, uv1.x, uv2.x, hit.b),
-                                              interp_lanes(uv0.y, uv1.y, uv2.y, hit.b));
+            lanef u, v;
+            texture_coords(hit, uvs, &u, &v);
+            Lanes4 D = sample_bilinear2_lanes(hdiff, hw, hh, u, v);
             lanef Fu = D.x * bump_scale, Fv = D.y * bump_scale; /* (F_u, F_v) */
             Lanes3 Pu = xyz_lanes(pu), Pv = xyz_lanes(pv), PuxPv = cross3_lanes(Pu, Pv);
             lanef sigma = dot3_lanes(PuxPv, N) < 0.0f ? -1.0f : 1.0f; /* -1 where UVs are mirrored */
