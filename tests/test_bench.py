@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import importlib
 import json
 import math
 import os
@@ -102,14 +103,18 @@ def test_quick_run_pairs_the_methods_frame_by_frame(quick_run):
     assert "| scene | res | normalmap / blinn | normalmap / emboss 1 | blinn / emboss 1 |" in stdout
 
 
-@pytest.fixture(scope="module")
-def bench_run():
+def bench_module(name: str):
+    """A module of bench/ (run, floors, numpy_baseline), imported from there."""
     sys.path.insert(0, BENCH)
     try:
-        import run
+        return importlib.import_module(name)
     finally:
         sys.path.remove(BENCH)
-    return run
+
+
+@pytest.fixture(scope="module")
+def bench_run():
+    return bench_module("run")
 
 
 def test_paired_ratios_keep_a_pair_through_a_burst(bench_run):
@@ -171,12 +176,7 @@ def test_frames_rotate_within_each_group(bench_run):
 
 @pytest.fixture(scope="module")
 def numpy_baseline():
-    sys.path.insert(0, BENCH)
-    try:
-        import numpy_baseline as nb
-    finally:
-        sys.path.remove(BENCH)
-    return nb
+    return bench_module("numpy_baseline")
 
 
 @pytest.mark.parametrize("method", ["blinn", "emboss"])
@@ -212,11 +212,7 @@ def test_numpy_baseline_reuses_visibility_only_for_the_same_camera(numpy_baselin
 def test_floors_count_a_triangle_visit_per_run_and_triangle():
     """bench/floors.py charges a shading pass the triangle's data once per (8-pixel run,
     triangle) with eight lanes, once per pixel with one."""
-    sys.path.insert(0, BENCH)
-    try:
-        import floors
-    finally:
-        sys.path.remove(BENCH)
+    floors = bench_module("floors")
     ids = np.array([[0, 0, 0, 0, 0, 0, 0, 0, 1, 1, 2, 2, -1, -1, 3, 3, 5, 5],
                     [-1] * 8 + [4] * 8 + [-1, 4]])
     # row 0: {0}, {1, 2, 3}, {5} (a short run); row 1: {}, {4}, {4}
