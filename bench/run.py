@@ -167,6 +167,9 @@ def machine_info() -> dict:
         "date": datetime.datetime.now().astimezone().isoformat(timespec="seconds"),
         "cores": os.cpu_count(), "cpu": model, "platform": platform.platform(),
         "opencl": rt.describe(), "pocl": _version("pocl-binary-distribution"),
+        "pocl_workers": ("pinned one per core (clbump asked: runtime.pocl_worker_affinity)" if rt.pocl_affinity_asked
+                         else f"as PoCL starts them (POCL_AFFINITY={os.environ.get('POCL_AFFINITY', 'unset')}; "
+                              "clbump did not ask for pinning)"),
         "python": platform.python_version(), "numpy": np.__version__, "pyopencl": pyopencl.VERSION_TEXT,
         "scikit-image": skimage.__version__, "loadavg_start": list(os.getloadavg()),
     }
@@ -698,7 +701,8 @@ def main(argv=None) -> int:
     print(f"- date: {machine['date']}")
     print(f"- frames: {'full (setup, binning and rasterization every frame)' if cfg.full_frames else 'light only (the visibility buffer of the unchanged camera is reused)'}")
     print(f"- machine: {machine['cores']} cores, {machine['cpu']} ({machine['platform']})")
-    print(f"- OpenCL: {machine['opencl']} (pocl-binary-distribution {machine['pocl']})")
+    print(f"- OpenCL: {machine['opencl']} (pocl-binary-distribution {machine['pocl']}); PoCL's worker threads: "
+          f"{machine['pocl_workers']}")
     print(f"- Python {machine['python']}, numpy {machine['numpy']}, pyopencl {machine['pyopencl']}, "
           f"scikit-image {machine['scikit-image']}")
     if "gl" in machine:

@@ -15,7 +15,9 @@ the full text).
 from __future__ import annotations
 
 import os
+import sys
 import time
+from contextlib import contextmanager
 from functools import lru_cache
 
 import numpy as np
@@ -44,16 +46,19 @@ class Runtime:
     device : pyopencl.Device
     build_seconds : float
         Total time spent building programs in this process.
+    pocl_affinity_asked : bool
+        PoCL was asked to pin its worker threads, one per core (``pocl_worker_affinity``).
     """
 
     def __init__(self):
         import pyopencl as cl
 
         self.cl = cl
-        if os.environ.get("PYOPENCL_CTX"):
-            self.ctx = cl.create_some_context(interactive=False)
-        else:
-            self.ctx = cl.Context([_pick_device(cl)])
+        with pocl_worker_affinity() as self.pocl_affinity_asked:
+            if os.environ.get("PYOPENCL_CTX"):
+                self.ctx = cl.create_some_context(interactive=False)
+            else:
+                self.ctx = cl.Context([_pick_device(cl)])
         self.device = self.ctx.devices[0]
         self.queue = cl.CommandQueue(self.ctx, properties=cl.command_queue_properties.PROFILING_ENABLE)
         self._programs: dict[tuple[str, tuple[str, ...]], object] = {}
@@ -144,6 +149,46 @@ def scalar_arg_dtypes(cl, kernel) -> list:
             raise TypeError(f"kernel {kernel.function_name}: parameter {i} has type {name!r}, not in scalar_arg_dtypes")
         dtypes.append(types[name])
     return dtypes
+
+
+@contextmanager
+def pocl_worker_affinity():
+    """Ask PoCL to pin its worker threads, thread i to core i, while it starts them.
+
+    PoCL's pthread device wakes all its workers for each kernel and lets them take the
+    work-groups in chunks. Unpinned, on this project's 2-core machine, Linux often woke
+    both workers on the same core once the calling thread had been busy for a while
+    (20 ms of numpy), and went on doing so for the next dozen frames: one core then ran
+    the whole kernel, in twice the time. A 256 x 256 frame after such work took 1.06-1.18
+    ms unpinned and 0.64-0.82 ms pinned; at 1024 and up pinning changed nothing
+    (bench/RESULTS.md, optimisation log, sixth session).
+
+    Yields whether it asked: PoCL's own switch ``POCL_AFFINITY`` is set to 1 only while
+    the device starts, and only when the user has not set it (``POCL_AFFINITY=0`` turns
+    this off) and when pinning thread i to core i is possible: on Linux, with every
+    online core, numbered from 0, allowed to this process (PoCL pins by index, and a
+    core outside the allowed set would fail), and no more PoCL threads asked for than
+    cores. Other OpenCL platforms ignore the variable; a PoCL already started in this
+    process keeps its threads as they are.
+    """
+    asked = "POCL_AFFINITY" not in os.environ and _can_pin_by_index()
+    if asked:
+        os.environ["POCL_AFFINITY"] = "1"
+    try:
+        yield asked
+    finally:
+        if asked:
+            del os.environ["POCL_AFFINITY"]  # the device has read it; child processes do not inherit it
+
+
+def _can_pin_by_index() -> bool:
+    if not sys.platform.startswith("linux") or not hasattr(os, "sched_getaffinity"):
+        return False
+    n = os.cpu_count() or 0
+    threads = os.environ.get("POCL_MAX_PTHREAD_COUNT", "")
+    if threads and (not threads.isdigit() or int(threads) > n):
+        return False
+    return n > 1 and os.sched_getaffinity(0) == set(range(n))
 
 
 def _pick_device(cl):
