@@ -15,7 +15,8 @@ and the per-frame ``shift_coords``; ``shade_normalmap``). Supersampling
 (``samples = k``) runs rasterize and the passes once per sample offset and adds
 the k^2 sub-images into an accumulation buffer. Nothing goes back to the host
 inside a frame but the final image and four counters, read together at the end;
-``Renderer`` skips setup, bin and rasterize when only the light changed.
+``Renderer`` skips setup, bin and rasterize when only the light changed (and keeps
+the counters of the frame that drew the visibility, so it reads back only the image).
 """
 
 from __future__ import annotations
@@ -166,6 +167,7 @@ class Frame:
         self.image = rt.buffer(4 * n)
         self.buffers = {}  # method-specific: accumulation buffers, built when a pass needs them
         self.visibility_of = None  # (camera, 1) whose visibility vis holds, or None
+        self.visibility_counts = None  # the counts (drawn, clipped, culled, bins used) read with it
         self.n_faces = n_faces
         self.forced_lanes = lanes  # the shading kernels' build (SHADING_BUILDS) if forced, else None
 

@@ -221,13 +221,17 @@ class Renderer:
         t_frame = time.perf_counter()
         frame = self.frame_for(dm, scene.camera.width, scene.camera.height)
         image = np.empty((frame.height, frame.width), dtype=np.float32)
-        counts = np.empty(4, dtype=np.int32)
         cl = self.rt.cl
         while True:
             ev = P.Events()
             image_buf, passes, frameless = self._run_frame(scene, dm, tex, frame, ev)
-            ev.add("readback", cl.enqueue_copy(self.rt.queue, counts, frame.counts, is_blocking=False))
+            if self.reused_visibility:  # no setup ran: the counts are those the visibility was drawn with
+                counts = frame.visibility_counts
+            else:
+                counts = np.empty(4, dtype=np.int32)
+                ev.add("readback", cl.enqueue_copy(self.rt.queue, counts, frame.counts, is_blocking=False))
             ev.add("readback", cl.enqueue_copy(self.rt.queue, image, image_buf, is_blocking=False)).wait()
+            frame.visibility_counts = counts
             if counts[3] <= frame.bin_capacity:
                 break
             # more (triangle, tile) pairs than bins: grow them and draw the frame again
@@ -267,7 +271,7 @@ class Renderer:
             if counts[3] <= frame.bin_capacity:
                 break
             frame.grow_bins(self.rt, int(counts[3] * 1.25) + 1024)
-        frame.visibility_of = (scene.camera, 1)
+        frame.visibility_of, frame.visibility_counts = (scene.camera, 1), counts
         keys = np.empty(frame.width * frame.height, dtype=np.uint64)
         self.rt.cl.enqueue_copy(self.rt.queue, keys, frame.vis, is_blocking=True)
         ids = (keys & np.uint64(0xFFFFFFFF)).astype(np.int64)

@@ -231,6 +231,37 @@ def test_a_moving_light_reuses_visibility_and_gives_the_same_bits(renderer, meth
     assert not rep.reused_visibility
 
 
+def test_a_frame_that_reuses_visibility_reads_back_only_the_image(renderer, monkeypatch):
+    """Its counts are those of the frame that drew the visibility: a light-only frame
+    copies nothing but the image off the device (and triangle_ids' visibility serves too)."""
+    scene = make_scene("torus.obj", "bricks.png", size=(40, 32), camera={"eye": [0, 3, 3]})
+    r = clbump.Renderer(renderer.rt)
+    copies = []
+    enqueue_copy = renderer.rt.cl.enqueue_copy
+
+    def counted(queue, dest, src, **kw):
+        copies.append(dest.nbytes if isinstance(dest, np.ndarray) else None)
+        return enqueue_copy(queue, dest, src, **kw)
+
+    monkeypatch.setattr(renderer.rt.cl, "enqueue_copy", counted)
+    _, first = r.render(scene)
+    assert sorted(copies[-2:]) == [16, 40 * 32 * 4]  # the counts, then the image
+    for i, scene_i in enumerate([scene.with_(to_light=(-1.0, 0.5, 0.2)), scene.with_(to_light=(0.3, 1.0, 0.4))]):
+        n = len(copies)
+        _, rep = r.render(scene_i)
+        assert rep.reused_visibility and copies[n:] == [40 * 32 * 4]
+        assert (rep.drawn, rep.clipped, rep.culled, rep.tile_pairs) == (
+            first.drawn, first.clipped, first.culled, first.tile_pairs)
+    moved = scene.with_(eye=(0.2, 3.0, 3.0))
+    r.triangle_ids(moved)
+    n = len(copies)
+    _, rep = r.render(moved)
+    assert rep.reused_visibility and copies[n:] == [40 * 32 * 4]
+    _, full = clbump.Renderer(renderer.rt, reuse_visibility=False).render(moved)
+    assert (rep.drawn, rep.clipped, rep.culled, rep.tile_pairs) == (full.drawn, full.clipped, full.culled,
+                                                                   full.tile_pairs)
+
+
 def test_bins_that_overflow_are_grown_and_the_frame_redrawn(renderer):
     scene = make_scene("cylinder.obj", "bricks.png", size=(96, 96), method="emboss")
     r = clbump.Renderer(renderer.rt)
