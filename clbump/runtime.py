@@ -185,9 +185,10 @@ def _can_pin_by_index() -> bool:
     if not sys.platform.startswith("linux") or not hasattr(os, "sched_getaffinity"):
         return False
     n = os.cpu_count() or 0
-    threads = os.environ.get("POCL_MAX_PTHREAD_COUNT", "")
-    if threads and (not threads.isdigit() or int(threads) > n):
-        return False
+    for name in ("POCL_MAX_PTHREAD_COUNT", "POCL_CPU_MAX_CU_COUNT"):  # PoCL's thread counts, old and new name
+        threads = os.environ.get(name, "")
+        if threads and (not threads.isdigit() or int(threads) > n):
+            return False
     return n > 1 and os.sched_getaffinity(0) == set(range(n))
 
 

@@ -20,6 +20,7 @@ def all_cores(monkeypatch):
     monkeypatch.setattr(runtime.os, "sched_getaffinity", lambda pid: {0, 1, 2, 3}, raising=False)
     monkeypatch.delenv("POCL_AFFINITY", raising=False)
     monkeypatch.delenv("POCL_MAX_PTHREAD_COUNT", raising=False)
+    monkeypatch.delenv("POCL_CPU_MAX_CU_COUNT", raising=False)
     return monkeypatch
 
 
@@ -55,9 +56,10 @@ def test_no_pinning_unless_every_core_is_allowed(all_cores, allowed):
         assert "POCL_AFFINITY" not in os.environ
 
 
+@pytest.mark.parametrize("name", ["POCL_MAX_PTHREAD_COUNT", "POCL_CPU_MAX_CU_COUNT"])
 @pytest.mark.parametrize("threads, expected", [("2", True), ("4", True), ("5", False), ("x", False)])
-def test_no_pinning_of_more_threads_than_cores(all_cores, threads, expected):
-    all_cores.setenv("POCL_MAX_PTHREAD_COUNT", threads)
+def test_no_pinning_of_more_threads_than_cores(all_cores, name, threads, expected):
+    all_cores.setenv(name, threads)
     with runtime.pocl_worker_affinity() as asked:
         assert asked is expected
 
@@ -96,7 +98,7 @@ def test_pocl_workers_are_pinned_one_per_core():
     n = os.cpu_count() or 0
     if n < 2 or os.sched_getaffinity(0) != set(range(n)):
         pytest.skip(f"this process may not use every one of the {n} cores, so PoCL is not asked to pin")
-    env = {k: v for k, v in os.environ.items() if k != "POCL_MAX_PTHREAD_COUNT"}
+    env = {k: v for k, v in os.environ.items() if k not in ("POCL_MAX_PTHREAD_COUNT", "POCL_CPU_MAX_CU_COUNT")}
     out = subprocess.run([sys.executable, "-c", CHILD], env=env, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr[-2000:]
     info = json.loads(out.stdout.strip().splitlines()[-1])
