@@ -29,7 +29,12 @@ class RenderReport:
     stage_ms : dict of str to float
         Device time per pipeline stage from profiling events (``setup``, which
         includes the vertex transform, ``bin``, ``rasterize``, the passes, ``readback``) and host time of the
-        host-side stages (``load`` of files and upload, ``build`` of kernels), ms.
+        host-side stages (``load`` of files and upload, ``build`` of kernels), ms. Read from the
+        events when first asked for: reading them costs ~25 us, a twentieth of a 256 x 256 frame.
+    events : pipeline.Events
+        The frame's profiling events, by stage.
+    host_ms : dict of str to float
+        The host-side stages' times (``load``, ``build``), ms.
     wall_ms : float
         Host wall time of the frame, from the first launch to the image in
         numpy (kernel builds excluded).
@@ -54,7 +59,8 @@ class RenderReport:
 
     method: str
     passes: list
-    stage_ms: dict
+    events: P.Events = field(repr=False, compare=False)
+    host_ms: dict
     triangles: int
     drawn: int
     clipped: int
@@ -69,6 +75,14 @@ class RenderReport:
     tile_pairs: int = 0
     reused_visibility: bool = False
     notes: list = field(default_factory=list)
+    _stage_ms: dict | None = field(default=None, init=False, repr=False, compare=False)
+
+    @property
+    def stage_ms(self) -> dict:
+        """Device and host time per stage, ms (see the class's attributes)."""
+        if self._stage_ms is None:
+            self._stage_ms = {**self.events.milliseconds(), **self.host_ms}
+        return self._stage_ms
 
     @property
     def frame_ms(self) -> float:
@@ -238,13 +252,11 @@ class Renderer:
             frame.grow_bins(self.rt, int(counts[3] * 1.25) + 1024)
             frame.visibility_of = None
         wall_ms = (time.perf_counter() - t_frame) * 1e3
-        stage_ms = ev.milliseconds()
         build = (self.rt.build_seconds - build0) * 1e3
         if build > 0:
             host["build"] = build
-        stage_ms.update(host)
         report = RenderReport(
-            method=scene.method, passes=passes, stage_ms=stage_ms, triangles=dm.n_faces,
+            method=scene.method, passes=passes, events=ev, host_ms=host, triangles=dm.n_faces,
             drawn=dm.n_faces - int(counts[1]) - int(counts[2]), clipped=int(counts[1]), culled=int(counts[2]),
             degenerate_uv=dm.degenerate_uv, frameless_vertices=frameless,
             width=frame.width, height=frame.height, samples=scene.samples, device=self.rt.describe(),
