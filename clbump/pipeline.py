@@ -166,7 +166,7 @@ class Frame:
         self.grow_bins(rt, 2 * n_faces + 8 * self.n_tiles)
         self.image = rt.buffer(4 * n)
         self.buffers = {}  # method-specific: accumulation buffers, built when a pass needs them
-        self.visibility_of = None  # (camera, 1) whose visibility vis holds, or None
+        self.visibility_of = None  # the camera whose pixel centres vis holds (one sample), or None
         self.visibility_counts = None  # the counts (drawn, clipped, culled, bins used) read with it
         self.n_faces = n_faces
         self.forced_lanes = lanes  # the shading kernels' build (SHADING_BUILDS) if forced, else None

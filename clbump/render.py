@@ -136,7 +136,6 @@ class Renderer:
         self.fused = fused  # emboss: all passes in one kernel (same bits as separate passes)
         self.lanes = lanes
         self.reuse_visibility = reuse_visibility
-        self.reused_visibility = False
         self._meshes: dict = {}
         self._textures: dict = {}        # of height-map files, by path and modification time
         self._array_textures: list = []  # (heights, texture) of height arrays, the newest last
@@ -238,19 +237,19 @@ class Renderer:
         cl = self.rt.cl
         while True:
             ev = P.Events()
-            image_buf, passes, frameless = self._run_frame(scene, dm, tex, frame, ev)
-            if self.reused_visibility:  # no setup ran: the counts are those the visibility was drawn with
+            image_buf, passes, frameless, reused = self._run_frame(scene, dm, tex, frame, ev)
+            if reused:  # no setup ran: the counts are those the visibility was drawn with
                 counts = frame.visibility_counts
             else:
                 counts = np.empty(4, dtype=np.int32)
                 ev.add("readback", cl.enqueue_copy(self.rt.queue, counts, frame.counts, is_blocking=False))
             ev.add("readback", cl.enqueue_copy(self.rt.queue, image, image_buf, is_blocking=False)).wait()
-            frame.visibility_counts = counts
             if counts[3] <= frame.bin_capacity:
                 break
             # more (triangle, tile) pairs than bins: grow them and draw the frame again
             frame.grow_bins(self.rt, int(counts[3] * 1.25) + 1024)
-            frame.visibility_of = None
+        if scene.samples == 1:  # the buffer holds this camera's pixel centres: a light-only frame reuses it
+            frame.visibility_of, frame.visibility_counts = scene.camera, counts
         wall_ms = (time.perf_counter() - t_frame) * 1e3
         build = (self.rt.build_seconds - build0) * 1e3
         if build > 0:
@@ -260,7 +259,7 @@ class Renderer:
             drawn=dm.n_faces - int(counts[1]) - int(counts[2]), clipped=int(counts[1]), culled=int(counts[2]),
             degenerate_uv=dm.degenerate_uv, frameless_vertices=frameless,
             width=frame.width, height=frame.height, samples=scene.samples, device=self.rt.describe(),
-            wall_ms=wall_ms - build, tile_pairs=int(counts[3]), reused_visibility=self.reused_visibility,
+            wall_ms=wall_ms - build, tile_pairs=int(counts[3]), reused_visibility=reused,
             notes=list(dm.mesh.notes),
         )
         return image, report
@@ -283,7 +282,7 @@ class Renderer:
             if counts[3] <= frame.bin_capacity:
                 break
             frame.grow_bins(self.rt, int(counts[3] * 1.25) + 1024)
-        frame.visibility_of, frame.visibility_counts = (scene.camera, 1), counts
+        frame.visibility_of, frame.visibility_counts = scene.camera, counts
         keys = np.empty(frame.width * frame.height, dtype=np.uint64)
         self.rt.cl.enqueue_copy(self.rt.queue, keys, frame.vis, is_blocking=True)
         ids = (keys & np.uint64(0xFFFFFFFF)).astype(np.int64)
@@ -291,13 +290,15 @@ class Renderer:
         return ids.reshape(frame.height, frame.width)
 
     def _run_frame(self, scene, dm, tex, frame, ev):
+        """Enqueue one frame's stages; returns (image buffer, passes, frameless vertices,
+        whether it shaded the visibility buffer it had)."""
         rt = self.rt
         k = scene.samples
         # Visibility depends on the mesh, the camera and the sample grid, not on the light:
         # when only the light moved since the last frame (one sample per pixel), the
-        # visibility buffer and the setup data it points into are still right.
-        key = (scene.camera, 1)
-        reuse = self.reuse_visibility and k == 1 and frame.visibility_of == key
+        # visibility buffer and the setup data it points into are still right. The caller
+        # marks the buffer valid again once the frame has fitted its bins.
+        reuse = self.reuse_visibility and k == 1 and frame.visibility_of == scene.camera
         frame.visibility_of = None
         if not reuse:
             P.setup(rt, dm, scene.camera, frame, ev)
@@ -321,10 +322,7 @@ class Renderer:
                 passes = P.shade_normalmap(rt, scene, dm, tex, frame, offset, out, 1.0 / (k * k), ev)
         if scene.method != "blinn":
             frameless = P.tangent_frames(rt, dm).frameless
-        if k == 1:
-            frame.visibility_of = key  # the caller clears it again if the bins overflowed
-        self.reused_visibility = reuse
-        return out, passes, frameless
+        return out, passes, frameless, reuse
 
 
 def _mtime(path: str):
