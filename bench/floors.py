@@ -51,7 +51,7 @@ MODEL = {
     "rasterize": ("tested samples", 1, 22),
     # The shading passes, per covered pixel: its key 8 B in, 4 B out, its texture taps,
     # plus the triangle's data once per (run, triangle) visit (shading_visits: once per
-    # pixel with LANES=1 or GATHER, once per distinct triangle of an 8-pixel run with LANES=8).
+    # pixel with LANES=1 or GATHER, once per distinct triangle of a 4 x 2-pixel run with LANES=8).
     # Entries: (unit, bytes per pixel, bytes per visit, operations per pixel).
     # emboss_fused: 8 height taps 32 B; visit: corners 16, local edges 48, uvs 24,
     # shifts 48 = 136 B; ~100 operations
@@ -114,14 +114,15 @@ BUILD_NAMES = {1: "1 lane", 8: "8 lanes", "gather": "8 lanes, gathered"}
 def shading_visits(ids: np.ndarray, build) -> int:
     """(run, triangle) pairs the shading kernels load a triangle's data for: one per
     covered pixel with one lane or gathering (each lane loads its own), one per distinct
-    triangle of each 8-pixel run with eight one-triangle lanes."""
+    triangle of each 4 x 2-pixel run with eight one-triangle lanes."""
     if build in (1, "gather"):
         return int(np.sum(ids >= 0))
-    lanes = pipeline.SHADING_BUILDS[build]["LANES"]
+    cols, rows = pipeline.RUN_SHAPES[pipeline.SHADING_BUILDS[build]["LANES"]]
     h, w = ids.shape
-    runs = np.full((h, -(-w // lanes) * lanes), -1, np.int64)
-    runs[:, :w] = ids
-    runs = np.sort(runs.reshape(-1, lanes), axis=1)
+    runs = np.full((-(-h // rows) * rows, -(-w // cols) * cols), -1, np.int64)
+    runs[:h, :w] = ids
+    runs = runs.reshape(runs.shape[0] // rows, rows, runs.shape[1] // cols, cols).swapaxes(1, 2)
+    runs = np.sort(runs.reshape(-1, rows * cols), axis=1)
     distinct = (runs[:, 1:] != runs[:, :-1]) & (runs[:, 1:] >= 0)
     return int(np.sum(distinct) + np.sum(runs[:, 0] >= 0))
 
@@ -169,7 +170,7 @@ def main(argv=None):
             ids = renderer.triangle_ids(sc, mesh=mesh)
             covered = int(np.sum(ids >= 0))
             dm = renderer.device_mesh(mesh, False) if mesh is not None else renderer.mesh_for(sc, False)
-            build = renderer.frame_for(dm, sc.camera.width, sc.camera.height).lanes_for(sc.method)
+            build = renderer.frame_for(dm, sc.camera.width, sc.camera.height).shading_build
             visits = shading_visits(ids, build)
             small = small_box_samples(renderer, sc, mesh)
             n_tiles = -(-sc.camera.width // 8) * -(-sc.camera.height // 8)

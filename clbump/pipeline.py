@@ -169,12 +169,8 @@ class Frame:
         self.visibility_of = None  # the camera whose pixel centres vis holds (one sample), or None
         self.visibility_counts = None  # the counts (drawn, clipped, culled, bins used) read with it
         self.n_faces = n_faces
-        self.forced_lanes = lanes  # the shading kernels' build (SHADING_BUILDS) if forced, else None
-
-    def lanes_for(self, method: str):
-        """The shading kernels' build for this method's frames (a key of SHADING_BUILDS):
-        forced, or shading_lanes."""
-        return self.forced_lanes or shading_lanes(self.width, self.height, self.n_faces, method)
+        # the shading kernels' build (a key of SHADING_BUILDS): forced, or by pixels per triangle
+        self.shading_build = lanes or shading_build(width, height, n_faces)
 
     def grow_bins(self, rt: Runtime, capacity: int):
         """(Re)allocate the triangle bins for ``capacity`` (triangle, tile) pairs."""
@@ -282,42 +278,40 @@ def common_defines(scene) -> dict:
     }
 
 
-# Shading builds (clbump.h, "runs"): 1, one pixel per work-item; 8, a run of 8 pixels of a
-# row per work-item in float8 lanes, visiting one triangle's lanes at a time (where
-# triangles are large on screen, most runs hold one); "gather", the same runs visited once,
-# each lane loading its own triangle (where triangles are pixel-sized, a run holds several,
-# and a visit each would cost a whole vector's work per triangle). Their -D options:
+# Shading builds (clbump.h, "runs"): 1, one pixel per work-item; 8, a run of 4 x 2 pixels
+# per work-item in float8 lanes, visiting one triangle's lanes at a time (where triangles
+# are large on screen, most runs hold one); "gather", the same runs visited once, each
+# lane loading its own triangle (where triangles are pixel-sized, a run holds several, and
+# a visit each would cost a whole vector's work per triangle). Their -D options:
 SHADING_BUILDS = {1: {"LANES": 1}, 8: {"LANES": 8}, "gather": {"LANES": 8, "GATHER": True}}
+# A run's pixels (columns, rows) by LANES: RUN_COLS x RUN_ROWS in clbump.h
+RUN_SHAPES = {1: (1, 1), 8: (4, 2)}
 
 
-def launch_shading(rt, frame: Frame, method: str, source: str, entry: str, defines: dict, *args):
-    """Enqueue the method's image-space kernel ``entry`` of ``source``, built for this
-    frame's shading build (``Frame.lanes_for``, SHADING_BUILDS), over the image's runs."""
-    build = SHADING_BUILDS[frame.lanes_for(method)]
+def launch_shading(rt, frame: Frame, source: str, entry: str, defines: dict, *args):
+    """Enqueue the image-space kernel ``entry`` of ``source``, built for this frame's
+    shading build (``Frame.shading_build``, SHADING_BUILDS), over the image's runs."""
+    build = SHADING_BUILDS[frame.shading_build]
     k = rt.kernel(source, entry, dict(defines, **build))
-    return rt.launch_runs(k, build["LANES"], frame.width, frame.height, *args)
+    return rt.launch_runs(k, *RUN_SHAPES[build["LANES"]], frame.width, frame.height, *args)
 
 
-# Where the builds cross depends on how much arithmetic the method's pixels share in the
-# lanes, and on how much data each pixel's own triangle costs. Measured on the bench scenes
-# (sphere and torus at 128 to 512, the 1M torus at 1024 and 2048; the three builds
-# alternating frame by frame; emboss's one-lane / 8-lane crossover in an earlier sweep that
-# had the cylinder too), in image pixels per triangle: "gather" beats one
-# pixel per work-item for blinn and normalmap at every density (0.67-0.98 of its time) and
-# 8 one-triangle lanes up to 16 (0.60-0.84), losing from 17 up (1.02-1.42); for emboss it
-# wins at 1 (0.855), ties at 4 (0.85-1.04), and one pixel per work-item wins from 16 to
-# 48 (gather / one lane 0.99-1.19), 8 lanes from 64.
-# (gather up to, one pixel up to) image pixels per triangle; more: 8 lanes
-SHADING_CROSSOVERS = {"blinn": (16, 16), "emboss": (4, 48), "normalmap": (16, 16)}
+# Where "gather" stops paying, in image pixels per triangle, for all three methods.
+# Measured with pinned workers (30c64dc), the builds alternating frame by frame, device time
+# (the seventh session; bench/RESULTS.md, optimisation log): at 2 pixels per triangle (the
+# sphere and the torus at 90 x 90) gather took 0.74-0.95 of the 4 x 2 lanes' time; at 4 (the
+# same at 128, the 1M torus at 2048) 0.88-1.19; at 8 (181 x 181) the lanes took 0.73-0.98 of
+# gather's, and less from there up. One pixel per work-item was never the fastest by more
+# than 3 %, so it is not chosen (earlier sessions chose it for emboss from 16 to 48 pixels
+# per triangle, with 8 x 1 runs and unpinned workers: 4 x 2 runs take 0.73-0.83 of its time there).
+GATHER_MAX_PIXELS_PER_TRIANGLE = 4
 
 
-def shading_lanes(width: int, height: int, n_faces: int, method: str):
-    """The build (a key of SHADING_BUILDS) of the method's shading kernels for this frame."""
-    gather_max, one_max = SHADING_CROSSOVERS[method]
-    pixels = width * height
-    if pixels > one_max * n_faces:
-        return 8
-    return 1 if pixels > gather_max * n_faces else "gather"
+def shading_build(width: int, height: int, n_faces: int):
+    """The build (a key of SHADING_BUILDS) of the shading kernels for a frame of this size
+    and mesh: "gather" where the image has at most GATHER_MAX_PIXELS_PER_TRIANGLE pixels
+    per triangle, else 8."""
+    return "gather" if width * height <= GATHER_MAX_PIXELS_PER_TRIANGLE * n_faces else 8
 
 
 TEX_PAD = 3  # border texels on every side of a device texture (clbump.h)
@@ -364,7 +358,7 @@ def shade_blinn(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: Fra
     defines = dict(common_defines(scene), HAS_BUMP=tex is not None)
     dummy = frame.get(rt, "dummy", 16)
     ev.add("shade", launch_shading(
-        rt, frame, "blinn", "shade.cl", "shade_blinn", defines, frame.vis, frame.local_edges, dm.faces, dm.pos, dm.normals,
+        rt, frame, "shade.cl", "shade_blinn", defines, frame.vis, frame.local_edges, dm.faces, dm.pos, dm.normals,
         dm.uvs_for(scene),
         dm.tri_pu or dummy, dm.tri_pv or dummy, tex.differences(scene.bump.wrap) if tex else dummy,
         np.int32(tex.width if tex else 1), np.int32(tex.height if tex else 1),
@@ -508,7 +502,7 @@ def emboss_passes(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: F
                np.float32(scene.background), np.float32(weight), out)
     passes = (EMBOSS_PASSES[:2] if bumped else []) + [EMBOSS_PASSES[2]] + ([EMBOSS_PASSES[3]] if normalize else [])
     if fused:
-        ev.add("passes (fused)", launch_shading(rt, frame, "emboss", "emboss.cl", "emboss_fused",
+        ev.add("passes (fused)", launch_shading(rt, frame, "emboss.cl", "emboss_fused",
                                                 dict(defines, BUMP=bumped, NORMALIZE=normalize), *common, shifts,
                                                 hmap, inverse_length, hw, hh, w, *shading))
         return [p + " (fused)" for p in passes] + ["return (fused)"]
@@ -547,7 +541,7 @@ def shade_normalmap(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame:
         if nm is None:
             nm = frame.buffers["flat_normal"] = rt.buffer(np.zeros((1 + 2 * TEX_PAD, 1 + 2 * TEX_PAD, 2), np.float32))
         hw = hh = 1
-    ev.add("shade", launch_shading(rt, frame, "normalmap", "normalmap.cl", "shade_normalmap", common_defines(scene),
+    ev.add("shade", launch_shading(rt, frame, "normalmap.cl", "shade_normalmap", common_defines(scene),
                                    frame.vis, frame.local_edges, dm.faces, dm.uvs_for(scene), lights, nm,
                                    np.int32(hw), np.int32(hh), np.int32(frame.width), np.int32(frame.height),
                                    np.float32(offset[0]), np.float32(offset[1]), np.float32(scene.albedo),

@@ -122,10 +122,11 @@ class Renderer:
         The image is the same bits either way.
     lanes : {None, 1, 8, "gather"}
         How the shading kernels are built (``pipeline.SHADING_BUILDS``): one pixel per
-        work-item; 8 pixels of a row in float8 lanes, one triangle's lanes at a time; or
+        work-item; 8 pixels (4 x 2) in float8 lanes, one triangle's lanes at a time; or
         "gather", those 8 at once, each lane loading its own triangle. None (default)
-        chooses per frame and method (``pipeline.shading_lanes``: 8 where triangles are
-        large on screen, "gather" where they are small). The image is the same bits either way.
+        chooses per frame (``pipeline.shading_build``: 8 where triangles cover more than
+        4 image pixels each, "gather" where they are smaller). The image is the same bits
+        either way.
     """
 
     def __init__(self, runtime: Runtime | None = None, fused: bool = True, reuse_visibility: bool = True,

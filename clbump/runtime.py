@@ -114,16 +114,22 @@ class Runtime:
             return self.cl.Buffer(self.ctx, flags | mf.COPY_HOST_PTR, hostbuf=a if a.nbytes else np.zeros(1, a.dtype))
         return self.cl.Buffer(self.ctx, flags, max(int(array_or_nbytes), 4))
 
-    def launch_image(self, kernel, width: int, height: int, *args):
-        """Enqueue an image-space kernel on a 2D grid of 8 x 8 work-groups (padded)."""
+    def launch_image(self, kernel, width: int, height: int, *args, local=(8, 8)):
+        """Enqueue an image-space kernel on a 2D grid of work-groups of ``local`` items (padded)."""
         kernel.set_args(*args)
-        gsize = (-(-int(width) // 8) * 8, -(-int(height) // 8) * 8)
-        return self.cl.enqueue_nd_range_kernel(self.queue, kernel, gsize, (8, 8))
+        gsize = (-(-int(width) // local[0]) * local[0], -(-int(height) // local[1]) * local[1])
+        return self.cl.enqueue_nd_range_kernel(self.queue, kernel, gsize, local)
 
-    def launch_runs(self, kernel, lanes: int, width: int, height: int, *args):
-        """Enqueue an image-space kernel whose work-items take runs of ``lanes`` pixels of
-        a row (``RUN`` in clbump.h): a 2D grid of (width / lanes) x height items."""
-        return self.launch_image(kernel, -(-int(width) // lanes), height, *args)
+    def launch_runs(self, kernel, cols: int, rows: int, width: int, height: int, *args):
+        """Enqueue an image-space kernel whose work-items take runs of ``cols`` x ``rows``
+        pixels (``RUN_COLS`` x ``RUN_ROWS`` in clbump.h): a 2D grid of (width / cols) x
+        (height / rows) items, in work-groups of 64 that cover 8 rows of the image (8 x 8
+        items of one pixel, 16 x 4 of 4 x 2 pixels). A work-group's pixels in 8 long rows,
+        not 16 short ones, matter where a pass is bound by memory: 4 x 2 runs in groups of
+        8 x 8 items took 1.17-1.30x the time of 8 x 1 runs on the plane at 1024, in 16 x 4
+        1.02-1.04x (bench/RESULTS.md, optimisation log)."""
+        local = (8 * rows, 8 // rows)
+        return self.launch_image(kernel, -(-int(width) // cols), -(-int(height) // rows), *args, local=local)
 
     def launch(self, kernel, n_items: int, *args):
         """Enqueue a 1-D kernel over ``n_items`` (padded to the work-group size)."""

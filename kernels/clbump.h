@@ -20,8 +20,8 @@
 #define TO_INT8(x) convert_int8(x)
 #define TO_FLOAT8(x) convert_float8(x)
 #define TO_UINT8(x) convert_uint8(x)
-#define LOAD_UNALIGNED(v, p) ((v) = vload8(0, (p)))
-#define STORE_UNALIGNED(p, v) vstore8((v), 0, (p))
+#define LOAD_UNALIGNED4(v, p) ((v) = vload4(0, (p)))
+#define STORE_UNALIGNED4(p, v) vstore4((v), 0, (p))
 #else
 #define SQRT(x) __builtin_sqrtf(x)
 #define FLOOR(x) __builtin_floorf(x)
@@ -29,11 +29,11 @@
 #define TO_INT8(x) __builtin_convertvector((x), int8) /* truncation, like (int) on each lane */
 #define TO_FLOAT8(x) __builtin_convertvector((x), float8)
 #define TO_UINT8(x) __builtin_convertvector((x), uint8) /* ulong8 -> low halves */
-/* 8-element loads and stores at any element alignment. Not vload8/vstore8: those are
+/* 4-element loads and stores at any element alignment. Not vload4/vstore4: those are
  * calls into PoCL's builtin library, built for another target (POCL-NOTES), and with
- * 64-byte vectors the two disagree on how to pass them (a wrong ulong8, a crash). */
-#define LOAD_UNALIGNED(v, p) __builtin_memcpy(&(v), (p), sizeof(v))
-#define STORE_UNALIGNED(p, v) __builtin_memcpy((p), &(v), sizeof(v))
+ * wide vectors the two have disagreed on how to pass them (a wrong ulong8, a crash). */
+#define LOAD_UNALIGNED4(v, p) __builtin_memcpy(&(v), (p), sizeof(v))
+#define STORE_UNALIGNED4(p, v) __builtin_memcpy((p), &(v), sizeof(v))
 #endif
 
 #define MINF(a, b) ((a) < (b) ? (a) : (b))
@@ -105,14 +105,15 @@ inline void put_pixel(__global float *out, int i, float value, float weight) {
 /* ---- runs: image-space shading, several pixels at a time ---------------------------
  * PoCL does not vectorise the shading kernels across work-items (their texture taps
  * are gathers: POCL-NOTES), so they vectorise themselves. With -DLANES=8 a work-item
- * takes a run of 8 pixels of a row and shades, for each distinct triangle in it, all
+ * takes a run of 8 pixels (4 x 2, below) and shades, for each distinct triangle in it, all
  * its lanes at once in float8: the triangle's data is loaded once, and only the
  * texture taps stay scalar loads. That pays where triangles cover many pixels; where
  * they are pixel-sized, most runs hold several triangles, each costing a whole
  * vector's work. There the host builds the same source with -DGATHER: a run's lanes are
  * shaded in one visit, each lane loading its own triangle's and vertices' data (more
- * loads in flight, the arithmetic still 8-wide); or with -DLANES=1, one pixel per
- * work-item in plain floats (pipeline.shading_lanes picks per method and frame).
+ * loads in flight, the arithmetic still 8-wide); pipeline.shading_lanes picks one of the
+ * two per frame. With -DLANES=1 a work-item takes one pixel in plain floats (emboss's
+ * separate glAccum-style passes; the reference the tests compare the others with).
  * Each lane computes the same floats in the same order as one pixel does with
  * LANES=1 (IEEE operations lane by lane, no contraction): all three give the same bits,
  * and so do the glAccum-style one-pass-per-kernel emboss passes.
@@ -167,34 +168,64 @@ inline int next_bit_loop(int bits) {
 #define NEXT_BIT(bits) __builtin_ctz(bits)
 #endif
 
+/* A run's pixels: RUN_ROWS rows of RUN_COLS, lane k at column c0 + k % RUN_COLS of row
+ * r + k / RUN_COLS. With 8 lanes a run is 4 x 2 pixels, not 8 x 1: where triangles are a
+ * few pixels across, a squarer run spans fewer of them, and each one it spans costs a
+ * visit, a whole vector's work. At 256 x 256 on the bench's 1k-4k-triangle meshes 4 x 2
+ * took 0.71-0.85 of 8 x 1's time (the same bits; bench/RESULTS.md, optimisation log). */
+#if LANES == 8
+#define RUN_ROWS 2
+#define LANE_COL (int8)(0, 1, 2, 3, 0, 1, 2, 3)
+#define LANE_ROW (int8)(0, 0, 0, 0, 1, 1, 1, 1)
+#else
+#define RUN_ROWS 1
+#define LANE_COL 0
+#define LANE_ROW 0
+#endif
+#define RUN_COLS (RUN / RUN_ROWS)
+
 typedef struct {
-    int c0, r, i0, n; /* first pixel (c0, r) and its index; n pixels (fewer at the right edge) */
-    laneu tri_lanes;  /* each pixel's triangle, in lanes */
-    int todo;         /* bit k: pixel k is covered and its triangle not yet shaded */
+    int c0, r, i0; /* first pixel (c0, r) and its index */
+    int width;     /* the image's: the next row of the run starts width pixels on */
+    int whole;     /* whether all RUN pixels lie in the image (not at its right or bottom edge) */
+    int inside;    /* bit k: pixel k lies in the image */
+    laneu tri_lanes; /* each pixel's triangle, in lanes */
+    int todo;        /* bit k: pixel k is covered and its triangle not yet shaded */
 } Run;
+
+/* The index of the run's pixel k */
+inline int run_pixel(const Run *run, int k) { return run->i0 + (k / RUN_COLS) * run->width + k % RUN_COLS; }
 
 /* The work-item's run; false where it lies outside the image (the grid is padded). */
 inline bool run_at(__global const ulong *vis, int width, int height, Run *run) {
-    int c0 = get_global_id(0) * RUN, r = get_global_id(1);
+    int c0 = get_global_id(0) * RUN_COLS, r = get_global_id(1) * RUN_ROWS;
     if (c0 >= width || r >= height) return false;
+    int cols = width - c0 < RUN_COLS ? width - c0 : RUN_COLS, rows = height - r < RUN_ROWS ? height - r : RUN_ROWS;
     run->c0 = c0;
     run->r = r;
     run->i0 = r * width + c0;
-    run->n = width - c0 < RUN ? width - c0 : RUN;
+    run->width = width;
+    run->whole = cols == RUN_COLS && rows == RUN_ROWS;
     run->todo = 0;
 #if LANES == 8
-    if (run->n == RUN) { /* a whole run: its 8 keys in one load (64 B), not 8 */
-        ulong8 keys;
-        LOAD_UNALIGNED(keys, vis + run->i0);
+    if (run->whole) { /* a whole run: its keys in one load (32 B) a row, not 8 */
+        ulong4 top, bottom;
+        LOAD_UNALIGNED4(top, vis + run->i0);
+        LOAD_UNALIGNED4(bottom, vis + run->i0 + width);
+        ulong8 keys = (ulong8)(top, bottom);
+        run->inside = (1 << RUN) - 1;
         run->tri_lanes = TO_UINT8(keys); /* the key's low half: the triangle */
         run->todo = MASK_BITS(TO_INT8(keys != (ulong8)(NO_TRIANGLE)));
         return true;
     }
 #endif
     uint tri[RUN];
+    run->inside = 0;
     for (int k = 0; k < RUN; ++k) {
-        ulong key = k < run->n ? vis[run->i0 + k] : NO_TRIANGLE;
+        bool in = k % RUN_COLS < cols && k / RUN_COLS < rows;
+        ulong key = in ? vis[run_pixel(run, k)] : NO_TRIANGLE;
         tri[k] = (uint)key;
+        if (in) run->inside |= 1 << k;
         if (key != NO_TRIANGLE) run->todo |= 1 << k;
     }
     run->tri_lanes = FROM_ARRAY(laneu, tri, );
@@ -307,8 +338,8 @@ typedef struct {
  * o (precision: raster.cl). In homogeneous rasterization E_i / sum E already is the
  * perspective-correct barycentric of the 3D point hit: no 1/w interpolation needed. */
 inline void visit_barycentrics(const Run *run, RunHit *hit, Attr4 e0, Attr4 e1, Attr4 e2, float ox, float oy) {
-    lanef px = (TO_FLOAT_LANES(run->c0 + LANE_INDEX) + ox) - e0.w;
-    Attr1 py = ((float)run->r + oy) - e1.w;
+    lanef px = (TO_FLOAT_LANES(run->c0 + LANE_COL) + ox) - e0.w;
+    lanef py = (TO_FLOAT_LANES(run->r + LANE_ROW) + oy) - e1.w;
     lanef E0 = e0.x * px + e0.y * py + e0.z, E1 = e1.x * px + e1.y * py + e1.z, E2 = e2.x * px + e2.y * py + e2.z;
     lanef inv = 1.0f / (E0 + E1 + E2);
     hit->b.x = hit->lanes ? E0 * inv : 0.0f;
@@ -487,18 +518,21 @@ inline lanef shade_value_lanes(lanef ndotl, float albedo, float ambient, float i
     return SHADE_VALUE(ndotl, albedo, ambient, intensity);
 }
 
-/* put_pixel for the run's n pixels */
+/* put_pixel for the run's pixels in the image */
 inline void run_store(__global float *out, const Run *run, lanef value, float weight) {
 #if LANES == 1
     put_pixel(out, run->i0, value, weight);
 #else
 #ifndef OUT_ACCUM
-    if (run->n == RUN) { /* a whole run: one 32-byte store */
-        STORE_UNALIGNED(out + run->i0, value);
+    if (run->whole) { /* a whole run: one 16-byte store a row */
+        float4 top = value.lo, bottom = value.hi;
+        STORE_UNALIGNED4(out + run->i0, top);
+        STORE_UNALIGNED4(out + run->i0 + run->width, bottom);
         return;
     }
 #endif
     float v[RUN] = TO_ARRAY(value);
-    for (int k = 0; k < run->n; ++k) put_pixel(out, run->i0 + k, v[k], weight);
+    for (int k = 0; k < RUN; ++k)
+        if (run->inside & (1 << k)) put_pixel(out, run_pixel(run, k), v[k], weight);
 #endif
 }

@@ -58,7 +58,7 @@ __kernel void shade_normalmap(__global const ulong *vis, __global const float4 *
                               __global const float4 *lights, __global const float2 *normal_map, int hw, int hh,
                               int width, int height, float ox, float oy, float albedo, float ambient,
                               float intensity, float background, float weight, __global float *out) {
-    Run run; /* LANES pixels of a row at a time (clbump.h) */
+    Run run; /* LANES pixels at a time (clbump.h, runs) */
     if (!run_at(vis, width, height, &run)) return;
     lanef value = background;
     RunHit hit;

@@ -3,7 +3,7 @@
  * Options: -DHAS_BUMP (a height map; without it plain Lambert of N^),
  * -DLIGHT_POINT (else directional), -DWRAP_CLAMP (else repeat),
  * -DOUT_ACCUM (supersampling: add value / k^2 into an accumulation buffer),
- * -DLANES=8 or 1 (pixels per work-item, clbump.h "runs").
+ * -DLANES=8 or 1 (pixels per work-item, clbump.h "runs"; -DGATHER with 8).
  */
 #include "clbump.h"
 
@@ -44,7 +44,7 @@ __kernel void shade_blinn(__global const ulong *vis, __global const float4 *loca
                           int hw, int hh, float bump_scale, int width, int height, float ox, float oy,
                           float4 light, float albedo, float ambient, float intensity, float background,
                           float weight, __global float *out) {
-    Run run; /* LANES pixels of a row at a time (clbump.h) */
+    Run run; /* LANES pixels at a time (clbump.h, runs) */
     if (!run_at(vis, width, height, &run)) return;
     lanef value = background;
     RunHit hit;

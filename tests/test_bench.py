@@ -210,11 +210,13 @@ def test_numpy_baseline_reuses_visibility_only_for_the_same_camera(numpy_baselin
 
 
 def test_floors_count_a_triangle_visit_per_run_and_triangle():
-    """bench/floors.py charges a shading pass the triangle's data once per (8-pixel run,
-    triangle) with eight lanes, once per pixel with one."""
+    """bench/floors.py charges a shading pass the triangle's data once per (4 x 2-pixel
+    run, triangle) with eight lanes, once per pixel with one."""
     floors = bench_module("floors")
-    ids = np.array([[0, 0, 0, 0, 0, 0, 0, 0, 1, 1, 2, 2, -1, -1, 3, 3, 5, 5],
-                    [-1] * 8 + [4] * 8 + [-1, 4]])
-    # row 0: {0}, {1, 2, 3}, {5} (a short run); row 1: {}, {4}, {4}
-    assert floors.shading_visits(ids, 8) == 1 + 3 + 1 + 0 + 1 + 1
-    assert floors.shading_visits(ids, 1) == int(np.sum(ids >= 0)) == 25
+    ids = np.array([[0, 0, 0, 0, 1, 1, 2, 2, -1, -1, 3, 3, 5, 5],
+                    [0, 0, 0, 0, 1, 1, 1, 1, -1, -1, -1, -1, 6, -1],
+                    [-1] * 4 + [4] * 4 + [-1, 4, 7, 7, 7, 7]])
+    # rows 0-1: {0}, {1, 2}, {3}, {5, 6} (a short run); row 2 (a short run below): {}, {4}, {4, 7}, {7}
+    assert floors.shading_visits(ids, 8) == 1 + 2 + 1 + 2 + 0 + 1 + 2 + 1
+    assert floors.shading_visits(ids, "gather") == int(np.sum(ids >= 0)) == 30
+    assert floors.shading_visits(ids, 1) == 30

@@ -1,9 +1,9 @@
-"""The shading kernels' three builds: 8-pixel runs in float8 lanes visiting one triangle at
-a time (-DLANES=8) or all their lanes at once, each gathering its own triangle
+"""The shading kernels' three builds: runs of 4 x 2 pixels in float8 lanes visiting one
+triangle at a time (-DLANES=8) or all their lanes at once, each gathering its own triangle
 (-DLANES=8 -DGATHER), and one pixel per work-item (-DLANES=1) compute the same floats in
 the same order, so they must give the same bits, whatever the runs hold (one triangle,
-several, background, the short run at the right edge of an image whose width is not a
-multiple of 8)."""
+several, background, the short runs at the right and bottom edges of an image whose
+width is not a multiple of 4 or height not even)."""
 
 from __future__ import annotations
 
@@ -50,7 +50,7 @@ def test_runs_with_many_triangles_give_the_same_bits(renderer):
     scene = make_scene("torus.obj", "bricks.png", size=(48, 40), method="normalmap",
                        camera={"eye": [0.0, 3.0, 3.0]})
     ids = renderer.triangle_ids(scene, mesh=mesh)
-    runs = ids[:, :40].reshape(40, 5, 8)
+    runs = ids.reshape(20, 2, 12, 4).swapaxes(1, 2)  # the 4 x 2 runs
     mixed = np.array([len(set(r[r >= 0])) for r in runs.reshape(-1, 8)])
     assert (mixed >= 3).sum() > 20  # the case this test is about
     for method in ("blinn", "emboss", "normalmap"):
@@ -61,25 +61,33 @@ def test_runs_with_many_triangles_give_the_same_bits(renderer):
         assert wide.tobytes() == narrow.tobytes() == gathered.tobytes(), method
 
 
-def test_lanes_are_chosen_by_pixels_per_triangle(renderer):
-    for method, (g, k) in pipeline.SHADING_CROSSOVERS.items():
-        assert pipeline.shading_lanes(1024, 1024, 1024, method) == 8
-        assert pipeline.shading_lanes(1024, 1024, 1 << 20, method) == "gather"
-        assert pipeline.shading_lanes(k * 100, 1, 100, method) == (1 if k > g else "gather")
-        assert pipeline.shading_lanes(k * 100 + 1, 1, 100, method) == 8
-        assert pipeline.shading_lanes(g * 100, 1, 100, method) == "gather"
-        assert pipeline.shading_lanes(g * 100 + 1, 1, 100, method) == (1 if k > g else 8)
-    # the cylinder at 128 x 128, 16 px per triangle: blinn and normalmap gather, emboss one pixel at a time
-    scene = make_scene("cylinder.obj", "bricks.png", size=(128, 128), method="emboss")
-    r = clbump.Renderer(renderer.rt)
-    r.render(scene)
-    (dm,) = r._meshes.values()
-    frame = dm.extras["frame_buffers"][128, 128]
-    assert [frame.lanes_for(m) for m in ("blinn", "emboss", "normalmap")] == ["gather", 1, "gather"]
-    forced = clbump.Renderer(renderer.rt, lanes=8)
-    forced.render(scene)
-    (dm,) = forced._meshes.values()
-    assert dm.extras["frame_buffers"][128, 128].lanes_for("emboss") == 8
+def test_lanes_are_chosen_by_pixels_per_triangle(renderer, monkeypatch):
+    g = pipeline.GATHER_MAX_PIXELS_PER_TRIANGLE
+    assert pipeline.shading_build(1024, 1024, 1024) == 8
+    assert pipeline.shading_build(1024, 1024, 1 << 20) == "gather"
+    assert pipeline.shading_build(g * 100, 1, 100) == "gather"
+    assert pipeline.shading_build(g * 100 + 1, 1, 100) == 8
+    # what a frame builds and launches: the cylinder's 1024 triangles at 4 and at 4.06
+    # pixels per triangle, each method's shading kernel
+    built, launched = [], []
+    kernel, launch_runs = renderer.rt.kernel, renderer.rt.launch_runs
+    monkeypatch.setattr(renderer.rt, "kernel", lambda name, entry, defines=None: (
+        built.append((entry, dict(defines or {}))), kernel(name, entry, defines))[1])
+    monkeypatch.setattr(renderer.rt, "launch_runs", lambda k, cols, rows, *a: (
+        launched.append((k.function_name, cols, rows)), launch_runs(k, cols, rows, *a))[1])
+    shading = {"blinn": "shade_blinn", "emboss": "emboss_fused", "normalmap": "shade_normalmap"}
+    for size, build in (((64, 64), "gather"), ((65, 64), 8)):
+        for method, entry in shading.items():
+            built.clear(), launched.clear()
+            scene = make_scene("cylinder.obj", "bricks.png", size=size, method=method)
+            clbump.Renderer(renderer.rt).render(scene)
+            (defines,) = [d for e, d in built if e == entry]
+            assert defines["LANES"] == 8 and bool(defines.get("GATHER")) == (build == "gather"), (size, method)
+            assert launched == [(entry, 4, 2)], (size, method)
+    for method, entry in shading.items():  # forced: one pixel per work-item
+        built.clear(), launched.clear()
+        clbump.Renderer(renderer.rt, lanes=1).render(make_scene("cylinder.obj", "bricks.png", size=(64, 64), method=method))
+        assert [d["LANES"] for e, d in built if e == entry] == [1] and launched == [(entry, 1, 1)], method
     with pytest.raises(ValueError, match="lanes"):
         clbump.Renderer(renderer.rt, lanes=4)
     with pytest.raises(ValueError, match="lanes"):

@@ -85,8 +85,9 @@ def _scenes() -> dict:
     }
     for name, (mesh, h, tables) in special.items():
         scenes[name] = (mesh, h, tables, (32, 32))
-    # widths that are not a multiple of the shading kernels' 8-pixel runs: the last run of
-    # each row is short, and must read and write only its own pixels. All three shading
+    # a size that is not a multiple of the shading kernels' 4 x 2-pixel runs: the last run of
+    # each row pair, and the runs of the last row, are short and must read and write only
+    # their own pixels. All three shading
     # builds ("lanes=8" at the end of a name makes the child force that build; the small
     # scenes above mostly get "gather" or one lane, having few pixels per triangle).
     for method in ("blinn", "emboss", "normalmap"):
