@@ -7,7 +7,7 @@ For every scene, resolution and method (blinn; emboss with shift 0.25, 0.5, 1, 2
 normalmap): one warm-up frame, then ``--frames`` frames with the light turning around
 the view axis (a new ``scene.with_(to_light=...)`` each frame), timed as the wall time
 of ``Renderer.render`` from the call to the numpy image (the readback included), each
-right after an untimed frame of the same row and light (see ``run``). One
+right after untimed frames of the same row and light (see ``run``). One
 ``clbump.Renderer`` per scene, so frames reuse its device buffers. Errors are against
 blinn at the same settings and the same light: SSIM (scikit-image, data range 1,
 ``clbump.compare.compare_images``), mean and max absolute error, on ``--error-frames``
@@ -228,6 +228,9 @@ class Config:
     gl_resolutions: list
     gl_frames: int
     full_frames: bool = False
+    # before each timed frame, untimed frames of its row and light for at least this long
+    # (at least one): the machine's state after other work (see ``run``)
+    warm_ms: float = 5.0
     extra: dict = field(default_factory=dict)
 
 
@@ -299,13 +302,18 @@ def run(cfg: Config, gl: GLWorker | None, progress) -> tuple[list, list]:
     clbump rows come first, then the baselines, each group in an order that rotates from
     frame to frame.
 
-    Each timed frame comes right after an untimed frame of its own row (the same light),
-    so that it finds the caches as the frames of an animation of that row would, not as
-    the rows before it left them: a clbump frame of 1-10 ms right after a numpy frame
+    Each timed frame comes right after untimed frames of its own row (the same light),
+    so that it finds the machine as the frames of an animation of that row would, not as
+    the rows before it left it: a clbump frame of 1-10 ms right after a numpy frame
     (9 ms to 1.5 s of other work through the same caches) ran 10-20 % slower, and
     emboss, with five rows sharing its height map, ran faster than with one, normalmap
-    slower (RESULTS.md, optimisation log). Errors are computed right after the frames
-    they compare.
+    slower. One untimed frame is enough for the caches, but not for the cores: after 20 ms
+    in which a core idled (numpy work on the calling thread, or a sleep), a frame of the
+    torus at 256 x 256 took 2.4-2.6x its steady time, the next 1.4-1.5x, the third
+    1.10-1.16x, and from the fourth on within 7 % (the sphere at 512: 1.5x, 1.16x, 1.07x).
+    So the untimed frames go on for ``cfg.warm_ms`` (5 ms), at least one: one frame of a
+    baseline or of clbump at 1024 and up, several at 256 and 512 (RESULTS.md, optimisation log).
+    Errors are computed right after the frames they compare.
     """
     rows, notes = [], []
     gl_on = gl is not None and gl.pool is not None
@@ -375,7 +383,10 @@ def run(cfg: Config, gl: GLWorker | None, progress) -> tuple[list, list]:
                     if series.failed or not wanted(kind, i):
                         continue
                     try:
+                        warm_until = time.perf_counter() + cfg.warm_ms / 1e3
                         render(kind, scene.with_(to_light=L), series)  # untimed: this row's caches (below)
+                        while time.perf_counter() < warm_until:
+                            render(kind, scene.with_(to_light=L), series)
                         ms, img, rep = render(kind, scene.with_(to_light=L), series)
                     except Exception as exc:
                         series.fail(exc)
@@ -718,7 +729,7 @@ def main(argv=None) -> int:
     print(f"- load average at start: {' '.join(f'{x:.2f}' for x in machine['loadavg_start'])}")
     print(f"- command: {' '.join(['python', 'bench/run.py'] + list(argv if argv is not None else sys.argv[1:]))}")
     print(f"- frames: 1 warm-up + {cfg.frames} timed, light turning about the view axis, each timed frame right "
-          f"after an untimed one of its row and light; errors against blinn "
+          f"after untimed ones of its row and light for {cfg.warm_ms:g} ms (at least one); errors against blinn "
           f"(same light) on {cfg.error_frames} of them, spread over the turn")
     print(f"- {numpy_note}")
     if gl_note:

@@ -9,6 +9,7 @@ import math
 import os
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -149,7 +150,7 @@ def test_each_timed_frame_follows_an_untimed_frame_of_its_row(bench_run, monkeyp
             pass
 
     cfg = bench_run.Config(scenes=["plane"], resolutions=[32], frames=3, error_frames=2, numpy_resolutions=[32],
-                           numpy_scenes=["plane"], numpy_frames=1, gl_resolutions=[], gl_frames=0)
+                           numpy_scenes=["plane"], numpy_frames=1, gl_resolutions=[], gl_frames=0, warm_ms=0.0)
     rows, _ = bench_run.run(cfg, None, Quiet())
     n_ours = len(bench_run.METHODS)
     n_numpy = sum(m in bench_run.numpy_baseline.METHODS for m, _ in bench_run.METHODS)  # blinn, emboss x 5
@@ -166,6 +167,42 @@ def test_each_timed_frame_follows_an_untimed_frame_of_its_row(bench_run, monkeyp
         (_, method, shift, _), _ = group[0]
         assert method == bench_run.METHODS[i][0] and bench_run.METHODS[i][1] in (None, shift)
     assert len({g[0][0][3] for g in groups}) == 3
+
+
+def test_untimed_frames_last_the_warm_time(bench_run, monkeypatch):
+    """With warm_ms > 0, each timed frame follows untimed frames of its row and light that
+    began at least warm_ms before it."""
+    calls = []  # (start time, renderer, method, shift, to_light)
+    real = clbump.Renderer.render
+
+    def render(self, scene, *args, **kwargs):
+        calls.append((time.perf_counter(), "clbump", scene.method, scene.shift, scene.light.to_light))
+        return real(self, scene, *args, **kwargs)
+
+    monkeypatch.setattr(clbump.Renderer, "render", render)
+
+    class Quiet:
+        def set_description(self, text):
+            pass
+
+        def update(self, n):
+            pass
+
+    cfg = bench_run.Config(scenes=["plane"], resolutions=[32], frames=2, error_frames=1, numpy_resolutions=[],
+                           numpy_scenes=[], numpy_frames=0, gl_resolutions=[], gl_frames=0, warm_ms=20.0)
+    rows, _ = bench_run.run(cfg, None, Quiet())
+    assert all(r["frames"] == 2 for r in rows)
+    frames = calls[len(bench_run.METHODS):]  # after the warm-up frame of each row
+    groups = []  # runs of consecutive frames of one row and light: untimed ones, then the timed one
+    for c in frames:
+        if groups and groups[-1][-1][1:] == c[1:]:
+            groups[-1].append(c)
+        else:
+            groups.append([c])
+    assert len(groups) == 2 * len(bench_run.METHODS)
+    for g in groups:
+        assert len(g) >= 2  # a 32 x 32 frame takes well under 20 ms
+        assert g[-1][0] - g[0][0] >= 0.019  # the deadline is set just before the first untimed call
 
 
 def test_frames_rotate_within_each_group(bench_run):
