@@ -297,13 +297,15 @@ def launch_shading(rt, frame: Frame, source: str, entry: str, defines: dict, *ar
 
 
 # Where "gather" stops paying, in image pixels per triangle, for all three methods.
-# Measured with pinned workers (30c64dc), the builds alternating frame by frame, device time
-# (the seventh session; bench/RESULTS.md, optimisation log): at 2 pixels per triangle (the
-# sphere and the torus at 90 x 90) gather took 0.74-0.95 of the 4 x 2 lanes' time; at 4 (the
-# same at 128, the 1M torus at 2048) 0.88-1.19; at 8 (181 x 181) the lanes took 0.73-0.98 of
-# gather's, and less from there up. One pixel per work-item was never the fastest by more
-# than 3 %, so it is not chosen (earlier sessions chose it for emboss from 16 to 48 pixels
-# per triangle, with 8 x 1 runs and unpinned workers: 4 x 2 runs take 0.73-0.83 of its time there).
+# Measured with pinned workers (30c64dc) and forced inlining, the builds alternating frame
+# by frame, device time (the seventh session; bench/RESULTS.md, optimisation log), gather's
+# time over the 4 x 2 lanes': at 2 pixels per triangle (the sphere and the torus at 90 x 90)
+# 0.82-1.00; at 4, 0.84-0.92 on the 1M torus at 2048 but 0.95-1.23 on the small meshes at
+# 128 x 128 (the bench's 1M torus decides: it is what gathering is for); at 8 (181 x 181)
+# 1.19-1.33, and more from there up. One pixel per work-item was the fastest in 1 of the 18
+# small-mesh rows (the sphere's normalmap at 90 x 90: a 0.06 ms frame) and is not chosen
+# (earlier sessions chose it for emboss from 16 to 48 pixels per triangle, with 8 x 1 runs,
+# unpinned workers and no forced inlining).
 GATHER_MAX_PIXELS_PER_TRIANGLE = 4
 
 

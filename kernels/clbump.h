@@ -36,6 +36,25 @@
 #define STORE_UNALIGNED4(p, v) __builtin_memcpy((p), &(v), sizeof(v))
 #endif
 
+/* The runs' helpers (below) are forced inline. Left to itself, PoCL's LLVM kept the
+ * bilinear fetches, run_next, texture_coords and shading_normal_lanes as calls, their
+ * float8 structs passed through memory and their unused lanes computed: at 256 x 256 on
+ * the torus, perf counted 38 % of the emboss process's samples inside
+ * sample_bilinear_lanes, 23 % of blinn's inside sample_bilinear2_lanes, and 32 % of the
+ * 1M torus's gathered blinn inside run_next (optimisation log). Except run_next with
+ * -DGATHER: inlined, it made the 1M torus's blinn 1.14x slower. Not in the checker build:
+ * Oclgrind cannot run the noalias intrinsics forced inlining leaves. */
+#ifdef CHECKER
+#define ALWAYS_INLINE inline
+#else
+#define ALWAYS_INLINE inline __attribute__((always_inline))
+#endif
+#ifdef GATHER
+#define RUN_NEXT_INLINE inline
+#else
+#define RUN_NEXT_INLINE ALWAYS_INLINE
+#endif
+
 #define MINF(a, b) ((a) < (b) ? (a) : (b))
 #define MAXF(a, b) ((a) > (b) ? (a) : (b))
 #define CLAMPF(x, lo, hi) MINF(MAXF((x), (lo)), (hi))
@@ -172,7 +191,8 @@ inline int next_bit_loop(int bits) {
  * r + k / RUN_COLS. With 8 lanes a run is 4 x 2 pixels, not 8 x 1: where triangles are a
  * few pixels across, a squarer run spans fewer of them, and each one it spans costs a
  * visit, a whole vector's work. At 256 x 256 on the bench's 1k-4k-triangle meshes 4 x 2
- * took 0.71-0.85 of 8 x 1's time (the same bits; bench/RESULTS.md, optimisation log). */
+ * took 0.71-0.85 of 8 x 1's time (the same bits; before the forced inlining above;
+ * bench/RESULTS.md, optimisation log). */
 #if LANES == 8
 #define RUN_ROWS 2
 #define LANE_COL (int8)(0, 1, 2, 3, 0, 1, 2, 3)
@@ -197,7 +217,7 @@ typedef struct {
 inline int run_pixel(const Run *run, int k) { return run->i0 + (k / RUN_COLS) * run->width + k % RUN_COLS; }
 
 /* The work-item's run; false where it lies outside the image (the grid is padded). */
-inline bool run_at(__global const ulong *vis, int width, int height, Run *run) {
+ALWAYS_INLINE bool run_at(__global const ulong *vis, int width, int height, Run *run) {
     int c0 = get_global_id(0) * RUN_COLS, r = get_global_id(1) * RUN_ROWS;
     if (c0 >= width || r >= height) return false;
     int cols = width - c0 < RUN_COLS ? width - c0 : RUN_COLS, rows = height - r < RUN_ROWS ? height - r : RUN_ROWS;
@@ -244,11 +264,11 @@ typedef struct {
 
 /* Components of RUN texels, in lanes. With 8 lanes the transposes are written as the
  * even/odd shuffles they are (one shuffle per 8 values), not as 8 extracts each. */
-inline Lanes4 lanes_of_float(const float *t) {
+ALWAYS_INLINE Lanes4 lanes_of_float(const float *t) {
     Lanes4 r = {FROM_ARRAY(lanef, t, ), 0.0f, 0.0f, 0.0f};
     return r;
 }
-inline Lanes4 lanes_of_float2(const float2 *t) {
+ALWAYS_INLINE Lanes4 lanes_of_float2(const float2 *t) {
 #if LANES == 8
     float8 a = (float8)(t[0], t[1], t[2], t[3]), b = (float8)(t[4], t[5], t[6], t[7]);
     Lanes4 r = {(float8)(a.even, b.even), (float8)(a.odd, b.odd), 0.0f, 0.0f};
@@ -257,7 +277,7 @@ inline Lanes4 lanes_of_float2(const float2 *t) {
 #endif
     return r;
 }
-inline Lanes4 lanes_of_float4(const float4 *t) {
+ALWAYS_INLINE Lanes4 lanes_of_float4(const float4 *t) {
 #if LANES == 8
     float16 a = (float16)(t[0], t[1], t[2], t[3]), b = (float16)(t[4], t[5], t[6], t[7]);
     float8 ae = a.even, ao = a.odd, be = b.even, bo = b.odd; /* (x, z) and (y, w) interleaved */
@@ -275,7 +295,7 @@ inline Lanes4 lanes_of_float4(const float4 *t) {
  * raster.cl's setup more than all its arithmetic). */
 #define INTERLEAVE_LO(a, b) __builtin_shufflevector((a), (b), 0, 8, 1, 9, 2, 10, 3, 11)
 #define INTERLEAVE_HI(a, b) __builtin_shufflevector((a), (b), 4, 12, 5, 13, 6, 14, 7, 15)
-inline void float4_of_lanes(float8 x, float8 y, float8 z, float8 w, float4 *t) {
+ALWAYS_INLINE void float4_of_lanes(float8 x, float8 y, float8 z, float8 w, float4 *t) {
     float8 xz_lo = INTERLEAVE_LO(x, z), xz_hi = INTERLEAVE_HI(x, z); /* x0 z0 x1 z1 ... */
     float8 yw_lo = INTERLEAVE_LO(y, w), yw_hi = INTERLEAVE_HI(y, w); /* y0 w0 y1 w1 ... */
     float8 r0 = INTERLEAVE_LO(xz_lo, yw_lo), r1 = INTERLEAVE_HI(xz_lo, yw_lo); /* x0 y0 z0 w0 x1 ... */
@@ -306,7 +326,7 @@ typedef int AttrI;
  * own index, transposed into lanes. */
 #ifdef GATHER
 #define DEFINE_FETCH(NAME, T, ATTR)                                \
-    inline ATTR NAME(__global const T *a, AttrI idx) {            \
+    ALWAYS_INLINE ATTR NAME(__global const T *a, AttrI idx) {     \
         int at[RUN] = TO_ARRAY(idx);                              \
         T t[RUN];                                                 \
         for (int k = 0; k < RUN; ++k) t[k] = a[at[k]];            \
@@ -314,7 +334,7 @@ typedef int AttrI;
     }
 #else
 #define DEFINE_FETCH(NAME, T, ATTR) \
-    inline ATTR NAME(__global const T *a, AttrI idx) { return a[idx]; }
+    ALWAYS_INLINE ATTR NAME(__global const T *a, AttrI idx) { return a[idx]; }
 #endif
 DEFINE_FETCH(fetch4, float4, Attr4)
 DEFINE_FETCH(fetch2, float2, Attr2)
@@ -337,7 +357,7 @@ typedef struct {
  * the sign-normalised homogeneous edge functions measured from the triangle's own origin
  * o (precision: raster.cl). In homogeneous rasterization E_i / sum E already is the
  * perspective-correct barycentric of the 3D point hit: no 1/w interpolation needed. */
-inline void visit_barycentrics(const Run *run, RunHit *hit, Attr4 e0, Attr4 e1, Attr4 e2, float ox, float oy) {
+ALWAYS_INLINE void visit_barycentrics(const Run *run, RunHit *hit, Attr4 e0, Attr4 e1, Attr4 e2, float ox, float oy) {
     lanef px = (TO_FLOAT_LANES(run->c0 + LANE_COL) + ox) - e0.w;
     lanef py = (TO_FLOAT_LANES(run->r + LANE_ROW) + oy) - e1.w;
     lanef E0 = e0.x * px + e0.y * py + e0.z, E1 = e1.x * px + e1.y * py + e1.z, E2 = e2.x * px + e2.y * py + e2.z;
@@ -349,7 +369,7 @@ inline void visit_barycentrics(const Run *run, RunHit *hit, Attr4 e0, Attr4 e1, 
 }
 
 /* The next visit of the run; false when every covered pixel is shaded. */
-inline bool run_next(Run *run, __global const float4 *local_edges, __global const int4 *faces, float ox, float oy,
+RUN_NEXT_INLINE bool run_next(Run *run, __global const float4 *local_edges, __global const int4 *faces, float ox, float oy,
                      RunHit *hit) {
     if (!run->todo) return false;
 #ifdef GATHER /* every covered lane at once, each loading its own triangle */
@@ -401,17 +421,17 @@ typedef struct {
 } Lanes3;
 
 /* a0 b.x + a1 b.y + a2 b.z of one component of three corners, lane by lane */
-inline lanef interp_lanes(Attr1 a0, Attr1 a1, Attr1 a2, Bary b) { return a0 * b.x + a1 * b.y + a2 * b.z; }
+ALWAYS_INLINE lanef interp_lanes(Attr1 a0, Attr1 a1, Attr1 a2, Bary b) { return a0 * b.x + a1 * b.y + a2 * b.z; }
 
 /* The visit's interpolated texture coordinates (u, v) */
-inline void texture_coords(RunHit hit, __global const float2 *uvs, lanef *u, lanef *v) {
+ALWAYS_INLINE void texture_coords(RunHit hit, __global const float2 *uvs, lanef *u, lanef *v) {
     Attr2 uv0 = CORNER2(uvs, &hit, 0), uv1 = CORNER2(uvs, &hit, 1), uv2 = CORNER2(uvs, &hit, 2);
     *u = interp_lanes(uv0.x, uv1.x, uv2.x, hit.b);
     *v = interp_lanes(uv0.y, uv1.y, uv2.y, hit.b);
 }
 
 /* The same of an attribute's first three components. */
-inline Lanes3 interp3_lanes(Attr4 a0, Attr4 a1, Attr4 a2, Bary b) {
+ALWAYS_INLINE Lanes3 interp3_lanes(Attr4 a0, Attr4 a1, Attr4 a2, Bary b) {
 #if LANES == 1 /* the same operations on a float4 at once */
     float4 a = a0 * b.x + a1 * b.y + a2 * b.z;
     Lanes3 r = {a.x, a.y, a.z};
@@ -426,26 +446,26 @@ inline Lanes3 interp3_lanes(Attr4 a0, Attr4 a1, Attr4 a2, Bary b) {
     interp3_lanes(CORNER4(a, hit, 0), CORNER4(a, hit, 1), CORNER4(a, hit, 2), (hit)->b)
 
 /* An attribute's first three components */
-inline Lanes3 xyz_lanes(Attr4 a) {
+ALWAYS_INLINE Lanes3 xyz_lanes(Attr4 a) {
     Lanes3 r = {a.x, a.y, a.z};
     return r;
 }
 
 /* The same vector in every lane */
-inline Lanes3 splat3_lanes(float3 a) {
+ALWAYS_INLINE Lanes3 splat3_lanes(float3 a) {
     Lanes3 r = {a.x, a.y, a.z};
     return r;
 }
 
-inline lanef dot3_lanes(Lanes3 a, Lanes3 b) { return a.x * b.x + a.y * b.y + a.z * b.z; }
+ALWAYS_INLINE lanef dot3_lanes(Lanes3 a, Lanes3 b) { return a.x * b.x + a.y * b.y + a.z * b.z; }
 
 /* a x b, lane by lane (cross3's operations) */
-inline Lanes3 cross3_lanes(Lanes3 a, Lanes3 b) {
+ALWAYS_INLINE Lanes3 cross3_lanes(Lanes3 a, Lanes3 b) {
     Lanes3 r = {a.y * b.z - a.z * b.y, a.z * b.x - a.x * b.z, a.x * b.y - a.y * b.x};
     return r;
 }
 
-inline lanef sqrt_lanes(lanef x) {
+ALWAYS_INLINE lanef sqrt_lanes(lanef x) {
 #if LANES == 1 || defined(CHECKER)
     return SQRT(x);
 #else
@@ -454,7 +474,7 @@ inline lanef sqrt_lanes(lanef x) {
 }
 
 /* Unit vectors, lane by lane; a zero vector stays zero (callers fall back before it matters). */
-inline Lanes3 unit3_lanes(Lanes3 a) {
+ALWAYS_INLINE Lanes3 unit3_lanes(Lanes3 a) {
     lanef len2 = dot3_lanes(a, a);
     lanef inv = 1.0f / sqrt_lanes(len2);
     lanei ok = len2 > 0.0f;
@@ -484,7 +504,7 @@ inline Lanes3 unit3_lanes(Lanes3 a) {
 
 #define LERP2D_LANES(c) ((a.c * (1.0f - fx) + b.c * fx) * (1.0f - fy) + (d.c * (1.0f - fx) + e.c * fx) * fy)
 #define DEFINE_SAMPLE_BILINEAR_LANES(NAME, T)                                                        \
-    inline Lanes4 NAME(__global const T *tex, int W, int H, lanef u, lanef v) {                      \
+    ALWAYS_INLINE Lanes4 NAME(__global const T *tex, int W, int H, lanef u, lanef v) {                    \
         TEXEL_POSITION_LANES(u, v, W, H, x, y)                                                       \
         lanef x0f = FLOOR_LANES(x), y0f = FLOOR_LANES(y);                                            \
         lanef fx = x - x0f, fy = y - y0f;                                                            \
@@ -514,12 +534,12 @@ inline Lanes3 unit3_lanes(Lanes3 a) {
 DEFINE_SAMPLE_BILINEAR_LANES(sample_bilinear_lanes, float)
 DEFINE_SAMPLE_BILINEAR_LANES(sample_bilinear2_lanes, float2)
 
-inline lanef shade_value_lanes(lanef ndotl, float albedo, float ambient, float intensity) {
+ALWAYS_INLINE lanef shade_value_lanes(lanef ndotl, float albedo, float ambient, float intensity) {
     return SHADE_VALUE(ndotl, albedo, ambient, intensity);
 }
 
 /* put_pixel for the run's pixels in the image */
-inline void run_store(__global float *out, const Run *run, lanef value, float weight) {
+ALWAYS_INLINE void run_store(__global float *out, const Run *run, lanef value, float weight) {
 #if LANES == 1
     put_pixel(out, run->i0, value, weight);
 #else

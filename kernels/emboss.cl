@@ -30,7 +30,7 @@
 
 /* A corner's shift as seen from `side`: zero where the light is below the visible side of
  * the surface at that vertex (L_z <= 0 seen from the front, >= 0 from the back). */
-inline Attr2 visible_shift(Attr4 s, Attr1 side) {
+ALWAYS_INLINE Attr2 visible_shift(Attr4 s, Attr1 side) {
     Attr2 r = {s.z * side > 0.0f ? s.x : 0.0f, s.z * side > 0.0f ? s.y : 0.0f};
     return r;
 }
@@ -44,13 +44,13 @@ inline Attr2 visible_shift(Attr4 s, Attr1 side) {
  * (u, v): the interpolated texture coordinates. */
 
 /* pass 1: side F(s, t) / eps, with weight = scale / eps */
-inline lanef pass_height(RunHit hit, lanef u, lanef v, __global const float *hmap, int hw, int hh, float weight) {
+ALWAYS_INLINE lanef pass_height(RunHit hit, lanef u, lanef v, __global const float *hmap, int hw, int hh, float weight) {
     return hit.side * weight * sample_bilinear_lanes(hmap, hw, hh, u, v).x;
 }
 
 /* pass 2: the height at the shifted coordinates, the per-vertex shifts interpolated
  * like texture coordinates; weight = -scale / eps */
-inline lanef pass_shifted(RunHit hit, lanef u, lanef v, const Attr4 *shift, __global const float *hmap, int hw, int hh,
+ALWAYS_INLINE lanef pass_shifted(RunHit hit, lanef u, lanef v, const Attr4 *shift, __global const float *hmap, int hw, int hh,
                           float weight) {
     Attr2 d0 = visible_shift(shift[0], hit.side), d1 = visible_shift(shift[1], hit.side),
           d2 = visible_shift(shift[2], hit.side);
@@ -59,17 +59,17 @@ inline lanef pass_shifted(RunHit hit, lanef u, lanef v, const Attr4 *shift, __gl
 }
 
 /* pass 3: Gouraud diffuse, per-vertex L_z = N.L interpolated */
-inline lanef pass_diffuse(RunHit hit, const Attr4 *shift) {
+ALWAYS_INLINE lanef pass_diffuse(RunHit hit, const Attr4 *shift) {
     return hit.side * interp_lanes(shift[0].z, shift[1].z, shift[2].z, hit.b);
 }
 
 /* pass 4: 1 / |N'| from its derived texture (normalmap.cl, derive_inverse_length) */
-inline lanef pass_normalize(lanef u, lanef v, __global const float *inverse_length, int hw, int hh) {
+ALWAYS_INLINE lanef pass_normalize(lanef u, lanef v, __global const float *inverse_length, int hw, int hh) {
     return sample_bilinear_lanes(inverse_length, hw, hh, u, v).x;
 }
 
 /* The visit's corners' (ds, dt, L_z) from shift_coords, fetched once for passes 2 and 3 */
-inline void corner_shifts(RunHit hit, __global const float4 *shifts, Attr4 *shift) {
+ALWAYS_INLINE void corner_shifts(RunHit hit, __global const float4 *shifts, Attr4 *shift) {
     for (int c = 0; c < 3; ++c) shift[c] = CORNER4(shifts, &hit, c);
 }
 
@@ -78,7 +78,7 @@ inline void corner_shifts(RunHit hit, __global const float4 *shifts, Attr4 *shif
  * them with -DLANES=1), each into the accumulation buffer. */
 
 /* The work-item's pixel and the triangle visible there; false outside the image or on the background. */
-inline bool pixel_hit(__global const ulong *vis, __global const float4 *local_edges, __global const int4 *faces,
+ALWAYS_INLINE bool pixel_hit(__global const ulong *vis, __global const float4 *local_edges, __global const int4 *faces,
                       int width, int height, float ox, float oy, Run *run, RunHit *hit) {
     return run_at(vis, width, height, run) && run_next(run, local_edges, faces, ox, oy, hit);
 }

@@ -22,7 +22,7 @@ inline Lanes3 geometric_normal_lanes(__global const float4 *pos, const RunHit *h
 
 /* Interpolated unit shading normal N^ in the visit's lanes; where the three vertex
  * normals cancel, the triangle's geometric normal (computed only then). */
-inline Lanes3 shading_normal_lanes(const RunHit *hit, __global const float4 *normals, __global const float4 *pos) {
+ALWAYS_INLINE Lanes3 shading_normal_lanes(const RunHit *hit, __global const float4 *normals, __global const float4 *pos) {
     Lanes3 n = INTERP3_CORNERS(normals, hit);
     lanef len2 = dot3_lanes(n, n);
     lanef inv = 1.0f / sqrt_lanes(len2);
