@@ -130,7 +130,7 @@ inline void put_pixel(__global float *out, int i, float value, float weight) {
  * they are pixel-sized, most runs hold several triangles, each costing a whole
  * vector's work. There the host builds the same source with -DGATHER: a run's lanes are
  * shaded in one visit, each lane loading its own triangle's and vertices' data (more
- * loads in flight, the arithmetic still 8-wide); pipeline.shading_lanes picks one of the
+ * loads in flight, the arithmetic still 8-wide); pipeline.shading_build picks one of the
  * two per frame. With -DLANES=1 a work-item takes one pixel in plain floats (emboss's
  * separate glAccum-style passes; the reference the tests compare the others with).
  * Each lane computes the same floats in the same order as one pixel does with
@@ -145,7 +145,6 @@ inline void put_pixel(__global float *out, int i, float value, float weight) {
 typedef float8 lanef;
 typedef int8 lanei;
 typedef uint8 laneu;
-#define LANE_INDEX (int8)(0, 1, 2, 3, 4, 5, 6, 7)
 #define LANE_BITS (int8)(1, 2, 4, 8, 16, 32, 64, 128)
 #define LANES_OR(b) ((b).s0 | (b).s1 | (b).s2 | (b).s3 | (b).s4 | (b).s5 | (b).s6 | (b).s7)
 /* lanes of type T (lanef, laneu) whose lane k is a[k] FIELD (an array of scalars, or of
@@ -160,7 +159,6 @@ typedef uint8 laneu;
 typedef float lanef;
 typedef int lanei;
 typedef uint laneu;
-#define LANE_INDEX 0
 #define LANE_BITS 1
 #define LANES_OR(b) (b)
 #define FROM_ARRAY(T, a, FIELD) ((T)(a[0] FIELD))
@@ -343,7 +341,7 @@ DEFINE_FETCH(fetch2, float2, Attr2)
  * -DGATHER all the run's covered lanes at once, each with its own triangle. Gathering pays
  * where triangles are pixel-sized: a run then holds several, and a visit for each would
  * cost a whole vector's work per triangle (the host picks the build:
- * pipeline.shading_lanes). */
+ * pipeline.shading_build). */
 typedef struct {
     lanei lanes; /* the run's pixels this visit shades: nonzero in those lanes */
     Bary b;      /* perspective-correct barycentrics there (run_next); 0 elsewhere */
