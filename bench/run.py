@@ -384,9 +384,10 @@ def run(cfg: Config, gl: GLWorker | None, progress) -> tuple[list, list]:
                         continue
                     try:
                         warm_until = time.perf_counter() + cfg.warm_ms / 1e3
-                        render(kind, scene.with_(to_light=L), series)  # untimed: this row's caches (below)
-                        while time.perf_counter() < warm_until:
+                        while True:  # untimed, at least one: this row's caches and the cores (below)
                             render(kind, scene.with_(to_light=L), series)
+                            if time.perf_counter() >= warm_until:
+                                break
                         ms, img, rep = render(kind, scene.with_(to_light=L), series)
                     except Exception as exc:
                         series.fail(exc)

@@ -104,6 +104,16 @@ def test_quick_run_pairs_the_methods_frame_by_frame(quick_run):
     assert "| scene | res | normalmap / blinn | normalmap / emboss 1 | blinn / emboss 1 |" in stdout
 
 
+class QuietProgress:
+    """The progress bar bench/run.py's ``run`` reports to, silent."""
+
+    def set_description(self, text):
+        pass
+
+    def update(self, n):
+        pass
+
+
 def bench_module(name: str):
     """A module of bench/ (run, floors, numpy_baseline), imported from there."""
     sys.path.insert(0, BENCH)
@@ -142,16 +152,9 @@ def test_each_timed_frame_follows_an_untimed_frame_of_its_row(bench_run, monkeyp
 
         monkeypatch.setattr(owner, "render", render)
 
-    class Quiet:
-        def set_description(self, text):
-            pass
-
-        def update(self, n):
-            pass
-
     cfg = bench_run.Config(scenes=["plane"], resolutions=[32], frames=3, error_frames=2, numpy_resolutions=[32],
                            numpy_scenes=["plane"], numpy_frames=1, gl_resolutions=[], gl_frames=0, warm_ms=0.0)
-    rows, _ = bench_run.run(cfg, None, Quiet())
+    rows, _ = bench_run.run(cfg, None, QuietProgress())
     n_ours = len(bench_run.METHODS)
     n_numpy = sum(m in bench_run.numpy_baseline.METHODS for m, _ in bench_run.METHODS)  # blinn, emboss x 5
     assert all(r["frames"] == (3 if r["renderer"] == "clbump" else 1) for r in rows)
@@ -181,16 +184,9 @@ def test_untimed_frames_last_the_warm_time(bench_run, monkeypatch):
 
     monkeypatch.setattr(clbump.Renderer, "render", render)
 
-    class Quiet:
-        def set_description(self, text):
-            pass
-
-        def update(self, n):
-            pass
-
     cfg = bench_run.Config(scenes=["plane"], resolutions=[32], frames=2, error_frames=1, numpy_resolutions=[],
                            numpy_scenes=[], numpy_frames=0, gl_resolutions=[], gl_frames=0, warm_ms=20.0)
-    rows, _ = bench_run.run(cfg, None, Quiet())
+    rows, _ = bench_run.run(cfg, None, QuietProgress())
     assert all(r["frames"] == 2 for r in rows)
     frames = calls[len(bench_run.METHODS):]  # after the warm-up frame of each row
     groups = []  # runs of consecutive frames of one row and light: untimed ones, then the timed one
