@@ -171,6 +171,7 @@ class Frame:
         self.n_faces = n_faces
         # the shading kernels' build (a key of SHADING_BUILDS): forced, or by pixels per triangle
         self.shading_build = lanes or shading_build(width, height, n_faces)
+        self.shading_defines = shading_defines(self.shading_build, n_faces)
 
     def grow_bins(self, rt: Runtime, capacity: int):
         """(Re)allocate the triangle bins for ``capacity`` (triangle, tile) pairs."""
@@ -290,8 +291,8 @@ RUN_SHAPES = {1: (1, 1), 8: (4, 2)}
 
 def launch_shading(rt, frame: Frame, source: str, entry: str, defines: dict, *args):
     """Enqueue the image-space kernel ``entry`` of ``source``, built for this frame's
-    shading build (``Frame.shading_build``, SHADING_BUILDS), over the image's runs."""
-    build = SHADING_BUILDS[frame.shading_build]
+    shading build (``Frame.shading_defines``), over the image's runs."""
+    build = frame.shading_defines
     k = rt.kernel(source, entry, dict(defines, **build))
     return rt.launch_runs(k, *RUN_SHAPES[build["LANES"]], frame.width, frame.height, *args)
 
@@ -314,6 +315,25 @@ def shading_build(width: int, height: int, n_faces: int):
     and mesh: "gather" where the image has at most GATHER_MAX_PIXELS_PER_TRIANGLE pixels
     per triangle, else 8."""
     return "gather" if width * height <= GATHER_MAX_PIXELS_PER_TRIANGLE * n_faces else 8
+
+
+# From how many triangles the gathered build prefetches the next run's triangle data
+# (-DPREFETCH_NEXT, clbump.h prefetch_next_triangles). Gathered shading, the old kernels
+# against the prefetching ones frame by frame (the eighth session; bench/RESULTS.md,
+# optimisation log): tori of 16,384 triangles (1.5 MB of per-triangle data) 0.97-1.02 at
+# 1 and 4 pixels per triangle, of 65,536 0.79-0.98, of 262,144 0.72-0.89, of 1,048,576
+# 0.71-0.84; the 4,096-triangle bench meshes at 128 x 128: blinn 1.02-1.15, the others
+# 0.98-1.03 (their data is in the cache; the prefetches only cost instructions).
+PREFETCH_MIN_TRIANGLES = 32768
+
+
+def shading_defines(build, n_faces: int) -> dict:
+    """The -D options of a shading build (a key of SHADING_BUILDS) for a mesh of
+    ``n_faces`` triangles: the build's, and PREFETCH_NEXT where it gathers on a large mesh."""
+    defines = dict(SHADING_BUILDS[build])
+    if defines.get("GATHER") and n_faces >= PREFETCH_MIN_TRIANGLES:
+        defines["PREFETCH_NEXT"] = True
+    return defines
 
 
 TEX_PAD = 3  # border texels on every side of a device texture (clbump.h)

@@ -55,6 +55,13 @@
 #define RUN_NEXT_INLINE ALWAYS_INLINE
 #endif
 
+/* A hint to fetch the cache line at p (read, keep in all levels); none for the checker. */
+#if defined(CHECKER) || !defined(PREFETCH_NEXT)
+#define PREFETCH(p)
+#else
+#define PREFETCH(p) __builtin_prefetch((p), 0, 3)
+#endif
+
 #define MINF(a, b) ((a) < (b) ? (a) : (b))
 #define MAXF(a, b) ((a) > (b) ? (a) : (b))
 #define CLAMPF(x, lo, hi) MINF(MAXF((x), (lo)), (hi))
@@ -209,6 +216,10 @@ typedef struct {
     int inside;    /* bit k: pixel k lies in the image */
     laneu tri_lanes; /* each pixel's triangle, in lanes */
     int todo;        /* bit k: pixel k is covered and its triangle not yet shaded */
+#if defined(GATHER) && defined(PREFETCH_NEXT)
+    int has_next;    /* whether next_tri holds the next run's triangles (prefetch_next_triangles) */
+    laneu next_tri;  /* the triangles of the next run in the row, triangle 0 where it is background */
+#endif
 } Run;
 
 /* The index of the run's pixel k */
@@ -234,8 +245,21 @@ ALWAYS_INLINE bool run_at(__global const ulong *vis, int width, int height, Run 
         run->inside = (1 << RUN) - 1;
         run->tri_lanes = TO_UINT8(keys); /* the key's low half: the triangle */
         run->todo = MASK_BITS(TO_INT8(keys != (ulong8)(NO_TRIANGLE)));
+#if defined(GATHER) && defined(PREFETCH_NEXT)
+        run->has_next = c0 + 2 * RUN_COLS <= width; /* the next run, whole, for prefetch_next_triangles */
+        if (run->has_next) {
+            LOAD_UNALIGNED4(top, vis + run->i0 + RUN_COLS);
+            LOAD_UNALIGNED4(bottom, vis + run->i0 + RUN_COLS + width);
+            keys = (ulong8)(top, bottom);
+            /* triangle 0 (it exists when any pixel is covered) for the background: an address in the arrays */
+            run->next_tri = TO_INT8(keys != (ulong8)(NO_TRIANGLE)) ? TO_UINT8(keys) : (laneu)(0);
+        }
+#endif
         return true;
     }
+#endif
+#if defined(GATHER) && defined(PREFETCH_NEXT)
+    run->has_next = 0;
 #endif
     uint tri[RUN];
     run->inside = 0;
@@ -366,6 +390,30 @@ ALWAYS_INLINE void visit_barycentrics(const Run *run, RunHit *hit, Attr4 e0, Att
     hit->side = e2.w; /* the facing, kept with the local edges by setup */
 }
 
+/* Prefetch, for the next run in the row, its triangles' entries of a per-triangle array of
+ * `stride` float4s each (the first and last float4: both cache lines of one that straddles
+ * two). Only in the gathered build of a large mesh (-DGATHER -DPREFETCH_NEXT, which the host
+ * gives from pipeline.PREFETCH_MIN_TRIANGLES); elsewhere nothing. Gathered, every lane reads
+ * its own triangle's data, and on a large mesh that misses the cache: on the 1M-triangle
+ * torus at 1024 x 1024 each pixel has another triangle, ~100 MB of their data in all. The
+ * next run is the group's next work-item (PoCL runs a group's items in order along x),
+ * which starts some hundreds of nanoseconds later, time for the lines to arrive. There the
+ * faces' and local edges' prefetch took the gathered shading to 0.71-0.80 of its time,
+ * blinn's P_u, P_v besides to 0.71; prefetching the vertices' data (in first-use order,
+ * pipeline.first_use_order) gained nothing. On a 4,096-triangle mesh, whose data is in the
+ * cache anyway, the prefetches made blinn up to 1.15x slower (bench/RESULTS.md,
+ * optimisation log). */
+ALWAYS_INLINE void prefetch_next_triangles(const Run *run, __global const float4 *a, int stride) {
+#if defined(GATHER) && defined(PREFETCH_NEXT)
+    if (!run->has_next) return;
+    uint t[RUN] = TO_ARRAY(run->next_tri);
+    for (int k = 0; k < RUN; ++k) {
+        PREFETCH(a + stride * t[k]);
+        if (stride > 1) PREFETCH(a + stride * t[k] + stride - 1);
+    }
+#endif
+}
+
 /* The next visit of the run; false when every covered pixel is shaded. */
 RUN_NEXT_INLINE bool run_next(Run *run, __global const float4 *local_edges, __global const int4 *faces, float ox, float oy,
                      RunHit *hit) {
@@ -376,6 +424,8 @@ RUN_NEXT_INLINE bool run_next(Run *run, __global const float4 *local_edges, __gl
     /* a real triangle in every lane, for safe loads: the background's lanes take the first one's */
     hit->t = as_int8(hit->lanes ? run->tri_lanes : (laneu)(tri[NEXT_BIT(run->todo)]));
     run->todo = 0;
+    prefetch_next_triangles(run, (__global const float4 *)faces, 1);
+    prefetch_next_triangles(run, local_edges, 3);
     Lanes4 f = fetch4((__global const float4 *)faces, hit->t); /* the int4 faces' bits */
     hit->v[0] = as_int8(f.x), hit->v[1] = as_int8(f.y), hit->v[2] = as_int8(f.z);
     hit->bump = as_int8(f.w) == 0;

@@ -3,7 +3,8 @@
  * Options: -DHAS_BUMP (a height map; without it plain Lambert of N^),
  * -DLIGHT_POINT (else directional), -DWRAP_CLAMP (else repeat),
  * -DOUT_ACCUM (supersampling: add value / k^2 into an accumulation buffer),
- * -DLANES=8 or 1 (pixels per work-item, clbump.h "runs"; -DGATHER with 8).
+ * -DLANES=8 or 1 (pixels per work-item, clbump.h "runs"; -DGATHER with 8, and
+ * -DPREFETCH_NEXT with that).
  */
 #include "clbump.h"
 
@@ -49,6 +50,10 @@ __kernel void shade_blinn(__global const ulong *vis, __global const float4 *loca
     lanef value = background;
     RunHit hit;
     while (run_next(&run, local_edges, faces, ox, oy, &hit)) {
+#ifdef HAS_BUMP
+        prefetch_next_triangles(&run, tri_pu, 1); /* (-DPREFETCH_NEXT only) */
+        prefetch_next_triangles(&run, tri_pv, 1);
+#endif
         Lanes3 N = shading_normal_lanes(&hit, normals, pos);
         Lanes3 n = N;
 #ifdef HAS_BUMP

@@ -61,6 +61,41 @@ def test_runs_with_many_triangles_give_the_same_bits(renderer):
         assert wide.tobytes() == narrow.tobytes() == gathered.tobytes(), method
 
 
+def test_prefetching_gives_the_same_bits(renderer, monkeypatch):
+    """The gathered build of a large mesh prefetches the next run's triangle data
+    (-DPREFETCH_NEXT): here forced on a small one, whose runs' next runs hold background,
+    several triangles, or lie past the image's right edge (95 is not a multiple of 4)."""
+    mesh = shapes.subdivide(shapes.torus(segments=64, rings=32), 1)
+    scene = make_scene("torus.obj", "bricks.png", size=(95, 64), camera={"eye": [0.0, 3.0, 3.0]})
+    least = pipeline.PREFETCH_MIN_TRIANGLES
+    assert mesh.n_faces < least  # so it takes the forcing
+    ids = renderer.triangle_ids(scene, mesh=mesh)
+    assert 0.15 < (ids >= 0).mean() < 0.9 and len(np.unique(ids)) > 1000
+    built = []
+    kernel = renderer.rt.kernel
+    monkeypatch.setattr(renderer.rt, "kernel", lambda name, entry, defines=None: (
+        built.append(dict(defines or {})), kernel(name, entry, defines))[1])
+    for method in ("blinn", "emboss", "normalmap"):
+        s = scene.with_(method=method)
+        plain, _ = clbump.Renderer(renderer.rt, lanes="gather").render(s, mesh=mesh)
+        assert not any(d.get("PREFETCH_NEXT") for d in built)
+        monkeypatch.setattr(pipeline, "PREFETCH_MIN_TRIANGLES", mesh.n_faces)
+        prefetching, _ = clbump.Renderer(renderer.rt, lanes="gather").render(s, mesh=mesh)
+        assert any(d.get("PREFETCH_NEXT") and d.get("GATHER") for d in built), method
+        monkeypatch.setattr(pipeline, "PREFETCH_MIN_TRIANGLES", least)
+        built.clear()
+        assert np.isfinite(plain).all() and plain.max() > 0.5
+        assert prefetching.tobytes() == plain.tobytes(), method
+
+
+def test_only_the_gathered_build_of_a_large_mesh_prefetches():
+    n = pipeline.PREFETCH_MIN_TRIANGLES
+    assert pipeline.shading_defines("gather", n) == {"LANES": 8, "GATHER": True, "PREFETCH_NEXT": True}
+    assert pipeline.shading_defines("gather", n - 1) == {"LANES": 8, "GATHER": True}
+    assert pipeline.shading_defines(8, 1 << 20) == {"LANES": 8}
+    assert pipeline.shading_defines(1, 1 << 20) == {"LANES": 1}
+
+
 def test_lanes_are_chosen_by_pixels_per_triangle(renderer, monkeypatch):
     g = pipeline.GATHER_MAX_PIXELS_PER_TRIANGLE
     assert pipeline.shading_build(1024, 1024, 1024) == 8

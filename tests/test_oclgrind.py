@@ -89,10 +89,12 @@ def _scenes() -> dict:
     # each row pair, and the runs of the last row, are short and must read and write only
     # their own pixels. All three shading
     # builds ("lanes=8" at the end of a name makes the child force that build; the small
-    # scenes above mostly get "gather" or one lane, having few pixels per triangle).
+    # scenes above mostly get "gather" or one lane, having few pixels per triangle), and the
+    # gathered build that prefetches the next run's triangles, forced on this small mesh
+    # ("lanes=prefetch": it reads the next run's visibility keys).
     for method in ("blinn", "emboss", "normalmap"):
         for wrap in ("repeat", "clamp"):
-            for lanes in (1, 8, "gather"):
+            for lanes in (1, 8, "gather", "prefetch"):
                 scenes[f"odd size 21x13 {method} {wrap} lanes={lanes}"] = (MATRIX_MESH, "heights", {
                     "render": {"method": method, "normalize": method == "emboss"}, "bump": {"wrap": wrap},
                     "camera": {"eye": [0.5, 1.0, 3.0]}}, (21, 13))
@@ -124,11 +126,12 @@ def child() -> int:
     """Render every scene on the device PYOPENCL_CTX names; markers on stderr."""
     sys.path.insert(0, HERE)
     import clbump
-    from clbump import heightmaps
+    from clbump import heightmaps, pipeline
     from conftest import make_scene
 
     renderer = clbump.Renderer()
     renderers = {lanes: clbump.Renderer(renderer.rt, lanes=lanes) for lanes in (1, 8, "gather")}
+    renderers["prefetch"] = clbump.Renderer(renderer.rt, lanes="gather")  # its frames made with no least size
     print(f"device: {renderer.rt.describe()}", flush=True)
     if not renderer.rt.checker:
         print("not running on Oclgrind", file=sys.stderr, flush=True)
@@ -144,7 +147,13 @@ def child() -> int:
         scene = make_scene("plane.obj", "dimples.png" if h else None, size=size, **tables)
         t0 = time.perf_counter()
         r = next((rr for lanes, rr in renderers.items() if name.endswith(f"lanes={lanes}")), renderer)
-        img, report = r.render(scene, mesh=mesh, height_map=heights if h else None)
+        least = pipeline.PREFETCH_MIN_TRIANGLES
+        if r is renderers["prefetch"]:
+            pipeline.PREFETCH_MIN_TRIANGLES = 0
+        try:
+            img, report = r.render(scene, mesh=mesh, height_map=heights if h else None)
+        finally:
+            pipeline.PREFETCH_MIN_TRIANGLES = least
         ok = bool(np.all(np.isfinite(img)) and img.min() >= 0.0 and img.max() <= 1.0)
         print(f"{'ok' if ok else 'BAD'} {name}: {time.perf_counter() - t0:.2f} s, "
               f"drawn {report.drawn} clipped {report.clipped} culled {report.culled}", flush=True)
