@@ -298,16 +298,17 @@ def launch_shading(rt, frame: Frame, source: str, entry: str, defines: dict, *ar
 
 
 # Where "gather" stops paying, in image pixels per triangle, for all three methods.
-# Measured with pinned workers (30c64dc) and forced inlining, the builds alternating frame
-# by frame, device time (the seventh session; bench/RESULTS.md, optimisation log), gather's
-# time over the 4 x 2 lanes': at 2 pixels per triangle (the sphere and the torus at 90 x 90)
-# 0.82-1.00; at 4, 0.84-0.92 on the 1M torus at 2048 but 0.95-1.23 on the small meshes at
-# 128 x 128 (the bench's 1M torus decides: it is what gathering is for); at 8 (181 x 181)
-# 1.19-1.33, and more from there up. One pixel per work-item was the fastest in 1 of the 18
-# small-mesh rows (the sphere's normalmap at 90 x 90: a 0.06 ms frame) and is not chosen
-# (earlier sessions chose it for emboss from 16 to 48 pixels per triangle, with 8 x 1 runs,
-# unpinned workers and no forced inlining).
-GATHER_MAX_PIXELS_PER_TRIANGLE = 4
+# Measured with the gathered loads unrolled and run_next inlined (the eighth session;
+# bench/RESULTS.md, optimisation log), the builds alternating frame by frame, device time,
+# gather's time over the 4 x 2 lanes': at 4 pixels per triangle (the sphere and the torus
+# at 128 x 128) 0.60-0.75; at 8 (at 181, and the 1M torus at 2896) 0.60-0.80; at 16 (the
+# sphere and the torus at 256, the cylinder at 128, the 1M torus at 4096) 0.78-0.91; at 32
+# 0.88-1.04; at 64 (the sphere and the torus at 512, the cylinder at 256) 0.99-1.13; the
+# plane's two triangles 1.41-1.61 at 128-256. So up to 16. (The seventh
+# session, with those loads left rolled, measured gather slower from 8 up, and chose 4.)
+# One pixel per work-item is not chosen: it was at most 3 % ahead of both anywhere in the
+# seventh session's sweep, before gathering got cheaper.
+GATHER_MAX_PIXELS_PER_TRIANGLE = 16
 
 
 def shading_build(width: int, height: int, n_faces: int):

@@ -41,18 +41,14 @@
  * float8 structs passed through memory and their unused lanes computed: at 256 x 256 on
  * the torus, perf counted 38 % of the emboss process's samples inside
  * sample_bilinear_lanes, 23 % of blinn's inside sample_bilinear2_lanes, and 32 % of the
- * 1M torus's gathered blinn inside run_next (optimisation log). Except run_next with
- * -DGATHER: inlined, it made the 1M torus's blinn 1.14x slower. Not in the checker build:
- * Oclgrind cannot run the noalias intrinsics forced inlining leaves. */
+ * 1M torus's gathered blinn inside run_next (optimisation log). With -DGATHER, run_next
+ * inlined was 1.14x slower while the gathered loads' loop stayed rolled (UNROLL, below);
+ * with it unrolled, inlining took the gathered shading to 0.82-0.95 of its time. Not in the
+ * checker build: Oclgrind cannot run the noalias intrinsics forced inlining leaves. */
 #ifdef CHECKER
 #define ALWAYS_INLINE inline
 #else
 #define ALWAYS_INLINE inline __attribute__((always_inline))
-#endif
-#ifdef GATHER
-#define RUN_NEXT_INLINE inline
-#else
-#define RUN_NEXT_INLINE ALWAYS_INLINE
 #endif
 
 /* A hint to fetch the cache line at p (read, keep in all levels); none for the checker. */
@@ -61,6 +57,13 @@
 #else
 #define PREFETCH(p) __builtin_prefetch((p), 0, 3)
 #endif
+
+/* A loop of a constant count written out. PoCL's compiler left some loops of 8 loads, one
+ * per lane, rolled, their values going through the stack: unrolled, the gathered build's
+ * (DEFINE_FETCH) took the gathered shading to 0.69-0.86 of its time, setup's to 0.79-0.81,
+ * rasterize_small's to 0.93 (bench/RESULTS.md, optimisation log). Not the texture taps'
+ * loop: unrolled, it made the 8-lane emboss 1.09-1.16x slower. */
+#define UNROLL _Pragma("unroll")
 
 #define MINF(a, b) ((a) < (b) ? (a) : (b))
 #define MAXF(a, b) ((a) > (b) ? (a) : (b))
@@ -351,7 +354,7 @@ typedef int AttrI;
     ALWAYS_INLINE ATTR NAME(__global const T *a, AttrI idx) {     \
         int at[RUN] = TO_ARRAY(idx);                              \
         T t[RUN];                                                 \
-        for (int k = 0; k < RUN; ++k) t[k] = a[at[k]];            \
+        UNROLL for (int k = 0; k < RUN; ++k) t[k] = a[at[k]];     \
         return lanes_of_##T(t);                                   \
     }
 #else
@@ -415,7 +418,7 @@ ALWAYS_INLINE void prefetch_next_triangles(const Run *run, __global const float4
 }
 
 /* The next visit of the run; false when every covered pixel is shaded. */
-RUN_NEXT_INLINE bool run_next(Run *run, __global const float4 *local_edges, __global const int4 *faces, float ox, float oy,
+ALWAYS_INLINE bool run_next(Run *run, __global const float4 *local_edges, __global const int4 *faces, float ox, float oy,
                      RunHit *hit) {
     if (!run->todo) return false;
 #ifdef GATHER /* every covered lane at once, each loading its own triangle */

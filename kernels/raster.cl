@@ -148,6 +148,7 @@ __kernel void setup_triangles(__global const int4 *faces, __global const float4 
     if (t0 >= nf) return;
     int n = nf - t0 < 8 ? nf - t0 : 8;
     float4 c0[8], c1[8], c2[8];
+    UNROLL /* (left rolled, setup took 1.23-1.27x as long) */
     for (int k = 0; k < 8; ++k) {
         int4 f = faces[k < n ? t0 + k : t0];
         c0[k] = pos[f.x], c1[k] = pos[f.y], c2[k] = pos[f.z];
@@ -315,6 +316,7 @@ __kernel void rasterize_small(__global const float4 *edges, __global const float
     float4 a[8], b[8], c[8], q[8];
     float qx[8], qy[8];
     int col0[8], row0[8], cols[8], area[8];
+    UNROLL /* (left rolled: 1.07x as long) */
     for (int k = 0; k < 8; ++k) {
         int t = t0 + k < nf ? t0 + k : t0; /* past the end: a valid triangle, with no samples */
         float4 box = bbox[t];
