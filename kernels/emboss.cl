@@ -70,7 +70,7 @@ ALWAYS_INLINE lanef pass_normalize(lanef u, lanef v, __global const float *inver
 
 /* The visit's corners' (ds, dt, L_z) from shift_coords, fetched once for passes 2 and 3 */
 ALWAYS_INLINE void corner_shifts(RunHit hit, __global const float4 *shifts, Attr4 *shift) {
-    for (int c = 0; c < 3; ++c) shift[c] = CORNER4(shifts, &hit, c);
+    UNROLL for (int c = 0; c < 3; ++c) shift[c] = CORNER4(shifts, &hit, c);
 }
 
 #if LANES == 1
