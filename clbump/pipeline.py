@@ -219,13 +219,21 @@ def triangle_items(dm: DeviceMesh) -> int:
     return -(-dm.n_faces // TRIANGLES_PER_ITEM)
 
 
+# From how many triangles setup's stores bypass the caches (-DSTREAM_STORES, raster.cl
+# STORE_LANES): its 128 B per triangle no longer fit them. Full frames, the stores against
+# streaming ones frame by frame (the eighth session; bench/RESULTS.md, optimisation log):
+# setup 1.25x as long with them on a torus of 16,384 triangles, 0.87-0.90 on tori of 65,536
+# to 1,048,576.
+STREAM_STORES_MIN_TRIANGLES = 65536
+
+
 def setup(rt: Runtime, dm: DeviceMesh, camera, frame: Frame, ev: Events):
     """Stages 1-2: corners to homogeneous pixel coordinates, then per triangle edge
     functions, depth plane, bounding box, facing, drawn/clipped/culled counts, and the
     first binning step (counting the tiles each large triangle may touch)."""
     M = pixel_projection(camera, dm.centre).astype(np.float32)
     rt.cl.enqueue_copy(rt.queue, frame.counts, ZEROS4)  # not fill_buffer: PoCL compiles a kernel for it
-    k = rt.kernel("raster.cl", "setup_triangles")
+    k = rt.kernel("raster.cl", "setup_triangles", {"STREAM_STORES": dm.n_faces >= STREAM_STORES_MIN_TRIANGLES})
     ev.add("setup", rt.launch(k, triangle_items(dm), dm.faces, dm.pos, M[0], M[1], M[2], np.int32(dm.n_faces),
                               np.float32(near_plane(dm)), np.int32(frame.width), np.int32(frame.height),
                               np.int32(frame.tiles_x), frame.edges, frame.local_edges, frame.depth_planes,

@@ -128,3 +128,28 @@ def test_lanes_are_chosen_by_pixels_per_triangle(renderer, monkeypatch):
         clbump.Renderer(renderer.rt, lanes=4)
     with pytest.raises(ValueError, match="lanes"):
         clbump.Renderer(renderer.rt, lanes="8")
+
+
+def test_streaming_setup_stores_give_the_same_bits(renderer, monkeypatch):
+    """Setup's non-temporal stores for large meshes (-DSTREAM_STORES), forced on a small
+    one whose triangle count is not a multiple of setup's 8 per work-item: the same
+    visibility and images, built only from STREAM_STORES_MIN_TRIANGLES triangles."""
+    mesh = shapes.subdivide(shapes.torus(segments=16, rings=7), 1)  # 896 triangles: 112 groups of 8
+    mesh = clbump.Mesh(mesh.positions, mesh.normals, mesh.uvs, mesh.faces[:-3])  # and a partial group
+    assert mesh.n_faces % 8 == 5 and mesh.n_faces < pipeline.STREAM_STORES_MIN_TRIANGLES
+    scene = make_scene("torus.obj", "bricks.png", size=(64, 48), method="blinn", camera={"eye": [0.0, 3.0, 3.0]})
+    built = []
+    kernel = renderer.rt.kernel
+    monkeypatch.setattr(renderer.rt, "kernel", lambda name, entry, defines=None: (
+        built.append((entry, dict(defines or {}))), kernel(name, entry, defines))[1])
+    plain_ids = clbump.Renderer(renderer.rt).triangle_ids(scene, mesh=mesh)
+    plain, _ = clbump.Renderer(renderer.rt, reuse_visibility=False).render(scene, mesh=mesh)
+    assert [d.get("STREAM_STORES") for e, d in built if e == "setup_triangles"] == [False, False]
+    monkeypatch.setattr(pipeline, "STREAM_STORES_MIN_TRIANGLES", mesh.n_faces)
+    built.clear()
+    ids = clbump.Renderer(renderer.rt).triangle_ids(scene, mesh=mesh)
+    streamed, _ = clbump.Renderer(renderer.rt, reuse_visibility=False).render(scene, mesh=mesh)
+    assert [d.get("STREAM_STORES") for e, d in built if e == "setup_triangles"] == [True, True]
+    assert 0.2 < (ids >= 0).mean() and len(np.unique(ids)) > 200
+    assert np.array_equal(ids, plain_ids)
+    assert streamed.tobytes() == plain.tobytes()

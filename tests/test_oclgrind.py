@@ -90,11 +90,12 @@ def _scenes() -> dict:
     # their own pixels. All three shading
     # builds ("lanes=8" at the end of a name makes the child force that build; the small
     # scenes above mostly get "gather" or one lane, having few pixels per triangle), and the
-    # gathered build that prefetches the next run's triangles, forced on this small mesh
-    # ("lanes=prefetch": it reads the next run's visibility keys).
+    # builds of large meshes forced on this small one ("lanes=large": the gathered shading
+    # that prefetches the next run's triangles, reading its visibility keys, and setup's
+    # streaming stores).
     for method in ("blinn", "emboss", "normalmap"):
         for wrap in ("repeat", "clamp"):
-            for lanes in (1, 8, "gather", "prefetch"):
+            for lanes in (1, 8, "gather", "large"):
                 scenes[f"odd size 21x13 {method} {wrap} lanes={lanes}"] = (MATRIX_MESH, "heights", {
                     "render": {"method": method, "normalize": method == "emboss"}, "bump": {"wrap": wrap},
                     "camera": {"eye": [0.5, 1.0, 3.0]}}, (21, 13))
@@ -131,7 +132,7 @@ def child() -> int:
 
     renderer = clbump.Renderer()
     renderers = {lanes: clbump.Renderer(renderer.rt, lanes=lanes) for lanes in (1, 8, "gather")}
-    renderers["prefetch"] = clbump.Renderer(renderer.rt, lanes="gather")  # its frames made with no least size
+    renderers["large"] = clbump.Renderer(renderer.rt, lanes="gather")  # rendering as if every mesh were large
     print(f"device: {renderer.rt.describe()}", flush=True)
     if not renderer.rt.checker:
         print("not running on Oclgrind", file=sys.stderr, flush=True)
@@ -147,13 +148,13 @@ def child() -> int:
         scene = make_scene("plane.obj", "dimples.png" if h else None, size=size, **tables)
         t0 = time.perf_counter()
         r = next((rr for lanes, rr in renderers.items() if name.endswith(f"lanes={lanes}")), renderer)
-        least = pipeline.PREFETCH_MIN_TRIANGLES
-        if r is renderers["prefetch"]:
-            pipeline.PREFETCH_MIN_TRIANGLES = 0
+        least = pipeline.PREFETCH_MIN_TRIANGLES, pipeline.STREAM_STORES_MIN_TRIANGLES
+        if r is renderers["large"]:
+            pipeline.PREFETCH_MIN_TRIANGLES = pipeline.STREAM_STORES_MIN_TRIANGLES = 0
         try:
             img, report = r.render(scene, mesh=mesh, height_map=heights if h else None)
         finally:
-            pipeline.PREFETCH_MIN_TRIANGLES = least
+            pipeline.PREFETCH_MIN_TRIANGLES, pipeline.STREAM_STORES_MIN_TRIANGLES = least
         ok = bool(np.all(np.isfinite(img)) and img.min() >= 0.0 and img.max() <= 1.0)
         print(f"{'ok' if ok else 'BAD'} {name}: {time.perf_counter() - t0:.2f} s, "
               f"drawn {report.drawn} clipped {report.clipped} culled {report.culled}", flush=True)
