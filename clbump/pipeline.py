@@ -312,10 +312,10 @@ def launch_shading(rt, frame: Frame, source: str, entry: str, defines: dict, *ar
 # at 128 x 128) 0.60-0.75; at 8 (at 181, and the 1M torus at 2896) 0.60-0.80; at 16 (the
 # sphere and the torus at 256, the cylinder at 128, the 1M torus at 4096) 0.78-0.91; at 32
 # 0.88-1.04; at 64 (the sphere and the torus at 512, the cylinder at 256) 0.99-1.13; the
-# plane's two triangles 1.41-1.61 at 128-256. So up to 16. (The seventh
-# session, with those loads left rolled, measured gather slower from 8 up, and chose 4.)
-# One pixel per work-item is not chosen: it was at most 3 % ahead of both anywhere in the
-# seventh session's sweep, before gathering got cheaper.
+# plane's two triangles 1.41-1.61 at 128-256. So up to 16. (The seventh session, with
+# those loads left rolled, measured gather slower from 8 up, and chose 4.) One pixel per
+# work-item is not chosen: it was at most 3 % ahead of both anywhere in the seventh
+# session's sweep, before gathering got cheaper.
 GATHER_MAX_PIXELS_PER_TRIANGLE = 16
 
 
