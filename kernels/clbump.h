@@ -62,7 +62,7 @@
  * per lane, rolled, their values going through the stack: unrolled, the gathered build's
  * (DEFINE_FETCH) took the gathered shading to 0.69-0.86 of its time, setup's to 0.79-0.81,
  * rasterize_small's to 0.93 (bench/RESULTS.md, optimisation log). Not the texture taps'
- * loop: unrolled, it made the 8-lane emboss 1.09-1.16x slower. */
+ * loop: unrolled, it made the 8-lane emboss 1.08-1.13x slower. */
 #define UNROLL _Pragma("unroll")
 
 #define MINF(a, b) ((a) < (b) ? (a) : (b))
