@@ -172,6 +172,7 @@ class Frame:
         # the shading kernels' build (a key of SHADING_BUILDS): forced, or by pixels per triangle
         self.shading_build = lanes or shading_build(width, height, n_faces)
         self.shading_defines = shading_defines(self.shading_build, n_faces)
+        self.raster_defines = raster_defines(n_faces)  # of every raster.cl kernel: one build per mesh size
 
     def grow_bins(self, rt: Runtime, capacity: int):
         """(Re)allocate the triangle bins for ``capacity`` (triangle, tile) pairs."""
@@ -227,13 +228,20 @@ def triangle_items(dm: DeviceMesh) -> int:
 STREAM_STORES_MIN_TRIANGLES = 65536
 
 
+def raster_defines(n_faces: int) -> dict:
+    """The -D options of raster.cl for a mesh of ``n_faces`` triangles: STREAM_STORES from
+    STREAM_STORES_MIN_TRIANGLES. Only setup uses it, but every raster.cl kernel of the mesh
+    takes the same options, so that the source is built once, not twice."""
+    return {"STREAM_STORES": n_faces >= STREAM_STORES_MIN_TRIANGLES}
+
+
 def setup(rt: Runtime, dm: DeviceMesh, camera, frame: Frame, ev: Events):
     """Stages 1-2: corners to homogeneous pixel coordinates, then per triangle edge
     functions, depth plane, bounding box, facing, drawn/clipped/culled counts, and the
     first binning step (counting the tiles each large triangle may touch)."""
     M = pixel_projection(camera, dm.centre).astype(np.float32)
     rt.cl.enqueue_copy(rt.queue, frame.counts, ZEROS4)  # not fill_buffer: PoCL compiles a kernel for it
-    k = rt.kernel("raster.cl", "setup_triangles", {"STREAM_STORES": dm.n_faces >= STREAM_STORES_MIN_TRIANGLES})
+    k = rt.kernel("raster.cl", "setup_triangles", frame.raster_defines)
     ev.add("setup", rt.launch(k, triangle_items(dm), dm.faces, dm.pos, M[0], M[1], M[2], np.int32(dm.n_faces),
                               np.float32(near_plane(dm)), np.int32(frame.width), np.int32(frame.height),
                               np.int32(frame.tiles_x), frame.edges, frame.local_edges, frame.depth_planes,
@@ -246,10 +254,10 @@ def bin_triangles(rt: Runtime, dm: DeviceMesh, frame: Frame, ev: Events):
     exceeds the bins' capacity the frame is redone with larger bins (Renderer.render)."""
     common = (frame.bbox, frame.edges, np.int32(dm.n_faces), np.int32(frame.width), np.int32(frame.height),
               np.int32(frame.tiles_x))
-    k = rt.kernel("raster.cl", "bin_offsets")
+    k = rt.kernel("raster.cl", "bin_offsets", frame.raster_defines)
     k.set_args(frame.tile_counts, np.int32(frame.n_tiles), frame.tile_offsets, frame.counts)
     ev.add("bin", rt.cl.enqueue_nd_range_kernel(rt.queue, k, (1,), (1,)))
-    ev.add("bin", rt.launch(rt.kernel("raster.cl", "bin_fill"), dm.n_faces, *common, frame.tile_offsets,
+    ev.add("bin", rt.launch(rt.kernel("raster.cl", "bin_fill", frame.raster_defines), dm.n_faces, *common, frame.tile_offsets,
                             frame.tile_counts, np.int32(frame.bin_capacity), frame.bins))
 
 
@@ -258,13 +266,13 @@ def rasterize(rt: Runtime, dm: DeviceMesh, frame: Frame, offset, ev: Events):
     by tile, then small ones one by one."""
     ox, oy, inv_near = np.float32(offset[0]), np.float32(offset[1]), np.float32(1.0 / near_plane(dm))
     size = (np.int32(frame.width), np.int32(frame.height))
-    ev.add("rasterize", rt.launch(rt.kernel("raster.cl", "raster_tiles"), frame.n_tiles, frame.edges,
-                                  frame.local_edges, frame.depth_planes, frame.tile_offsets, frame.bins,
-                                  np.int32(frame.bin_capacity), *size, np.int32(frame.tiles_x),
-                                  np.int32(frame.n_tiles), ox, oy, inv_near, frame.vis))
-    ev.add("rasterize", rt.launch(rt.kernel("raster.cl", "rasterize_small"), triangle_items(dm), frame.edges,
-                                  frame.local_edges, frame.depth_planes, frame.bbox, np.int32(dm.n_faces), *size,
-                                  ox, oy, inv_near, frame.vis))
+    tiles = rt.kernel("raster.cl", "raster_tiles", frame.raster_defines)
+    ev.add("rasterize", rt.launch(tiles, frame.n_tiles, frame.edges, frame.local_edges, frame.depth_planes,
+                                  frame.tile_offsets, frame.bins, np.int32(frame.bin_capacity), *size,
+                                  np.int32(frame.tiles_x), np.int32(frame.n_tiles), ox, oy, inv_near, frame.vis))
+    small = rt.kernel("raster.cl", "rasterize_small", frame.raster_defines)
+    ev.add("rasterize", rt.launch(small, triangle_items(dm), frame.edges, frame.local_edges, frame.depth_planes,
+                                  frame.bbox, np.int32(dm.n_faces), *size, ox, oy, inv_near, frame.vis))
 
 
 def light_vector(scene, dm: DeviceMesh) -> np.ndarray:

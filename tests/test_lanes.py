@@ -14,6 +14,16 @@ import clbump
 from clbump import pipeline, shapes
 from conftest import make_scene
 
+@pytest.fixture
+def built_kernels(renderer, monkeypatch):
+    """(entry, defines) of every kernel the runtime hands out while the test runs, in order."""
+    built = []
+    kernel = renderer.rt.kernel
+    monkeypatch.setattr(renderer.rt, "kernel", lambda name, entry, defines=None: (
+        built.append((entry, dict(defines or {}))), kernel(name, entry, defines))[1])
+    return built
+
+
 CASES = [
     # (mesh, texture, size, tables)
     ("cylinder.obj", "bricks.png", (67, 45), {}),
@@ -61,7 +71,7 @@ def test_runs_with_many_triangles_give_the_same_bits(renderer):
         assert wide.tobytes() == narrow.tobytes() == gathered.tobytes(), method
 
 
-def test_prefetching_gives_the_same_bits(renderer, monkeypatch):
+def test_prefetching_gives_the_same_bits(renderer, monkeypatch, built_kernels):
     """The gathered build of a large mesh prefetches the next run's triangle data
     (-DPREFETCH_NEXT): here forced on a small one, whose runs' next runs hold background,
     several triangles, or lie past the image's right edge (95 is not a multiple of 4)."""
@@ -71,17 +81,14 @@ def test_prefetching_gives_the_same_bits(renderer, monkeypatch):
     assert mesh.n_faces < least  # so it takes the forcing
     ids = renderer.triangle_ids(scene, mesh=mesh)
     assert 0.15 < (ids >= 0).mean() < 0.9 and len(np.unique(ids)) > 1000
-    built = []
-    kernel = renderer.rt.kernel
-    monkeypatch.setattr(renderer.rt, "kernel", lambda name, entry, defines=None: (
-        built.append(dict(defines or {})), kernel(name, entry, defines))[1])
+    built = built_kernels
     for method in ("blinn", "emboss", "normalmap"):
         s = scene.with_(method=method)
         plain, _ = clbump.Renderer(renderer.rt, lanes="gather").render(s, mesh=mesh)
-        assert not any(d.get("PREFETCH_NEXT") for d in built)
+        assert not any(d.get("PREFETCH_NEXT") for _, d in built)
         monkeypatch.setattr(pipeline, "PREFETCH_MIN_TRIANGLES", mesh.n_faces)
         prefetching, _ = clbump.Renderer(renderer.rt, lanes="gather").render(s, mesh=mesh)
-        assert any(d.get("PREFETCH_NEXT") and d.get("GATHER") for d in built), method
+        assert any(d.get("PREFETCH_NEXT") and d.get("GATHER") for _, d in built), method
         monkeypatch.setattr(pipeline, "PREFETCH_MIN_TRIANGLES", least)
         built.clear()
         assert np.isfinite(plain).all() and plain.max() > 0.5
@@ -96,7 +103,7 @@ def test_only_the_gathered_build_of_a_large_mesh_prefetches():
     assert pipeline.shading_defines(1, 1 << 20) == {"LANES": 1}
 
 
-def test_lanes_are_chosen_by_pixels_per_triangle(renderer, monkeypatch):
+def test_lanes_are_chosen_by_pixels_per_triangle(renderer, monkeypatch, built_kernels):
     g = pipeline.GATHER_MAX_PIXELS_PER_TRIANGLE
     assert pipeline.shading_build(1024, 1024, 1024) == 8
     assert pipeline.shading_build(1024, 1024, 1 << 20) == "gather"
@@ -104,10 +111,8 @@ def test_lanes_are_chosen_by_pixels_per_triangle(renderer, monkeypatch):
     assert pipeline.shading_build(g * 100 + 1, 1, 100) == 8
     # what a frame builds and launches: the cylinder's 1024 triangles at 16 and at 16.1
     # pixels per triangle, each method's shading kernel
-    built, launched = [], []
-    kernel, launch_runs = renderer.rt.kernel, renderer.rt.launch_runs
-    monkeypatch.setattr(renderer.rt, "kernel", lambda name, entry, defines=None: (
-        built.append((entry, dict(defines or {}))), kernel(name, entry, defines))[1])
+    built, launched = built_kernels, []
+    launch_runs = renderer.rt.launch_runs
     monkeypatch.setattr(renderer.rt, "launch_runs", lambda k, cols, rows, *a: (
         launched.append((k.function_name, cols, rows)), launch_runs(k, cols, rows, *a))[1])
     shading = {"blinn": "shade_blinn", "emboss": "emboss_fused", "normalmap": "shade_normalmap"}
@@ -130,7 +135,7 @@ def test_lanes_are_chosen_by_pixels_per_triangle(renderer, monkeypatch):
         clbump.Renderer(renderer.rt, lanes="8")
 
 
-def test_streaming_setup_stores_give_the_same_bits(renderer, monkeypatch):
+def test_streaming_setup_stores_give_the_same_bits(renderer, monkeypatch, built_kernels):
     """Setup's non-temporal stores for large meshes (-DSTREAM_STORES), forced on a small
     one whose triangle count is not a multiple of setup's 8 per work-item: the same
     visibility and images, built only from STREAM_STORES_MIN_TRIANGLES triangles."""
@@ -138,10 +143,7 @@ def test_streaming_setup_stores_give_the_same_bits(renderer, monkeypatch):
     mesh = clbump.Mesh(mesh.positions, mesh.normals, mesh.uvs, mesh.faces[:-3])  # and a partial group
     assert mesh.n_faces % 8 == 5 and mesh.n_faces < pipeline.STREAM_STORES_MIN_TRIANGLES
     scene = make_scene("torus.obj", "bricks.png", size=(64, 48), method="blinn", camera={"eye": [0.0, 3.0, 3.0]})
-    built = []
-    kernel = renderer.rt.kernel
-    monkeypatch.setattr(renderer.rt, "kernel", lambda name, entry, defines=None: (
-        built.append((entry, dict(defines or {}))), kernel(name, entry, defines))[1])
+    built = built_kernels
     plain_ids = clbump.Renderer(renderer.rt).triangle_ids(scene, mesh=mesh)
     plain, _ = clbump.Renderer(renderer.rt, reuse_visibility=False).render(scene, mesh=mesh)
     assert [d.get("STREAM_STORES") for e, d in built if e == "setup_triangles"] == [False, False]
@@ -153,3 +155,19 @@ def test_streaming_setup_stores_give_the_same_bits(renderer, monkeypatch):
     assert 0.2 < (ids >= 0).mean() and len(np.unique(ids)) > 200
     assert np.array_equal(ids, plain_ids)
     assert streamed.tobytes() == plain.tobytes()
+
+
+RASTER_ENTRIES = {"setup_triangles", "bin_offsets", "bin_fill", "raster_tiles", "rasterize_small"}
+
+
+@pytest.mark.parametrize("large", [False, True])
+def test_raster_kernels_of_a_mesh_share_one_build(renderer, monkeypatch, built_kernels, large):
+    """raster.cl's kernels take the same -D options for a mesh (its size's STREAM_STORES,
+    which only setup uses), so a frame builds the source once."""
+    if large:
+        monkeypatch.setattr(pipeline, "STREAM_STORES_MIN_TRIANGLES", 0)
+    scene = make_scene("cylinder.obj", "bricks.png", size=(64, 48), method="blinn")
+    clbump.Renderer(renderer.rt, reuse_visibility=False).render(scene)
+    raster = [(e, d) for e, d in built_kernels if e in RASTER_ENTRIES]
+    assert {e for e, _ in raster} == RASTER_ENTRIES
+    assert [d for _, d in raster] == [{"STREAM_STORES": large}] * len(raster)
