@@ -52,7 +52,7 @@
 #endif
 
 /* A hint to fetch the cache line at p (read, keep in all levels); none for the checker. */
-#if defined(CHECKER) || !defined(PREFETCH_NEXT)
+#ifdef CHECKER
 #define PREFETCH(p)
 #else
 #define PREFETCH(p) __builtin_prefetch((p), 0, 3)
