@@ -231,6 +231,10 @@ class Config:
     # before each timed frame, untimed frames of its row and light for at least this long
     # (at least one): the machine's state after other work (see ``run``)
     warm_ms: float = 5.0
+    # up to this size numpy times every frame, not numpy_frames of them: its frames there
+    # are tens of milliseconds, and five of them gave medians 1.5x apart from run to run
+    # (at 256, the sphere's blinn 16.5 ms in one run, 10.8 ms in another)
+    numpy_every_frame_to: int = 512
     extra: dict = field(default_factory=dict)
 
 
@@ -239,7 +243,7 @@ FULL = Config(scenes=["cylinder", "sphere", "plane", "torus", "torus-1M"], resol
               "plane", "torus", "torus-1M"], numpy_frames=5, gl_resolutions=[256, 512, 1024, 2048], gl_frames=11)
 QUICK = Config(scenes=["cylinder", "sphere"], resolutions=[256], frames=3, error_frames=3,
                numpy_resolutions=[128], numpy_scenes=["cylinder", "sphere"], numpy_frames=3,
-               gl_resolutions=[128], gl_frames=3)
+               gl_resolutions=[128], gl_frames=3, numpy_every_frame_to=0)
 
 
 class Series:
@@ -328,7 +332,7 @@ def run(cfg: Config, gl: GLWorker | None, progress) -> tuple[list, list]:
             base = bs.scene.with_(width=res, height=res)
             lights = lights_around_view(base, cfg.frames)
             sub = sorted(set(np.linspace(0, cfg.frames - 1, cfg.error_frames).round().astype(int).tolist()))
-            np_idx = set(sub[: cfg.numpy_frames])
+            np_idx = set(range(cfg.frames)) if res <= cfg.numpy_every_frame_to else set(sub[: cfg.numpy_frames])
             jobs = []  # (series, kind, scene)
             for method, shift in METHODS:
                 scene = base.with_(method=method, shift=shift if shift is not None else base.shift)
@@ -703,9 +707,11 @@ def main(argv=None) -> int:
             skipped.append(f"GL peer: skipped: {gl.reason}")
         else:
             machine["gl"] = gl.info
+    every = [r for r in cfg.numpy_resolutions if r <= cfg.numpy_every_frame_to]
     numpy_note = (f"numpy baseline: blinn and emboss only, at {', '.join(map(str, cfg.numpy_resolutions))} on "
                   f"{', '.join(cfg.numpy_scenes) or 'no scene'}, {cfg.numpy_frames} frames each"
-                  + ("" if args.quick else " (a subset of the lights: it is slower than clbump)"))
+                  + ("" if args.quick else " (a subset of the lights: it is slower than clbump)")
+                  + (f"; every frame at {', '.join(map(str, every))}" if every else ""))
     gl_note = (f"GL peer: emboss on the cylinder at {', '.join(map(str, cfg.gl_resolutions))}, {cfg.gl_frames} frames "
                "each" if gl is not None and gl.pool is not None else None)
 

@@ -153,7 +153,8 @@ def test_each_timed_frame_follows_an_untimed_frame_of_its_row(bench_run, monkeyp
         monkeypatch.setattr(owner, "render", render)
 
     cfg = bench_run.Config(scenes=["plane"], resolutions=[32], frames=3, error_frames=2, numpy_resolutions=[32],
-                           numpy_scenes=["plane"], numpy_frames=1, gl_resolutions=[], gl_frames=0, warm_ms=0.0)
+                           numpy_scenes=["plane"], numpy_frames=1, gl_resolutions=[], gl_frames=0, warm_ms=0.0,
+                           numpy_every_frame_to=0)
     rows, _ = bench_run.run(cfg, None, QuietProgress())
     n_ours = len(bench_run.METHODS)
     n_numpy = sum(m in bench_run.numpy_baseline.METHODS for m, _ in bench_run.METHODS)  # blinn, emboss x 5
@@ -170,6 +171,19 @@ def test_each_timed_frame_follows_an_untimed_frame_of_its_row(bench_run, monkeyp
         (_, method, shift, _), _ = group[0]
         assert method == bench_run.METHODS[i][0] and bench_run.METHODS[i][1] in (None, shift)
     assert len({g[0][0][3] for g in groups}) == 3
+
+
+def test_numpy_times_every_frame_up_to_its_size(bench_run):
+    """Up to numpy_every_frame_to, the numpy rows have as many timed frames as clbump's;
+    above it, numpy_frames."""
+    cfg = bench_run.Config(scenes=["plane"], resolutions=[32, 48], frames=3, error_frames=2,
+                           numpy_resolutions=[32, 48], numpy_scenes=["plane"], numpy_frames=1, gl_resolutions=[],
+                           gl_frames=0, warm_ms=0.0, numpy_every_frame_to=32)
+    rows, _ = bench_run.run(cfg, None, QuietProgress())
+    numpy = {(r["resolution"], r["label"]): r["frames"] for r in rows if r["renderer"] == "numpy"}
+    assert len(numpy) == 2 * sum(m in bench_run.numpy_baseline.METHODS for m, _ in bench_run.METHODS)
+    assert all(n == (3 if res == 32 else 1) for (res, _), n in numpy.items())
+    assert all(r["frames"] == 3 for r in rows if r["renderer"] == "clbump")
 
 
 def test_untimed_frames_last_the_warm_time(bench_run, monkeypatch):
