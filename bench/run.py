@@ -709,9 +709,10 @@ def main(argv=None) -> int:
             machine["gl"] = gl.info
     every = [r for r in cfg.numpy_resolutions if r <= cfg.numpy_every_frame_to]
     numpy_note = (f"numpy baseline: blinn and emboss only, at {', '.join(map(str, cfg.numpy_resolutions))} on "
-                  f"{', '.join(cfg.numpy_scenes) or 'no scene'}, {cfg.numpy_frames} frames each"
-                  + ("" if args.quick else " (a subset of the lights: it is slower than clbump)")
-                  + (f"; every frame at {', '.join(map(str, every))}" if every else ""))
+                  f"{', '.join(cfg.numpy_scenes) or 'no scene'}, "
+                  + (f"every frame at {', '.join(map(str, every))} and " if every else "")
+                  + f"{cfg.numpy_frames} frames each" + (" above" if every else "")
+                  + ("" if args.quick else " (a subset of the lights: it is slower than clbump)"))
     gl_note = (f"GL peer: emboss on the cylinder at {', '.join(map(str, cfg.gl_resolutions))}, {cfg.gl_frames} frames "
                "each" if gl is not None and gl.pool is not None else None)
 
