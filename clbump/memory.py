@@ -12,9 +12,10 @@ allocator), in bytes:
 
 - per pixel: visibility buffer 8, image 4, accumulation buffer 4 (emboss; also the
   supersampling buffer when ``samples > 1``: 4 more), and the host copy of the image 4;
-- per triangle: 7 float4 of setup data (edge functions, local edges, depth plane,
-  bounding box) = 112, plus P_u, P_v (32) and the face indices (16) on the device and 12 on
-  the host, and 2 initial tile-bin entries (8);
+- per triangle: 8 float4 of setup data (edge functions, local edges, depth plane,
+  bounding box) = 128 and its bit in the masks of large triangles (1, rounded up), plus
+  P_u, P_v (32) and the face indices (16) on the device and 12 on the host, and 2 initial
+  tile-bin entries (8);
 - per 8 x 8 tile: its count and offset (8) and 8 initial bin entries (32);
 - per vertex: about 100 on the device (position, normal, UV, transformed position, tangent
   frame, shifts) and 64 on the host (float64 positions, normals, UVs);
@@ -34,7 +35,7 @@ __all__ = ["estimate_render_bytes", "available_bytes", "check_memory"]
 
 PER_PIXEL_VISIBILITY = 8
 PER_PIXEL_IMAGE = 4
-PER_TRIANGLE = 7 * 16 + 32 + 16 + 12 + 8
+PER_TRIANGLE = 8 * 16 + 1 + 32 + 16 + 12 + 8
 PER_VERTEX = 100 + 64
 TEX_PAD = 3  # border texels on every side of a device texture (pipeline.TEX_PAD)
 PER_TILE = 8 + 8 * 4  # tile count and offset, and the bins' initial 8 entries per tile (pipeline.Frame)

@@ -4,8 +4,10 @@
 
     upload_mesh   Mesh -> DeviceMesh          once per mesh (positions relative to its centre)
     setup         DeviceMesh, camera -> edges, local edges, depth planes (3 nf, 3 nf, nf, 4)
-                  float32, bbox (nf, 4), counts; corners projected to homogeneous pixel coords
-    bin           bbox, edges -> tile offsets, bins: large triangles by the 8x8 tiles they touch
+                  float32, bbox (nf, 4), masks of the large triangles (nf / 8,) uint8, counts;
+                  corners projected to homogeneous pixel coords (where triangles are
+                  pixel-sized, it also draws the small ones into vis: Frame.small_in_setup)
+    bin           masks, bbox, edges -> tile offsets, bins: large triangles by the 8x8 tiles they touch
     rasterize     edges, bins -> vis          (H W,) uint64 keys: ~(1/w bits) << 32 | triangle
     shade_*       vis -> image / accumulation (H W,) float32, in image space
 
@@ -156,6 +158,7 @@ class Frame:
         self.depth_planes = rt.buffer(16 * n_faces)
         self.bbox = rt.buffer(16 * n_faces)
         self.counts = rt.buffer(16)  # drawn, clipped, culled; bins used
+        self.large_masks = rt.buffer(-(-n_faces // TRIANGLES_PER_ITEM))  # a bit per large triangle, for bin_fill
         self.vis = rt.buffer(8 * n)
         # 8 x 8 tiles and their triangle bins (raster.cl); tile_counts starts at zero and
         # each frame's bin_fill counts it back to zero
@@ -172,7 +175,8 @@ class Frame:
         # the shading kernels' build (a key of SHADING_BUILDS): forced, or by pixels per triangle
         self.shading_build = lanes or shading_build(width, height, n_faces)
         self.shading_defines = shading_defines(self.shading_build, n_faces)
-        self.raster_defines = raster_defines(n_faces)  # of every raster.cl kernel: one build per mesh size
+        self.raster_defines = raster_defines(n_faces, width, height)  # of every raster.cl kernel: one build
+        self.small_in_setup = self.raster_defines["SMALL_IN_SETUP"]  # setup draws the small triangles
 
     def grow_bins(self, rt: Runtime, capacity: int):
         """(Re)allocate the triangle bins for ``capacity`` (triangle, tile) pairs."""
@@ -228,48 +232,82 @@ def triangle_items(dm: DeviceMesh) -> int:
 STREAM_STORES_MIN_TRIANGLES = 65536
 
 
-def raster_defines(n_faces: int) -> dict:
-    """The -D options of raster.cl for a mesh of ``n_faces`` triangles: STREAM_STORES from
-    STREAM_STORES_MIN_TRIANGLES. Only setup uses it, but every raster.cl kernel of the mesh
-    takes the same options, so that the source is built once, not twice."""
-    return {"STREAM_STORES": n_faces >= STREAM_STORES_MIN_TRIANGLES}
+# Up to how many image pixels per triangle setup draws the small triangles itself
+# (-DSMALL_IN_SETUP, raster.cl): it then writes 48 B a triangle instead of 128, and
+# rasterize_small does not run, but the visibility buffer must be cleared first and
+# raster_tiles reads what it merges with. Full frames, the two builds alternating (the
+# ninth session; bench/RESULTS.md, optimisation log), setup, binning and rasterization:
+# at 1 pixel per triangle 0.85-0.90 (tori of 65,536 and 262,144 triangles, the 1M torus
+# at 1024), at 4 0.85-0.94, at 16 0.98-1.02, at 64 and more 1.05-1.12.
+SMALL_IN_SETUP_MAX_PIXELS_PER_TRIANGLE = 8
 
 
-def setup(rt: Runtime, dm: DeviceMesh, camera, frame: Frame, ev: Events):
+def raster_defines(n_faces: int, width: int, height: int) -> dict:
+    """The -D options of raster.cl for a mesh of ``n_faces`` triangles drawn at ``width`` x
+    ``height``: STREAM_STORES from STREAM_STORES_MIN_TRIANGLES, SMALL_IN_SETUP up to
+    SMALL_IN_SETUP_MAX_PIXELS_PER_TRIANGLE image pixels per triangle. Every raster.cl kernel
+    of a frame takes the same options, so that the source is built once for them."""
+    return {"STREAM_STORES": n_faces >= STREAM_STORES_MIN_TRIANGLES,
+            "SMALL_IN_SETUP": width * height <= SMALL_IN_SETUP_MAX_PIXELS_PER_TRIANGLE * n_faces}
+
+
+def clear_visibility(rt: Runtime, frame: Frame, ev: Events):
+    """vis = no surface, before the small triangles are drawn (SMALL_IN_SETUP builds)."""
+    n = frame.width * frame.height
+    ev.add("rasterize", rt.launch(rt.kernel("raster.cl", "clear_visibility", frame.raster_defines), n, frame.vis,
+                                  np.int32(n)))
+
+
+def setup(rt: Runtime, dm: DeviceMesh, camera, frame: Frame, ev: Events, draw_small_at=None):
     """Stages 1-2: corners to homogeneous pixel coordinates, then per triangle edge
     functions, depth plane, bounding box, facing, drawn/clipped/culled counts, and the
-    first binning step (counting the tiles each large triangle may touch)."""
+    first binning step (marking the large triangles, counting the tiles each may touch).
+
+    ``draw_small_at``: a sample offset (dx, dy) at which setup also draws the small
+    triangles into a cleared visibility buffer (one sample per pixel, and a frame whose
+    ``small_in_setup``), or None. ``rasterize`` is then told ``small_drawn``."""
     M = pixel_projection(camera, dm.centre).astype(np.float32)
     rt.cl.enqueue_copy(rt.queue, frame.counts, ZEROS4)  # not fill_buffer: PoCL compiles a kernel for it
+    draw = draw_small_at is not None
+    if draw:
+        clear_visibility(rt, frame, ev)
+    sx, sy = draw_small_at if draw else (0.0, 0.0)
     k = rt.kernel("raster.cl", "setup_triangles", frame.raster_defines)
     ev.add("setup", rt.launch(k, triangle_items(dm), dm.faces, dm.pos, M[0], M[1], M[2], np.int32(dm.n_faces),
                               np.float32(near_plane(dm)), np.int32(frame.width), np.int32(frame.height),
                               np.int32(frame.tiles_x), frame.edges, frame.local_edges, frame.depth_planes,
-                              frame.bbox, frame.counts, frame.tile_counts))
+                              frame.bbox, frame.counts, frame.tile_counts, frame.large_masks, np.int32(draw),
+                              np.float32(sx), np.float32(sy), np.float32(1.0 / near_plane(dm)), frame.vis))
 
 
 def bin_triangles(rt: Runtime, dm: DeviceMesh, frame: Frame, ev: Events):
     """Stage 3a, once per frame: large triangles into the 8 x 8 tiles they may touch
     (setup counted them). counts[3] gets the number of (triangle, tile) pairs; where it
     exceeds the bins' capacity the frame is redone with larger bins (Renderer.render)."""
-    common = (frame.bbox, frame.edges, np.int32(dm.n_faces), np.int32(frame.width), np.int32(frame.height),
-              np.int32(frame.tiles_x))
+    common = (frame.bbox, frame.edges, frame.large_masks, np.int32(dm.n_faces), np.int32(frame.width),
+              np.int32(frame.height), np.int32(frame.tiles_x))
     k = rt.kernel("raster.cl", "bin_offsets", frame.raster_defines)
     k.set_args(frame.tile_counts, np.int32(frame.n_tiles), frame.tile_offsets, frame.counts)
     ev.add("bin", rt.cl.enqueue_nd_range_kernel(rt.queue, k, (1,), (1,)))
-    ev.add("bin", rt.launch(rt.kernel("raster.cl", "bin_fill", frame.raster_defines), dm.n_faces, *common, frame.tile_offsets,
+    ev.add("bin", rt.launch(rt.kernel("raster.cl", "bin_fill", frame.raster_defines), triangle_items(dm), *common,
+                            frame.tile_offsets,
                             frame.tile_counts, np.int32(frame.bin_capacity), frame.bins))
 
 
-def rasterize(rt: Runtime, dm: DeviceMesh, frame: Frame, offset, ev: Events):
+def rasterize(rt: Runtime, dm: DeviceMesh, frame: Frame, offset, ev: Events, small_drawn: bool = False):
     """Stage 3b: visibility buffer for samples at (c + dx, r + dy): large triangles tile
-    by tile, then small ones one by one."""
+    by tile, then small ones one by one, unless setup drew them at this offset
+    (``small_drawn``)."""
     ox, oy, inv_near = np.float32(offset[0]), np.float32(offset[1]), np.float32(1.0 / near_plane(dm))
     size = (np.int32(frame.width), np.int32(frame.height))
+    if frame.small_in_setup and not small_drawn:
+        clear_visibility(rt, frame, ev)  # raster_tiles keeps what it finds there
     tiles = rt.kernel("raster.cl", "raster_tiles", frame.raster_defines)
     ev.add("rasterize", rt.launch(tiles, frame.n_tiles, frame.edges, frame.local_edges, frame.depth_planes,
                                   frame.tile_offsets, frame.bins, np.int32(frame.bin_capacity), *size,
                                   np.int32(frame.tiles_x), np.int32(frame.n_tiles), ox, oy, inv_near, frame.vis))
+    if small_drawn:
+        return
     small = rt.kernel("raster.cl", "rasterize_small", frame.raster_defines)
     ev.add("rasterize", rt.launch(small, triangle_items(dm), frame.edges, frame.local_edges, frame.depth_planes,
                                   frame.bbox, np.int32(dm.n_faces), *size, ox, oy, inv_near, frame.vis))

@@ -64,8 +64,17 @@ inline int4 pixel_range(float4 box, float ox, float oy, int width, int height) {
  * box, with a 64-bit atomic min (64 tests per tiny triangle would waste most of them).
  * The key of every pixel is the minimum over all triangles either way: the order of
  * work never shows.
- * Per frame: setup_triangles (which counts), bin_offsets, bin_fill once; the two
- * rasterizers per sample offset. */
+ * Per frame: setup_triangles (which counts, and marks the large triangles), bin_offsets,
+ * bin_fill once; the two rasterizers per sample offset.
+ *
+ * -DSMALL_IN_SETUP (where triangles are pixel-sized: pipeline.raster_defines): with one
+ * sample per pixel (draw_small), setup draws its small triangles itself, with the values it
+ * has just computed, into a visibility buffer cleared before it (clear_visibility), and
+ * writes the edges, depth planes and boxes that only rasterization reads just for groups of
+ * eight with a large triangle among them; raster_tiles then keeps the nearer of its key
+ * and the one there, and rasterize_small does not run. On the 1M torus that skips 80 of
+ * the 128 B a triangle that setup writes. With several samples (draw_small = 0) setup writes
+ * everything and each offset clears, then runs both rasterizers. */
 #define TILE 8
 #define SMALL 48 /* pixels in a triangle's box at most, to be drawn on its own */
 
@@ -131,6 +140,68 @@ inline Lanes3 project_lanes(Lanes4 p, float4 m0, float4 m1, float4 m2) {
             for (int k = 0; k < (n); ++k) (out)[(stride) * ((t0) + k) + (offset)] = texels[k]; \
     }
 
+/* raster.cl is built with clbump.h's default LANES = 8: its lane helpers are float8 ones. */
+
+/* *p = min(*p, v), atomically, for 64-bit keys. OpenCL's atom_min is a call into PoCL's
+ * builtin library here (as the math builtins are: clbump.h), around which the sample
+ * loop's vectors were spilled; the compiler's own builtin is the same operation inline:
+ * rasterize_small took 0.96 of its time on the 1M torus (optimisation log). The checker
+ * keeps the standard builtin. Relaxed order is enough: a key's atomic updates are ordered
+ * among themselves, and nothing else reads the keys before the kernel ends. */
+#ifdef CHECKER
+#define ATOMIC_MIN_U64(p, v) atom_min((p), (v))
+#else
+#define ATOMIC_MIN_U64(p, v) __atomic_fetch_min((p), (v), __ATOMIC_RELAXED)
+#endif
+
+/* The samples (c + ox, r + oy) of a small triangle's box: columns *col0 .. *col0 + *cols - 1
+ * of the rows from *row0, *area samples in all; 0 for a triangle that is large, culled, has
+ * no sample in the image, or is not one (valid false: past the mesh's end). */
+inline void small_box_samples(float4 box, bool valid, float ox, float oy, int width, int height, int *col0,
+                              int *row0, int *cols, int *area) {
+    int4 p = pixel_range(box, ox, oy, width, height);
+    bool drawn = valid && box.x <= box.z && is_small(box) && p.x <= p.z && p.y <= p.w;
+    *col0 = p.x, *row0 = p.y, *cols = p.z - p.x + 1;
+    *area = drawn ? (p.z - p.x + 1) * (p.w - p.y + 1) : 0;
+}
+
+/* Lane k's small triangle t0 + k (edges e_i, depth plane dq from origin (qox, qoy)) over
+ * its box's samples (small_box_samples): each covered sample's key into vis with a 64-bit
+ * atomic min. The loop runs as long as the largest box. */
+ALWAYS_INLINE void draw_small_lanes(Lanes4 e0, Lanes4 e1, Lanes4 e2, Lanes4 dq, float8 qox, float8 qoy,
+                                    const int *col0, const int *row0, const int *cols, const int *area, int t0,
+                                    int width, float ox, float oy, float inv_near, __global ulong *vis) {
+    int n = 0;
+    for (int k = 0; k < 8; ++k) n = area[k] > n ? area[k] : n;
+    int8 tl0 = top_left_lanes(e0.x, e0.y), tl1 = top_left_lanes(e1.x, e1.y), tl2 = top_left_lanes(e2.x, e2.y);
+    int8 c0 = FROM_ARRAY(int8, col0, ), r0 = FROM_ARRAY(int8, row0, ), w = FROM_ARRAY(int8, cols, );
+    int8 samples = FROM_ARRAY(int8, area, );
+    int8 dx = 0, dy = 0; /* each lane's sample in its box */
+    for (int s = 0; s < n; ++s) {
+        int8 col = c0 + dx, row = r0 + dy;
+        float8 px = TO_FLOAT8(col) + ox, py = TO_FLOAT8(row) + oy;
+        float8 E0 = (e0.x * px + e0.y * py) + e0.z, E1 = (e1.x * px + e1.y * py) + e1.z,
+               E2 = (e2.x * px + e2.y * py) + e2.z;
+        float8 inv_w = (dq.x * (px - qox) + dq.y * (py - qoy)) + dq.z;
+        int bits = MASK_BITS(((int8)(s) < samples) & inside_lanes(E0, E1, E2, inv_w, tl0, tl1, tl2, inv_near));
+        if (bits) {
+            uint8 d = ~as_uint8(inv_w);
+            int8 at = row * width + col;
+            uint dk[8] = TO_ARRAY(d);
+            int ak[8] = TO_ARRAY(at);
+            while (bits) {
+                int k = NEXT_BIT(bits);
+                bits &= bits - 1;
+                ATOMIC_MIN_U64(&vis[ak[k]], ((ulong)dk[k] << 32) | (ulong)(t0 + k));
+            }
+        }
+        dx += 1; /* the next pixel of the box, row by row */
+        int8 wrap = dx >= w;
+        dx = wrap ? 0 : dx;
+        dy -= wrap; /* wrap is -1 where true */
+    }
+}
+
 /* Per triangle: edge functions, depth plane, screen bounding box, facing, counts.
  *   edges[3t + i] = sign(det) (V_j x V_k), image-wide pixel coordinates: for the
  *                   coverage test only, watertight (see the top).
@@ -147,7 +218,10 @@ inline Lanes3 project_lanes(Lanes4 p, float4 m0, float4 m1, float4 m2) {
  *             marks a culled triangle.
  *   counts[1..2] += clipped (crosses the near plane, partly drawn), culled (zero
  *                   area on screen, wholly before the near plane, or off-screen).
+ *   large_masks[t / 8] bit t % 8: triangle t is large (binning takes it).
  *   tile_counts: see the binning below.
+ * With -DSMALL_IN_SETUP and draw_small: edges, depth_planes and bbox only for groups of
+ * eight with a large triangle, and the small triangles drawn into vis (at (sx, sy)).
  */
 /* Eight triangles per work-item, one per float8 lane (PoCL does not vectorise this
  * kernel across work-items): the same operations as per triangle, lane by lane. */
@@ -155,7 +229,8 @@ __kernel void setup_triangles(__global const int4 *faces, __global const float4 
                               float4 m2, int nf, float near, int width, int height, int tiles_x,
                               __global float4 *edges, __global float4 *local_edges, __global float4 *depth_planes,
                               __global float4 *bbox, volatile __global int *counts,
-                              volatile __global int *tile_counts) {
+                              volatile __global int *tile_counts, __global uchar *large_masks, int draw_small,
+                              float sx, float sy, float inv_near, __global ulong *vis) {
     int t0 = get_global_id(0) * 8;
     if (t0 >= nf) return;
     int n = nf - t0 < 8 ? nf - t0 : 8;
@@ -207,34 +282,60 @@ __kernel void setup_triangles(__global const int4 *faces, __global const float4 
     /* det < 0 is a front face: det(V) = fpix^2 (p0 - eye) . n_geo, with n_geo the
      * counter-clockwise geometric normal, and it is negative when n_geo faces the eye. */
     Lanes3 g0 = cross3_lanes(v[1], v[2]), g1 = cross3_lanes(v[2], v[0]), g2 = cross3_lanes(v[0], v[1]);
-    STORE_LANES(edges, 3, 0, t0, n, s * g0.x, s * g0.y, s * g0.z, 0.0f)
-    STORE_LANES(edges, 3, 1, t0, n, s * g1.x, s * g1.y, s * g1.z, 0.0f)
-    STORE_LANES(edges, 3, 2, t0, n, s * g2.x, s * g2.y, s * g2.z, 0.0f)
+    Lanes4 e0 = {s * g0.x, s * g0.y, s * g0.z, 0.0f}, e1 = {s * g1.x, s * g1.y, s * g1.z, 0.0f},
+           e2 = {s * g2.x, s * g2.y, s * g2.z, 0.0f}; /* the coverage edges */
+    float8 k_depth = s * (1.0f / (s * det));
+    Lanes4 dq = {((l0.x + l1.x) + l2.x) * k_depth, ((l0.y + l1.y) + l2.y) * k_depth, ((l0.z + l1.z) + l2.z) * k_depth,
+                 0.0f};
+    /* what only rasterization reads: all of it, unless this group's triangles are all drawn here */
+    bool coverage_data = true;
+#ifdef SMALL_IN_SETUP
+    coverage_data = !draw_small || LANES_OR((box.x <= box.z) & ((box.z - box.x + 1.0f) * (box.w - box.y + 1.0f) >
+                                                                (float)SMALL)); /* a large one: !is_small */
+#endif
+    if (coverage_data) {
+        STORE_LANES(edges, 3, 0, t0, n, e0.x, e0.y, e0.z, 0.0f)
+        STORE_LANES(edges, 3, 1, t0, n, e1.x, e1.y, e1.z, 0.0f)
+        STORE_LANES(edges, 3, 2, t0, n, e2.x, e2.y, e2.z, 0.0f)
+        STORE_LANES(depth_planes, 1, 0, t0, n, dq.x, dq.y, dq.z, 0.0f)
+        STORE_LANES(bbox, 1, 0, t0, n, box.x, box.y, box.z, box.w)
+    }
     STORE_LANES(local_edges, 3, 0, t0, n, s * l0.x, s * l0.y, s * l0.z, ox)
     STORE_LANES(local_edges, 3, 1, t0, n, s * l1.x, s * l1.y, s * l1.z, oy)
     STORE_LANES(local_edges, 3, 2, t0, n, s * l2.x, s * l2.y, s * l2.z, det < 0.0f ? 1.0f : -1.0f) /* the facing */
-    float8 k_depth = s * (1.0f / (s * det));
-    STORE_LANES(depth_planes, 1, 0, t0, n, ((l0.x + l1.x) + l2.x) * k_depth, ((l0.y + l1.y) + l2.y) * k_depth,
-                ((l0.z + l1.z) + l2.z) * k_depth, 0.0f)
-    STORE_LANES(bbox, 1, 0, t0, n, box.x, box.y, box.z, box.w)
 
     int cull[8] = TO_ARRAY(culled), inside[8] = TO_ARRAY(n_in);
     float bx[8] = TO_ARRAY(box.x), by[8] = TO_ARRAY(box.y), bz[8] = TO_ARRAY(box.z), bw[8] = TO_ARRAY(box.w);
+    int4 tr[8];
+    int large_bits = 0; /* bit k: triangle t0 + k is large */
     for (int k = 0; k < n; ++k) {
-        int t = t0 + k;
         /* counts[1], counts[2] += clipped, culled; drawn = nf - both (host). Only the
          * rare cases touch the shared counters, so they are seldom contended. */
         int status = cull[k] ? 2 : (inside[k] < 3 ? 1 : 0); /* 0 drawn, 1 clipped, 2 culled */
         if (status) atomic_inc(&counts[status]);
+        tr[k] = tile_range((float4)(bx[k], by[k], bz[k], bw[k]), width, height);
+        if (tr[k].x <= tr[k].z) large_bits |= 1 << k;
+    }
+    large_masks[get_global_id(0)] = (uchar)large_bits; /* for bin_fill */
+    for (int k = 0; k < n && large_bits; ++k) {
+        if (!(large_bits & (1 << k))) continue;
+        int t = t0 + k;
         /* binning, first step: tile_counts[tile] += large triangles that may touch it
          * (it starts at 0, and bin_fill counts it back down to 0 for the next frame) */
-        int4 tr = tile_range((float4)(bx[k], by[k], bz[k], bw[k]), width, height);
-        if (tr.x > tr.z) continue;
-        float4 e0 = edges[3 * t], e1 = edges[3 * t + 1], e2 = edges[3 * t + 2];
-        for (int ty = tr.y; ty <= tr.w; ++ty)
-            for (int tx = tr.x; tx <= tr.z; ++tx)
-                if (tile_touched(e0, e1, e2, tx, ty)) atomic_inc(&tile_counts[ty * tiles_x + tx]);
+        float4 f0 = edges[3 * t], f1 = edges[3 * t + 1], f2 = edges[3 * t + 2];
+        for (int ty = tr[k].y; ty <= tr[k].w; ++ty)
+            for (int tx = tr[k].x; tx <= tr[k].z; ++tx)
+                if (tile_touched(f0, f1, f2, tx, ty)) atomic_inc(&tile_counts[ty * tiles_x + tx]);
     }
+#ifdef SMALL_IN_SETUP
+    if (draw_small) {
+        int col0[8], row0[8], cols[8], area[8];
+        for (int k = 0; k < 8; ++k)
+            small_box_samples((float4)(bx[k], by[k], bz[k], bw[k]), k < n, sx, sy, width, height, &col0[k], &row0[k],
+                              &cols[k], &area[k]);
+        draw_small_lanes(e0, e1, e2, dq, ox, oy, col0, row0, cols, area, t0, width, sx, sy, inv_near, vis);
+    }
+#endif
 }
 
 /* Exclusive prefix sum of the counts, by one work-item: a few hundred thousand tiles
@@ -252,20 +353,26 @@ __kernel void bin_offsets(__global const int *tile_counts, int n_tiles, __global
     counts[3] = run;
 }
 
-__kernel void bin_fill(__global const float4 *bbox, __global const float4 *edges, int nf, int width, int height,
-                       int tiles_x, __global const int *tile_offsets, volatile __global int *tile_counts,
-                       int capacity, __global uint *bins) {
-    int t = get_global_id(0);
-    if (t >= nf) return;
-    int4 tr = tile_range(bbox[t], width, height);
-    float4 e0 = edges[3 * t], e1 = edges[3 * t + 1], e2 = edges[3 * t + 2];
-    for (int ty = tr.y; ty <= tr.w; ++ty)
-        for (int tx = tr.x; tx <= tr.z; ++tx) {
-            if (!tile_touched(e0, e1, e2, tx, ty)) continue;
-            int tile = ty * tiles_x + tx;
-            int slot = tile_offsets[tile] + atomic_dec(&tile_counts[tile]) - 1;
-            if (slot < capacity) bins[slot] = (uint)t;
-        }
+/* The large triangles into their tiles' bins, eight triangles a work-item as in setup,
+ * found from setup's masks: a pass over every triangle's box cost 1.0-1.3 ms on the 1M
+ * torus, with none to bin. */
+__kernel void bin_fill(__global const float4 *bbox, __global const float4 *edges, __global const uchar *large_masks,
+                       int nf, int width, int height, int tiles_x, __global const int *tile_offsets,
+                       volatile __global int *tile_counts, int capacity, __global uint *bins) {
+    int t0 = get_global_id(0) * 8;
+    if (t0 >= nf) return;
+    for (int bits = large_masks[get_global_id(0)]; bits; bits &= bits - 1) {
+        int t = t0 + NEXT_BIT(bits);
+        int4 tr = tile_range(bbox[t], width, height);
+        float4 e0 = edges[3 * t], e1 = edges[3 * t + 1], e2 = edges[3 * t + 2];
+        for (int ty = tr.y; ty <= tr.w; ++ty)
+            for (int tx = tr.x; tx <= tr.z; ++tx) {
+                if (!tile_touched(e0, e1, e2, tx, ty)) continue;
+                int tile = ty * tiles_x + tx;
+                int slot = tile_offsets[tile] + atomic_dec(&tile_counts[tile]) - 1;
+                if (slot < capacity) bins[slot] = (uint)t;
+            }
+    }
 }
 
 /* One work-item per tile, the tile's rows in float8 lanes (PoCL does not vectorise
@@ -283,6 +390,9 @@ __kernel void raster_tiles(__global const float4 *edges, __global const float4 *
     int x0 = (tile % tiles_x) * TILE, y0 = (tile / tiles_x) * TILE;
     int begin = tile_offsets[tile], end = tile_offsets[tile + 1];
     end = end < capacity ? end : capacity;
+#ifdef SMALL_IN_SETUP
+    if (begin >= end) return; /* nothing large here: vis holds the small triangles already */
+#endif
     uint8 depth[TILE], tri[TILE]; /* NO_TRIANGLE's halves where nothing was hit */
     for (int r = 0; r < TILE; ++r) depth[r] = tri[r] = (uint8)(0xffffffffu);
     float8 px = TO_FLOAT8(x0 + (int8)(0, 1, 2, 3, 4, 5, 6, 7)) + ox;
@@ -309,29 +419,21 @@ __kernel void raster_tiles(__global const float4 *edges, __global const float4 *
         uint tr[TILE] = {tri[r].s0, tri[r].s1, tri[r].s2, tri[r].s3, tri[r].s4, tri[r].s5, tri[r].s6, tri[r].s7};
         for (int k = 0; k < TILE; ++k) {
             int c = x0 + k, row = y0 + r;
+#ifdef SMALL_IN_SETUP /* small triangles are drawn already: keep the nearer */
+            if (c < width && row < height) {
+                ulong key = ((ulong)dr[k] << 32) | (ulong)tr[k], was = vis[row * width + c];
+                vis[row * width + c] = key < was ? key : was;
+            }
+#else
             if (c < width && row < height) vis[row * width + c] = ((ulong)dr[k] << 32) | (ulong)tr[k];
+#endif
         }
     }
 }
 
-/* raster.cl is built with clbump.h's default LANES = 8: its lane helpers are float8 ones. */
-
-/* *p = min(*p, v), atomically, for 64-bit keys. OpenCL's atom_min is a call into PoCL's
- * builtin library here (as the math builtins are: clbump.h), around which the sample
- * loop's vectors were spilled; the compiler's own builtin is the same operation inline:
- * rasterize_small took 0.96 of its time on the 1M torus (optimisation log). The checker
- * keeps the standard builtin. Relaxed order is enough: a key's atomic updates are ordered
- * among themselves, and nothing else reads the keys before the kernel ends. */
-#ifdef CHECKER
-#define ATOMIC_MIN_U64(p, v) atom_min((p), (v))
-#else
-#define ATOMIC_MIN_U64(p, v) __atomic_fetch_min((p), (v), __ATOMIC_RELAXED)
-#endif
-
 /* Eight small triangles per work-item, one per float8 lane (PoCL does not vectorise
  * across work-items here: each triangle's loop over its box has its own length; one
- * triangle's 2-3 pixel-wide box would fill few lanes of a row). Lane k walks the pixels
- * of its own triangle's box, row by row; the loop runs as long as the largest box. */
+ * triangle's 2-3 pixel-wide box would fill few lanes of a row). */
 __kernel void rasterize_small(__global const float4 *edges, __global const float4 *local_edges,
                               __global const float4 *depth_planes, __global const float4 *bbox, int nf, int width,
                               int height, float ox, float oy, float inv_near, __global ulong *vis) {
@@ -343,43 +445,18 @@ __kernel void rasterize_small(__global const float4 *edges, __global const float
     UNROLL /* (left rolled: 1.07x as long) */
     for (int k = 0; k < 8; ++k) {
         int t = t0 + k < nf ? t0 + k : t0; /* past the end: a valid triangle, with no samples */
-        float4 box = bbox[t];
         a[k] = edges[3 * t], b[k] = edges[3 * t + 1], c[k] = edges[3 * t + 2], q[k] = depth_planes[t];
         qx[k] = local_edges[3 * t].w, qy[k] = local_edges[3 * t + 1].w; /* its origin */
-        int4 p = pixel_range(box, ox, oy, width, height);
-        bool drawn = t0 + k < nf && box.x <= box.z && is_small(box) && p.x <= p.z && p.y <= p.w;
-        col0[k] = p.x, row0[k] = p.y, cols[k] = p.z - p.x + 1;
-        area[k] = drawn ? (p.z - p.x + 1) * (p.w - p.y + 1) : 0;
+        small_box_samples(bbox[t], t0 + k < nf, ox, oy, width, height, &col0[k], &row0[k], &cols[k], &area[k]);
     }
-    int n = 0;
-    for (int k = 0; k < 8; ++k) n = area[k] > n ? area[k] : n;
-    Lanes4 e0 = lanes_of_float4(a), e1 = lanes_of_float4(b), e2 = lanes_of_float4(c), dq = lanes_of_float4(q);
-    float8 qox = FROM_ARRAY(float8, qx, ), qoy = FROM_ARRAY(float8, qy, );
-    int8 tl0 = top_left_lanes(e0.x, e0.y), tl1 = top_left_lanes(e1.x, e1.y), tl2 = top_left_lanes(e2.x, e2.y);
-    int8 c0 = FROM_ARRAY(int8, col0, ), r0 = FROM_ARRAY(int8, row0, ), w = FROM_ARRAY(int8, cols, );
-    int8 samples = FROM_ARRAY(int8, area, );
-    int8 dx = 0, dy = 0; /* each lane's sample in its box */
-    for (int s = 0; s < n; ++s) {
-        int8 col = c0 + dx, row = r0 + dy;
-        float8 px = TO_FLOAT8(col) + ox, py = TO_FLOAT8(row) + oy;
-        float8 E0 = (e0.x * px + e0.y * py) + e0.z, E1 = (e1.x * px + e1.y * py) + e1.z,
-               E2 = (e2.x * px + e2.y * py) + e2.z;
-        float8 inv_w = (dq.x * (px - qox) + dq.y * (py - qoy)) + dq.z;
-        int bits = MASK_BITS(((int8)(s) < samples) & inside_lanes(E0, E1, E2, inv_w, tl0, tl1, tl2, inv_near));
-        if (bits) {
-            uint8 d = ~as_uint8(inv_w);
-            int8 at = row * width + col;
-            uint dk[8] = TO_ARRAY(d);
-            int ak[8] = TO_ARRAY(at);
-            while (bits) {
-                int k = NEXT_BIT(bits);
-                bits &= bits - 1;
-                ATOMIC_MIN_U64(&vis[ak[k]], ((ulong)dk[k] << 32) | (ulong)(t0 + k));
-            }
-        }
-        dx += 1; /* the next pixel of the box, row by row */
-        int8 wrap = dx >= w;
-        dx = wrap ? 0 : dx;
-        dy -= wrap; /* wrap is -1 where true */
-    }
+    draw_small_lanes(lanes_of_float4(a), lanes_of_float4(b), lanes_of_float4(c), lanes_of_float4(q),
+                     FROM_ARRAY(float8, qx, ), FROM_ARRAY(float8, qy, ), col0, row0, cols, area, t0, width, ox, oy,
+                     inv_near, vis);
+}
+
+/* vis = no surface anywhere (-DSMALL_IN_SETUP): before the small triangles are drawn,
+ * since raster_tiles then keeps what it finds instead of writing every pixel */
+__kernel void clear_visibility(__global ulong *vis, int n) {
+    int i = get_global_id(0);
+    if (i < n) vis[i] = NO_TRIANGLE;
 }

@@ -1,9 +1,13 @@
-"""The shading kernels' three builds: runs of 4 x 2 pixels in float8 lanes visiting one
+"""The kernels' builds give the same bits.
+
+The shading kernels' three builds: runs of 4 x 2 pixels in float8 lanes visiting one
 triangle at a time (-DLANES=8) or all their lanes at once, each gathering its own triangle
 (-DLANES=8 -DGATHER), and one pixel per work-item (-DLANES=1) compute the same floats in
 the same order, so they must give the same bits, whatever the runs hold (one triangle,
 several, background, the short runs at the right and bottom edges of an image whose
-width is not a multiple of 4 or height not even)."""
+width is not a multiple of 4 or height not even). So must the builds of large meshes
+(prefetching, streaming stores) and raster.cl's with and without the small triangles
+drawn by setup (-DSMALL_IN_SETUP)."""
 
 from __future__ import annotations
 
@@ -158,16 +162,92 @@ def test_streaming_setup_stores_give_the_same_bits(renderer, monkeypatch, built_
 
 
 RASTER_ENTRIES = {"setup_triangles", "bin_offsets", "bin_fill", "raster_tiles", "rasterize_small"}
+SMALL_IN_SETUP_ENTRIES = RASTER_ENTRIES - {"rasterize_small"} | {"clear_visibility"}
+
+
+def _small_in_setup(monkeypatch, on: bool):
+    """Force -DSMALL_IN_SETUP on (every size) or off."""
+    monkeypatch.setattr(pipeline, "SMALL_IN_SETUP_MAX_PIXELS_PER_TRIANGLE", 10 ** 9 if on else 0)
 
 
 @pytest.mark.parametrize("large", [False, True])
-def test_raster_kernels_of_a_mesh_share_one_build(renderer, monkeypatch, built_kernels, large):
-    """raster.cl's kernels take the same -D options for a mesh (its size's STREAM_STORES,
-    which only setup uses), so a frame builds the source once."""
+@pytest.mark.parametrize("small", [False, True])
+def test_raster_kernels_of_a_mesh_share_one_build(renderer, monkeypatch, built_kernels, large, small):
+    """raster.cl's kernels take the same -D options for a frame (its mesh's STREAM_STORES,
+    which only setup uses, and SMALL_IN_SETUP), so a frame builds the source once; with
+    SMALL_IN_SETUP and one sample, the small triangles' kernel gives way to a clearing."""
     if large:
         monkeypatch.setattr(pipeline, "STREAM_STORES_MIN_TRIANGLES", 0)
+    _small_in_setup(monkeypatch, small)
     scene = make_scene("cylinder.obj", "bricks.png", size=(64, 48), method="blinn")
     clbump.Renderer(renderer.rt, reuse_visibility=False).render(scene)
-    raster = [(e, d) for e, d in built_kernels if e in RASTER_ENTRIES]
-    assert {e for e, _ in raster} == RASTER_ENTRIES
-    assert [d for _, d in raster] == [{"STREAM_STORES": large}] * len(raster)
+    raster = [(e, d) for e, d in built_kernels if e in RASTER_ENTRIES | {"clear_visibility"}]
+    assert {e for e, _ in raster} == (SMALL_IN_SETUP_ENTRIES if small else RASTER_ENTRIES)
+    assert [d for _, d in raster] == [{"STREAM_STORES": large, "SMALL_IN_SETUP": small}] * len(raster)
+
+
+def test_small_triangles_are_drawn_by_setup_where_pixels_per_triangle_are_few():
+    n = 1000
+    limit = pipeline.SMALL_IN_SETUP_MAX_PIXELS_PER_TRIANGLE
+    assert pipeline.raster_defines(n, limit * n, 1)["SMALL_IN_SETUP"]
+    assert not pipeline.raster_defines(n, limit * n + 1, 1)["SMALL_IN_SETUP"]
+    assert pipeline.raster_defines(1048576, 1024, 1024)["SMALL_IN_SETUP"]  # the 1M torus at 1024
+    assert not pipeline.raster_defines(1024, 256, 256)["SMALL_IN_SETUP"]  # the default cylinder at 256
+    assert not pipeline.raster_defines(0, 1, 1)["SMALL_IN_SETUP"]
+
+
+def _floor():
+    return shapes.plane(size=20.0, divisions=32)
+
+
+SMALL_IN_SETUP_CASES = [
+    # (name, mesh maker, mesh file for the scene, size, tables): a partial group of 8 at the
+    # mesh's end; the default cylinder close up, whose tall slivers are large and small in
+    # the same groups; a floor seen from just above it, with triangles that cross the near
+    # plane, lie behind the eye or off-screen
+    ("torus of 893", lambda: _torus_893(), "torus.obj", (64, 48), {"camera": {"eye": [0.0, 3.0, 3.0]}}),
+    ("cylinder", lambda: None, "cylinder.obj", (80, 60), {"camera": {"eye": [0.0, 0.3, 2.2]}}),
+    ("floor", _floor, "plane.obj", (64, 48), {"camera": {"eye": [0.0, 0.0, 0.05], "target": [0.0, 1.0, 0.05],
+                                                        "up": [0.0, 0.0, 1.0]}}),
+]
+
+
+def _torus_893():
+    mesh = shapes.subdivide(shapes.torus(segments=16, rings=7), 1)  # 896 triangles
+    return clbump.Mesh(mesh.positions, mesh.normals, mesh.uvs, mesh.faces[:-3])
+
+
+@pytest.mark.parametrize("name,make_mesh,mesh_file,size,tables", SMALL_IN_SETUP_CASES,
+                         ids=[c[0] for c in SMALL_IN_SETUP_CASES])
+def test_small_triangles_drawn_by_setup_give_the_same_bits(renderer, monkeypatch, built_kernels, name, make_mesh,
+                                                           mesh_file, size, tables):
+    """Setup drawing the small triangles (-DSMALL_IN_SETUP: a cleared visibility buffer,
+    raster_tiles keeping the nearer key, no rasterize_small) against the plain build: the
+    same triangle per pixel, the same counts and the same images, with one sample per
+    pixel and with four (where setup draws nothing and each offset clears)."""
+    mesh = make_mesh()
+    scene = make_scene(mesh_file, "bricks.png", size=size, method="blinn", **tables)
+    built = built_kernels
+    out = {}
+    for on in (False, True):
+        _small_in_setup(monkeypatch, on)
+        r = clbump.Renderer(renderer.rt, reuse_visibility=False)
+        ids = r.triangle_ids(scene, mesh=mesh)
+        images = []
+        for method, samples in (("blinn", 1), ("emboss", 1), ("blinn", 2)):
+            built.clear()
+            img, rep = r.render(scene.with_(method=method, samples=samples), mesh=mesh)
+            entries = {e for e, _ in built}
+            assert ("clear_visibility" in entries) == on, (method, samples)
+            assert ("rasterize_small" in entries) == (not on or samples > 1), (method, samples)
+            images.append((img, (rep.drawn, rep.clipped, rep.culled, rep.tile_pairs)))
+        out[on] = ids, images
+    ids, images = out[False]
+    assert 0.2 < (ids >= 0).mean() and len(np.unique(ids)) > (20 if name == "floor" else 100)
+    assert images[0][1][3] > 0 or name == "torus of 893"  # large triangles binned too
+    if name == "floor":
+        assert images[0][1][1] > 0 and images[0][1][2] > 0  # clipped and culled triangles
+    assert np.array_equal(out[True][0], ids)
+    for (a, ca), (b, cb) in zip(images, out[True][1]):
+        assert np.isfinite(a).all() and a.max() > 0.3
+        assert a.tobytes() == b.tobytes() and ca == cb

@@ -82,6 +82,10 @@ def _scenes() -> dict:
         "many large triangles blinn": ("plane16", "heights", {"render": {"method": "blinn"},
                                                              "camera": {"eye": [0.0, 0.0, 1.2]}}),
         "far uvs emboss": ("far_uv", "heights", {"render": {"method": "emboss"}}),
+        # 4 pixels per triangle: setup draws the small triangles (-DSMALL_IN_SETUP), or with
+        # several samples leaves them to rasterize_small after a clearing per offset
+        "pixel-sized triangles emboss samples=2": ("sphere16", "heights", {"render": {"method": "emboss",
+                                                                                     "samples": 2}}),
     }
     for name, (mesh, h, tables) in special.items():
         scenes[name] = (mesh, h, tables, (32, 32))
@@ -91,8 +95,8 @@ def _scenes() -> dict:
     # builds ("lanes=8" at the end of a name makes the child force that build; the small
     # scenes above mostly get "gather" or one lane, having few pixels per triangle), and the
     # builds of large meshes forced on this small one ("lanes=large": the gathered shading
-    # that prefetches the next run's triangles, reading its visibility keys, and setup's
-    # streaming stores).
+    # that prefetches the next run's triangles, reading its visibility keys, setup's
+    # streaming stores, and the small triangles drawn by setup).
     for method in ("blinn", "emboss", "normalmap"):
         for wrap in ("repeat", "clamp"):
             for lanes in (1, 8, "gather", "large"):
@@ -148,13 +152,16 @@ def child() -> int:
         scene = make_scene("plane.obj", "dimples.png" if h else None, size=size, **tables)
         t0 = time.perf_counter()
         r = next((rr for lanes, rr in renderers.items() if name.endswith(f"lanes={lanes}")), renderer)
-        least = pipeline.PREFETCH_MIN_TRIANGLES, pipeline.STREAM_STORES_MIN_TRIANGLES
+        least = (pipeline.PREFETCH_MIN_TRIANGLES, pipeline.STREAM_STORES_MIN_TRIANGLES,
+                 pipeline.SMALL_IN_SETUP_MAX_PIXELS_PER_TRIANGLE)
         if r is renderers["large"]:
             pipeline.PREFETCH_MIN_TRIANGLES = pipeline.STREAM_STORES_MIN_TRIANGLES = 0
+            pipeline.SMALL_IN_SETUP_MAX_PIXELS_PER_TRIANGLE = 10 ** 9
         try:
             img, report = r.render(scene, mesh=mesh, height_map=heights if h else None)
         finally:
-            pipeline.PREFETCH_MIN_TRIANGLES, pipeline.STREAM_STORES_MIN_TRIANGLES = least
+            (pipeline.PREFETCH_MIN_TRIANGLES, pipeline.STREAM_STORES_MIN_TRIANGLES,
+             pipeline.SMALL_IN_SETUP_MAX_PIXELS_PER_TRIANGLE) = least
         ok = bool(np.all(np.isfinite(img)) and img.min() >= 0.0 and img.max() <= 1.0)
         print(f"{'ok' if ok else 'BAD'} {name}: {time.perf_counter() - t0:.2f} s, "
               f"drawn {report.drawn} clipped {report.clipped} culled {report.culled}", flush=True)
