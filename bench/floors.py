@@ -42,6 +42,12 @@ MODEL = {
     # local edges (48 B each), depth plane and box (16 B each) out; 3 projections (54),
     # near clip and box (~30), 6 cross products (54), depth plane and the rest (~40)
     "setup": ("triangles", 192, 180),
+    # ... where setup draws the small triangles (Frame.small_in_setup, one sample): the
+    # same in, local edges out (48 B), and the edges, depth planes and boxes only for
+    # groups with a large triangle (not counted: none on the 1M torus); plus the small
+    # triangles' samples at rasterize_small's cost (1 B and ~22 operations a sample), and
+    # the visibility buffer's clearing before it (8 B a pixel)
+    "setup, drawing": ("triangles", 112, 180),
     # bin_offsets: a count in and an offset out per tile; bin_fill: box and edges per
     # triangle (64 B), an atomic and a bin entry per pair (~12 B)
     "bin": ("tiles+pairs", 8, 2),
@@ -97,12 +103,21 @@ def measure_machine(rt, reps: int = 9):
 
 
 def small_box_samples(renderer, scene, mesh) -> int:
-    """Samples in the boxes of the triangles drawn one by one (rasterize_small)."""
-    # need_derivatives=False: the mesh already on the device, whatever the method made of it
-    dm = renderer.device_mesh(mesh, False) if mesh is not None else renderer.mesh_for(scene, False)
-    frame = renderer.frame_for(dm, scene.camera.width, scene.camera.height)
+    """Samples in the boxes of the triangles drawn one by one (by rasterize_small, or by
+    setup where it draws them)."""
+    # every box written: a build where setup does not draw the small triangles (it then
+    # writes boxes only for groups of eight with a large triangle)
+    least = pipeline.SMALL_IN_SETUP_MAX_PIXELS_PER_TRIANGLE
+    pipeline.SMALL_IN_SETUP_MAX_PIXELS_PER_TRIANGLE = 0
+    try:
+        plain = clbump.Renderer(renderer.rt)
+        plain.triangle_ids(scene, mesh=mesh)
+    finally:
+        pipeline.SMALL_IN_SETUP_MAX_PIXELS_PER_TRIANGLE = least
+    dm = plain.device_mesh(mesh, False) if mesh is not None else plain.mesh_for(scene, False)
+    frame = plain.frame_for(dm, scene.camera.width, scene.camera.height)
     box = np.empty((dm.n_faces, 4), np.float32)
-    renderer.rt.cl.enqueue_copy(renderer.rt.queue, box, frame.bbox, is_blocking=True)
+    plain.rt.cl.enqueue_copy(plain.rt.queue, box, frame.bbox, is_blocking=True)
     w, h = box[:, 2] - box[:, 0] + 1, box[:, 3] - box[:, 1] + 1
     small = (box[:, 0] <= box[:, 2]) & (w * h <= 48)
     return int(np.sum(np.ceil(w[small]) * np.ceil(h[small])))
@@ -127,13 +142,13 @@ def shading_visits(ids: np.ndarray, build) -> int:
     return int(np.sum(distinct) + np.sum(runs[:, 0] >= 0))
 
 
-def stage_items(stage, method, report, covered, n_tiles, small_samples=0):
+def stage_items(stage, method, report, covered, n_tiles, small_samples=0, drawn_in_setup=False):
     if stage == "setup":
         return report.triangles
     if stage == "bin":
         return n_tiles + report.tile_pairs
     if stage == "rasterize":
-        return (report.tile_pairs * 64 + small_samples) * report.samples ** 2
+        return (report.tile_pairs * 64 + (0 if drawn_in_setup else small_samples)) * report.samples ** 2
     if stage in ("passes (fused)", "shade"):
         return covered * report.samples ** 2
     if stage == "readback":
@@ -170,7 +185,9 @@ def main(argv=None):
             ids = renderer.triangle_ids(sc, mesh=mesh)
             covered = int(np.sum(ids >= 0))
             dm = renderer.device_mesh(mesh, False) if mesh is not None else renderer.mesh_for(sc, False)
-            build = renderer.frame_for(dm, sc.camera.width, sc.camera.height).shading_build
+            frame = renderer.frame_for(dm, sc.camera.width, sc.camera.height)
+            build = frame.shading_build
+            drawn_in_setup = frame.small_in_setup and sc.samples == 1
             visits = shading_visits(ids, build)
             small = small_box_samples(renderer, sc, mesh)
             n_tiles = -(-sc.camera.width // 8) * -(-sc.camera.height // 8)
@@ -179,21 +196,29 @@ def main(argv=None):
                     continue
                 ms = float(np.median([s.get(stage, 0.0) for s in stages]))
                 key = f"shade:{method}" if stage == "shade" else stage
-                items = stage_items(stage, method, rep, covered, n_tiles, small)
+                if stage == "setup" and drawn_in_setup:
+                    key = "setup, drawing"
+                items = stage_items(stage, method, rep, covered, n_tiles, small, drawn_in_setup)
                 if key not in MODEL or items is None:
                     print(f"| {name} | {method} | {stage} | {ms:.2f} | | | | | |")
                     continue
                 if len(MODEL[key]) == 4:  # a shading pass: per pixel, and per triangle visit
                     _, b_pixel, b_visit, f = MODEL[key]
                     nbytes = items * b_pixel + visits * b_visit * rep.samples ** 2
+                    flops = items * f
                     stage = f"{stage} ({BUILD_NAMES[build]})"
                 else:
                     _, b, f = MODEL[key]
-                    nbytes = items * b
-                mb, mflop = nbytes / 1e6, items * f / 1e6
-                floor = max(nbytes / bandwidth, items * f / rate) * 1e3
+                    nbytes, flops = items * b, items * f
+                if key == "setup, drawing":  # and the small triangles' samples, and the clearing
+                    _, b, f = MODEL["rasterize"]
+                    nbytes, flops = nbytes + small * b + rep.width * rep.height * 8, flops + small * f
+                    stage = "setup (draws the small triangles)"
+                mb, mflop = nbytes / 1e6, flops / 1e6
+                floor = max(nbytes / bandwidth, flops / rate) * 1e3
+                ratio = f"{ms / floor:.1f}" if floor > 0 else ""  # nothing to do (no large triangle to bin)
                 print(f"| {name} | {method} | {stage} | {ms:.2f} | {items} | {mb:.1f} | {mflop:.1f} | "
-                      f"{floor:.2f} | {ms / floor:.1f} |")
+                      f"{floor:.2f} | {ratio} |")
 
 
 if __name__ == "__main__":

@@ -251,11 +251,12 @@ def raster_defines(n_faces: int, width: int, height: int) -> dict:
             "SMALL_IN_SETUP": width * height <= SMALL_IN_SETUP_MAX_PIXELS_PER_TRIANGLE * n_faces}
 
 
-def clear_visibility(rt: Runtime, frame: Frame, ev: Events):
-    """vis = no surface, before the small triangles are drawn (SMALL_IN_SETUP builds)."""
+def clear_visibility(rt: Runtime, frame: Frame, ev: Events, stage: str):
+    """vis = no surface, before the small triangles are drawn (SMALL_IN_SETUP builds); its
+    time counts to ``stage``, the one that draws them."""
     n = frame.width * frame.height
-    ev.add("rasterize", rt.launch(rt.kernel("raster.cl", "clear_visibility", frame.raster_defines), n, frame.vis,
-                                  np.int32(n)))
+    ev.add(stage, rt.launch(rt.kernel("raster.cl", "clear_visibility", frame.raster_defines), n, frame.vis,
+                            np.int32(n)))
 
 
 def setup(rt: Runtime, dm: DeviceMesh, camera, frame: Frame, ev: Events, draw_small_at=None):
@@ -270,7 +271,7 @@ def setup(rt: Runtime, dm: DeviceMesh, camera, frame: Frame, ev: Events, draw_sm
     rt.cl.enqueue_copy(rt.queue, frame.counts, ZEROS4)  # not fill_buffer: PoCL compiles a kernel for it
     draw = draw_small_at is not None
     if draw:
-        clear_visibility(rt, frame, ev)
+        clear_visibility(rt, frame, ev, "setup")
     sx, sy = draw_small_at if draw else (0.0, 0.0)
     k = rt.kernel("raster.cl", "setup_triangles", frame.raster_defines)
     ev.add("setup", rt.launch(k, triangle_items(dm), dm.faces, dm.pos, M[0], M[1], M[2], np.int32(dm.n_faces),
@@ -301,7 +302,7 @@ def rasterize(rt: Runtime, dm: DeviceMesh, frame: Frame, offset, ev: Events, sma
     ox, oy, inv_near = np.float32(offset[0]), np.float32(offset[1]), np.float32(1.0 / near_plane(dm))
     size = (np.int32(frame.width), np.int32(frame.height))
     if frame.small_in_setup and not small_drawn:
-        clear_visibility(rt, frame, ev)  # raster_tiles keeps what it finds there
+        clear_visibility(rt, frame, ev, "rasterize")  # raster_tiles keeps what it finds there
     tiles = rt.kernel("raster.cl", "raster_tiles", frame.raster_defines)
     ev.add("rasterize", rt.launch(tiles, frame.n_tiles, frame.edges, frame.local_edges, frame.depth_planes,
                                   frame.tile_offsets, frame.bins, np.int32(frame.bin_capacity), *size,
