@@ -85,9 +85,15 @@ class Runtime:
         prog = self._programs.get(key)
         if prog is None:
             t0 = time.perf_counter()
-            # arg info: the kernels' scalar parameter types, for scalar_arg_dtypes (kernel())
+            # arg info: the kernels' scalar parameter types, for scalar_arg_dtypes (kernel()).
+            # The checker builds unoptimised: Oclgrind's own LLVM canonicalises the lanes'
+            # masks (n - sext(cmp) into n + zext(cmp)), and Oclgrind then extends a true
+            # lane of a vector compare to 255, not 1. Optimised, setup culled every triangle
+            # there, so the checker saw no pixel drawn; unoptimised, its images have PoCL's
+            # bits (tests/test_oclgrind.py).
+            unoptimised = ["-cl-opt-disable"] if self.checker else []
             prog = self.cl.Program(self.ctx, kernel_source(name)).build(
-                options=list(opts) + ["-cl-std=CL1.2", "-cl-kernel-arg-info"])
+                options=list(opts) + ["-cl-std=CL1.2", "-cl-kernel-arg-info"] + unoptimised)
             self.build_seconds += time.perf_counter() - t0
             self._programs[key] = prog
         return prog

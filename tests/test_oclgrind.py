@@ -3,9 +3,11 @@ reports out-of-bounds accesses, data races and barrier divergence.
 
 The scenes run in one child process (``python tests/test_oclgrind.py --child``) whose
 ``PYOPENCL_CTX`` names the Oclgrind platform (clbump.runtime honours it, and builds with
-``-DCHECKER`` there), with ``OCLGRIND_DATA_RACES=1``. The child writes ``=== <scene>`` to
-stderr before each scene; Oclgrind writes its reports to stderr as well and exits 0 whatever
-it finds, so each scene's test fails on a non-empty report in its own section.
+``-DCHECKER -cl-opt-disable`` there), with ``OCLGRIND_DATA_RACES=1``. The child writes
+``=== <scene>`` to stderr before each scene; Oclgrind writes its reports to stderr as well and
+exits 0 whatever it finds, so each scene's test fails on a non-empty report in its own
+section. The child also prints a digest of each image, which must equal PoCL's: a checker
+that computed other values would be checking other paths (it did, until the ninth session).
 
 Oclgrind's ``OCLGRIND_UNINITIALIZED`` plugin is left off: on this build it flags the float3
 shuffles of every kernel (``store <4 x float> <poison, ...>``) and then crashes.
@@ -127,44 +129,67 @@ def _meshes():
     }
 
 
+class SceneRenderer:
+    """Renders SCENES by name, the same on any device: Oclgrind in the child, PoCL in the
+    tests that compare the child's images with PoCL's."""
+
+    def __init__(self):
+        import clbump
+        from clbump import heightmaps
+
+        self.renderer = clbump.Renderer()
+        self.renderers = {lanes: clbump.Renderer(self.renderer.rt, lanes=lanes) for lanes in (1, 8, "gather")}
+        # rendering as if every mesh were large
+        self.renderers["large"] = clbump.Renderer(self.renderer.rt, lanes="gather")
+        self.makers, self.meshes = _meshes(), {}
+        self.heights = heightmaps.dimples(24, 16).astype(np.float32)
+
+    def render(self, name):
+        from clbump import pipeline
+        from conftest import make_scene
+
+        mesh_name, h, tables, size = SCENES[name]
+        mesh = self.meshes.get(mesh_name)
+        if mesh is None:
+            mesh = self.meshes[mesh_name] = self.makers[mesh_name]()
+        scene = make_scene("plane.obj", "dimples.png" if h else None, size=size, **tables)
+        r = next((rr for lanes, rr in self.renderers.items() if name.endswith(f"lanes={lanes}")), self.renderer)
+        least = (pipeline.PREFETCH_MIN_TRIANGLES, pipeline.STREAM_STORES_MIN_TRIANGLES,
+                 pipeline.SMALL_IN_SETUP_MAX_PIXELS_PER_TRIANGLE)
+        if r is self.renderers["large"]:
+            pipeline.PREFETCH_MIN_TRIANGLES = pipeline.STREAM_STORES_MIN_TRIANGLES = 0
+            pipeline.SMALL_IN_SETUP_MAX_PIXELS_PER_TRIANGLE = 10 ** 9
+        try:
+            return r.render(scene, mesh=mesh, height_map=self.heights if h else None)
+        finally:
+            (pipeline.PREFETCH_MIN_TRIANGLES, pipeline.STREAM_STORES_MIN_TRIANGLES,
+             pipeline.SMALL_IN_SETUP_MAX_PIXELS_PER_TRIANGLE) = least
+
+
+def image_digest(img) -> str:
+    import hashlib
+
+    return hashlib.sha256(np.ascontiguousarray(img, dtype=np.float32).tobytes()).hexdigest()[:16]
+
+
 def child() -> int:
     """Render every scene on the device PYOPENCL_CTX names; markers on stderr."""
     sys.path.insert(0, HERE)
-    import clbump
-    from clbump import heightmaps, pipeline
-    from conftest import make_scene
-
-    renderer = clbump.Renderer()
-    renderers = {lanes: clbump.Renderer(renderer.rt, lanes=lanes) for lanes in (1, 8, "gather")}
-    renderers["large"] = clbump.Renderer(renderer.rt, lanes="gather")  # rendering as if every mesh were large
+    scenes = SceneRenderer()
+    renderer = scenes.renderer
     print(f"device: {renderer.rt.describe()}", flush=True)
     if not renderer.rt.checker:
         print("not running on Oclgrind", file=sys.stderr, flush=True)
         return 3
-    makers, meshes = _meshes(), {}
-    heights = heightmaps.dimples(24, 16).astype(np.float32)
-    for name, (mesh_name, h, tables, size) in SCENES.items():
+    for name in SCENES:
         sys.stderr.write(f"{MARK}{name}\n")
         sys.stderr.flush()
-        mesh = meshes.get(mesh_name)
-        if mesh is None:
-            mesh = meshes[mesh_name] = makers[mesh_name]()
-        scene = make_scene("plane.obj", "dimples.png" if h else None, size=size, **tables)
         t0 = time.perf_counter()
-        r = next((rr for lanes, rr in renderers.items() if name.endswith(f"lanes={lanes}")), renderer)
-        least = (pipeline.PREFETCH_MIN_TRIANGLES, pipeline.STREAM_STORES_MIN_TRIANGLES,
-                 pipeline.SMALL_IN_SETUP_MAX_PIXELS_PER_TRIANGLE)
-        if r is renderers["large"]:
-            pipeline.PREFETCH_MIN_TRIANGLES = pipeline.STREAM_STORES_MIN_TRIANGLES = 0
-            pipeline.SMALL_IN_SETUP_MAX_PIXELS_PER_TRIANGLE = 10 ** 9
-        try:
-            img, report = r.render(scene, mesh=mesh, height_map=heights if h else None)
-        finally:
-            (pipeline.PREFETCH_MIN_TRIANGLES, pipeline.STREAM_STORES_MIN_TRIANGLES,
-             pipeline.SMALL_IN_SETUP_MAX_PIXELS_PER_TRIANGLE) = least
+        img, report = scenes.render(name)
         ok = bool(np.all(np.isfinite(img)) and img.min() >= 0.0 and img.max() <= 1.0)
         print(f"{'ok' if ok else 'BAD'} {name}: {time.perf_counter() - t0:.2f} s, "
-              f"drawn {report.drawn} clipped {report.clipped} culled {report.culled}", flush=True)
+              f"drawn {report.drawn} clipped {report.clipped} culled {report.culled}, image {image_digest(img)}",
+              flush=True)
         if not ok:
             sys.stderr.write(f"image not finite or outside [0, 1] (min {img.min()}, max {img.max()})\n")
     # the canary: a kernel that writes past its buffer must be reported, or the scenes'
@@ -235,6 +260,27 @@ def test_no_oclgrind_report(oclgrind_run, scene):
     assert scene in sections, f"the child did not reach {scene!r} (rc {proc.returncode}): {proc.stderr[-2000:]}"
     report = sections[scene]
     assert report == [], f"Oclgrind on {scene!r}:\n" + "\n".join(report[:60])
+
+
+@pytest.fixture(scope="module")
+def pocl_scenes(renderer):
+    """The scenes rendered on this process's device (PoCL), by the child's code."""
+    return SceneRenderer()
+
+
+@pytest.mark.parametrize("scene", list(SCENES))
+def test_oclgrind_draws_what_pocl_draws(oclgrind_run, pocl_scenes, scene):
+    """Each scene's image under Oclgrind has the same bits as on PoCL, so the checker ran the
+    paths PoCL runs. (Built with its optimisations on, Oclgrind's own LLVM folded the lanes'
+    masks into forms Oclgrind then got wrong: 0 - (-1) as 255. Setup culled every triangle
+    there and every scene came out blank, so the checker had seen no pixel shaded.)"""
+    proc, _ = oclgrind_run
+    line = next((l for l in proc.stdout.splitlines() if l.startswith(("ok ", "BAD ")) and
+                 l.split(" ", 1)[1].startswith(f"{scene}: ")), None)
+    assert line is not None, f"the child did not render {scene!r}"
+    img, _ = pocl_scenes.render(scene)
+    assert img.max() > 0.1  # the scene draws something
+    assert line.rsplit("image ", 1)[1] == image_digest(img), line
 
 
 if __name__ == "__main__" and "--child" in sys.argv:
