@@ -291,8 +291,7 @@ def bin_triangles(rt: Runtime, dm: DeviceMesh, frame: Frame, ev: Events):
     k.set_args(frame.tile_counts, np.int32(frame.n_tiles), frame.tile_offsets, frame.counts)
     ev.add("bin", rt.cl.enqueue_nd_range_kernel(rt.queue, k, (1,), (1,)))
     ev.add("bin", rt.launch(rt.kernel("raster.cl", "bin_fill", frame.raster_defines), triangle_items(dm), *common,
-                            frame.tile_offsets,
-                            frame.tile_counts, np.int32(frame.bin_capacity), frame.bins))
+                            frame.tile_offsets, frame.tile_counts, np.int32(frame.bin_capacity), frame.bins))
 
 
 def rasterize(rt: Runtime, dm: DeviceMesh, frame: Frame, offset, ev: Events, small_drawn: bool = False):
