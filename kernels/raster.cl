@@ -165,17 +165,28 @@ inline void small_box_samples(float4 box, bool valid, float ox, float oy, int wi
     *area = drawn ? (p.z - p.x + 1) * (p.w - p.y + 1) : 0;
 }
 
+/* small_box_samples in lanes, for setup's boxes: the same operations on the same values */
+ALWAYS_INLINE void small_box_sample_lanes(Lanes4 box, int8 valid, float ox, float oy, int width, int height,
+                                          int8 *c0, int8 *r0, int8 *cols, int8 *area) {
+    int8 x0 = TO_INT8(-FLOOR8(ox - box.x)), x1 = TO_INT8(FLOOR8(box.z - ox));
+    int8 y0 = TO_INT8(-FLOOR8(oy - box.y)), y1 = TO_INT8(FLOOR8(box.w - oy));
+    x0 = x0 < 0 ? 0 : x0, y0 = y0 < 0 ? 0 : y0, x1 = x1 > width - 1 ? width - 1 : x1, y1 = y1 > height - 1 ? height - 1 : y1;
+    int8 drawn = valid & (box.x <= box.z) & ((box.z - box.x + 1.0f) * (box.w - box.y + 1.0f) <= (float)SMALL) &
+                 (x0 <= x1) & (y0 <= y1);
+    *c0 = x0, *r0 = y0, *cols = x1 - x0 + 1;
+    *area = drawn ? (x1 - x0 + 1) * (y1 - y0 + 1) : 0;
+}
+
 /* Lane k's small triangle t0 + k (edges e_i, depth plane dq from origin (qox, qoy)) over
  * its box's samples (small_box_samples): each covered sample's key into vis with a 64-bit
  * atomic min. The loop runs as long as the largest box. */
 ALWAYS_INLINE void draw_small_lanes(Lanes4 e0, Lanes4 e1, Lanes4 e2, Lanes4 dq, float8 qox, float8 qoy,
-                                    const int *col0, const int *row0, const int *cols, const int *area, int t0,
+                                    int8 c0, int8 r0, int8 w, int8 samples, int t0,
                                     int width, float ox, float oy, float inv_near, __global ulong *vis) {
+    int area[8] = TO_ARRAY(samples);
     int n = 0;
     for (int k = 0; k < 8; ++k) n = area[k] > n ? area[k] : n;
     int8 tl0 = top_left_lanes(e0.x, e0.y), tl1 = top_left_lanes(e1.x, e1.y), tl2 = top_left_lanes(e2.x, e2.y);
-    int8 c0 = FROM_ARRAY(int8, col0, ), r0 = FROM_ARRAY(int8, row0, ), w = FROM_ARRAY(int8, cols, );
-    int8 samples = FROM_ARRAY(int8, area, );
     int8 dx = 0, dy = 0; /* each lane's sample in its box */
     for (int s = 0; s < n; ++s) {
         int8 col = c0 + dx, row = r0 + dy;
@@ -329,11 +340,9 @@ __kernel void setup_triangles(__global const int4 *faces, __global const float4 
     }
 #ifdef SMALL_IN_SETUP
     if (draw_small) {
-        int col0[8], row0[8], cols[8], area[8];
-        for (int k = 0; k < 8; ++k)
-            small_box_samples((float4)(bx[k], by[k], bz[k], bw[k]), k < n, sx, sy, width, height, &col0[k], &row0[k],
-                              &cols[k], &area[k]);
-        draw_small_lanes(e0, e1, e2, dq, ox, oy, col0, row0, cols, area, t0, width, sx, sy, inv_near, vis);
+        int8 c0, r0, cols, area;
+        small_box_sample_lanes(box, (int8)(0, 1, 2, 3, 4, 5, 6, 7) < n, sx, sy, width, height, &c0, &r0, &cols, &area);
+        draw_small_lanes(e0, e1, e2, dq, ox, oy, c0, r0, cols, area, t0, width, sx, sy, inv_near, vis);
     }
 #endif
 }
@@ -450,7 +459,8 @@ __kernel void rasterize_small(__global const float4 *edges, __global const float
         small_box_samples(bbox[t], t0 + k < nf, ox, oy, width, height, &col0[k], &row0[k], &cols[k], &area[k]);
     }
     draw_small_lanes(lanes_of_float4(a), lanes_of_float4(b), lanes_of_float4(c), lanes_of_float4(q),
-                     FROM_ARRAY(float8, qx, ), FROM_ARRAY(float8, qy, ), col0, row0, cols, area, t0, width, ox, oy,
+                     FROM_ARRAY(float8, qx, ), FROM_ARRAY(float8, qy, ), FROM_ARRAY(int8, col0, ),
+                     FROM_ARRAY(int8, row0, ), FROM_ARRAY(int8, cols, ), FROM_ARRAY(int8, area, ), t0, width, ox, oy,
                      inv_near, vis);
 }
 
