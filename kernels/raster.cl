@@ -154,18 +154,10 @@ inline Lanes3 project_lanes(Lanes4 p, float4 m0, float4 m1, float4 m2) {
 #define ATOMIC_MIN_U64(p, v) __atomic_fetch_min((p), (v), __ATOMIC_RELAXED)
 #endif
 
-/* The samples (c + ox, r + oy) of a small triangle's box: columns *col0 .. *col0 + *cols - 1
- * of the rows from *row0, *area samples in all; 0 for a triangle that is large, culled, has
- * no sample in the image, or is not one (valid false: past the mesh's end). */
-inline void small_box_samples(float4 box, bool valid, float ox, float oy, int width, int height, int *col0,
-                              int *row0, int *cols, int *area) {
-    int4 p = pixel_range(box, ox, oy, width, height);
-    bool drawn = valid && box.x <= box.z && is_small(box) && p.x <= p.z && p.y <= p.w;
-    *col0 = p.x, *row0 = p.y, *cols = p.z - p.x + 1;
-    *area = drawn ? (p.z - p.x + 1) * (p.w - p.y + 1) : 0;
-}
-
-/* small_box_samples in lanes, for setup's boxes: the same operations on the same values */
+/* The samples (c + ox, r + oy) of small triangles' boxes, lane by lane (pixel_range's
+ * operations): columns c0 .. c0 + cols - 1 of the rows from r0, area samples in all; 0 for a
+ * triangle that is large, culled, has no sample in the image, or is not one (valid 0: past
+ * the mesh's end). */
 ALWAYS_INLINE void small_box_sample_lanes(Lanes4 box, int8 valid, float ox, float oy, int width, int height,
                                           int8 *c0, int8 *r0, int8 *cols, int8 *area) {
     int8 x0 = TO_INT8(-FLOOR8(ox - box.x)), x1 = TO_INT8(FLOOR8(box.z - ox));
@@ -178,7 +170,7 @@ ALWAYS_INLINE void small_box_sample_lanes(Lanes4 box, int8 valid, float ox, floa
 }
 
 /* Lane k's small triangle t0 + k (edges e_i, depth plane dq from origin (qox, qoy)) over
- * its box's samples (small_box_samples): each covered sample's key into vis with a 64-bit
+ * its box's samples (small_box_sample_lanes): each covered sample's key into vis with a 64-bit
  * atomic min. The loop runs as long as the largest box. */
 ALWAYS_INLINE void draw_small_lanes(Lanes4 e0, Lanes4 e1, Lanes4 e2, Lanes4 dq, float8 qox, float8 qoy,
                                     int8 c0, int8 r0, int8 w, int8 samples, int t0,
@@ -448,20 +440,21 @@ __kernel void rasterize_small(__global const float4 *edges, __global const float
                               int height, float ox, float oy, float inv_near, __global ulong *vis) {
     int t0 = get_global_id(0) * 8;
     if (t0 >= nf) return;
-    float4 a[8], b[8], c[8], q[8];
+    float4 a[8], b[8], c[8], q[8], box[8];
     float qx[8], qy[8];
-    int col0[8], row0[8], cols[8], area[8];
     UNROLL /* (left rolled: 1.07x as long) */
     for (int k = 0; k < 8; ++k) {
         int t = t0 + k < nf ? t0 + k : t0; /* past the end: a valid triangle, with no samples */
         a[k] = edges[3 * t], b[k] = edges[3 * t + 1], c[k] = edges[3 * t + 2], q[k] = depth_planes[t];
         qx[k] = local_edges[3 * t].w, qy[k] = local_edges[3 * t + 1].w; /* its origin */
-        small_box_samples(bbox[t], t0 + k < nf, ox, oy, width, height, &col0[k], &row0[k], &cols[k], &area[k]);
+        box[k] = bbox[t];
     }
+    int8 c0, r0, cols, area;
+    small_box_sample_lanes(lanes_of_float4(box), (int8)(0, 1, 2, 3, 4, 5, 6, 7) < nf - t0, ox, oy, width, height, &c0,
+                           &r0, &cols, &area);
     draw_small_lanes(lanes_of_float4(a), lanes_of_float4(b), lanes_of_float4(c), lanes_of_float4(q),
-                     FROM_ARRAY(float8, qx, ), FROM_ARRAY(float8, qy, ), FROM_ARRAY(int8, col0, ),
-                     FROM_ARRAY(int8, row0, ), FROM_ARRAY(int8, cols, ), FROM_ARRAY(int8, area, ), t0, width, ox, oy,
-                     inv_near, vis);
+                     FROM_ARRAY(float8, qx, ), FROM_ARRAY(float8, qy, ), c0, r0, cols, area, t0, width, ox, oy, inv_near,
+                     vis);
 }
 
 /* vis = no surface anywhere (-DSMALL_IN_SETUP): before the small triangles are drawn,
