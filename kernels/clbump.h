@@ -181,9 +181,16 @@ typedef uint laneu;
 #endif
 #define RUN LANES
 
-/* A lane mask (nonzero: true) as bits, bit k for lane k, and the lowest set bit of such
- * bits (a loop where the checker has no ctz). */
+/* A lane mask (a comparison's: -1 where true, 0 where false) as bits, bit k for lane k, and
+ * the lowest set bit of such bits (a loop where the checker has no ctz). With AVX the mask's
+ * sign bits in one instruction (vmovmskps) instead of eight ORs: the 8-lane shading passes
+ * took 0.92-0.96 of their time, setup drawing the 1M torus's small triangles 0.95 (the same
+ * bits; bench/RESULTS.md, optimisation log). */
+#if LANES == 8 && defined(__AVX__) && !defined(CHECKER)
+#define MASK_BITS(m) __builtin_ia32_movmskps256(as_float8((int8)(m)))
+#else
 #define MASK_BITS(m) LANES_OR((m) & LANE_BITS)
+#endif
 #ifdef CHECKER
 #define NEXT_BIT(bits) next_bit_loop(bits)
 inline int next_bit_loop(int bits) {
