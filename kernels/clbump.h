@@ -463,7 +463,7 @@ ALWAYS_INLINE bool run_next(Run *run, __global const float4 *local_edges, __glob
 
 /* Whether any lane of the visit has a bump (P_u, P_v) */
 #ifdef GATHER
-#define ANY_BUMP(hit) LANES_OR((hit).bump & (hit).lanes)
+#define ANY_BUMP(hit) MASK_BITS((hit).bump & (hit).lanes)
 #else
 #define ANY_BUMP(hit) ((hit).bump)
 #endif

@@ -30,7 +30,7 @@ ALWAYS_INLINE Lanes3 shading_normal_lanes(const RunHit *hit, __global const floa
     lanei ok = len2 > 1e-12f;
     Lanes3 r = {n.x * inv, n.y * inv, n.z * inv};
     lanei bad = (!ok) & hit->lanes;
-    if (LANES_OR(bad)) {
+    if (MASK_BITS(bad)) {
         Lanes3 g = geometric_normal_lanes(pos, hit);
         r.x = ok ? r.x : g.x;
         r.y = ok ? r.y : g.y;
