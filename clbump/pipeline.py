@@ -176,7 +176,12 @@ class Frame:
         self.shading_build = lanes or shading_build(width, height, n_faces)
         self.shading_defines = shading_defines(self.shading_build, n_faces)
         self.raster_defines = raster_defines(n_faces, width, height)  # of every raster.cl kernel: one build
-        self.small_in_setup = self.raster_defines["SMALL_IN_SETUP"]  # setup draws the small triangles
+        self.small_in_setup = self.raster_defines["SMALL_IN_SETUP"]  # setup can draw the small triangles
+
+    def small_drawn_by_setup(self, samples: int) -> bool:
+        """Whether setup draws the small triangles (at the one sample offset), so that
+        rasterization leaves them out: a SMALL_IN_SETUP build, one sample per pixel."""
+        return self.small_in_setup and samples == 1
 
     def grow_bins(self, rt: Runtime, capacity: int):
         """(Re)allocate the triangle bins for ``capacity`` (triangle, tile) pairs."""
@@ -259,20 +264,18 @@ def clear_visibility(rt: Runtime, frame: Frame, ev: Events, stage: str):
                             np.int32(n)))
 
 
-def setup(rt: Runtime, dm: DeviceMesh, camera, frame: Frame, ev: Events, draw_small_at=None):
+def setup(rt: Runtime, dm: DeviceMesh, camera, frame: Frame, ev: Events, samples: int = 1):
     """Stages 1-2: corners to homogeneous pixel coordinates, then per triangle edge
     functions, depth plane, bounding box, facing, drawn/clipped/culled counts, and the
     first binning step (marking the large triangles, counting the tiles each may touch).
-
-    ``draw_small_at``: a sample offset (dx, dy) at which setup also draws the small
-    triangles into a cleared visibility buffer (one sample per pixel, and a frame whose
-    ``small_in_setup``), or None. ``rasterize`` is then told ``small_drawn``."""
+    Where ``frame.small_drawn_by_setup(samples)``, it also draws the small triangles, at
+    the one sample offset, into a cleared visibility buffer."""
     M = pixel_projection(camera, dm.centre).astype(np.float32)
     rt.cl.enqueue_copy(rt.queue, frame.counts, ZEROS4)  # not fill_buffer: PoCL compiles a kernel for it
-    draw = draw_small_at is not None
+    draw = frame.small_drawn_by_setup(samples)
     if draw:
         clear_visibility(rt, frame, ev, "setup")
-    sx, sy = draw_small_at if draw else (0.0, 0.0)
+    (sx, sy), = sample_offsets(1)
     k = rt.kernel("raster.cl", "setup_triangles", frame.raster_defines)
     ev.add("setup", rt.launch(k, triangle_items(dm), dm.faces, dm.pos, M[0], M[1], M[2], np.int32(dm.n_faces),
                               np.float32(near_plane(dm)), np.int32(frame.width), np.int32(frame.height),
@@ -294,12 +297,13 @@ def bin_triangles(rt: Runtime, dm: DeviceMesh, frame: Frame, ev: Events):
                             frame.tile_offsets, frame.tile_counts, np.int32(frame.bin_capacity), frame.bins))
 
 
-def rasterize(rt: Runtime, dm: DeviceMesh, frame: Frame, offset, ev: Events, small_drawn: bool = False):
-    """Stage 3b: visibility buffer for samples at (c + dx, r + dy): large triangles tile
-    by tile, then small ones one by one, unless setup drew them at this offset
-    (``small_drawn``)."""
+def rasterize(rt: Runtime, dm: DeviceMesh, frame: Frame, offset, ev: Events, samples: int = 1):
+    """Stage 3b: visibility buffer for samples at (c + dx, r + dy), one of the ``samples``
+    x ``samples`` offsets: large triangles tile by tile, then small ones one by one, unless
+    setup drew them (``frame.small_drawn_by_setup(samples)``)."""
     ox, oy, inv_near = np.float32(offset[0]), np.float32(offset[1]), np.float32(1.0 / near_plane(dm))
     size = (np.int32(frame.width), np.int32(frame.height))
+    small_drawn = frame.small_drawn_by_setup(samples)
     if frame.small_in_setup and not small_drawn:
         clear_visibility(rt, frame, ev, "rasterize")  # raster_tiles keeps what it finds there
     tiles = rt.kernel("raster.cl", "raster_tiles", frame.raster_defines)

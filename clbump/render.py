@@ -276,10 +276,9 @@ class Renderer:
         ev = P.Events()
         counts = np.empty(4, dtype=np.int32)
         while True:
-            (offset,) = P.sample_offsets(1)
-            P.setup(self.rt, dm, scene.camera, frame, ev, offset if frame.small_in_setup else None)
+            P.setup(self.rt, dm, scene.camera, frame, ev)
             P.bin_triangles(self.rt, dm, frame, ev)
-            P.rasterize(self.rt, dm, frame, offset, ev, frame.small_in_setup)
+            P.rasterize(self.rt, dm, frame, P.sample_offsets(1)[0], ev)
             self.rt.cl.enqueue_copy(self.rt.queue, counts, frame.counts, is_blocking=True)
             if counts[3] <= frame.bin_capacity:
                 break
@@ -302,10 +301,8 @@ class Renderer:
         # marks the buffer valid again once the frame has fitted its bins.
         reuse = self.reuse_visibility and k == 1 and frame.visibility_of == scene.camera
         frame.visibility_of = None
-        offsets = P.sample_offsets(k)
-        small_drawn = k == 1 and frame.small_in_setup  # setup draws the small triangles at the one offset
         if not reuse:
-            P.setup(rt, dm, scene.camera, frame, ev, offsets[0] if small_drawn else None)
+            P.setup(rt, dm, scene.camera, frame, ev, k)
             P.bin_triangles(rt, dm, frame, ev)
         n = frame.width * frame.height
         if k > 1:
@@ -314,9 +311,9 @@ class Renderer:
         else:
             out = frame.image
         passes, frameless = [], None
-        for offset in offsets:
+        for offset in P.sample_offsets(k):
             if not reuse:
-                P.rasterize(rt, dm, frame, offset, ev, small_drawn)
+                P.rasterize(rt, dm, frame, offset, ev, k)
             if scene.method == "blinn":
                 P.shade_blinn(rt, scene, dm, tex, frame, offset, out, 1.0 / (k * k), ev)
                 passes = ["blinn"]
