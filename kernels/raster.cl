@@ -48,10 +48,15 @@ inline int8 inside_lanes(float8 E0, float8 E1, float8 E2, float8 inv_w, int8 tl0
 
 /* Pixel columns c0..c1 and rows r0..r1 whose samples (c + ox, r + oy) can fall in the
  * box; (ox, oy) = (-1, -1) gives the range for any offset in [0, 1) (binning). */
+#define PIXEL_RANGE(T, TO_T, FL, box, ox, oy, width, height, c0, r0, c1, r1) /* of one box, or of lanes' (T int8) */ \
+    T c0 = TO_T(-FL((ox) - (box).x)), c1 = TO_T(FL((box).z - (ox)));                                              \
+    T r0 = TO_T(-FL((oy) - (box).y)), r1 = TO_T(FL((box).w - (oy)));                                              \
+    c0 = c0 < 0 ? 0 : c0, r0 = r0 < 0 ? 0 : r0, c1 = c1 > (width) - 1 ? (width) - 1 : c1;                       \
+    r1 = r1 > (height) - 1 ? (height) - 1 : r1;
+#define TO_INT(x) ((int)(x))
 inline int4 pixel_range(float4 box, float ox, float oy, int width, int height) {
-    int c0 = (int)(-FLOOR(ox - box.x)), c1 = (int)FLOOR(box.z - ox);
-    int r0 = (int)(-FLOOR(oy - box.y)), r1 = (int)FLOOR(box.w - oy);
-    return (int4)(c0 < 0 ? 0 : c0, r0 < 0 ? 0 : r0, c1 > width - 1 ? width - 1 : c1, r1 > height - 1 ? height - 1 : r1);
+    PIXEL_RANGE(int, TO_INT, FLOOR, box, ox, oy, width, height, c0, r0, c1, r1)
+    return (int4)(c0, r0, c1, r1);
 }
 
 /* ---- rasterization: large triangles by tiles, small ones one by one -----------------
@@ -78,7 +83,9 @@ inline int4 pixel_range(float4 box, float ox, float oy, int width, int height) {
 #define TILE 8
 #define SMALL 48 /* pixels in a triangle's box at most, to be drawn on its own */
 
-inline bool is_small(float4 box) { return (box.z - box.x + 1.0f) * (box.w - box.y + 1.0f) <= (float)SMALL; }
+/* whether a box (xmin, ymin, xmax, ymax) is small; of lanes' boxes too (Lanes4) */
+#define BOX_IS_SMALL(box) (((box).z - (box).x + 1.0f) * ((box).w - (box).y + 1.0f) <= (float)SMALL)
+inline bool is_small(float4 box) { return BOX_IS_SMALL(box); }
 
 /* Tiles (tx0, ty0, tx1, ty1) a large triangle's samples may fall in; empty for small or culled ones. */
 inline int4 tile_range(float4 box, int width, int height) {
@@ -154,17 +161,14 @@ inline Lanes3 project_lanes(Lanes4 p, float4 m0, float4 m1, float4 m2) {
 #define ATOMIC_MIN_U64(p, v) __atomic_fetch_min((p), (v), __ATOMIC_RELAXED)
 #endif
 
-/* The samples (c + ox, r + oy) of small triangles' boxes, lane by lane (pixel_range's
- * operations): columns c0 .. c0 + cols - 1 of the rows from r0, area samples in all; 0 for a
+/* The samples (c + ox, r + oy) of small triangles' boxes, lane by lane (pixel_range in
+ * lanes): columns c0 .. c0 + cols - 1 of the rows from r0, area samples in all; 0 for a
  * triangle that is large, culled, has no sample in the image, or is not one (valid 0: past
  * the mesh's end). */
 ALWAYS_INLINE void small_box_sample_lanes(Lanes4 box, int8 valid, float ox, float oy, int width, int height,
                                           int8 *c0, int8 *r0, int8 *cols, int8 *area) {
-    int8 x0 = TO_INT8(-FLOOR8(ox - box.x)), x1 = TO_INT8(FLOOR8(box.z - ox));
-    int8 y0 = TO_INT8(-FLOOR8(oy - box.y)), y1 = TO_INT8(FLOOR8(box.w - oy));
-    x0 = x0 < 0 ? 0 : x0, y0 = y0 < 0 ? 0 : y0, x1 = x1 > width - 1 ? width - 1 : x1, y1 = y1 > height - 1 ? height - 1 : y1;
-    int8 drawn = valid & (box.x <= box.z) & ((box.z - box.x + 1.0f) * (box.w - box.y + 1.0f) <= (float)SMALL) &
-                 (x0 <= x1) & (y0 <= y1);
+    PIXEL_RANGE(int8, TO_INT8, FLOOR8, box, ox, oy, width, height, x0, y0, x1, y1)
+    int8 drawn = valid & (box.x <= box.z) & BOX_IS_SMALL(box) & (x0 <= x1) & (y0 <= y1);
     *c0 = x0, *r0 = y0, *cols = x1 - x0 + 1;
     *area = drawn ? (x1 - x0 + 1) * (y1 - y0 + 1) : 0;
 }
@@ -290,11 +294,11 @@ __kernel void setup_triangles(__global const int4 *faces, __global const float4 
     float8 k_depth = s * (1.0f / (s * det));
     Lanes4 dq = {((l0.x + l1.x) + l2.x) * k_depth, ((l0.y + l1.y) + l2.y) * k_depth, ((l0.z + l1.z) + l2.z) * k_depth,
                  0.0f};
-    /* what only rasterization reads: all of it, unless this group's triangles are all drawn here */
+    /* what only rasterization reads: all of it, unless this group's triangles are all drawn here
+     * (none large: tile_range's test in lanes) */
     bool coverage_data = true;
 #ifdef SMALL_IN_SETUP
-    coverage_data = !draw_small || LANES_OR((box.x <= box.z) & ((box.z - box.x + 1.0f) * (box.w - box.y + 1.0f) >
-                                                                (float)SMALL)); /* a large one: !is_small */
+    coverage_data = !draw_small || MASK_BITS((box.x <= box.z) & (BOX_IS_SMALL(box) == 0));
 #endif
     if (coverage_data) {
         STORE_LANES(edges, 3, 0, t0, n, e0.x, e0.y, e0.z, 0.0f)
@@ -310,7 +314,7 @@ __kernel void setup_triangles(__global const int4 *faces, __global const float4 
     int cull[8] = TO_ARRAY(culled), inside[8] = TO_ARRAY(n_in);
     float bx[8] = TO_ARRAY(box.x), by[8] = TO_ARRAY(box.y), bz[8] = TO_ARRAY(box.z), bw[8] = TO_ARRAY(box.w);
     int4 tr[8];
-    int large_bits = 0; /* bit k: triangle t0 + k is large */
+    int large_bits = 0; /* bit k: triangle t0 + k is large (binning takes it) */
     for (int k = 0; k < n; ++k) {
         /* counts[1], counts[2] += clipped, culled; drawn = nf - both (host). Only the
          * rare cases touch the shared counters, so they are seldom contended. */
