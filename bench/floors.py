@@ -187,7 +187,7 @@ def main(argv=None):
             dm = renderer.device_mesh(mesh, False) if mesh is not None else renderer.mesh_for(sc, False)
             frame = renderer.frame_for(dm, sc.camera.width, sc.camera.height)
             build = frame.shading_build
-            drawn_in_setup = frame.small_in_setup and sc.samples == 1
+            drawn_in_setup = frame.small_drawn_by_setup(sc.samples)
             visits = shading_visits(ids, build)
             small = small_box_samples(renderer, sc, mesh)
             n_tiles = -(-sc.camera.width // 8) * -(-sc.camera.height // 8)
