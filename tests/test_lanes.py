@@ -139,12 +139,17 @@ def test_lanes_are_chosen_by_pixels_per_triangle(renderer, monkeypatch, built_ke
         clbump.Renderer(renderer.rt, lanes="8")
 
 
+def _torus_893():
+    """893 triangles, a subdivided torus less 3: 111 whole groups of 8 and a partial one."""
+    mesh = shapes.subdivide(shapes.torus(segments=16, rings=7), 1)  # 896 triangles
+    return clbump.Mesh(mesh.positions, mesh.normals, mesh.uvs, mesh.faces[:-3])
+
+
 def test_streaming_setup_stores_give_the_same_bits(renderer, monkeypatch, built_kernels):
     """Setup's non-temporal stores for large meshes (-DSTREAM_STORES), forced on a small
     one whose triangle count is not a multiple of setup's 8 per work-item: the same
     visibility and images, built only from STREAM_STORES_MIN_TRIANGLES triangles."""
-    mesh = shapes.subdivide(shapes.torus(segments=16, rings=7), 1)  # 896 triangles: 112 groups of 8
-    mesh = clbump.Mesh(mesh.positions, mesh.normals, mesh.uvs, mesh.faces[:-3])  # and a partial group
+    mesh = _torus_893()
     assert mesh.n_faces % 8 == 5 and mesh.n_faces < pipeline.STREAM_STORES_MIN_TRIANGLES
     scene = make_scene("torus.obj", "bricks.png", size=(64, 48), method="blinn", camera={"eye": [0.0, 3.0, 3.0]})
     built = built_kernels
@@ -205,16 +210,11 @@ SMALL_IN_SETUP_CASES = [
     # mesh's end; the default cylinder close up, whose tall slivers are large and small in
     # the same groups; a floor seen from just above it, with triangles that cross the near
     # plane, lie behind the eye or off-screen
-    ("torus of 893", lambda: _torus_893(), "torus.obj", (64, 48), {"camera": {"eye": [0.0, 3.0, 3.0]}}),
+    ("torus of 893", _torus_893, "torus.obj", (64, 48), {"camera": {"eye": [0.0, 3.0, 3.0]}}),
     ("cylinder", lambda: None, "cylinder.obj", (80, 60), {"camera": {"eye": [0.0, 0.3, 2.2]}}),
     ("floor", _floor, "plane.obj", (64, 48), {"camera": {"eye": [0.0, 0.0, 0.05], "target": [0.0, 1.0, 0.05],
                                                         "up": [0.0, 0.0, 1.0]}}),
 ]
-
-
-def _torus_893():
-    mesh = shapes.subdivide(shapes.torus(segments=16, rings=7), 1)  # 896 triangles
-    return clbump.Mesh(mesh.positions, mesh.normals, mesh.uvs, mesh.faces[:-3])
 
 
 @pytest.mark.parametrize("name,make_mesh,mesh_file,size,tables", SMALL_IN_SETUP_CASES,
