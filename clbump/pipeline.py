@@ -233,7 +233,11 @@ def triangle_items(dm: DeviceMesh) -> int:
 # STORE_LANES): its 128 B per triangle no longer fit them. Full frames, the stores against
 # streaming ones frame by frame (the eighth session; bench/RESULTS.md, optimisation log):
 # setup 1.25x as long with them on a torus of 16,384 triangles, 0.87-0.90 on tori of 65,536
-# to 1,048,576.
+# to 1,048,576. Not where setup draws the small triangles (SMALL_IN_SETUP): it then writes 48 B
+# a triangle, and each atomic of its drawing, a locked instruction, waits for the streaming
+# stores to drain: without them setup took 0.91 of its time on the 1M torus at 1024 (the
+# tenth session). Frames of several samples there, which write everything, lose them too:
+# their setup is under 2 % of such a frame.
 STREAM_STORES_MIN_TRIANGLES = 65536
 
 
@@ -249,11 +253,12 @@ SMALL_IN_SETUP_MAX_PIXELS_PER_TRIANGLE = 8
 
 def raster_defines(n_faces: int, width: int, height: int) -> dict:
     """The -D options of raster.cl for a mesh of ``n_faces`` triangles drawn at ``width`` x
-    ``height``: STREAM_STORES from STREAM_STORES_MIN_TRIANGLES, SMALL_IN_SETUP up to
-    SMALL_IN_SETUP_MAX_PIXELS_PER_TRIANGLE image pixels per triangle. Every raster.cl kernel
+    ``height``: SMALL_IN_SETUP up to SMALL_IN_SETUP_MAX_PIXELS_PER_TRIANGLE image pixels per
+    triangle, else STREAM_STORES from STREAM_STORES_MIN_TRIANGLES. Every raster.cl kernel
     of a frame takes the same options, so that the source is built once for them."""
-    return {"STREAM_STORES": n_faces >= STREAM_STORES_MIN_TRIANGLES,
-            "SMALL_IN_SETUP": width * height <= SMALL_IN_SETUP_MAX_PIXELS_PER_TRIANGLE * n_faces}
+    small_in_setup = width * height <= SMALL_IN_SETUP_MAX_PIXELS_PER_TRIANGLE * n_faces
+    return {"STREAM_STORES": n_faces >= STREAM_STORES_MIN_TRIANGLES and not small_in_setup,
+            "SMALL_IN_SETUP": small_in_setup}
 
 
 def clear_visibility(rt: Runtime, frame: Frame, ev: Events, stage: str):

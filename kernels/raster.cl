@@ -157,9 +157,17 @@ inline Lanes3 project_lanes(Lanes4 p, float4 m0, float4 m1, float4 m2) {
  * among themselves, and nothing else reads the keys before the kernel ends. */
 #ifdef CHECKER
 #define ATOMIC_MIN_U64(p, v) atom_min((p), (v))
+#define ATOMIC_LOAD_U64(p) atom_or((p), (ulong)0)
 #else
 #define ATOMIC_MIN_U64(p, v) __atomic_fetch_min((p), (v), __ATOMIC_RELAXED)
+#define ATOMIC_LOAD_U64(p) __atomic_load_n((p), __ATOMIC_RELAXED) /* a plain load on x86 */
 #endif
+/* The same, skipping the locked instruction where the key there is already nearer (keys only
+ * fall during a kernel; about half the small triangles' samples are behind another surface).
+ * The load is atomic too: a plain one would race with the other threads' updates. Where setup
+ * draws the small triangles a locked instruction also waits for its stores to drain: setup on
+ * the 1M torus took 0.97-0.975 of its time (rasterize_small in the eighth session, 1.008). */
+#define VIS_MIN(p, v) if ((v) < ATOMIC_LOAD_U64(p)) ATOMIC_MIN_U64((p), (v))
 
 /* The samples (c + ox, r + oy) of small triangles' boxes, lane by lane (pixel_range in
  * lanes): columns c0 .. c0 + cols - 1 of the rows from r0, area samples in all; 0 for a
@@ -199,7 +207,8 @@ ALWAYS_INLINE void draw_small_lanes(Lanes4 e0, Lanes4 e1, Lanes4 e2, Lanes4 dq, 
             while (bits) {
                 int k = NEXT_BIT(bits);
                 bits &= bits - 1;
-                ATOMIC_MIN_U64(&vis[ak[k]], ((ulong)dk[k] << 32) | (ulong)(t0 + k));
+                ulong key = ((ulong)dk[k] << 32) | (ulong)(t0 + k);
+                VIS_MIN(&vis[ak[k]], key);
             }
         }
         dx += 1; /* the next pixel of the box, row by row */
@@ -262,10 +271,12 @@ __kernel void setup_triangles(__global const int4 *faces, __global const float4 
         xmin = a_in ? MINF(xmin, x) : xmin, xmax = a_in ? MAXF(xmax, x) : xmax;
         ymin = a_in ? MINF(ymin, y) : ymin, ymax = a_in ? MAXF(ymax, y) : ymax;
         int8 crosses = a_in != b_in;
-        float8 s = (near - A.z) / (B.z - A.z);
-        float8 cx = (A.x + (B.x - A.x) * s) / near, cy = (A.y + (B.y - A.y) * s) / near;
-        xmin = crosses ? MINF(xmin, cx) : xmin, xmax = crosses ? MAXF(xmax, cx) : xmax;
-        ymin = crosses ? MINF(ymin, cy) : ymin, ymax = crosses ? MAXF(ymax, cy) : ymax;
+        if (MASK_BITS(crosses)) {
+            float8 s = (near - A.z) / (B.z - A.z);
+            float8 cx = (A.x + (B.x - A.x) * s) / near, cy = (A.y + (B.y - A.y) * s) / near;
+            xmin = crosses ? MINF(xmin, cx) : xmin, xmax = crosses ? MAXF(xmax, cx) : xmax;
+            ymin = crosses ? MINF(ymin, cy) : ymin, ymax = crosses ? MAXF(ymax, cy) : ymax;
+        }
     }
     Lanes4 box = {MAXF(xmin, 0.0f), MAXF(ymin, 0.0f), MINF(xmax, (float)width), MINF(ymax, (float)height)};
 
@@ -311,27 +322,26 @@ __kernel void setup_triangles(__global const int4 *faces, __global const float4 
     STORE_LANES(local_edges, 3, 1, t0, n, s * l1.x, s * l1.y, s * l1.z, oy)
     STORE_LANES(local_edges, 3, 2, t0, n, s * l2.x, s * l2.y, s * l2.z, det < 0.0f ? 1.0f : -1.0f) /* the facing */
 
-    int cull[8] = TO_ARRAY(culled), inside[8] = TO_ARRAY(n_in);
-    float bx[8] = TO_ARRAY(box.x), by[8] = TO_ARRAY(box.y), bz[8] = TO_ARRAY(box.z), bw[8] = TO_ARRAY(box.w);
-    int4 tr[8];
-    int large_bits = 0; /* bit k: triangle t0 + k is large (binning takes it) */
-    for (int k = 0; k < n; ++k) {
-        /* counts[1], counts[2] += clipped, culled; drawn = nf - both (host). Only the
-         * rare cases touch the shared counters, so they are seldom contended. */
-        int status = cull[k] ? 2 : (inside[k] < 3 ? 1 : 0); /* 0 drawn, 1 clipped, 2 culled */
-        if (status) atomic_inc(&counts[status]);
-        tr[k] = tile_range((float4)(bx[k], by[k], bz[k], bw[k]), width, height);
-        if (tr[k].x <= tr[k].z) large_bits |= 1 << k;
-    }
+    /* counts[1], counts[2] += clipped, culled; drawn = nf - both (host). Decided in lanes: only
+     * the rare cases touch the shared counters, so they are seldom contended. (Lane by lane, this
+     * and the large bits were an eighth of setup's samples on the 1M torus.) */
+    int8 valid = (int8)(0, 1, 2, 3, 4, 5, 6, 7) < n;
+    int culled_bits = MASK_BITS(valid & culled), clipped_bits = MASK_BITS(valid & !culled & (n_in < 3));
+    if (culled_bits) atomic_add(&counts[2], popcount(culled_bits));
+    if (clipped_bits) atomic_add(&counts[1], popcount(clipped_bits));
+    /* bit k: triangle t0 + k is large (binning takes it): not culled and not small, which is
+     * where tile_range is not empty (a box that is not culled lies in [0, width] x [0, height]) */
+    int large_bits = MASK_BITS(valid & (box.x <= box.z) & (BOX_IS_SMALL(box) == 0));
     large_masks[get_global_id(0)] = (uchar)large_bits; /* for bin_fill */
-    for (int k = 0; k < n && large_bits; ++k) {
-        if (!(large_bits & (1 << k))) continue;
-        int t = t0 + k;
+    float bx[8] = TO_ARRAY(box.x), by[8] = TO_ARRAY(box.y), bz[8] = TO_ARRAY(box.z), bw[8] = TO_ARRAY(box.w);
+    for (int bits = large_bits; bits; bits &= bits - 1) {
+        int k = NEXT_BIT(bits), t = t0 + k;
         /* binning, first step: tile_counts[tile] += large triangles that may touch it
          * (it starts at 0, and bin_fill counts it back down to 0 for the next frame) */
+        int4 tr = tile_range((float4)(bx[k], by[k], bz[k], bw[k]), width, height);
         float4 f0 = edges[3 * t], f1 = edges[3 * t + 1], f2 = edges[3 * t + 2];
-        for (int ty = tr[k].y; ty <= tr[k].w; ++ty)
-            for (int tx = tr[k].x; tx <= tr[k].z; ++tx)
+        for (int ty = tr.y; ty <= tr.w; ++ty)
+            for (int tx = tr.x; tx <= tr.z; ++tx)
                 if (tile_touched(f0, f1, f2, tx, ty)) atomic_inc(&tile_counts[ty * tiles_x + tx]);
     }
 #ifdef SMALL_IN_SETUP

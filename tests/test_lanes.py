@@ -151,7 +151,9 @@ def test_streaming_setup_stores_give_the_same_bits(renderer, monkeypatch, built_
     visibility and images, built only from STREAM_STORES_MIN_TRIANGLES triangles."""
     mesh = _torus_893()
     assert mesh.n_faces % 8 == 5 and mesh.n_faces < pipeline.STREAM_STORES_MIN_TRIANGLES
-    scene = make_scene("torus.obj", "bricks.png", size=(64, 48), method="blinn", camera={"eye": [0.0, 3.0, 3.0]})
+    # 128 x 96: 14 image pixels per triangle, where setup does not draw (it would not stream)
+    scene = make_scene("torus.obj", "bricks.png", size=(128, 96), method="blinn", camera={"eye": [0.0, 3.0, 3.0]})
+    assert not pipeline.raster_defines(mesh.n_faces, 128, 96)["SMALL_IN_SETUP"]
     built = built_kernels
     plain_ids = clbump.Renderer(renderer.rt).triangle_ids(scene, mesh=mesh)
     plain, _ = clbump.Renderer(renderer.rt, reuse_visibility=False).render(scene, mesh=mesh)
@@ -188,7 +190,7 @@ def test_raster_kernels_of_a_mesh_share_one_build(renderer, monkeypatch, built_k
     clbump.Renderer(renderer.rt, reuse_visibility=False).render(scene)
     raster = [(e, d) for e, d in built_kernels if e in RASTER_ENTRIES | {"clear_visibility"}]
     assert {e for e, _ in raster} == (SMALL_IN_SETUP_ENTRIES if small else RASTER_ENTRIES)
-    assert [d for _, d in raster] == [{"STREAM_STORES": large, "SMALL_IN_SETUP": small}] * len(raster)
+    assert [d for _, d in raster] == [{"STREAM_STORES": large and not small, "SMALL_IN_SETUP": small}] * len(raster)
 
 
 def test_small_triangles_are_drawn_by_setup_where_pixels_per_triangle_are_few():
@@ -198,6 +200,16 @@ def test_small_triangles_are_drawn_by_setup_where_pixels_per_triangle_are_few():
     assert not pipeline.raster_defines(n, limit * n + 1, 1)["SMALL_IN_SETUP"]
     assert pipeline.raster_defines(1048576, 1024, 1024)["SMALL_IN_SETUP"]  # the 1M torus at 1024
     assert not pipeline.raster_defines(1024, 256, 256)["SMALL_IN_SETUP"]  # the default cylinder at 256
+
+
+def test_setup_streams_its_stores_where_a_large_mesh_writes_them_all():
+    """Setup's stores bypass the caches for large meshes (STREAM_STORES), but not where it
+    draws the small triangles itself (SMALL_IN_SETUP): its atomics would wait for them."""
+    n = pipeline.STREAM_STORES_MIN_TRIANGLES
+    assert pipeline.raster_defines(n, 1024, 1024) == {"STREAM_STORES": True, "SMALL_IN_SETUP": False}
+    assert pipeline.raster_defines(n - 1, 1024, 1024) == {"STREAM_STORES": False, "SMALL_IN_SETUP": False}
+    assert pipeline.raster_defines(1048576, 1024, 1024) == {"STREAM_STORES": False, "SMALL_IN_SETUP": True}
+    assert pipeline.raster_defines(1048576, 4096, 4096) == {"STREAM_STORES": True, "SMALL_IN_SETUP": False}
     assert not pipeline.raster_defines(0, 1, 1)["SMALL_IN_SETUP"]
 
 
