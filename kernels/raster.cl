@@ -131,7 +131,8 @@ inline Lanes3 project_lanes(Lanes4 p, float4 m0, float4 m1, float4 m2) {
  * on the 1M torus, far more than the caches hold, so they skip the caches and the reads
  * for ownership: setup took 0.87-0.90 of its time on tori of 65,536 to 1,048,576
  * triangles, and 1.25x as long on one of 16,384, whose 2 MB the caches hold
- * (bench/RESULTS.md, optimisation log). */
+ * (bench/RESULTS.md, optimisation log). Not with -DSMALL_IN_SETUP (pipeline.raster_defines):
+ * there each atomic of the drawing would wait for the streaming stores to drain. */
 #ifdef STREAM_STORES
 #define STORE_WHOLE(p, v) __builtin_nontemporal_store((v), (p))
 #else
@@ -271,7 +272,7 @@ __kernel void setup_triangles(__global const int4 *faces, __global const float4 
         xmin = a_in ? MINF(xmin, x) : xmin, xmax = a_in ? MAXF(xmax, x) : xmax;
         ymin = a_in ? MINF(ymin, y) : ymin, ymax = a_in ? MAXF(ymax, y) : ymax;
         int8 crosses = a_in != b_in;
-        if (MASK_BITS(crosses)) {
+        if (MASK_BITS(crosses)) { /* rare: its three divisions for every group took setup 1.05x as long */
             float8 s = (near - A.z) / (B.z - A.z);
             float8 cx = (A.x + (B.x - A.x) * s) / near, cy = (A.y + (B.y - A.y) * s) / near;
             xmin = crosses ? MINF(xmin, cx) : xmin, xmax = crosses ? MAXF(xmax, cx) : xmax;

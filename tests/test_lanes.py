@@ -200,6 +200,7 @@ def test_small_triangles_are_drawn_by_setup_where_pixels_per_triangle_are_few():
     assert not pipeline.raster_defines(n, limit * n + 1, 1)["SMALL_IN_SETUP"]
     assert pipeline.raster_defines(1048576, 1024, 1024)["SMALL_IN_SETUP"]  # the 1M torus at 1024
     assert not pipeline.raster_defines(1024, 256, 256)["SMALL_IN_SETUP"]  # the default cylinder at 256
+    assert not pipeline.raster_defines(0, 1, 1)["SMALL_IN_SETUP"]
 
 
 def test_setup_streams_its_stores_where_a_large_mesh_writes_them_all():
@@ -210,7 +211,6 @@ def test_setup_streams_its_stores_where_a_large_mesh_writes_them_all():
     assert pipeline.raster_defines(n - 1, 1024, 1024) == {"STREAM_STORES": False, "SMALL_IN_SETUP": False}
     assert pipeline.raster_defines(1048576, 1024, 1024) == {"STREAM_STORES": False, "SMALL_IN_SETUP": True}
     assert pipeline.raster_defines(1048576, 4096, 4096) == {"STREAM_STORES": True, "SMALL_IN_SETUP": False}
-    assert not pipeline.raster_defines(0, 1, 1)["SMALL_IN_SETUP"]
 
 
 def _floor():
