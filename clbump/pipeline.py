@@ -525,13 +525,16 @@ def cached_mean_texel(dm: DeviceMesh, tex: HeightTexture) -> float:
     return dm.extras[key]
 
 
-def shift_coords(rt, scene, dm: DeviceMesh, frames: TangentFrames, eps: float, frame: Frame, ev: Events):
-    """Per frame: (ds, dt, L_z) per vertex, (nv, 4) float32."""
+def shift_coords(rt, scene, dm: DeviceMesh, frames: TangentFrames, eps: float, frame: Frame, ev: Events,
+                 vertex_pass: bool = True):
+    """Per frame: (ds, dt, L_z) per vertex, (nv, 4) float32, in the frame's buffer; computed
+    there unless ``vertex_pass`` is False (a later sample offset of the same frame)."""
     shifts = frame.get(rt, "shifts", 16 * dm.n_vertices)
-    k = rt.kernel("tangent.cl", "shift_coords", tangent_defines(rt))
-    ev.add("shift", rt.launch(k, dm.n_vertices, dm.pos, dm.normals, frames.tangents, frames.bitangents,
-                              frames.lengths, np.int32(dm.n_vertices), light_vector(scene, dm), np.float32(eps),
-                              shifts))
+    if vertex_pass:
+        k = rt.kernel("tangent.cl", "shift_coords", tangent_defines(rt))
+        ev.add("shift", rt.launch(k, dm.n_vertices, dm.pos, dm.normals, frames.tangents, frames.bitangents,
+                                  frames.lengths, np.int32(dm.n_vertices), light_vector(scene, dm),
+                                  np.float32(eps), shifts))
     return shifts
 
 
@@ -559,14 +562,15 @@ EMBOSS_PASSES = ["height F(s,t) [load]", "shifted F(s+ds,t+dt) [accum -]", "Gour
 
 
 def emboss_passes(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: Frame, offset, out, weight,
-                  ev: Events, fused: bool = True) -> list[str]:
+                  ev: Events, fused: bool = True, vertex_pass: bool = True) -> list[str]:
     """The seed's recipe for one sample offset; returns the names of the passes run.
 
     ``fused`` runs the passes in one kernel with the accumulator in a register
     (the same floats, in the same order: the same bits as separate passes);
     otherwise one kernel per pass into the accumulation buffer, glAccum-style.
     Without a height map (or with scale 0) only the Gouraud pass runs: the bump
-    passes would add exactly zero.
+    passes would add exactly zero. ``vertex_pass`` False: the per-vertex shifts are in
+    the frame's buffer already (a later sample offset of the frame: they do not depend on it).
     """
     defines = common_defines(scene)
     n = frame.width * frame.height
@@ -575,7 +579,7 @@ def emboss_passes(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: F
     eps = scene.shift * cached_mean_texel(dm, tex) if bumped else 0.0
     bumped = bumped and eps > 0
     normalize = bumped and scene.normalize
-    shifts = shift_coords(rt, scene, dm, frames, eps, frame, ev)
+    shifts = shift_coords(rt, scene, dm, frames, eps, frame, ev, vertex_pass)
     wh = (frame.width, frame.height)
     common = (frame.vis, frame.local_edges, dm.faces, dm.uvs_for(scene), np.int32(frame.width),
               np.int32(frame.height), np.float32(offset[0]), np.float32(offset[1]))
@@ -612,14 +616,17 @@ def emboss_passes(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: F
 
 
 def shade_normalmap(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: Frame, offset, out, weight,
-                    ev: Events) -> list[str]:
+                    ev: Events, vertex_pass: bool = True) -> list[str]:
     """Normal map: one pass, the interpolated tangent-space light dotted with the
-    fetched normal. Without a height map the normal is (0, 0, 1): Lambert of L_z."""
+    fetched normal. Without a height map the normal is (0, 0, 1): Lambert of L_z.
+    ``vertex_pass`` False: the per-vertex light is in the frame's buffer already (as in
+    ``emboss_passes``)."""
     frames = tangent_frames(rt, dm)
     lights = frame.get(rt, "tangent_lights", 16 * dm.n_vertices)
-    ev.add("light", rt.launch(rt.kernel("tangent.cl", "tangent_light", tangent_defines(rt)), dm.n_vertices, dm.pos, dm.normals,
-                              frames.tangents, frames.bitangents, np.int32(dm.n_vertices),
-                              light_vector(scene, dm), lights))
+    if vertex_pass:
+        ev.add("light", rt.launch(rt.kernel("tangent.cl", "tangent_light", tangent_defines(rt)), dm.n_vertices,
+                                  dm.pos, dm.normals, frames.tangents, frames.bitangents, np.int32(dm.n_vertices),
+                                  light_vector(scene, dm), lights))
     if tex is not None:
         nm, hw, hh = derived_map(rt, scene, dm, tex, "normal_map"), tex.width, tex.height
     else:  # a flat normal map: slopes 0, n = (0, 0, 1), everywhere (padded: 1 + 2 TEX_PAD texels a side)

@@ -121,11 +121,15 @@ inline int wrap_texel(int i, int n) {
 #define SHADE_VALUE(ndotl, albedo, ambient, intensity) \
     CLAMPF((albedo) * ((ambient) + (intensity) * MAXF(0.0f, (ndotl))), 0.0f, 1.0f)
 
-/* Write a pixel's value: straight into the image, or (-DOUT_ACCUM) into the
- * supersampling accumulation buffer with weight 1/k^2. */
+/* Write a pixel's value: straight into the image, or (-DOUT_ACCUM) added into the
+ * supersampling buffer with weight 1/k^2. A plain add, not accum_add: a sample offset's
+ * kernel has one work-item per pixel, and the offsets' kernels run in order, so nothing
+ * races and the sum's order is the same (and so its bits). Its two locked instructions a
+ * pixel and offset had made the passes of 4 x 4 samples on the 1M torus 4x as long as
+ * one sample's each (bench/RESULTS.md, optimisation log). */
 inline void put_pixel(__global float *out, int i, float value, float weight) {
 #ifdef OUT_ACCUM
-    accum_add((volatile __global float *)out, i, value * weight);
+    out[i] += value * weight;
 #else
     out[i] = value;
 #endif
@@ -601,14 +605,18 @@ ALWAYS_INLINE void run_store(__global float *out, const Run *run, lanef value, f
 #if LANES == 1
     put_pixel(out, run->i0, value, weight);
 #else
-#ifndef OUT_ACCUM
     if (run->whole) { /* a whole run: one 16-byte store a row */
         float4 top = value.lo, bottom = value.hi;
+#ifdef OUT_ACCUM /* put_pixel's add, lane by lane */
+        float4 was_top, was_bottom;
+        LOAD_UNALIGNED4(was_top, out + run->i0);
+        LOAD_UNALIGNED4(was_bottom, out + run->i0 + run->width);
+        top = was_top + top * weight, bottom = was_bottom + bottom * weight;
+#endif
         STORE_UNALIGNED4(out + run->i0, top);
         STORE_UNALIGNED4(out + run->i0 + run->width, bottom);
         return;
     }
-#endif
     float v[RUN] = TO_ARRAY(value);
     for (int k = 0; k < RUN; ++k)
         if (run->inside & (1 << k)) put_pixel(out, run_pixel(run, k), v[k], weight);

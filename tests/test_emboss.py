@@ -196,6 +196,26 @@ def test_fused_passes_give_the_same_bits_as_separate_passes(renderer, normalize,
     assert [p.replace(" (fused)", "") for p in rf.passes] == rs.passes
 
 
+@pytest.mark.parametrize("method, vertex_stage, pass_stage",
+                         [("emboss", "shift", "passes (fused)"), ("normalmap", "light", "shade")])
+def test_a_supersampled_frame_lights_its_vertices_once(renderer, monkeypatch, method, vertex_stage, pass_stage):
+    """The per-vertex light (emboss's shifts, normalmap's tangent-space light) does not depend
+    on the sample offset: one kernel a frame, then one pass per offset, all reading it; the
+    same bits as with the per-vertex kernel run again before every offset's pass."""
+    scene = make_scene("torus.obj", "bricks.png", size=(48, 32), method=method, camera={"eye": [0, 3, 3]},
+                       render={"samples": 3})
+    image, rep = clbump.Renderer(renderer.rt, reuse_visibility=False).render(scene)
+    assert len(rep.events.by_stage[vertex_stage]) == 1
+    assert len(rep.events.by_stage[pass_stage]) == 9
+    assert (image > scene.background).mean() > 0.2 and np.isfinite(image).all()
+    name = "emboss_passes" if method == "emboss" else "shade_normalmap"
+    once = getattr(pipeline, name)  # render passes vertex_pass last: True for every offset now
+    monkeypatch.setattr(pipeline, name, lambda *args: once(*args[:-1], True))
+    again, rep = clbump.Renderer(renderer.rt, reuse_visibility=False).render(scene)
+    assert len(rep.events.by_stage[vertex_stage]) == 9
+    assert again.tobytes() == image.tobytes()
+
+
 def test_emboss_is_bitwise_repeatable(renderer):
     scene = make_scene("torus.obj", "bricks.png", size=(96, 96), method="emboss",
                        camera={"eye": [0, 3, 3]}, render={"samples": 2, "normalize": True})
