@@ -671,11 +671,13 @@ def parse_args(argv):
     p.add_argument("--full-frames", action="store_true",
                    help="rasterize every frame (as if the camera moved too); by default a frame whose camera is "
                         "the last one's shades the visibility buffer it has, as an animation of the light can")
+    p.add_argument("--warm-ms", type=float, help="untimed frames of a row before each timed frame, for at least "
+                                                  "this long (default %g ms)" % Config.warm_ms)
     return p.parse_args(argv)
 
 
-def main(argv=None) -> int:
-    args = parse_args(argv)
+def config_from(args) -> Config:
+    """The run's Config: the full sweep's (or --quick's), narrowed and changed by the options."""
     cfg = Config(**{k: (list(v) if isinstance(v, list) else v) for k, v in vars(QUICK if args.quick else FULL).items()})
     if args.scenes:
         cfg.scenes = args.scenes.split(",")
@@ -692,6 +694,14 @@ def main(argv=None) -> int:
     if args.no_numpy:
         cfg.numpy_scenes = []
     cfg.full_frames = args.full_frames
+    if args.warm_ms is not None:
+        cfg.warm_ms = args.warm_ms
+    return cfg
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    cfg = config_from(args)
     os.makedirs(args.out, exist_ok=True)
 
     t_start = time.perf_counter()

@@ -215,6 +215,12 @@ def test_untimed_frames_last_the_warm_time(bench_run, monkeypatch):
         assert g[-1][0] - g[0][0] >= 0.019  # the deadline is set just before the first untimed call
 
 
+def test_the_warm_time_is_an_option(bench_run):
+    assert bench_run.config_from(bench_run.parse_args([])).warm_ms == bench_run.Config.warm_ms == 5.0
+    cfg = bench_run.config_from(bench_run.parse_args(["--warm-ms", "30", "--scenes", "sphere"]))
+    assert cfg.warm_ms == 30.0 and cfg.scenes == ["sphere"] and cfg.numpy_scenes == ["sphere"]
+
+
 def test_frames_rotate_within_each_group(bench_run):
     assert bench_run._rotated([1, 2, 3], 0) == [1, 2, 3]
     assert bench_run._rotated([1, 2, 3], 4) == [2, 3, 1]
