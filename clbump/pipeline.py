@@ -276,6 +276,7 @@ def setup(rt: Runtime, dm: DeviceMesh, camera, frame: Frame, ev: Events, samples
     Where ``frame.small_drawn_by_setup(samples)``, it also draws the small triangles, at
     the one sample offset, into a cleared visibility buffer."""
     M = pixel_projection(camera, dm.centre).astype(np.float32)
+    near = near_plane(dm)
     rt.cl.enqueue_copy(rt.queue, frame.counts, ZEROS4)  # not fill_buffer: PoCL compiles a kernel for it
     draw = frame.small_drawn_by_setup(samples)
     if draw:
@@ -283,10 +284,10 @@ def setup(rt: Runtime, dm: DeviceMesh, camera, frame: Frame, ev: Events, samples
     (sx, sy), = sample_offsets(1)
     k = rt.kernel("raster.cl", "setup_triangles", frame.raster_defines)
     ev.add("setup", rt.launch(k, triangle_items(dm), dm.faces, dm.pos, M[0], M[1], M[2], np.int32(dm.n_faces),
-                              np.float32(near_plane(dm)), np.int32(frame.width), np.int32(frame.height),
+                              np.float32(near), np.int32(frame.width), np.int32(frame.height),
                               np.int32(frame.tiles_x), frame.edges, frame.local_edges, frame.depth_planes,
                               frame.bbox, frame.counts, frame.tile_counts, frame.large_masks, np.int32(draw),
-                              np.float32(sx), np.float32(sy), np.float32(1.0 / near_plane(dm)), frame.vis))
+                              np.float32(sx), np.float32(sy), np.float32(1.0 / near), frame.vis))
 
 
 def bin_triangles(rt: Runtime, dm: DeviceMesh, frame: Frame, ev: Events):

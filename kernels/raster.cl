@@ -306,11 +306,14 @@ __kernel void setup_triangles(__global const int4 *faces, __global const float4 
     float8 k_depth = s * (1.0f / (s * det));
     Lanes4 dq = {((l0.x + l1.x) + l2.x) * k_depth, ((l0.y + l1.y) + l2.y) * k_depth, ((l0.z + l1.z) + l2.z) * k_depth,
                  0.0f};
-    /* what only rasterization reads: all of it, unless this group's triangles are all drawn here
-     * (none large: tile_range's test in lanes) */
+    /* bit k: triangle t0 + k is large (binning takes it): not culled and not small, which is
+     * where tile_range is not empty (a box that is not culled lies in [0, width] x [0, height]) */
+    int8 valid = (int8)(0, 1, 2, 3, 4, 5, 6, 7) < n;
+    int large_bits = MASK_BITS(valid & (box.x <= box.z) & (BOX_IS_SMALL(box) == 0));
+    /* what only rasterization reads: all of it, unless this group's triangles are all drawn here */
     bool coverage_data = true;
 #ifdef SMALL_IN_SETUP
-    coverage_data = !draw_small || MASK_BITS((box.x <= box.z) & (BOX_IS_SMALL(box) == 0));
+    coverage_data = !draw_small || large_bits;
 #endif
     if (coverage_data) {
         STORE_LANES(edges, 3, 0, t0, n, e0.x, e0.y, e0.z, 0.0f)
@@ -326,13 +329,9 @@ __kernel void setup_triangles(__global const int4 *faces, __global const float4 
     /* counts[1], counts[2] += clipped, culled; drawn = nf - both (host). Decided in lanes: only
      * the rare cases touch the shared counters, so they are seldom contended. (Lane by lane, this
      * and the large bits were an eighth of setup's samples on the 1M torus.) */
-    int8 valid = (int8)(0, 1, 2, 3, 4, 5, 6, 7) < n;
     int culled_bits = MASK_BITS(valid & culled), clipped_bits = MASK_BITS(valid & !culled & (n_in < 3));
     if (culled_bits) atomic_add(&counts[2], popcount(culled_bits));
     if (clipped_bits) atomic_add(&counts[1], popcount(clipped_bits));
-    /* bit k: triangle t0 + k is large (binning takes it): not culled and not small, which is
-     * where tile_range is not empty (a box that is not culled lies in [0, width] x [0, height]) */
-    int large_bits = MASK_BITS(valid & (box.x <= box.z) & (BOX_IS_SMALL(box) == 0));
     large_masks[get_global_id(0)] = (uchar)large_bits; /* for bin_fill */
     float bx[8] = TO_ARRAY(box.x), by[8] = TO_ARRAY(box.y), bz[8] = TO_ARRAY(box.z), bw[8] = TO_ARRAY(box.w);
     for (int bits = large_bits; bits; bits &= bits - 1) {
@@ -348,7 +347,7 @@ __kernel void setup_triangles(__global const int4 *faces, __global const float4 
 #ifdef SMALL_IN_SETUP
     if (draw_small) {
         int8 c0, r0, cols, area;
-        small_box_sample_lanes(box, (int8)(0, 1, 2, 3, 4, 5, 6, 7) < n, sx, sy, width, height, &c0, &r0, &cols, &area);
+        small_box_sample_lanes(box, valid, sx, sy, width, height, &c0, &r0, &cols, &area);
         draw_small_lanes(e0, e1, e2, dq, ox, oy, c0, r0, cols, area, t0, width, sx, sy, inv_near, vis);
     }
 #endif
