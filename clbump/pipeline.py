@@ -13,7 +13,8 @@
 
 Every method reuses setup, bin and rasterize; only the image-space passes
 differ (``shade_blinn``; ``emboss_passes``, after the per-mesh ``tangent_frames``
-and the per-frame ``shift_coords``; ``shade_normalmap``). Supersampling
+and the per-frame ``shift_coords``; ``shade_normalmap``, after the per-frame
+``tangent_lights``). Supersampling
 (``samples = k``) runs rasterize and the passes once per sample offset and adds
 the k^2 sub-images into an accumulation buffer. Nothing goes back to the host
 inside a frame but the final image and four counters, read together at the end;
@@ -526,17 +527,35 @@ def cached_mean_texel(dm: DeviceMesh, tex: HeightTexture) -> float:
     return dm.extras[key]
 
 
-def shift_coords(rt, scene, dm: DeviceMesh, frames: TangentFrames, eps: float, frame: Frame, ev: Events,
-                 vertex_pass: bool = True):
-    """Per frame: (ds, dt, L_z) per vertex, (nv, 4) float32, in the frame's buffer; computed
-    there unless ``vertex_pass`` is False (a later sample offset of the same frame)."""
+def emboss_shift_length(scene, dm: DeviceMesh, tex: HeightTexture | None) -> float:
+    """eps, the texture-coordinate shift of emboss (``shift`` mean texels, SCENE.md); 0 without
+    a bump (no height map, or scale 0): then only the Gouraud pass runs."""
+    if tex is None or scene.bump.scale == 0.0:
+        return 0.0
+    return scene.shift * cached_mean_texel(dm, tex)
+
+
+def shift_coords(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: Frame, ev: Events):
+    """Per frame (not per sample offset: they do not depend on it), emboss's (ds, dt, L_z) per
+    vertex, (nv, 4) float32, in the frame's buffer, for ``emboss_passes``."""
+    frames = tangent_frames(rt, dm)
     shifts = frame.get(rt, "shifts", 16 * dm.n_vertices)
-    if vertex_pass:
-        k = rt.kernel("tangent.cl", "shift_coords", tangent_defines(rt))
-        ev.add("shift", rt.launch(k, dm.n_vertices, dm.pos, dm.normals, frames.tangents, frames.bitangents,
-                                  frames.lengths, np.int32(dm.n_vertices), light_vector(scene, dm),
-                                  np.float32(eps), shifts))
+    k = rt.kernel("tangent.cl", "shift_coords", tangent_defines(rt))
+    ev.add("shift", rt.launch(k, dm.n_vertices, dm.pos, dm.normals, frames.tangents, frames.bitangents,
+                              frames.lengths, np.int32(dm.n_vertices), light_vector(scene, dm),
+                              np.float32(emboss_shift_length(scene, dm, tex)), shifts))
     return shifts
+
+
+def tangent_lights(rt, scene, dm: DeviceMesh, frame: Frame, ev: Events):
+    """Per frame, normalmap's unit light in each vertex's tangent frame, (nv, 4) float32, in the
+    frame's buffer, for ``shade_normalmap``."""
+    frames = tangent_frames(rt, dm)
+    lights = frame.get(rt, "tangent_lights", 16 * dm.n_vertices)
+    ev.add("light", rt.launch(rt.kernel("tangent.cl", "tangent_light", tangent_defines(rt)), dm.n_vertices,
+                              dm.pos, dm.normals, frames.tangents, frames.bitangents, np.int32(dm.n_vertices),
+                              light_vector(scene, dm), lights))
+    return lights
 
 
 def derived_map(rt, scene, dm: DeviceMesh, tex: HeightTexture, kind: str):
@@ -562,25 +581,22 @@ EMBOSS_PASSES = ["height F(s,t) [load]", "shifted F(s+ds,t+dt) [accum -]", "Gour
                  "1/|N'| [mult]", "return"]
 
 
-def emboss_passes(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: Frame, offset, out, weight,
-                  ev: Events, fused: bool = True, vertex_pass: bool = True) -> list[str]:
-    """The seed's recipe for one sample offset; returns the names of the passes run.
+def emboss_passes(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: Frame, shifts, offset, out, weight,
+                  ev: Events, fused: bool = True) -> list[str]:
+    """The seed's recipe for one sample offset, with the frame's ``shifts`` (``shift_coords``);
+    returns the names of the passes run.
 
     ``fused`` runs the passes in one kernel with the accumulator in a register
     (the same floats, in the same order: the same bits as separate passes);
     otherwise one kernel per pass into the accumulation buffer, glAccum-style.
     Without a height map (or with scale 0) only the Gouraud pass runs: the bump
-    passes would add exactly zero. ``vertex_pass`` False: the per-vertex shifts are in
-    the frame's buffer already (a later sample offset of the frame: they do not depend on it).
+    passes would add exactly zero.
     """
     defines = common_defines(scene)
     n = frame.width * frame.height
-    frames = tangent_frames(rt, dm)
-    bumped = tex is not None and scene.bump.scale != 0.0
-    eps = scene.shift * cached_mean_texel(dm, tex) if bumped else 0.0
-    bumped = bumped and eps > 0
+    eps = emboss_shift_length(scene, dm, tex)
+    bumped = eps > 0
     normalize = bumped and scene.normalize
-    shifts = shift_coords(rt, scene, dm, frames, eps, frame, ev, vertex_pass)
     wh = (frame.width, frame.height)
     common = (frame.vis, frame.local_edges, dm.faces, dm.uvs_for(scene), np.int32(frame.width),
               np.int32(frame.height), np.float32(offset[0]), np.float32(offset[1]))
@@ -616,18 +632,11 @@ def emboss_passes(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: F
     return passes + ["return"]
 
 
-def shade_normalmap(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: Frame, offset, out, weight,
-                    ev: Events, vertex_pass: bool = True) -> list[str]:
-    """Normal map: one pass, the interpolated tangent-space light dotted with the
-    fetched normal. Without a height map the normal is (0, 0, 1): Lambert of L_z.
-    ``vertex_pass`` False: the per-vertex light is in the frame's buffer already (as in
-    ``emboss_passes``)."""
-    frames = tangent_frames(rt, dm)
-    lights = frame.get(rt, "tangent_lights", 16 * dm.n_vertices)
-    if vertex_pass:
-        ev.add("light", rt.launch(rt.kernel("tangent.cl", "tangent_light", tangent_defines(rt)), dm.n_vertices,
-                                  dm.pos, dm.normals, frames.tangents, frames.bitangents, np.int32(dm.n_vertices),
-                                  light_vector(scene, dm), lights))
+def shade_normalmap(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: Frame, lights, offset, out,
+                    weight, ev: Events) -> list[str]:
+    """Normal map: one pass, the interpolated tangent-space light (the frame's ``lights``,
+    ``tangent_lights``) dotted with the fetched normal. Without a height map the normal is
+    (0, 0, 1): Lambert of L_z."""
     if tex is not None:
         nm, hw, hh = derived_map(rt, scene, dm, tex, "normal_map"), tex.width, tex.height
     else:  # a flat normal map: slopes 0, n = (0, 0, 1), everywhere (padded: 1 + 2 TEX_PAD texels a side)

@@ -311,19 +311,24 @@ class Renderer:
         else:
             out = frame.image
         passes, frameless = [], None
-        for i, offset in enumerate(P.sample_offsets(k)):
+        # the per-vertex light (emboss's shifts, normalmap's tangent-space light): once a frame,
+        # whatever the sample offset
+        vertex_light = None  # (blinn has none)
+        if scene.method == "emboss":
+            vertex_light = P.shift_coords(rt, scene, dm, tex, frame, ev)
+        elif scene.method == "normalmap":
+            vertex_light = P.tangent_lights(rt, scene, dm, frame, ev)
+        for offset in P.sample_offsets(k):
             if not reuse:
                 P.rasterize(rt, dm, frame, offset, ev, k)
-            # the per-vertex light (emboss's shifts, normalmap's tangent-space light) once a frame
-            vertex_pass = i == 0
             if scene.method == "blinn":
                 P.shade_blinn(rt, scene, dm, tex, frame, offset, out, 1.0 / (k * k), ev)
                 passes = ["blinn"]
             elif scene.method == "emboss":
-                passes = P.emboss_passes(rt, scene, dm, tex, frame, offset, out, 1.0 / (k * k), ev, self.fused,
-                                         vertex_pass)
+                passes = P.emboss_passes(rt, scene, dm, tex, frame, vertex_light, offset, out, 1.0 / (k * k), ev,
+                                         self.fused)
             else:
-                passes = P.shade_normalmap(rt, scene, dm, tex, frame, offset, out, 1.0 / (k * k), ev, vertex_pass)
+                passes = P.shade_normalmap(rt, scene, dm, tex, frame, vertex_light, offset, out, 1.0 / (k * k), ev)
         if scene.method != "blinn":
             frameless = P.tangent_frames(rt, dm).frameless
         return out, passes, frameless, reuse

@@ -208,9 +208,17 @@ def test_a_supersampled_frame_lights_its_vertices_once(renderer, monkeypatch, me
     assert len(rep.events.by_stage[vertex_stage]) == 1
     assert len(rep.events.by_stage[pass_stage]) == 9
     assert (image > scene.background).mean() > 0.2 and np.isfinite(image).all()
-    name = "emboss_passes" if method == "emboss" else "shade_normalmap"
-    once = getattr(pipeline, name)  # render passes vertex_pass last: True for every offset now
-    monkeypatch.setattr(pipeline, name, lambda *args: once(*args[:-1], True))
+    # the per-vertex kernel moved from the frame to every offset's pass
+    shading, vertex = ("emboss_passes", "shift_coords") if method == "emboss" else ("shade_normalmap",
+                                                                                     "tangent_lights")
+    per_frame, per_offset = getattr(pipeline, vertex), getattr(pipeline, shading)
+
+    def light_then_pass(rt, scene, dm, tex, frame, _, offset, out, weight, ev, *fused):
+        light = per_frame(rt, scene, dm, tex, frame, ev) if method == "emboss" else per_frame(rt, scene, dm, frame, ev)
+        return per_offset(rt, scene, dm, tex, frame, light, offset, out, weight, ev, *fused)
+
+    monkeypatch.setattr(pipeline, vertex, lambda *args: None)
+    monkeypatch.setattr(pipeline, shading, light_then_pass)
     again, rep = clbump.Renderer(renderer.rt, reuse_visibility=False).render(scene)
     assert len(rep.events.by_stage[vertex_stage]) == 9
     assert again.tobytes() == image.tobytes()
