@@ -81,6 +81,7 @@ inline int4 pixel_range(float4 box, float ox, float oy, int width, int height) {
  * the 128 B a triangle that setup writes. With several samples (draw_small = 0) setup writes
  * everything and each offset clears, then runs both rasterizers. */
 #define TILE 8
+#define LANE_INDEX (int8)(0, 1, 2, 3, 4, 5, 6, 7) /* lane k's k: a tile row's column, a group's triangle */
 #define SMALL 48 /* pixels in a triangle's box at most, to be drawn on its own */
 
 /* whether a box (xmin, ymin, xmax, ymax) is small; of lanes' boxes too (Lanes4) */
@@ -308,7 +309,7 @@ __kernel void setup_triangles(__global const int4 *faces, __global const float4 
                  0.0f};
     /* bit k: triangle t0 + k is large (binning takes it): not culled and not small, which is
      * where tile_range is not empty (a box that is not culled lies in [0, width] x [0, height]) */
-    int8 valid = (int8)(0, 1, 2, 3, 4, 5, 6, 7) < n;
+    int8 valid = LANE_INDEX < n;
     int large_bits = MASK_BITS(valid & (box.x <= box.z) & (BOX_IS_SMALL(box) == 0));
     /* what only rasterization reads: all of it, unless this group's triangles are all drawn here */
     bool coverage_data = true;
@@ -410,7 +411,7 @@ __kernel void raster_tiles(__global const float4 *edges, __global const float4 *
 #endif
     uint8 depth[TILE], tri[TILE]; /* NO_TRIANGLE's halves where nothing was hit */
     for (int r = 0; r < TILE; ++r) depth[r] = tri[r] = (uint8)(0xffffffffu);
-    float8 px = TO_FLOAT8(x0 + (int8)(0, 1, 2, 3, 4, 5, 6, 7)) + ox;
+    float8 px = TO_FLOAT8(x0 + LANE_INDEX) + ox;
     for (int j = begin; j < end; ++j) {
         uint t = bins[j];
         float4 e0 = edges[3 * t], e1 = edges[3 * t + 1], e2 = edges[3 * t + 2], q = depth_planes[t];
@@ -464,7 +465,7 @@ __kernel void rasterize_small(__global const float4 *edges, __global const float
         box[k] = bbox[t];
     }
     int8 c0, r0, cols, area;
-    small_box_sample_lanes(lanes_of_float4(box), (int8)(0, 1, 2, 3, 4, 5, 6, 7) < nf - t0, ox, oy, width, height, &c0,
+    small_box_sample_lanes(lanes_of_float4(box), LANE_INDEX < nf - t0, ox, oy, width, height, &c0,
                            &r0, &cols, &area);
     draw_small_lanes(lanes_of_float4(a), lanes_of_float4(b), lanes_of_float4(c), lanes_of_float4(q),
                      FROM_ARRAY(float8, qx, ), FROM_ARRAY(float8, qy, ), c0, r0, cols, area, t0, width, ox, oy, inv_near,
