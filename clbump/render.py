@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import sys
 import time
 from dataclasses import dataclass, field
 
@@ -140,6 +141,7 @@ class Renderer:
         self._meshes: dict = {}
         self._textures: dict = {}        # of height-map files, by path and modification time
         self._array_textures: list = []  # (heights, texture) of height arrays, the newest last
+        self._images = ImagePool()
 
     # -- inputs -------------------------------------------------------------
     def mesh_for(self, scene: Scene, need_derivatives: bool) -> P.DeviceMesh:
@@ -234,7 +236,7 @@ class Renderer:
         build0 = self.rt.build_seconds
         t_frame = time.perf_counter()
         frame = self.frame_for(dm, scene.camera.width, scene.camera.height)
-        image = np.empty((frame.height, frame.width), dtype=np.float32)
+        image = self._images.take(frame.height, frame.width)
         cl = self.rt.cl
         while True:
             ev = P.Events()
@@ -334,6 +336,42 @@ class Renderer:
         return out, passes, frameless, reuse
 
 
+class ImagePool:
+    """The host arrays that ``render`` returns its images in, each reused once nothing but
+    the pool refers to it any more.
+
+    A large new array comes from the system as fresh pages, which the OS zeroes when the
+    image copy first writes them: into a new 4096 x 4096 array (64 MB) the copy took 8.9 ms,
+    into one written before 4.1 ms, and 0.98 against 0.87 ms at 2048 x 2048 (at 1024 x 1024,
+    0.153 and 0.146: malloc reuses its own memory there). So arrays of ``min_bytes`` or more
+    are kept, ``per_shape`` of each of the last ``shapes`` shapes: two, so that ``image =
+    render(...)`` in a loop, which still holds the last image while the next is drawn,
+    alternates between them. An array the caller still refers to (a variable, a view of it,
+    an exported buffer) is never reused, so an image once returned never changes.
+    """
+
+    def __init__(self, min_bytes: int = 8 << 20, per_shape: int = 2, shapes: int = 2):
+        self.min_bytes, self.per_shape, self.shapes = min_bytes, per_shape, shapes
+        self._arrays: dict[tuple[int, int], list] = {}  # by shape, the most recent shape last
+
+    def take(self, height: int, width: int) -> np.ndarray:
+        """A (height, width) float32 array that nobody else refers to (its values undefined)."""
+        if 4 * height * width < self.min_bytes:
+            return np.empty((height, width), dtype=np.float32)
+        shape = (height, width)
+        arrays = self._arrays.pop(shape, [])
+        self._arrays[shape] = arrays  # now the most recent
+        while len(self._arrays) > self.shapes:
+            self._arrays.pop(next(iter(self._arrays)))
+        for a in arrays:
+            if sys.getrefcount(a) == 3:  # the list's, the loop's and the call's references: only the pool's
+                return a
+        a = np.empty(shape, dtype=np.float32)
+        if len(arrays) < self.per_shape:
+            arrays.append(a)
+        return a
+
+
 def _mtime(path: str):
     try:
         return os.stat(path).st_mtime_ns
@@ -368,7 +406,9 @@ def render(scene: Scene, mesh: Mesh | None = None, height_map: np.ndarray | None
     Returns
     -------
     image : (height, width) float32
-        Values in [0, 1] (``SCENE.md``, "Image"), row 0 at the top.
+        Values in [0, 1] (``SCENE.md``, "Image"), row 0 at the top. The caller's own: no
+        later render writes into it while anything refers to it (large images' memory is
+        reused once let go: ``ImagePool``).
     report : RenderReport
 
     Raises

@@ -262,6 +262,43 @@ def test_a_frame_that_reuses_visibility_reads_back_only_the_image(renderer, monk
                                                                    full.tile_pairs)
 
 
+def test_returned_images_never_change_and_their_memory_is_reused_once_let_go(renderer):
+    """Renderer.render's ImagePool (here from 0 bytes, where it normally starts at 8 MB): an
+    image still referred to, or a view of it, keeps its pixels; one let go gives its memory
+    to the next frame of that size."""
+    from clbump.render import ImagePool
+
+    scene = make_scene("torus.obj", "bricks.png", size=(48, 40), camera={"eye": [0, 3, 3]})
+    lights = [(-1.0, 0.5, 0.2), (0.3, 1.0, 0.4), (0.8, -0.2, 1.0), (0.0, 0.3, 1.0)]
+    r = clbump.Renderer(renderer.rt)
+    r._images = ImagePool(min_bytes=0)
+    fresh = clbump.Renderer(renderer.rt, reuse_visibility=False)
+    expected = [fresh.render(scene.with_(to_light=L))[0] for L in lights]
+
+    first, _ = r.render(scene.with_(to_light=lights[0]))
+    second, _ = r.render(scene.with_(to_light=lights[1]))
+    third, _ = r.render(scene.with_(to_light=lights[2]))  # both earlier images are held: a new array
+    assert not np.shares_memory(first, second) and not np.shares_memory(third, first)
+    assert not np.shares_memory(third, second)
+    for img, want in zip((first, second, third), expected):
+        assert img.tobytes() == want.tobytes()
+
+    view = second[5:, 3:]  # the view keeps the second image's memory in use
+    address = first.ctypes.data
+    del first, second
+    fourth, _ = r.render(scene.with_(to_light=lights[3]))
+    # the first image's array, let go, is reused (the pool's own array: malloc alone might
+    # also hand back the freed address)
+    assert fourth.ctypes.data == address and any(fourth is a for a in r._images._arrays[40, 48])
+    assert fourth.tobytes() == expected[3].tobytes()
+    assert view.tobytes() == expected[1][5:, 3:].tobytes() and third.tobytes() == expected[2].tobytes()
+    # other sizes, and images under min_bytes, are separate arrays
+    small = clbump.Renderer(renderer.rt)
+    a, _ = small.render(scene)
+    b, _ = small.render(scene.with_(to_light=lights[1]))
+    assert not np.shares_memory(a, b)
+
+
 def test_bins_that_overflow_are_grown_and_the_frame_redrawn(renderer):
     scene = make_scene("cylinder.obj", "bricks.png", size=(96, 96), method="emboss")
     r = clbump.Renderer(renderer.rt)
