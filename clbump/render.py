@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import os
-import sys
 import time
+import weakref
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -337,39 +337,61 @@ class Renderer:
 
 
 class ImagePool:
-    """The host arrays that ``render`` returns its images in, each reused once nothing but
-    the pool refers to it any more.
+    """The host arrays that ``render`` returns its images in, their memory reused once no
+    array made from it is left.
 
     A large new array comes from the system as fresh pages, which the OS zeroes when the
     image copy first writes them: into a new 4096 x 4096 array (64 MB) the copy took 8.9 ms,
     into one written before 4.1 ms, and 0.98 against 0.87 ms at 2048 x 2048 (at 1024 x 1024,
-    0.153 and 0.146: malloc reuses its own memory there). So arrays of ``min_bytes`` or more
-    are kept, ``per_shape`` of each of the last ``shapes`` shapes: two, so that ``image =
-    render(...)`` in a loop, which still holds the last image while the next is drawn,
-    alternates between them. An array the caller still refers to (a variable, a view of it,
-    an exported buffer) is never reused, so an image once returned never changes.
+    0.153 and 0.146: malloc reuses its own memory there). So images of ``min_bytes`` or more
+    come from kept memory, ``per_shape`` arrays' worth for each of the last ``shapes`` shapes:
+    two, so that ``image = render(...)`` in a loop, which still holds the last image while
+    the next is drawn, alternates between them.
+
+    Each image handed out is made from a ``_Lease`` of the memory: the image, and every view
+    of it (numpy keeps the lease as their ``base``), hold the lease, and the memory is reused
+    only when the lease is gone. So an image once returned never changes, and the test does
+    not depend on reference counts, which interpreters count differently.
     """
 
     def __init__(self, min_bytes: int = 8 << 20, per_shape: int = 2, shapes: int = 2):
         self.min_bytes, self.per_shape, self.shapes = min_bytes, per_shape, shapes
-        self._arrays: dict[tuple[int, int], list] = {}  # by shape, the most recent shape last
+        # by shape, the most recent shape last: [memory, weak reference to its lease]
+        self._kept: dict[tuple[int, int], list] = {}
 
     def take(self, height: int, width: int) -> np.ndarray:
-        """A (height, width) float32 array that nobody else refers to (its values undefined)."""
+        """A (height, width) float32 array that nothing else uses (its values undefined)."""
         if 4 * height * width < self.min_bytes:
             return np.empty((height, width), dtype=np.float32)
         shape = (height, width)
-        arrays = self._arrays.pop(shape, [])
-        self._arrays[shape] = arrays  # now the most recent
-        while len(self._arrays) > self.shapes:
-            self._arrays.pop(next(iter(self._arrays)))
-        for a in arrays:
-            if sys.getrefcount(a) == 3:  # the list's, the loop's and the call's references: only the pool's
-                return a
-        a = np.empty(shape, dtype=np.float32)
-        if len(arrays) < self.per_shape:
-            arrays.append(a)
-        return a
+        kept = self._kept.pop(shape, [])
+        self._kept[shape] = kept  # now the most recent
+        while len(self._kept) > self.shapes:  # the oldest shape's memory goes with its last image
+            self._kept.pop(next(iter(self._kept)))
+        for entry in kept:
+            if entry[1]() is None:
+                return self._lend(entry)
+        entry = [np.empty(shape, dtype=np.float32), None]
+        if len(kept) < self.per_shape:
+            kept.append(entry)
+        return self._lend(entry)
+
+    @staticmethod
+    def _lend(entry) -> np.ndarray:
+        lease = _Lease(entry[0])
+        entry[1] = weakref.ref(lease)
+        return np.asarray(lease)
+
+
+class _Lease:
+    """An array's memory as lent to one image: the image and its views keep it (as their
+    ``base``), and with it the memory, alive."""
+
+    __slots__ = ("memory", "__array_interface__", "__weakref__")
+
+    def __init__(self, memory: np.ndarray):
+        self.memory = memory
+        self.__array_interface__ = memory.__array_interface__
 
 
 def _mtime(path: str):
