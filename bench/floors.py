@@ -40,14 +40,15 @@ __kernel void madd8(__global float8 *x, float a, float b, int n) {
 MODEL = {
     # setup_triangles, per triangle: faces 16 B + 3 corner positions 48 B in; edges,
     # local edges (48 B each), depth plane and box (16 B each) out; 3 projections (54),
-    # near clip and box (~30), 6 cross products (54), depth plane and the rest (~40)
-    "setup": ("triangles", 192, 180),
+    # near clip and box (~30), 6 cross products (54; the 3 of the coverage edges in double,
+    # at half the rate: 27 more, and ~27 conversions), depth plane and the rest (~40)
+    "setup": ("triangles", 192, 234),
     # ... where setup draws the small triangles (Frame.small_in_setup, one sample): the
     # same in, local edges out (48 B), and the edges, depth planes and boxes only for
     # groups with a large triangle (not counted: none on the 1M torus); plus the small
     # triangles' samples at rasterize_small's cost (1 B and ~22 operations a sample), and
     # the visibility buffer's clearing before it (8 B a pixel)
-    "setup, drawing": ("triangles", 112, 180),
+    "setup, drawing": ("triangles", 112, 234),
     # bin_offsets: a count in and an offset out per tile; bin_fill: box and edges per
     # triangle (64 B), an atomic and a bin entry per pair (~12 B)
     "bin": ("tiles+pairs", 8, 2),

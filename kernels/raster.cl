@@ -13,9 +13,11 @@
  *
  * Fill rule: a triangle and its neighbour compute the shared edge's function
  * from the same two vertices in opposite order: the cross product's components
- * are exact negations in float (a*b - c*d vs c*d - a*b), and so is the dot with
- * p (FP_CONTRACT is off). Where E == 0 exactly, the top-left rule on the edge's
- * coefficients (a, b) gives the sample to exactly one of the two.
+ * are exact negations (a*b - c*d vs c*d - a*b, in double where the device has it:
+ * coverage_edge_lanes), and so is the dot with p (FP_CONTRACT is off). Where E == 0
+ * exactly, the top-left rule on the edge's coefficients (a, b) gives the sample to
+ * exactly one of the two. A rasterizer that tests only the samples of a triangle's box
+ * widens it by COVERAGE_PAD, so that it tests every sample the edge functions may take.
  */
 #include "clbump.h"
 
@@ -46,11 +48,29 @@ inline int8 inside_lanes(float8 E0, float8 E1, float8 E2, float8 inv_w, int8 tl0
            ((tl2 & (E2 >= 0.0f)) | (E2 > 0.0f)) & (inv_w > 0.0f) & (inv_w <= inv_near);
 }
 
+/* The coverage test's own rounding lets it take samples just outside the triangle's box
+ * (the box of its projected corners): E_i is evaluated in float at samples up to
+ * max(width, height) pixels from the origin, so it is off by some ulps of that (with the
+ * edges of coverage_edge_lanes). Whatever draws only its box's samples (the small
+ * triangles; binning, for the tiles) widens the box by COVERAGE_PAD on every side, or such a
+ * sample, which the edge test gives to this triangle and not to its neighbour, is drawn by
+ * neither: a hole, through which a surface behind, or the background, shows. The samples it
+ * adds are tested like any other, so the image is the edge test's whichever rasterizer draws
+ * a triangle. 64 ulps of the largest coordinate (0.004 pixels at 1024 x 1024): on the fine
+ * grids of tests/test_blinn.py (up to 4096 x 4096) and the 1M torus one ulp was enough and
+ * none left 2099 holes at 4096 (bench/RESULTS.md, optimisation log, eleventh session). */
+#define COVERAGE_PAD(width, height) ((float)((width) > (height) ? (width) : (height)) * COVERAGE_PAD_ULPS)
+#ifndef COVERAGE_PAD_ULPS
+#define COVERAGE_PAD_ULPS 0x1p-18f
+#endif
+
 /* Pixel columns c0..c1 and rows r0..r1 whose samples (c + ox, r + oy) can fall in the
- * box; (ox, oy) = (-1, -1) gives the range for any offset in [0, 1) (binning). */
+ * box widened by COVERAGE_PAD; (ox, oy) = (-1, -1) gives the range for any offset in
+ * [0, 1) (binning). */
 #define PIXEL_RANGE(T, TO_T, FL, box, ox, oy, width, height, c0, r0, c1, r1) /* of one box, or of lanes' (T int8) */ \
-    T c0 = TO_T(-FL((ox) - (box).x)), c1 = TO_T(FL((box).z - (ox)));                                              \
-    T r0 = TO_T(-FL((oy) - (box).y)), r1 = TO_T(FL((box).w - (oy)));                                              \
+    float pad_ = COVERAGE_PAD(width, height);                                                                      \
+    T c0 = TO_T(-FL((ox) - ((box).x - pad_))), c1 = TO_T(FL(((box).z + pad_) - (ox)));                            \
+    T r0 = TO_T(-FL((oy) - ((box).y - pad_))), r1 = TO_T(FL(((box).w + pad_) - (oy)));                            \
     c0 = c0 < 0 ? 0 : c0, r0 = r0 < 0 ? 0 : r0, c1 = c1 > (width) - 1 ? (width) - 1 : c1;                       \
     r1 = r1 > (height) - 1 ? (height) - 1 : r1;
 #define TO_INT(x) ((int)(x))
@@ -82,7 +102,9 @@ inline int4 pixel_range(float4 box, float ox, float oy, int width, int height) {
  * everything and each offset clears, then runs both rasterizers. */
 #define TILE 8
 #define LANE_INDEX (int8)(0, 1, 2, 3, 4, 5, 6, 7) /* lane k's k: a tile row's column, a group's triangle */
+#ifndef SMALL /* (-DSMALL=4 in a test draws nearly every triangle by tiles) */
 #define SMALL 48 /* pixels in a triangle's box at most, to be drawn on its own */
+#endif
 
 /* whether a box (xmin, ymin, xmax, ymax) is small; of lanes' boxes too (Lanes4) */
 #define BOX_IS_SMALL(box) (((box).z - (box).x + 1.0f) * ((box).w - (box).y + 1.0f) <= (float)SMALL)
@@ -220,6 +242,33 @@ ALWAYS_INLINE void draw_small_lanes(Lanes4 e0, Lanes4 e1, Lanes4 e2, Lanes4 dq, 
     }
 }
 
+/* The coverage edge through homogeneous corners a and b, a x b, lane by lane. In float, a
+ * component a_y b_z - a_z b_y of corners (x w, y w, w) hundreds of pixels from the origin is a
+ * small difference of large products: for a pixel-sized triangle it moved the edge's line by
+ * up to 0.007 pixels at 1024 x 1024, and boxes widened by COVERAGE_PAD still left holes (2160
+ * on a fine grid at 1024). Where the device has doubles each product is exact in double
+ * (24-bit by 24-bit significands), and the difference, within 2^-53 of exact, is then rounded
+ * to float: the line is off by little more than float's rounding of its own coefficients.
+ * Either way the neighbour across the edge computes b x a from the same floats, the exact
+ * negation, so the fill rule still gives a sample on the edge to exactly one of the two.
+ * Setup on the 1M torus at 1024 took 1.05x as long. */
+#ifdef cl_khr_fp64
+#pragma OPENCL EXTENSION cl_khr_fp64 : enable
+ALWAYS_INLINE float8 difference_of_products(float8 a, float8 b, float8 c, float8 d) {
+    /* __builtin_convertvector: inline conversions (convert_double8 is a library call here) */
+    double8 ab = __builtin_convertvector(a, double8) * __builtin_convertvector(b, double8);
+    double8 cd = __builtin_convertvector(c, double8) * __builtin_convertvector(d, double8);
+    return __builtin_convertvector(ab - cd, float8);
+}
+#else
+ALWAYS_INLINE float8 difference_of_products(float8 a, float8 b, float8 c, float8 d) { return a * b - c * d; }
+#endif
+ALWAYS_INLINE Lanes3 coverage_edge_lanes(Lanes3 a, Lanes3 b) {
+    Lanes3 r = {difference_of_products(a.y, b.z, a.z, b.y), difference_of_products(a.z, b.x, a.x, b.z),
+                difference_of_products(a.x, b.y, a.y, b.x)};
+    return r;
+}
+
 /* Per triangle: edge functions, depth plane, screen bounding box, facing, counts.
  *   edges[3t + i] = sign(det) (V_j x V_k), image-wide pixel coordinates: for the
  *                   coverage test only, watertight (see the top).
@@ -301,7 +350,8 @@ __kernel void setup_triangles(__global const int4 *faces, __global const float4 
     float8 s = det < 0.0f ? -1.0f : 1.0f;
     /* det < 0 is a front face: det(V) = fpix^2 (p0 - eye) . n_geo, with n_geo the
      * counter-clockwise geometric normal, and it is negative when n_geo faces the eye. */
-    Lanes3 g0 = cross3_lanes(v[1], v[2]), g1 = cross3_lanes(v[2], v[0]), g2 = cross3_lanes(v[0], v[1]);
+    Lanes3 g0 = coverage_edge_lanes(v[1], v[2]), g1 = coverage_edge_lanes(v[2], v[0]),
+           g2 = coverage_edge_lanes(v[0], v[1]);
     Lanes4 e0 = {s * g0.x, s * g0.y, s * g0.z, 0.0f}, e1 = {s * g1.x, s * g1.y, s * g1.z, 0.0f},
            e2 = {s * g2.x, s * g2.y, s * g2.z, 0.0f}; /* the coverage edges */
     float8 k_depth = s * (1.0f / (s * det));

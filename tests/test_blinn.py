@@ -166,6 +166,36 @@ def test_shared_edges_are_watertight(renderer):
     assert counts.sum() == inside.sum() and counts.max() <= 4
 
 
+@pytest.mark.parametrize("divisions, width_px, size, centre", [
+    (64, 90, 512, (450, 450)),      # 32 image pixels per triangle: rasterize_small draws them
+    (256, 300, 1024, (800, 800)),   # 4: setup draws them (SMALL_IN_SETUP)
+])
+def test_a_fine_grid_far_from_the_image_origin_has_no_holes(renderer, divisions, width_px, size, centre):
+    """Pixel-sized triangles hundreds of pixels from the image's origin: every pixel centre
+    inside the grid is covered, and by the triangle the tile rasterizer gives it too (each
+    sample's owner must not depend on which rasterizer draws its triangle). Before the edges'
+    products were rounded once (raster.cl, coverage_edge_lanes) and the boxes widened by
+    COVERAGE_PAD, these grids had 111 and 2768 holes showing the background, and the 1M
+    torus at 1024 x 1024 showed a farther surface at 492 pixels."""
+    grid = shapes.plane(size=2.0, divisions=divisions)
+    f = size / 2 / np.tan(np.radians(20.0))  # focal length in pixels at fov_y 40
+    dist = 2.0 * f / width_px
+    tx, ty = (centre[0] - size / 2) / f * dist, -(centre[1] - size / 2) / f * dist
+    scene = make_scene("plane16.obj", None, size=(size, size), method="emboss").with_(
+        eye=(-tx, -ty, dist), target=(-tx, -ty, 0.0), fov_y=40.0)
+    ids = clbump.Renderer(renderer.rt).triangle_ids(scene, mesh=grid)
+    ys, xs = np.nonzero(ids >= 0)
+    assert abs((xs.max() - xs.min()) - width_px) <= 2 and abs((ys.mean() - centre[1])) <= 2
+    inner = np.zeros_like(ids, dtype=bool)
+    inner[ys.min() + 2:ys.max() - 1, xs.min() + 2:xs.max() - 1] = True  # the grid's square, less a rim
+    assert np.count_nonzero(inner & (ids < 0)) == 0
+    # every triangle binned for raster_tiles instead (boxes of more than 4 pixels are large)
+    tiled = clbump.Renderer(renderer.rt)
+    frame = tiled.frame_for(tiled.device_mesh(grid, False), size, size)
+    frame.raster_defines = dict(frame.raster_defines, SMALL=4)
+    assert np.array_equal(tiled.triangle_ids(scene, mesh=grid), ids)
+
+
 def test_same_render_twice_is_bitwise_identical(renderer):
     for scene in (make_scene("sphere.obj", "bricks.png", size=(64, 64)),
                   make_scene("cylinder.obj", "bricks.png", size=(40, 40), render={"samples": 2})):
