@@ -57,8 +57,9 @@ inline int8 inside_lanes(float8 E0, float8 E1, float8 E2, float8 inv_w, int8 tl0
  * neither: a hole, through which a surface behind, or the background, shows. The samples it
  * adds are tested like any other, so the image is the edge test's whichever rasterizer draws
  * a triangle. 64 ulps of the largest coordinate (0.004 pixels at 1024 x 1024): on the fine
- * grids of tests/test_blinn.py (up to 4096 x 4096) and the 1M torus one ulp was enough and
- * none left 2099 holes at 4096 (bench/RESULTS.md, optimisation log, eleventh session). */
+ * grids of tests/test_blinn.py (up to 4096 x 4096) and the 1M torus one ulp was enough, and
+ * without the pad a grid at 4096 had 2099 holes (bench/RESULTS.md, optimisation log, eleventh
+ * session). */
 #define COVERAGE_PAD(width, height) ((float)((width) > (height) ? (width) : (height)) * COVERAGE_PAD_ULPS)
 #ifndef COVERAGE_PAD_ULPS
 #define COVERAGE_PAD_ULPS 0x1p-18f
