@@ -336,12 +336,23 @@ def light_vector(scene, dm: DeviceMesh) -> np.ndarray:
     return np.array([x / n, y / n, z / n, 0.0], dtype=np.float32)
 
 
-def common_defines(scene) -> dict:
+def common_defines(scene, tex=None) -> dict:
+    """The -D options every shading kernel of this scene (and its texture) is built with."""
     return {
         "LIGHT_POINT": scene.light.type == "point",
         "WRAP_CLAMP": scene.bump is not None and scene.bump.wrap == "clamp",
         "OUT_ACCUM": scene.samples > 1,
+        "TAP_INDEX_IN_FLOAT": tap_index_in_float(tex),
     }
+
+
+def tap_index_in_float(tex) -> bool:
+    """Whether a bilinear fetch of ``tex`` may compute its texel index in float32
+    (clbump.h, TAP_INDEX_LANES): exact where every index of the padded texture is
+    below 2**24, i.e. up to about 4090 x 4090 texels. The same bits either way; the
+    float index is 0.95 of the cylinder's blinn and normalmap passes at 1024 (an Intel
+    Xeon; bench/RESULTS.md, optimisation log)."""
+    return tex is not None and (tex.width + 2 * TEX_PAD) * (tex.height + 2 * TEX_PAD) <= 1 << 24
 
 
 # Shading builds (clbump.h, "runs"): 1, one pixel per work-item; 8, a run of 4 x 2 pixels
@@ -443,7 +454,7 @@ class HeightTexture:
 
 def shade_blinn(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: Frame, offset, out, weight, ev):
     """Blinn pass: perturbed normal per pixel from the visibility buffer."""
-    defines = dict(common_defines(scene), HAS_BUMP=tex is not None)
+    defines = dict(common_defines(scene, tex), HAS_BUMP=tex is not None)
     dummy = frame.get(rt, "dummy", 16)
     ev.add("shade", launch_shading(
         rt, frame, "shade.cl", "shade_blinn", defines, frame.vis, frame.local_edges, dm.faces, dm.pos, dm.normals,
@@ -592,7 +603,7 @@ def emboss_passes(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: F
     Without a height map (or with scale 0) only the Gouraud pass runs: the bump
     passes would add exactly zero.
     """
-    defines = common_defines(scene)
+    defines = common_defines(scene, tex)
     n = frame.width * frame.height
     eps = emboss_shift_length(scene, dm, tex)
     bumped = eps > 0
@@ -644,7 +655,7 @@ def shade_normalmap(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame:
         if nm is None:
             nm = frame.buffers["flat_normal"] = rt.buffer(np.zeros((1 + 2 * TEX_PAD, 1 + 2 * TEX_PAD, 2), np.float32))
         hw = hh = 1
-    ev.add("shade", launch_shading(rt, frame, "normalmap.cl", "shade_normalmap", common_defines(scene),
+    ev.add("shade", launch_shading(rt, frame, "normalmap.cl", "shade_normalmap", common_defines(scene, tex),
                                    frame.vis, frame.local_edges, dm.faces, dm.uvs_for(scene), lights, nm,
                                    np.int32(hw), np.int32(hh), np.int32(frame.width), np.int32(frame.height),
                                    np.float32(offset[0]), np.float32(offset[1]), np.float32(scene.albedo),

@@ -564,6 +564,20 @@ ALWAYS_INLINE Lanes3 unit3_lanes(Lanes3 a) {
  * weights in lanes, each tap one load per lane, then the taps' components transposed
  * into lanes. Returns every component the texel has (the rest 0). */
 
+/* The taps' index in the padded texture, (y0 + TEX_PAD) * stride + x0 + TEX_PAD. With
+ * -DTAP_INDEX_IN_FLOAT (the host's choice: every index of the padded texture below 2^24)
+ * it is computed in float and converted once: x0 and y0 are whole numbers, and so are
+ * the product and the sum, all below 2^24, so float32 holds each exactly and the index
+ * is the integer one. That saves the second conversion and the 32-bit multiply, whose
+ * latency is the longest on this chain (10 cycles on Intel cores against 3 on Zen). */
+#ifdef TAP_INDEX_IN_FLOAT
+#define TAP_INDEX_LANES(i, x0f, y0f, stride) \
+    lanei i = TO_INT_LANES(((y0f) + (float)TEX_PAD) * (float)(stride) + ((x0f) + (float)TEX_PAD));
+#else
+#define TAP_INDEX_LANES(i, x0f, y0f, stride) \
+    lanei i = (TO_INT_LANES(y0f) + TEX_PAD) * (stride) + TO_INT_LANES(x0f) + TEX_PAD;
+#endif
+
 #define LERP2D_LANES(c) ((a.c * (1.0f - fx) + b.c * fx) * (1.0f - fy) + (d.c * (1.0f - fx) + e.c * fx) * fy)
 #define DEFINE_SAMPLE_BILINEAR_LANES(NAME, T)                                                        \
     ALWAYS_INLINE Lanes4 NAME(__global const T *tex, int W, int H, lanef u, lanef v) {                    \
@@ -571,7 +585,7 @@ ALWAYS_INLINE Lanes3 unit3_lanes(Lanes3 a) {
         lanef x0f = FLOOR_LANES(x), y0f = FLOOR_LANES(y);                                            \
         lanef fx = x - x0f, fy = y - y0f;                                                            \
         int stride = W + 2 * TEX_PAD;                                                                \
-        lanei i = (TO_INT_LANES(y0f) + TEX_PAD) * stride + TO_INT_LANES(x0f) + TEX_PAD;              \
+        TAP_INDEX_LANES(i, x0f, y0f, stride)                                                         \
         int at[RUN] = TO_ARRAY(i);                                                                   \
         __global const T *below = tex + stride; /* the taps' second row */                          \
         T t00[RUN], t01[RUN], t10[RUN], t11[RUN];                                                    \

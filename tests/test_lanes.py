@@ -99,6 +99,39 @@ def test_prefetching_gives_the_same_bits(renderer, monkeypatch, built_kernels):
         assert prefetching.tobytes() == plain.tobytes(), method
 
 
+@pytest.mark.parametrize("lanes", [8, "gather", 1])
+@pytest.mark.parametrize("method", ["blinn", "emboss", "normalmap"])
+@pytest.mark.parametrize("mesh,texture,size,tables", CASES[:2] + CASES[3:4], ids=lambda c: c if isinstance(c, str) else None)
+def test_the_texel_index_in_float_gives_the_same_bits(renderer, monkeypatch, built_kernels, lanes, method, mesh,
+                                                      texture, size, tables):
+    """-DTAP_INDEX_IN_FLOAT computes a fetch's texel index in float32 (clbump.h,
+    TAP_INDEX_LANES): exact below 2**24, so the same bits as the integer index, with
+    either wrap mode and supersampled."""
+    tables = {k: dict(v) for k, v in tables.items()}
+    if method == "emboss":
+        tables.setdefault("render", {})["normalize"] = True  # its fetch of 1/|N'| too
+    scene = make_scene(mesh, texture, size=size, method=method, **tables)
+    in_float, _ = clbump.Renderer(renderer.rt, lanes=lanes).render(scene)
+    assert any(d.get("TAP_INDEX_IN_FLOAT") for _, d in built_kernels)
+    built_kernels.clear()
+    monkeypatch.setattr(pipeline, "tap_index_in_float", lambda tex: False)
+    in_int, _ = clbump.Renderer(renderer.rt, lanes=lanes).render(scene)
+    assert built_kernels and not any(d.get("TAP_INDEX_IN_FLOAT") for _, d in built_kernels)
+    assert np.isfinite(in_int).all() and np.ptp(in_int) > 0.3  # bumps shaded, not a flat image
+    assert in_float.tobytes() == in_int.tobytes()
+
+
+def test_the_texel_index_is_in_float_only_where_float32_holds_every_index():
+    class Tex:  # the padded texture has (width + 6) x (height + 6) texels
+        def __init__(self, width, height):
+            self.width, self.height = width, height
+    assert pipeline.tap_index_in_float(Tex(320, 1024))
+    assert pipeline.tap_index_in_float(Tex(4090, 4090))  # 4096 x 4096 padded: indices up to 2**24 - 1
+    assert not pipeline.tap_index_in_float(Tex(4091, 4090))
+    assert not pipeline.tap_index_in_float(Tex(1 << 24, 1))
+    assert not pipeline.tap_index_in_float(None)  # no texture: no fetch to build for
+
+
 def test_only_the_gathered_build_of_a_large_mesh_prefetches():
     n = pipeline.PREFETCH_MIN_TRIANGLES
     assert pipeline.shading_defines("gather", n) == {"LANES": 8, "GATHER": True, "PREFETCH_NEXT": True}
