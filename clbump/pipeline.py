@@ -369,6 +369,8 @@ def launch_shading(rt, frame: Frame, source: str, entry: str, defines: dict, *ar
     """Enqueue the image-space kernel ``entry`` of ``source``, built for this frame's
     shading build (``Frame.shading_defines``), over the image's runs."""
     build = frame.shading_defines
+    if build["LANES"] == 8 and rt.fast_gathers:  # texture taps by gathers, where they are fast (clbump.h)
+        build = dict(build, TAP_GATHER=True)
     k = rt.kernel(source, entry, dict(defines, **build))
     return rt.launch_runs(k, *RUN_SHAPES[build["LANES"]], frame.width, frame.height, *args)
 

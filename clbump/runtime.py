@@ -35,6 +35,33 @@ def kernel_source(name: str) -> str:
     return text.replace('#include "clbump.h"', header)
 
 
+GDS_STATUS = "/sys/devices/system/cpu/vulnerabilities/gather_data_sampling"
+
+
+def _read_text(path: str) -> str | None:
+    try:
+        with open(path) as f:
+            return f.read().strip()
+    except OSError:
+        return None
+
+
+def fast_gathers(cpu: bool, vendor: str, gds_status: str | None, env: str | None = None) -> bool:
+    """Whether the shading kernels load their texture taps by AVX2 gathers (clbump.h,
+    ``-DTAP_GATHER``): on an Intel CPU whose gathers the Gather Data Sampling ("Downfall")
+    mitigation does not slow, as Linux reports it (``gds_status``, from ``GDS_STATUS``:
+    "Not affected" or "Vulnerable..."; absent or "Mitigation: ..." means no). AMD's Zen
+    cores microcode their gathers, and there the loads are faster (bench/RESULTS.md,
+    optimisation log). ``env``, the variable ``CLBUMP_TAP_GATHERS``, overrides: "1" or "0".
+    The kernels use them only where the device compiler has AVX2, and they load the same
+    values either way."""
+    if env in ("0", "1"):
+        return env == "1"
+    if not cpu or "intel" not in vendor.lower() or gds_status is None:
+        return False
+    return gds_status.startswith(("Not affected", "Vulnerable"))
+
+
 class Runtime:
     """Context, profiling queue and the program cache.
 
@@ -48,6 +75,8 @@ class Runtime:
         Total time spent building programs in this process.
     pocl_affinity_asked : bool
         PoCL was asked to pin its worker threads, one per core (``pocl_worker_affinity``).
+    fast_gathers : bool
+        The shading kernels load texture taps by gathers (``fast_gathers``).
     """
 
     def __init__(self):
@@ -66,6 +95,9 @@ class Runtime:
         self.build_seconds = 0.0
         self.checker = "oclgrind" in self.device.platform.name.lower()
         self.has_fp64 = bool(self.device.double_fp_config)
+        self.fast_gathers = fast_gathers(
+            self.device.type == cl.device_type.CPU and not self.checker, self.device.vendor,
+            _read_text(GDS_STATUS), os.environ.get("CLBUMP_TAP_GATHERS"))
         self._description = None
 
     def describe(self) -> str:

@@ -579,13 +579,18 @@ ALWAYS_INLINE Lanes3 unit3_lanes(Lanes3 a) {
 #endif
 
 #define LERP2D_LANES(c) ((a.c * (1.0f - fx) + b.c * fx) * (1.0f - fy) + (d.c * (1.0f - fx) + e.c * fx) * fy)
+/* A fetch's bilinear weights fx, fy in lanes, the texture's row stride and the index i
+ * of each lane's top-left tap in the padded texture. */
+#define TAP_POSITION_LANES(u, v, W, H)                 \
+    TEXEL_POSITION_LANES(u, v, W, H, x, y)             \
+    lanef x0f = FLOOR_LANES(x), y0f = FLOOR_LANES(y);  \
+    lanef fx = x - x0f, fy = y - y0f;                  \
+    int stride = W + 2 * TEX_PAD;                      \
+    TAP_INDEX_LANES(i, x0f, y0f, stride)
+
 #define DEFINE_SAMPLE_BILINEAR_LANES(NAME, T)                                                        \
     ALWAYS_INLINE Lanes4 NAME(__global const T *tex, int W, int H, lanef u, lanef v) {                    \
-        TEXEL_POSITION_LANES(u, v, W, H, x, y)                                                       \
-        lanef x0f = FLOOR_LANES(x), y0f = FLOOR_LANES(y);                                            \
-        lanef fx = x - x0f, fy = y - y0f;                                                            \
-        int stride = W + 2 * TEX_PAD;                                                                \
-        TAP_INDEX_LANES(i, x0f, y0f, stride)                                                         \
+        TAP_POSITION_LANES(u, v, W, H)                                                               \
         int at[RUN] = TO_ARRAY(i);                                                                   \
         __global const T *below = tex + stride; /* the taps' second row */                          \
         T t00[RUN], t01[RUN], t10[RUN], t11[RUN];                                                    \
@@ -607,8 +612,68 @@ ALWAYS_INLINE Lanes3 unit3_lanes(Lanes3 a) {
     Lanes4 r = {LERP2D_LANES(x), LERP2D_LANES(y), LERP2D_LANES(z), LERP2D_LANES(w)};                   \
     return r;
 #endif
+
+/* The same fetches with the taps loaded by AVX2 gathers (-DTAP_GATHER), where the host
+ * finds the CPU's gathers fast (runtime.fast_gathers: Intel cores whose gathers the Gather
+ * Data Sampling mitigation does not slow). Each gather loads 8 bytes for each of four
+ * lanes: a float2 tap, or a float tap and its right-hand neighbour, which is the row's
+ * other tap. So a row of a fetch is two gathers, instead of a load per lane and tap and
+ * the shuffles that move the loaded values into lanes; the even and odd floats of the
+ * gathered pairs are then the taps' components, or its two taps. The same values are
+ * loaded, so the bits are the same. On Zen 3 gathers are microcoded and slower than the
+ * loads (emboss's taps as 8-float gathers: 1.111x, optimisation log). On the twelfth
+ * session's Intel Xeon the passes took, against the loads, 0.70-0.75 of their time for
+ * emboss and normalmap and 0.90-0.92 for blinn on the small meshes at 1024, 0.90-1.01 on
+ * the 1M torus, whose gathered pass waits on its triangles' data; gathers of 8 floats,
+ * one per tap and component, had gained less (the pairs took 0.79-0.91 of their time). */
+#if LANES == 8 && defined(__AVX2__) && !defined(CHECKER) && defined(TAP_GATHER)
+typedef double gather_v4df __attribute__((vector_size(32)));
+typedef int gather_v4si __attribute__((vector_size(16)));
+typedef union { gather_v4df v; float8 f; } gather_pairs;
+typedef union { gather_v4si v; int4 i; } gather_index;
+
+/* float pairs (lane k: floats 2k, 2k + 1) at base + idx[k] * scale bytes, k = 0..3;
+ * scale 4 (float taps) or 8 (float2 taps), an immediate of the instruction */
+#define GATHER_PAIRS(base, idx, scale) ({                                                     \
+        gather_index at_; at_.i = (idx);                                                      \
+        gather_pairs all_, zero_, r_; all_.f = as_float8((int8)(-1)); zero_.f = 0.0f;         \
+        r_.v = __builtin_ia32_gatherd_pd256(zero_.v, (const double *)(ulong)(base), at_.v,    \
+                                            all_.v, (scale)); /* one address space on the CPU */ \
+        r_.f; })
+
+/* the four taps' components in lanes from a row's pairs: lanes 0-3 from p0, 4-7 from p1 */
+#define EVEN_LANES(p0, p1) ((float8)((p0).even, (p1).even))
+#define ODD_LANES(p0, p1) ((float8)((p0).odd, (p1).odd))
+
+ALWAYS_INLINE Lanes4 sample_bilinear_lanes(__global const float *tex, int W, int H, lanef u, lanef v) {
+    TAP_POSITION_LANES(u, v, W, H)
+    __global const float *below = tex + stride;
+    float8 top0 = GATHER_PAIRS(tex, i.lo, 4), top1 = GATHER_PAIRS(tex, i.hi, 4);       /* (t00, t01) */
+    float8 bot0 = GATHER_PAIRS(below, i.lo, 4), bot1 = GATHER_PAIRS(below, i.hi, 4);   /* (t10, t11) */
+    Lanes4 a = {EVEN_LANES(top0, top1), 0.0f, 0.0f, 0.0f}, b = {ODD_LANES(top0, top1), 0.0f, 0.0f, 0.0f};
+    Lanes4 d = {EVEN_LANES(bot0, bot1), 0.0f, 0.0f, 0.0f}, e = {ODD_LANES(bot0, bot1), 0.0f, 0.0f, 0.0f};
+    Lanes4 r = {LERP2D_LANES(x), LERP2D_LANES(y), LERP2D_LANES(z), LERP2D_LANES(w)};
+    return r;
+}
+
+ALWAYS_INLINE Lanes4 sample_bilinear2_lanes(__global const float2 *tex, int W, int H, lanef u, lanef v) {
+    TAP_POSITION_LANES(u, v, W, H)
+    __global const float2 *below = tex + stride;
+    float8 a0 = GATHER_PAIRS(tex, i.lo, 8), a1 = GATHER_PAIRS(tex, i.hi, 8);
+    float8 b0 = GATHER_PAIRS(tex + 1, i.lo, 8), b1 = GATHER_PAIRS(tex + 1, i.hi, 8);
+    float8 d0 = GATHER_PAIRS(below, i.lo, 8), d1 = GATHER_PAIRS(below, i.hi, 8);
+    float8 e0 = GATHER_PAIRS(below + 1, i.lo, 8), e1 = GATHER_PAIRS(below + 1, i.hi, 8);
+    Lanes4 a = {EVEN_LANES(a0, a1), ODD_LANES(a0, a1), 0.0f, 0.0f};
+    Lanes4 b = {EVEN_LANES(b0, b1), ODD_LANES(b0, b1), 0.0f, 0.0f};
+    Lanes4 d = {EVEN_LANES(d0, d1), ODD_LANES(d0, d1), 0.0f, 0.0f};
+    Lanes4 e = {EVEN_LANES(e0, e1), ODD_LANES(e0, e1), 0.0f, 0.0f};
+    Lanes4 r = {LERP2D_LANES(x), LERP2D_LANES(y), LERP2D_LANES(z), LERP2D_LANES(w)};
+    return r;
+}
+#else
 DEFINE_SAMPLE_BILINEAR_LANES(sample_bilinear_lanes, float)
 DEFINE_SAMPLE_BILINEAR_LANES(sample_bilinear2_lanes, float2)
+#endif
 
 ALWAYS_INLINE lanef shade_value_lanes(lanef ndotl, float albedo, float ambient, float intensity) {
     return SHADE_VALUE(ndotl, albedo, ambient, intensity);

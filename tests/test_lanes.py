@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 import clbump
-from clbump import pipeline, shapes
+from clbump import pipeline, runtime, shapes
 from conftest import make_scene
 
 @pytest.fixture
@@ -119,6 +119,41 @@ def test_the_texel_index_in_float_gives_the_same_bits(renderer, monkeypatch, bui
     assert built_kernels and not any(d.get("TAP_INDEX_IN_FLOAT") for _, d in built_kernels)
     assert np.isfinite(in_int).all() and np.ptp(in_int) > 0.3  # bumps shaded, not a flat image
     assert in_float.tobytes() == in_int.tobytes()
+
+
+@pytest.mark.parametrize("lanes", [8, "gather"])
+@pytest.mark.parametrize("method", ["blinn", "emboss", "normalmap"])
+@pytest.mark.parametrize("mesh,texture,size,tables", CASES[:2] + CASES[3:4], ids=lambda c: c if isinstance(c, str) else None)
+def test_taps_loaded_by_gathers_give_the_same_bits(renderer, monkeypatch, built_kernels, lanes, method, mesh,
+                                                   texture, size, tables):
+    """-DTAP_GATHER loads a fetch's taps by AVX2 gathers (clbump.h) in the 8-lane builds:
+    the same values, so the same bits as the loads, with either wrap mode and
+    supersampled. (Where the device compiler has no AVX2 the kernels keep the loads,
+    and this compares the loads with themselves.)"""
+    tables = {k: dict(v) for k, v in tables.items()}
+    if method == "emboss":
+        tables.setdefault("render", {})["normalize"] = True  # its fetch of 1/|N'| too
+    scene = make_scene(mesh, texture, size=size, method=method, **tables)
+    images = {}
+    for gathers in (True, False):
+        monkeypatch.setattr(renderer.rt, "fast_gathers", gathers)
+        built_kernels.clear()
+        images[gathers], _ = clbump.Renderer(renderer.rt, lanes=lanes).render(scene)
+        shading = [d for _, d in built_kernels if d.get("LANES") == 8]
+        assert shading and all(bool(d.get("TAP_GATHER")) == gathers for d in shading)
+    assert np.isfinite(images[True]).all() and np.ptp(images[True]) > 0.3
+    assert images[True].tobytes() == images[False].tobytes()
+
+
+def test_gathers_are_asked_for_only_where_they_are_fast():
+    fast = runtime.fast_gathers
+    assert fast(True, "GenuineIntel", "Not affected")
+    assert fast(True, "GenuineIntel", "Vulnerable: No microcode")
+    assert not fast(True, "GenuineIntel", "Mitigation: Microcode")  # Downfall's fix slows gathers
+    assert not fast(True, "GenuineIntel", None)  # no word from the kernel: keep the loads
+    assert not fast(True, "AuthenticAMD", "Not affected")  # Zen microcodes its gathers
+    assert not fast(False, "Intel(R) Corporation", "Not affected")  # not the CPU device
+    assert fast(True, "AuthenticAMD", None, env="1") and not fast(True, "GenuineIntel", "Not affected", env="0")
 
 
 def test_the_texel_index_is_in_float_only_where_float32_holds_every_index():
