@@ -568,8 +568,9 @@ ALWAYS_INLINE Lanes3 unit3_lanes(Lanes3 a) {
  * -DTAP_INDEX_IN_FLOAT (the host's choice: every index of the padded texture below 2^24)
  * it is computed in float and converted once: x0 and y0 are whole numbers, and so are
  * the product and the sum, all below 2^24, so float32 holds each exactly and the index
- * is the integer one. That saves the second conversion and the 32-bit multiply, whose
- * latency is the longest on this chain (10 cycles on Intel cores against 3 on Zen). */
+ * is the integer one. That saves the second conversion and the 32-bit multiply, the
+ * longest latency on this chain on Intel cores (10 cycles by the published instruction
+ * tables, about 3 on Zen). */
 #ifdef TAP_INDEX_IN_FLOAT
 #define TAP_INDEX_LANES(i, x0f, y0f, stride) \
     lanei i = TO_INT_LANES(((y0f) + (float)TEX_PAD) * (float)(stride) + ((x0f) + (float)TEX_PAD));
