@@ -7,7 +7,8 @@ the same order, so they must give the same bits, whatever the runs hold (one tri
 several, background, the short runs at the right and bottom edges of an image whose
 width is not a multiple of 4 or height not even). So must the builds of large meshes
 (prefetching, streaming stores) and raster.cl's with and without the small triangles
-drawn by setup (-DSMALL_IN_SETUP)."""
+drawn by setup (-DSMALL_IN_SETUP), and the fetches with their texel index in float
+(-DTAP_INDEX_IN_FLOAT) or their taps loaded by gathers (-DTAP_GATHER)."""
 
 from __future__ import annotations
 
