@@ -336,7 +336,7 @@ def light_vector(scene, dm: DeviceMesh) -> np.ndarray:
     return np.array([x / n, y / n, z / n, 0.0], dtype=np.float32)
 
 
-def common_defines(scene, tex=None) -> dict:
+def common_defines(scene, tex) -> dict:
     """The -D options every shading kernel of this scene (and its texture) is built with."""
     return {
         "LIGHT_POINT": scene.light.type == "point",

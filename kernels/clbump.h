@@ -579,7 +579,13 @@ ALWAYS_INLINE Lanes3 unit3_lanes(Lanes3 a) {
     lanei i = (TO_INT_LANES(y0f) + TEX_PAD) * (stride) + TO_INT_LANES(x0f) + TEX_PAD;
 #endif
 
+/* The bilinear blend of the four taps a (x0, y0), b (x0 + 1, y0), d (x0, y0 + 1), e (x0 + 1,
+ * y0 + 1), each component in lanes, with weights fx, fy. */
 #define LERP2D_LANES(c) ((a.c * (1.0f - fx) + b.c * fx) * (1.0f - fy) + (d.c * (1.0f - fx) + e.c * fx) * fy)
+ALWAYS_INLINE Lanes4 bilinear_lanes(Lanes4 a, Lanes4 b, Lanes4 d, Lanes4 e, lanef fx, lanef fy) {
+    Lanes4 r = {LERP2D_LANES(x), LERP2D_LANES(y), LERP2D_LANES(z), LERP2D_LANES(w)};
+    return r;
+}
 /* A fetch's bilinear weights fx, fy in lanes, the texture's row stride and the index i
  * of each lane's top-left tap in the padded texture. */
 #define TAP_POSITION_LANES(u, v, W, H)                 \
@@ -609,9 +615,7 @@ ALWAYS_INLINE Lanes3 unit3_lanes(Lanes3 a) {
     return lanes_of_##T(r);
 #else /* the taps' components into lanes, then the lerps on each */
 #define LERP_TAPS(T)                                                                                   \
-    Lanes4 a = lanes_of_##T(t00), b = lanes_of_##T(t01), d = lanes_of_##T(t10), e = lanes_of_##T(t11); \
-    Lanes4 r = {LERP2D_LANES(x), LERP2D_LANES(y), LERP2D_LANES(z), LERP2D_LANES(w)};                   \
-    return r;
+    return bilinear_lanes(lanes_of_##T(t00), lanes_of_##T(t01), lanes_of_##T(t10), lanes_of_##T(t11), fx, fy);
 #endif
 
 /* The same fetches with the taps loaded by AVX2 gathers (-DTAP_GATHER), where the host
@@ -642,34 +646,30 @@ typedef union { gather_v4si v; int4 i; } gather_index;
                                             all_.v, (scale)); /* one address space on the CPU */ \
         r_.f; })
 
-/* the four taps' components in lanes from a row's pairs: lanes 0-3 from p0, 4-7 from p1 */
-#define EVEN_LANES(p0, p1) ((float8)((p0).even, (p1).even))
-#define ODD_LANES(p0, p1) ((float8)((p0).odd, (p1).odd))
+/* A row's gathered pairs in lanes, lanes 0-3 from p0 and 4-7 from p1: .x the pairs' first
+ * floats, .y their second (a float2 tap's components, or a float tap and its right-hand one) */
+ALWAYS_INLINE Lanes4 pair_lanes(float8 p0, float8 p1) {
+    Lanes4 r = {(float8)(p0.even, p1.even), (float8)(p0.odd, p1.odd), 0.0f, 0.0f};
+    return r;
+}
 
 ALWAYS_INLINE Lanes4 sample_bilinear_lanes(__global const float *tex, int W, int H, lanef u, lanef v) {
     TAP_POSITION_LANES(u, v, W, H)
     __global const float *below = tex + stride;
-    float8 top0 = GATHER_PAIRS(tex, i.lo, 4), top1 = GATHER_PAIRS(tex, i.hi, 4);       /* (t00, t01) */
-    float8 bot0 = GATHER_PAIRS(below, i.lo, 4), bot1 = GATHER_PAIRS(below, i.hi, 4);   /* (t10, t11) */
-    Lanes4 a = {EVEN_LANES(top0, top1), 0.0f, 0.0f, 0.0f}, b = {ODD_LANES(top0, top1), 0.0f, 0.0f, 0.0f};
-    Lanes4 d = {EVEN_LANES(bot0, bot1), 0.0f, 0.0f, 0.0f}, e = {ODD_LANES(bot0, bot1), 0.0f, 0.0f, 0.0f};
-    Lanes4 r = {LERP2D_LANES(x), LERP2D_LANES(y), LERP2D_LANES(z), LERP2D_LANES(w)};
-    return r;
+    Lanes4 top = pair_lanes(GATHER_PAIRS(tex, i.lo, 4), GATHER_PAIRS(tex, i.hi, 4));       /* (t00, t01) */
+    Lanes4 bottom = pair_lanes(GATHER_PAIRS(below, i.lo, 4), GATHER_PAIRS(below, i.hi, 4)); /* (t10, t11) */
+    Lanes4 a = {top.x, 0.0f, 0.0f, 0.0f}, b = {top.y, 0.0f, 0.0f, 0.0f};
+    Lanes4 d = {bottom.x, 0.0f, 0.0f, 0.0f}, e = {bottom.y, 0.0f, 0.0f, 0.0f};
+    return bilinear_lanes(a, b, d, e, fx, fy);
 }
 
 ALWAYS_INLINE Lanes4 sample_bilinear2_lanes(__global const float2 *tex, int W, int H, lanef u, lanef v) {
     TAP_POSITION_LANES(u, v, W, H)
     __global const float2 *below = tex + stride;
-    float8 a0 = GATHER_PAIRS(tex, i.lo, 8), a1 = GATHER_PAIRS(tex, i.hi, 8);
-    float8 b0 = GATHER_PAIRS(tex + 1, i.lo, 8), b1 = GATHER_PAIRS(tex + 1, i.hi, 8);
-    float8 d0 = GATHER_PAIRS(below, i.lo, 8), d1 = GATHER_PAIRS(below, i.hi, 8);
-    float8 e0 = GATHER_PAIRS(below + 1, i.lo, 8), e1 = GATHER_PAIRS(below + 1, i.hi, 8);
-    Lanes4 a = {EVEN_LANES(a0, a1), ODD_LANES(a0, a1), 0.0f, 0.0f};
-    Lanes4 b = {EVEN_LANES(b0, b1), ODD_LANES(b0, b1), 0.0f, 0.0f};
-    Lanes4 d = {EVEN_LANES(d0, d1), ODD_LANES(d0, d1), 0.0f, 0.0f};
-    Lanes4 e = {EVEN_LANES(e0, e1), ODD_LANES(e0, e1), 0.0f, 0.0f};
-    Lanes4 r = {LERP2D_LANES(x), LERP2D_LANES(y), LERP2D_LANES(z), LERP2D_LANES(w)};
-    return r;
+    return bilinear_lanes(pair_lanes(GATHER_PAIRS(tex, i.lo, 8), GATHER_PAIRS(tex, i.hi, 8)),
+                          pair_lanes(GATHER_PAIRS(tex + 1, i.lo, 8), GATHER_PAIRS(tex + 1, i.hi, 8)),
+                          pair_lanes(GATHER_PAIRS(below, i.lo, 8), GATHER_PAIRS(below, i.hi, 8)),
+                          pair_lanes(GATHER_PAIRS(below + 1, i.lo, 8), GATHER_PAIRS(below + 1, i.hi, 8)), fx, fy);
 }
 #else
 DEFINE_SAMPLE_BILINEAR_LANES(sample_bilinear_lanes, float)

@@ -40,13 +40,22 @@ CASES = [
 ]
 
 
+FETCH_CASES = CASES[:2] + CASES[3:4]  # repeat and clamp wraps, and supersampled
+
+
+def fetch_scene(method, mesh, texture, size, tables):
+    """A CASES scene whose method runs every pass it has: emboss with a texture with
+    --normalize, so that its fetch of 1/|N'| runs too."""
+    tables = {k: dict(v) for k, v in tables.items()}
+    if method == "emboss" and texture is not None:
+        tables.setdefault("render", {})["normalize"] = True
+    return make_scene(mesh, texture, size=size, method=method, **tables)
+
+
 @pytest.mark.parametrize("method", ["blinn", "emboss", "normalmap"])
 @pytest.mark.parametrize("mesh,texture,size,tables", CASES, ids=lambda c: c if isinstance(c, str) else None)
 def test_lanes_give_the_same_bits_as_one_pixel_per_work_item(renderer, method, mesh, texture, size, tables):
-    tables = {k: dict(v) for k, v in tables.items()}
-    if method == "emboss" and texture is not None:
-        tables.setdefault("render", {})["normalize"] = True  # every emboss pass
-    scene = make_scene(mesh, texture, size=size, method=method, **tables)
+    scene = fetch_scene(method, mesh, texture, size, tables)
     wide, report = clbump.Renderer(renderer.rt, lanes=8).render(scene)
     narrow, _ = clbump.Renderer(renderer.rt, lanes=1).render(scene)
     gathered, _ = clbump.Renderer(renderer.rt, lanes="gather").render(scene)
@@ -102,16 +111,13 @@ def test_prefetching_gives_the_same_bits(renderer, monkeypatch, built_kernels):
 
 @pytest.mark.parametrize("lanes", [8, "gather", 1])
 @pytest.mark.parametrize("method", ["blinn", "emboss", "normalmap"])
-@pytest.mark.parametrize("mesh,texture,size,tables", CASES[:2] + CASES[3:4], ids=lambda c: c if isinstance(c, str) else None)
+@pytest.mark.parametrize("mesh,texture,size,tables", FETCH_CASES, ids=lambda c: c if isinstance(c, str) else None)
 def test_the_texel_index_in_float_gives_the_same_bits(renderer, monkeypatch, built_kernels, lanes, method, mesh,
                                                       texture, size, tables):
     """-DTAP_INDEX_IN_FLOAT computes a fetch's texel index in float32 (clbump.h,
     TAP_INDEX_LANES): exact below 2**24, so the same bits as the integer index, with
     either wrap mode and supersampled."""
-    tables = {k: dict(v) for k, v in tables.items()}
-    if method == "emboss":
-        tables.setdefault("render", {})["normalize"] = True  # its fetch of 1/|N'| too
-    scene = make_scene(mesh, texture, size=size, method=method, **tables)
+    scene = fetch_scene(method, mesh, texture, size, tables)
     in_float, _ = clbump.Renderer(renderer.rt, lanes=lanes).render(scene)
     assert any(d.get("TAP_INDEX_IN_FLOAT") for _, d in built_kernels)
     built_kernels.clear()
@@ -124,17 +130,14 @@ def test_the_texel_index_in_float_gives_the_same_bits(renderer, monkeypatch, bui
 
 @pytest.mark.parametrize("lanes", [8, "gather"])
 @pytest.mark.parametrize("method", ["blinn", "emboss", "normalmap"])
-@pytest.mark.parametrize("mesh,texture,size,tables", CASES[:2] + CASES[3:4], ids=lambda c: c if isinstance(c, str) else None)
+@pytest.mark.parametrize("mesh,texture,size,tables", FETCH_CASES, ids=lambda c: c if isinstance(c, str) else None)
 def test_taps_loaded_by_gathers_give_the_same_bits(renderer, monkeypatch, built_kernels, lanes, method, mesh,
                                                    texture, size, tables):
     """-DTAP_GATHER loads a fetch's taps by AVX2 gathers (clbump.h) in the 8-lane builds:
     the same values, so the same bits as the loads, with either wrap mode and
     supersampled. (Where the device compiler has no AVX2 the kernels keep the loads,
     and this compares the loads with themselves.)"""
-    tables = {k: dict(v) for k, v in tables.items()}
-    if method == "emboss":
-        tables.setdefault("render", {})["normalize"] = True  # its fetch of 1/|N'| too
-    scene = make_scene(mesh, texture, size=size, method=method, **tables)
+    scene = fetch_scene(method, mesh, texture, size, tables)
     images = {}
     for gathers in (True, False):
         monkeypatch.setattr(renderer.rt, "fast_gathers", gathers)
