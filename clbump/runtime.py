@@ -19,6 +19,7 @@ import sys
 import time
 from contextlib import contextmanager
 from functools import lru_cache
+from pathlib import Path
 
 import numpy as np
 
@@ -27,9 +28,10 @@ from .resources import data_dir
 LOCAL_SIZE = 64  # one fixed work-group size: each new size costs PoCL a compile (POCL-NOTES)
 
 
-def kernel_source(name: str) -> str:
-    """Text of ``kernels/<name>`` with the shared header expanded."""
-    base = data_dir("kernels")
+def kernel_source(name: str, base=None) -> str:
+    """Text of ``kernels/<name>`` with the shared header expanded (from the folder ``base``,
+    default the bundled kernels)."""
+    base = data_dir("kernels") if base is None else base
     text = (base / name).read_text()
     header = (base / "clbump.h").read_text()
     return text.replace('#include "clbump.h"', header)
@@ -77,12 +79,19 @@ class Runtime:
         PoCL was asked to pin its worker threads, one per core (``pocl_worker_affinity``).
     fast_gathers : bool
         The shading kernels load texture taps by gathers (``fast_gathers``).
+
+    Parameters
+    ----------
+    kernel_dir : path-like, optional
+        Build the kernels from this folder instead of the bundled ones (``bench/ab.py``
+        runs two revisions' kernels side by side this way).
     """
 
-    def __init__(self):
+    def __init__(self, kernel_dir=None):
         import pyopencl as cl
 
         self.cl = cl
+        self.kernel_dir = None if kernel_dir is None else Path(kernel_dir)
         with pocl_worker_affinity() as self.pocl_affinity_asked:
             if os.environ.get("PYOPENCL_CTX"):
                 self.ctx = cl.create_some_context(interactive=False)
@@ -124,7 +133,7 @@ class Runtime:
             # there, so the checker saw no pixel drawn; unoptimised, its images have PoCL's
             # bits (tests/test_oclgrind.py).
             unoptimised = ["-cl-opt-disable"] if self.checker else []
-            prog = self.cl.Program(self.ctx, kernel_source(name)).build(
+            prog = self.cl.Program(self.ctx, kernel_source(name, self.kernel_dir)).build(
                 options=list(opts) + ["-cl-std=CL1.2", "-cl-kernel-arg-info"] + unoptimised)
             self.build_seconds += time.perf_counter() - t0
             self._programs[key] = prog

@@ -212,9 +212,13 @@ ALWAYS_INLINE void small_box_sample_lanes(Lanes4 box, int8 valid, float ox, floa
 ALWAYS_INLINE void draw_small_lanes(Lanes4 e0, Lanes4 e1, Lanes4 e2, Lanes4 dq, float8 qox, float8 qoy,
                                     int8 c0, int8 r0, int8 w, int8 samples, int t0,
                                     int width, float ox, float oy, float inv_near, __global ulong *vis) {
-    int area[8] = TO_ARRAY(samples);
-    int n = 0;
-    for (int k = 0; k < 8; ++k) n = area[k] > n ? area[k] : n;
+    /* the largest box, reduced in registers: taken from an array, the compiler stored the
+     * vector and loaded it back in pieces that store forwarding cannot serve, and in setup that
+     * load waited for every store before it (its stores of the local edges, misses): 15 % of
+     * setup's samples on the 1M torus (perf) */
+    int4 m4 = samples.lo > samples.hi ? samples.lo : samples.hi;
+    int2 m2 = m4.lo > m4.hi ? m4.lo : m4.hi;
+    int n = m2.x > m2.y ? m2.x : m2.y;
     int8 tl0 = top_left_lanes(e0.x, e0.y), tl1 = top_left_lanes(e1.x, e1.y), tl2 = top_left_lanes(e2.x, e2.y);
     int8 dx = 0, dy = 0; /* each lane's sample in its box */
     for (int s = 0; s < n; ++s) {
