@@ -148,7 +148,7 @@ def main(argv=None) -> int:
                     print("  " + ", ".join(f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}"
                                            for k, v in row.items()), flush=True)
                     for side, ts in times.items():
-                        per_frame += [{"scene": bs.name, "size": size, "method": method, "side": side, "frame": i, **t}
+                        per_frame += [{"scene": bs.name, "size": size, "method": method, "side": side, "index": i, **t}
                                       for i, t in enumerate(ts)]
     stages = sorted({k for r in rows for k in r} - {"scene", "size", "method", "A ms", "B ms", "frame",
                                                     "frames differing", "max pixels differing"})
@@ -161,7 +161,7 @@ def main(argv=None) -> int:
                  f"{r['frames differing']} (max {r['max pixels differing']} px)" if r["frames differing"] else "0"]
         print("| " + " | ".join(str(c) for c in cells) + " |")
     if args.csv:
-        keys = sorted({k for f in per_frame for k in f}, key=lambda k: (k not in ("scene", "size", "method", "side", "frame"), k))
+        keys = sorted({k for f in per_frame for k in f}, key=lambda k: (k not in ("scene", "size", "method", "side", "index"), k))
         with open(args.csv, "w", newline="") as f:
             w = csv.DictWriter(f, fieldnames=keys)
             w.writeheader()

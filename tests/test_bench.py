@@ -273,3 +273,53 @@ def test_floors_count_a_triangle_visit_per_run_and_triangle():
     assert floors.shading_visits(ids, 8) == 1 + 2 + 1 + 2 + 0 + 1 + 2 + 1
     assert floors.shading_visits(ids, "gather") == int(np.sum(ids >= 0)) == 30
     assert floors.shading_visits(ids, 1) == 30
+
+
+def test_ab_parses_defines_and_drops_zero(bench_run):
+    ab = bench_module("ab")
+    assert ab.parse_defines(["TAP_GATHER=0", "HAS_BUMP", "SMALL=4", "NAME=x"]) == {
+        "TAP_GATHER": 0, "HAS_BUMP": True, "SMALL": 4, "NAME": "x"}
+
+
+def _ab(*args):
+    return subprocess.run([sys.executable, os.path.join(BENCH, "ab.py"), "--scenes", "plane", "--sizes", "64",
+                           "--methods", "blinn", "--frames", "4", *args], capture_output=True, text=True, timeout=300)
+
+
+def test_ab_sees_a_kernel_change_in_the_images():
+    """Blinn without its bump (HAS_BUMP dropped on B's side): every frame's images differ, the row
+    says so, and the exit status is 1."""
+    proc = _ab("--b-define", "HAS_BUMP=0")
+    assert proc.returncode == 1, proc.stdout + proc.stderr
+    row = [line for line in proc.stdout.splitlines() if line.startswith("| plane | 64 | blinn")]
+    assert len(row) == 1 and row[0].rstrip(" |").split("| ")[-1].startswith("4 (max "), proc.stdout
+
+
+def test_ab_of_the_same_kernels_times_both_and_finds_the_same_bits(tmp_path):
+    """The same kernels on both sides (one given as extra define that no kernel reads): the same
+    bits in every frame, exit 0, a paired ratio and every frame's times in the CSV."""
+    out = tmp_path / "ab.csv"
+    proc = _ab("--b-define", "CLBUMP_AB_UNUSED", "--csv", str(out))
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    row = [line for line in proc.stdout.splitlines() if line.startswith("| plane | 64 | blinn")][0]
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert cells[-1] == "0"
+    a_ms, b_ms, paired = float(cells[3]), float(cells[4]), float(cells[5])
+    assert a_ms > 0 and b_ms > 0 and 0.2 < paired < 5
+    with open(out) as f:
+        frames = list(csv.DictReader(f))
+    assert sorted({(r["side"], r["index"]) for r in frames}) == [(s, str(i)) for s in "AB" for i in range(4)]
+    assert all(float(r["frame"]) >= float(r["shade"]) and float(r["shade"]) > 0 for r in frames if r["side"] == "A")
+
+
+def test_ab_extracts_a_revisions_kernels(tmp_path):
+    root = os.path.dirname(BENCH)
+    head = subprocess.run(["git", "show", "HEAD:kernels/raster.cl"], cwd=root, capture_output=True, text=True)
+    if head.returncode:
+        pytest.skip(f"not a git checkout with a HEAD ({root}): {head.stderr.strip()}")
+    ab = bench_module("ab")
+    folder = ab.extract_kernels("HEAD", str(tmp_path))
+    assert open(os.path.join(folder, "raster.cl")).read() == head.stdout
+    assert os.path.isfile(os.path.join(folder, "clbump.h"))
+    with pytest.raises(SystemExit, match="no-such-revision"):
+        ab.extract_kernels("no-such-revision", str(tmp_path / "x"))

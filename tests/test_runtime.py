@@ -7,6 +7,7 @@ import os
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from clbump import runtime
@@ -107,3 +108,29 @@ def test_pocl_workers_are_pinned_one_per_core():
     assert info["asked"]
     assert info["env"] is None
     assert info["pinned_to"] == list(range(info["units"]))
+
+
+def test_a_runtime_builds_the_kernels_of_its_kernel_dir(tmp_path):
+    """Runtime(kernel_dir=...) builds that folder's sources, not the bundled ones (bench/ab.py's A
+    side): a copy whose blinn leaves the background at 0.5 shows it where the bundled one shows
+    the scene's background."""
+    import shutil
+
+    from clbump.render import Renderer
+    from clbump.resources import data_dir
+    from conftest import make_scene
+
+    kernels = tmp_path / "kernels"
+    shutil.copytree(str(data_dir("kernels")), kernels)
+    shade = (kernels / "shade.cl").read_text()
+    assert "lanef value = background;" in shade
+    (kernels / "shade.cl").write_text(shade.replace("lanef value = background;", "lanef value = 0.5f;"))
+    scene = make_scene("sphere.obj", size=(48, 48))
+    default = Renderer(runtime.Runtime())
+    bundled, _ = default.render(scene)
+    copied, _ = Renderer(runtime.Runtime(kernel_dir=kernels)).render(scene)
+    background = default.triangle_ids(scene) < 0
+    assert background.any() and not background.all()
+    assert np.all(bundled[background] == scene.background)
+    assert np.all(copied[background] == 0.5)
+    assert np.array_equal(copied[~background], bundled[~background])
