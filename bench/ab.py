@@ -6,7 +6,8 @@
 "A" builds the kernels of ``--base`` (a git revision, extracted with ``git archive``; default:
 the working tree's own kernels), "B" the working tree's. ``--a-define`` / ``--b-define`` add
 ``-D`` build options to every kernel of one side (``NAME`` or ``NAME=VALUE``; ``NAME=0`` drops
-a define that the pipeline would set). Both sides run the working tree's Python, so only kernel
+a define that the pipeline would set); ``--a-lanes`` / ``--b-lanes`` force a side's shading build
+(``Renderer(lanes=...)``: 1, 8 or gather). Both sides run the working tree's Python, so only kernel
 and build-option changes are A/B'd here; a change in ``clbump/`` needs two processes.
 
 Each row (scene, size, method) renders frames with the two sides alternating, which goes first
@@ -119,6 +120,8 @@ def main(argv=None) -> int:
     p.add_argument("--base", help="git revision whose kernels A builds (default: the working tree's)")
     p.add_argument("--a-define", action="append", help="-D option for A's kernels (NAME or NAME=VALUE)")
     p.add_argument("--b-define", action="append", help="-D option for B's kernels")
+    p.add_argument("--a-lanes", choices=("1", "8", "gather"), help="A's shading build (default: chosen per frame)")
+    p.add_argument("--b-lanes", choices=("1", "8", "gather"), help="B's shading build")
     p.add_argument("--scenes", default="cylinder", help="comma-separated, of run.py's scenes")
     p.add_argument("--sizes", default="1024")
     p.add_argument("--methods", default="blinn,emboss,normalmap")
@@ -127,16 +130,20 @@ def main(argv=None) -> int:
     p.add_argument("--full-frames", action="store_true", help="setup, binning and rasterization every frame")
     p.add_argument("--csv", help="write every frame's stage times here")
     args = p.parse_args(argv)
-    if args.base is None and not (args.a_define or args.b_define):
-        p.error("nothing to compare: give --base, --a-define or --b-define")
+    if args.base is None and not (args.a_define or args.b_define or args.a_lanes or args.b_lanes):
+        p.error("nothing to compare: give --base, --a-define, --b-define, --a-lanes or --b-lanes")
+    lanes = {side: None if v is None else (v if v == "gather" else int(v))
+             for side, v in (("A", args.a_lanes), ("B", args.b_lanes))}
 
     with tempfile.TemporaryDirectory() as tmp:
         kernels_a = extract_kernels(args.base, tmp) if args.base else None
         reuse = not args.full_frames
-        sides = [("A", clbump.Renderer(DefinesRuntime(kernels_a, parse_defines(args.a_define)), reuse_visibility=reuse)),
-                 ("B", clbump.Renderer(DefinesRuntime(None, parse_defines(args.b_define)), reuse_visibility=reuse))]
-        print(f"A: kernels of {args.base or 'the working tree'} {args.a_define or ''}; "
-              f"B: the working tree's {args.b_define or ''}; {sides[1][1].rt.describe()}")
+        sides = [("A", clbump.Renderer(DefinesRuntime(kernels_a, parse_defines(args.a_define)), reuse_visibility=reuse,
+                                       lanes=lanes["A"])),
+                 ("B", clbump.Renderer(DefinesRuntime(None, parse_defines(args.b_define)), reuse_visibility=reuse,
+                                       lanes=lanes["B"]))]
+        print(f"A: kernels of {args.base or 'the working tree'} {args.a_define or ''} lanes {lanes['A'] or 'chosen'}; "
+              f"B: the working tree's {args.b_define or ''} lanes {lanes['B'] or 'chosen'}; {sides[1][1].rt.describe()}")
         print(f"{'full' if args.full_frames else 'light-only'} frames, {args.frames} each, {args.warm} untimed before each")
         rows, per_frame = [], []
         for bs in bench.make_scenes(args.scenes.split(",")):

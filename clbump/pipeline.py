@@ -365,12 +365,16 @@ SHADING_BUILDS = {1: {"LANES": 1}, 8: {"LANES": 8}, "gather": {"LANES": 8, "GATH
 RUN_SHAPES = {1: (1, 1), 8: (4, 2)}
 
 
-def launch_shading(rt, frame: Frame, source: str, entry: str, defines: dict, *args):
+def launch_shading(rt, frame: Frame, source: str, entry: str, defines: dict, *args, wide_taps: bool = True):
     """Enqueue the image-space kernel ``entry`` of ``source``, built for this frame's
-    shading build (``Frame.shading_defines``), over the image's runs."""
+    shading build (``Frame.shading_defines``), over the image's runs.
+
+    ``wide_taps``: where taps are gathered, gather all 8 lanes' at once on a CPU with AVX-512
+    (``-DTAP_GATHER_512``, clbump.h) rather than 4 at a time: faster for a pass bound by its
+    taps or its memory, slower for one bound by its arithmetic (``shade_blinn``)."""
     build = frame.shading_defines
     if build["LANES"] == 8 and rt.fast_gathers:  # texture taps by gathers, where they are fast (clbump.h)
-        build = dict(build, TAP_GATHER=True)
+        build = dict(build, TAP_GATHER=True, TAP_GATHER_512=wide_taps)
     k = rt.kernel(source, entry, dict(defines, **build))
     return rt.launch_runs(k, *RUN_SHAPES[build["LANES"]], frame.width, frame.height, *args)
 
@@ -458,6 +462,10 @@ def shade_blinn(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: Fra
     """Blinn pass: perturbed normal per pixel from the visibility buffer."""
     defines = dict(common_defines(scene, tex), HAS_BUMP=tex is not None)
     dummy = frame.get(rt, "dummy", 16)
+    # Blinn's pass does more arithmetic per tap than the others: gathering 8 lanes' taps at once
+    # slowed it (1.03-1.11) except where it waits on memory, on the meshes whose triangles'
+    # data it prefetches (the 1M torus 0.80-0.96; bench/RESULTS.md, thirteenth session)
+    wide_taps = bool(frame.shading_defines.get("PREFETCH_NEXT"))
     ev.add("shade", launch_shading(
         rt, frame, "shade.cl", "shade_blinn", defines, frame.vis, frame.local_edges, dm.faces, dm.pos, dm.normals,
         dm.uvs_for(scene),
@@ -466,7 +474,8 @@ def shade_blinn(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: Fra
         np.float32(scene.bump.scale if tex else 0.0),
         np.int32(frame.width), np.int32(frame.height), np.float32(offset[0]), np.float32(offset[1]),
         light_vector(scene, dm), np.float32(scene.albedo), np.float32(scene.ambient),
-        np.float32(scene.light.intensity), np.float32(scene.background), np.float32(weight), out))
+        np.float32(scene.light.intensity), np.float32(scene.background), np.float32(weight), out,
+        wide_taps=wide_taps))
 
 
 # -- tangent frames, shifts, emboss passes, normal map ---------------------------------

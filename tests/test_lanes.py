@@ -149,6 +149,47 @@ def test_taps_loaded_by_gathers_give_the_same_bits(renderer, monkeypatch, built_
     assert images[True].tobytes() == images[False].tobytes()
 
 
+@pytest.mark.parametrize("lanes", [8, "gather"])
+@pytest.mark.parametrize("method", ["blinn", "emboss", "normalmap"])
+@pytest.mark.parametrize("mesh,texture,size,tables", FETCH_CASES, ids=lambda c: c if isinstance(c, str) else None)
+def test_taps_gathered_8_lanes_at_once_give_the_same_bits(renderer, monkeypatch, built_kernels, lanes, method, mesh,
+                                                          texture, size, tables):
+    """-DTAP_GATHER_512 gathers a row's taps for all 8 lanes in one AVX-512 gather (clbump.h), each
+    method forced to it and away from it: the same bits as 4 lanes a gather. (Where the device
+    compiler has no AVX-512 both builds take the 4-lane gathers.)"""
+    scene = fetch_scene(method, mesh, texture, size, tables)
+    monkeypatch.setattr(renderer.rt, "fast_gathers", True)
+    launch = pipeline.launch_shading
+    images = {}
+    for wide in (True, False):
+        monkeypatch.setattr(pipeline, "launch_shading",
+                            lambda *a, wide_taps=True, _w=wide, **k: launch(*a, wide_taps=_w, **k))
+        built_kernels.clear()
+        images[wide], _ = clbump.Renderer(renderer.rt, lanes=lanes).render(scene)
+        shading = [d for _, d in built_kernels if d.get("LANES") == 8]
+        assert shading and all(d.get("TAP_GATHER") and bool(d.get("TAP_GATHER_512")) == wide for d in shading)
+    assert np.isfinite(images[True]).all() and np.ptp(images[True]) > 0.3
+    assert images[True].tobytes() == images[False].tobytes()
+
+
+def test_blinn_gathers_8_lanes_at_once_only_where_it_prefetches(renderer, monkeypatch, built_kernels):
+    """Emboss's and normalmap's passes gather 8 lanes' taps at once; blinn's, bound by its
+    arithmetic, only in the prefetching build of a large mesh, which waits on memory."""
+    monkeypatch.setattr(renderer.rt, "fast_gathers", True)
+    mesh = shapes.torus(segments=48, rings=24)
+    wide = {}
+    for least in (10 ** 9, 1):
+        monkeypatch.setattr(pipeline, "PREFETCH_MIN_TRIANGLES", least)
+        for method in ("blinn", "emboss", "normalmap"):
+            built_kernels.clear()
+            clbump.Renderer(renderer.rt, lanes="gather").render(fetch_scene(method, "torus.obj", "bricks.png", (64, 64), {}),
+                                                                mesh=mesh)
+            (d,) = {tuple(sorted(d.items())): d for _, d in built_kernels if d.get("GATHER")}.values()
+            wide[method, bool(d.get("PREFETCH_NEXT"))] = bool(d.get("TAP_GATHER_512"))
+    assert wide == {("blinn", False): False, ("blinn", True): True, ("emboss", False): True, ("emboss", True): True,
+                    ("normalmap", False): True, ("normalmap", True): True}
+
+
 def test_gathers_are_asked_for_only_where_they_are_fast():
     fast = runtime.fast_gathers
     assert fast(True, "GenuineIntel", "Not affected")
