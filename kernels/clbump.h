@@ -657,10 +657,10 @@ ALWAYS_INLINE Lanes4 pair_lanes(float8 p0, float8 p1) {
 /* -DTAP_GATHER_512 (pipeline.launch_shading), on a CPU with AVX-512: all eight lanes' pairs of a
  * row in one 512-bit gather, instead of two of four. The same loads, so the same bits. On the
  * thirteenth session's Xeon, against the 256-bit gathers: emboss's and normalmap's passes
- * 0.76-0.93 of their time; blinn's 1.03-1.11 where its triangles' data is in the caches (so
- * its arithmetic bounds it: while 512-bit instructions are in flight, Intel cores run 256-bit
- * ones on one vector port fewer, which would explain it; not measured, the guest has no
- * counters) and 0.80-0.96 on the 1M torus, where it waits on memory (bench/RESULTS.md). */
+ * 0.77-0.97 of their time; blinn's 1.03-1.11 where its triangles' data is in the caches (its
+ * arithmetic bounds it: while 512-bit instructions are in flight, Intel cores run 256-bit ones
+ * on one vector port fewer, which would explain it; not measured, the guest has no counters)
+ * and 0.89-0.94 on the 1M torus, where it waits on memory (bench/RESULTS.md). */
 typedef double gather_v8df __attribute__((vector_size(64)));
 typedef int gather_v8si __attribute__((vector_size(32)));
 typedef union { gather_v8df v; float16 f; } gather_pairs16;
@@ -673,32 +673,21 @@ typedef union { gather_v8si v; int8 i; } gather_index8;
         r_.v = __builtin_ia32_gathersiv8df(zero_.v, (const void *)(ulong)(base), at_.v,       \
                                            (unsigned char)0xff, (scale));                     \
         r_.f; })
-/* a row's gathered pairs in lanes: .x the pairs' first floats, .y their second */
 ALWAYS_INLINE Lanes4 pair_lanes_512(float16 p) {
     Lanes4 r = {p.even, p.odd, 0.0f, 0.0f};
     return r;
 }
-ALWAYS_INLINE Lanes4 sample_bilinear_lanes(__global const float *tex, int W, int H, lanef u, lanef v) {
-    TAP_POSITION_LANES(u, v, W, H)
-    __global const float *below = tex + stride;
-    Lanes4 top = pair_lanes_512(GATHER_PAIRS_512(tex, i, 4)), bottom = pair_lanes_512(GATHER_PAIRS_512(below, i, 4));
-    Lanes4 a = {top.x, 0.0f, 0.0f, 0.0f}, b = {top.y, 0.0f, 0.0f, 0.0f};
-    Lanes4 d = {bottom.x, 0.0f, 0.0f, 0.0f}, e = {bottom.y, 0.0f, 0.0f, 0.0f};
-    return bilinear_lanes(a, b, d, e, fx, fy);
-}
-ALWAYS_INLINE Lanes4 sample_bilinear2_lanes(__global const float2 *tex, int W, int H, lanef u, lanef v) {
-    TAP_POSITION_LANES(u, v, W, H)
-    __global const float2 *below = tex + stride;
-    return bilinear_lanes(pair_lanes_512(GATHER_PAIRS_512(tex, i, 8)), pair_lanes_512(GATHER_PAIRS_512(tex + 1, i, 8)),
-                          pair_lanes_512(GATHER_PAIRS_512(below, i, 8)),
-                          pair_lanes_512(GATHER_PAIRS_512(below + 1, i, 8)), fx, fy);
-}
+/* A row of a fetch, the pairs at base + i[k] * scale bytes, in lanes: .x the pairs' first
+ * floats, .y their second (pair_lanes) */
+#define GATHERED_ROW(base, i, scale) pair_lanes_512(GATHER_PAIRS_512(base, i, scale))
 #else
+#define GATHERED_ROW(base, i, scale) pair_lanes(GATHER_PAIRS(base, (i).lo, scale), GATHER_PAIRS(base, (i).hi, scale))
+#endif
+
 ALWAYS_INLINE Lanes4 sample_bilinear_lanes(__global const float *tex, int W, int H, lanef u, lanef v) {
     TAP_POSITION_LANES(u, v, W, H)
     __global const float *below = tex + stride;
-    Lanes4 top = pair_lanes(GATHER_PAIRS(tex, i.lo, 4), GATHER_PAIRS(tex, i.hi, 4));       /* (t00, t01) */
-    Lanes4 bottom = pair_lanes(GATHER_PAIRS(below, i.lo, 4), GATHER_PAIRS(below, i.hi, 4)); /* (t10, t11) */
+    Lanes4 top = GATHERED_ROW(tex, i, 4), bottom = GATHERED_ROW(below, i, 4); /* (t00, t01), (t10, t11) */
     Lanes4 a = {top.x, 0.0f, 0.0f, 0.0f}, b = {top.y, 0.0f, 0.0f, 0.0f};
     Lanes4 d = {bottom.x, 0.0f, 0.0f, 0.0f}, e = {bottom.y, 0.0f, 0.0f, 0.0f};
     return bilinear_lanes(a, b, d, e, fx, fy);
@@ -707,12 +696,9 @@ ALWAYS_INLINE Lanes4 sample_bilinear_lanes(__global const float *tex, int W, int
 ALWAYS_INLINE Lanes4 sample_bilinear2_lanes(__global const float2 *tex, int W, int H, lanef u, lanef v) {
     TAP_POSITION_LANES(u, v, W, H)
     __global const float2 *below = tex + stride;
-    return bilinear_lanes(pair_lanes(GATHER_PAIRS(tex, i.lo, 8), GATHER_PAIRS(tex, i.hi, 8)),
-                          pair_lanes(GATHER_PAIRS(tex + 1, i.lo, 8), GATHER_PAIRS(tex + 1, i.hi, 8)),
-                          pair_lanes(GATHER_PAIRS(below, i.lo, 8), GATHER_PAIRS(below, i.hi, 8)),
-                          pair_lanes(GATHER_PAIRS(below + 1, i.lo, 8), GATHER_PAIRS(below + 1, i.hi, 8)), fx, fy);
+    return bilinear_lanes(GATHERED_ROW(tex, i, 8), GATHERED_ROW(tex + 1, i, 8), GATHERED_ROW(below, i, 8),
+                          GATHERED_ROW(below + 1, i, 8), fx, fy);
 }
-#endif
 #else
 DEFINE_SAMPLE_BILINEAR_LANES(sample_bilinear_lanes, float)
 DEFINE_SAMPLE_BILINEAR_LANES(sample_bilinear2_lanes, float2)
