@@ -464,7 +464,7 @@ def shade_blinn(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: Fra
     dummy = frame.get(rt, "dummy", 16)
     # Blinn's pass does more arithmetic per tap than the others: gathering 8 lanes' taps at once
     # slowed it (1.03-1.11) except where it waits on memory, on the meshes whose triangles'
-    # data it prefetches (the 1M torus 0.80-0.96; bench/RESULTS.md, thirteenth session)
+    # data it prefetches (the 1M torus 0.89-0.94 of its time; bench/RESULTS.md, thirteenth session)
     wide_taps = bool(frame.shading_defines.get("PREFETCH_NEXT"))
     ev.add("shade", launch_shading(
         rt, frame, "shade.cl", "shade_blinn", defines, frame.vis, frame.local_edges, dm.faces, dm.pos, dm.normals,
