@@ -557,13 +557,19 @@ def emboss_shift_length(scene, dm: DeviceMesh, tex: HeightTexture | None) -> flo
     return scene.shift * cached_mean_texel(dm, tex)
 
 
+def vertex_groups(dm: DeviceMesh) -> int:
+    """Work-items of the per-frame vertex kernels (``shift_coords``, ``tangent_light``): eight
+    vertices each, one per float8 lane (tangent.cl)."""
+    return -(-dm.n_vertices // 8)
+
+
 def shift_coords(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: Frame, ev: Events):
     """Per frame (not per sample offset: they do not depend on it), emboss's (ds, dt, L_z) per
     vertex, (nv, 4) float32, in the frame's buffer, for ``emboss_passes``."""
     frames = tangent_frames(rt, dm)
     shifts = frame.get(rt, "shifts", 16 * dm.n_vertices)
     k = rt.kernel("tangent.cl", "shift_coords", tangent_defines(rt))
-    ev.add("shift", rt.launch(k, dm.n_vertices, dm.pos, dm.normals, frames.tangents, frames.bitangents,
+    ev.add("shift", rt.launch(k, vertex_groups(dm), dm.pos, dm.normals, frames.tangents, frames.bitangents,
                               frames.lengths, np.int32(dm.n_vertices), light_vector(scene, dm),
                               np.float32(emboss_shift_length(scene, dm, tex)), shifts))
     return shifts
@@ -574,7 +580,7 @@ def tangent_lights(rt, scene, dm: DeviceMesh, frame: Frame, ev: Events):
     frame's buffer, for ``shade_normalmap``."""
     frames = tangent_frames(rt, dm)
     lights = frame.get(rt, "tangent_lights", 16 * dm.n_vertices)
-    ev.add("light", rt.launch(rt.kernel("tangent.cl", "tangent_light", tangent_defines(rt)), dm.n_vertices,
+    ev.add("light", rt.launch(rt.kernel("tangent.cl", "tangent_light", tangent_defines(rt)), vertex_groups(dm),
                               dm.pos, dm.normals, frames.tangents, frames.bitangents, np.int32(dm.n_vertices),
                               light_vector(scene, dm), lights))
     return lights

@@ -106,20 +106,51 @@ __kernel void vertex_frames(__global const long *acc, __global const float4 *nor
     }
 }
 
-/* The unit light vector at vertex v in its tangent frame: (L.T, L.B, L.N). */
-inline float3 tangent_space_light(__global const float4 *pos, __global const float4 *normals,
-                                  __global const float4 *tangents, __global const float4 *bitangents, int v,
-                                  float4 light) {
-    float3 L;
+/* The per-frame kernels below take eight vertices a work-item, one per float8 lane (tangent.cl
+ * is built with clbump.h's default LANES = 8). One vertex a work-item, PoCL compiled them as
+ * scalar code (two scalar divisions a vertex for the shift), far from their bandwidth floor:
+ * 56 B a vertex in, 16 out. Each lane does the per-vertex operations in the same order, so the
+ * same bits. Vertices v0 .. v0 + n - 1; a group past the mesh's end repeats its first vertex. */
+ALWAYS_INLINE Lanes4 vertex_lanes4(__global const float4 *a, int v0, int n) {
+    float4 t[8];
+    UNROLL for (int k = 0; k < 8; ++k) t[k] = a[k < n ? v0 + k : v0];
+    return lanes_of_float4(t);
+}
+ALWAYS_INLINE Lanes4 vertex_lanes2(__global const float2 *a, int v0, int n) {
+    float2 t[8];
+    UNROLL for (int k = 0; k < 8; ++k) t[k] = a[k < n ? v0 + k : v0];
+    return lanes_of_float2(t);
+}
+ALWAYS_INLINE void store_vertex_lanes(__global float4 *out, int v0, int n, float8 x, float8 y, float8 z, float8 w) {
+    float4 t[8];
+    float4_of_lanes(x, y, z, w, t);
+    if (n == 8)
+        UNROLL for (int k = 0; k < 8; ++k) out[v0 + k] = t[k];
+    else
+        for (int k = 0; k < n; ++k) out[v0 + k] = t[k];
+}
+
+/* The unit light vector at each lane's vertex in its tangent frame: (L.T, L.B, L.N). */
+ALWAYS_INLINE Lanes3 tangent_space_light_lanes(__global const float4 *pos, __global const float4 *normals,
+                                               __global const float4 *tangents, __global const float4 *bitangents,
+                                               int v0, int n, float4 light) {
+    Lanes3 L;
     if (light.w != 0.0f) { /* point light (position relative to the mesh centre) */
-        float3 d = light.xyz - pos[v].xyz;
-        float len2 = dot3(d, d);
+        Lanes4 p = vertex_lanes4(pos, v0, n);
+        Lanes3 d = {light.x - p.x, light.y - p.y, light.z - p.z};
+        lanef len2 = dot3_lanes(d, d);
+        lanef inv = 1.0f / sqrt_lanes(len2);
         /* a point light on the surface: no direction, so no light */
-        L = len2 > 0.0f ? d * (1.0f / SQRT(len2)) : (float3)(0.0f, 0.0f, 0.0f);
+        lanei lit = len2 > 0.0f;
+        Lanes3 l = {lit ? d.x * inv : 0.0f, lit ? d.y * inv : 0.0f, lit ? d.z * inv : 0.0f};
+        L = l;
     } else {
-        L = light.xyz;
+        L = splat3_lanes(light.xyz);
     }
-    return (float3)(dot3(L, tangents[v].xyz), dot3(L, bitangents[v].xyz), dot3(L, normals[v].xyz));
+    Lanes4 T = vertex_lanes4(tangents, v0, n), B = vertex_lanes4(bitangents, v0, n), N = vertex_lanes4(normals, v0, n);
+    Lanes3 T3 = {T.x, T.y, T.z}, B3 = {B.x, B.y, B.z}, N3 = {N.x, N.y, N.z};
+    Lanes3 r = {dot3_lanes(L, T3), dot3_lanes(L, B3), dot3_lanes(L, N3)};
+    return r;
 }
 
 /* Per frame, per vertex: the light in tangent space and the shift toward it.
@@ -130,20 +161,23 @@ __kernel void shift_coords(__global const float4 *pos, __global const float4 *no
                            __global const float4 *tangents, __global const float4 *bitangents,
                            __global const float2 *lengths, int nv, float4 light, float eps,
                            __global float4 *shifts) {
-    int v = get_global_id(0);
-    if (v >= nv) return;
-    float3 L = tangent_space_light(pos, normals, tangents, bitangents, v, light);
-    float2 len = lengths[v];
-    float ds = len.x > 0.0f ? eps * L.x / len.x : 0.0f;
-    float dt = len.y > 0.0f ? eps * L.y / len.y : 0.0f;
-    shifts[v] = (float4)(ds, dt, L.z, 0.0f);
+    int v0 = get_global_id(0) * 8;
+    if (v0 >= nv) return;
+    int n = nv - v0 < 8 ? nv - v0 : 8;
+    Lanes3 L = tangent_space_light_lanes(pos, normals, tangents, bitangents, v0, n, light);
+    Lanes4 len = vertex_lanes2(lengths, v0, n);
+    lanef ds = len.x > 0.0f ? eps * L.x / len.x : 0.0f;
+    lanef dt = len.y > 0.0f ? eps * L.y / len.y : 0.0f;
+    store_vertex_lanes(shifts, v0, n, ds, dt, L.z, 0.0f);
 }
 
 /* Per frame, per vertex, for the normal map: lights[v] = (L_x, L_y, L_z, 0). */
 __kernel void tangent_light(__global const float4 *pos, __global const float4 *normals,
                             __global const float4 *tangents, __global const float4 *bitangents, int nv,
                             float4 light, __global float4 *lights) {
-    int v = get_global_id(0);
-    if (v >= nv) return;
-    lights[v] = (float4)(tangent_space_light(pos, normals, tangents, bitangents, v, light), 0.0f);
+    int v0 = get_global_id(0) * 8;
+    if (v0 >= nv) return;
+    int n = nv - v0 < 8 ? nv - v0 : 8;
+    Lanes3 L = tangent_space_light_lanes(pos, normals, tangents, bitangents, v0, n, light);
+    store_vertex_lanes(lights, v0, n, L.x, L.y, L.z, 0.0f);
 }
