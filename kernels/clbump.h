@@ -155,6 +155,25 @@ inline void put_pixel(__global float *out, int i, float value, float weight) {
 #ifndef LANES
 #define LANES 8
 #endif
+
+/* WIDE_VECTORS: this build uses 512-bit vectors anyway, for the AVX-512 gathers of the texture
+ * taps (-DTAP_GATHER_512, below). Elsewhere the kernels keep to 256-bit vectors, since 512-bit
+ * instructions cost the 256-bit arithmetic around them: by Intel's optimization manual, while
+ * they are in flight a server core fuses its port 1's vector units into port 0's, one vector
+ * port fewer. Not counted here (no counters in the guest), but measured on the thirteenth
+ * session's Xeon, in one process against the same bits (bench/RESULTS.md): with a run's
+ * visibility keys in ulong4 halves instead of a ulong8 (a few 512-bit instructions a run) and
+ * 256-bit transposes (lanes_of_float4), blinn's pass took 0.76-0.93 of its time on the small
+ * meshes; with those and its coverage edges in double4 halves, setup on the 1M torus 0.81-0.87.
+ * Where a pass gathers 512 bits wide anyway, the wide forms were the faster ones (the ulong8
+ * keys 0.94-0.98, the float16 transposes 0.95-1.01). */
+#if LANES == 8 && defined(__AVX2__) && defined(__AVX512F__) && !defined(CHECKER) && defined(TAP_GATHER) && \
+    defined(TAP_GATHER_512)
+#define WIDE_VECTORS 1
+#else
+#define WIDE_VECTORS 0
+#endif
+
 #if LANES == 8
 typedef float8 lanef;
 typedef int8 lanei;
@@ -255,18 +274,31 @@ ALWAYS_INLINE bool run_at(__global const ulong *vis, int width, int height, Run 
         ulong4 top, bottom;
         LOAD_UNALIGNED4(top, vis + run->i0);
         LOAD_UNALIGNED4(bottom, vis + run->i0 + width);
-        ulong8 keys = (ulong8)(top, bottom);
         run->inside = (1 << RUN) - 1;
+#if !WIDE_VECTORS
+        run->tri_lanes = (uint8)(__builtin_convertvector(top, uint4), __builtin_convertvector(bottom, uint4));
+        run->todo = MASK_BITS((int8)(__builtin_convertvector(top != (ulong4)(NO_TRIANGLE), int4),
+                                     __builtin_convertvector(bottom != (ulong4)(NO_TRIANGLE), int4)));
+#else
+        ulong8 keys = (ulong8)(top, bottom);
         run->tri_lanes = TO_UINT8(keys); /* the key's low half: the triangle */
         run->todo = MASK_BITS(TO_INT8(keys != (ulong8)(NO_TRIANGLE)));
+#endif
 #if defined(GATHER) && defined(PREFETCH_NEXT)
         run->has_next = c0 + 2 * RUN_COLS <= width; /* the next run, whole, for prefetch_next_triangles */
         if (run->has_next) {
             LOAD_UNALIGNED4(top, vis + run->i0 + RUN_COLS);
             LOAD_UNALIGNED4(bottom, vis + run->i0 + RUN_COLS + width);
-            keys = (ulong8)(top, bottom);
             /* triangle 0 (it exists when any pixel is covered) for the background: an address in the arrays */
+#if !WIDE_VECTORS
+            int8 hit_ = (int8)(__builtin_convertvector(top != (ulong4)(NO_TRIANGLE), int4),
+                               __builtin_convertvector(bottom != (ulong4)(NO_TRIANGLE), int4));
+            run->next_tri = hit_ ? (uint8)(__builtin_convertvector(top, uint4), __builtin_convertvector(bottom, uint4))
+                                 : (laneu)(0);
+#else
+            ulong8 keys = (ulong8)(top, bottom);
             run->next_tri = TO_INT8(keys != (ulong8)(NO_TRIANGLE)) ? TO_UINT8(keys) : (laneu)(0);
+#endif
         }
 #endif
         return true;
@@ -314,11 +346,22 @@ ALWAYS_INLINE Lanes4 lanes_of_float2(const float2 *t) {
     return r;
 }
 ALWAYS_INLINE Lanes4 lanes_of_float4(const float4 *t) {
-#if LANES == 8
+#if LANES == 8 && WIDE_VECTORS /* (in a build that uses 512-bit vectors anyway: 0.95-1.01 of the pass's time) */
     float16 a = (float16)(t[0], t[1], t[2], t[3]), b = (float16)(t[4], t[5], t[6], t[7]);
     float8 ae = a.even, ao = a.odd, be = b.even, bo = b.odd; /* (x, z) and (y, w) interleaved */
     Lanes4 r = {(float8)(ae.even, be.even), (float8)(ao.even, bo.even), (float8)(ae.odd, be.odd),
                 (float8)(ao.odd, bo.odd)};
+#elif LANES == 8
+    /* a 4 x 4 transpose in each 128-bit half (float4s k and k + 4 side by side), all in 256-bit
+     * vectors: through float16s the shuffles are 512-bit instructions, which cost the arithmetic
+     * around them a vector port (WIDE_VECTORS): setup took 0.87 of its time without them */
+    float8 r0 = (float8)(t[0], t[4]), r1 = (float8)(t[1], t[5]), r2 = (float8)(t[2], t[6]), r3 = (float8)(t[3], t[7]);
+    float8 a = __builtin_shufflevector(r0, r1, 0, 8, 1, 9, 4, 12, 5, 13);   /* x0 x1 y0 y1 | x4 x5 y4 y5 */
+    float8 b = __builtin_shufflevector(r0, r1, 2, 10, 3, 11, 6, 14, 7, 15); /* z0 z1 w0 w1 | z4 z5 w4 w5 */
+    float8 c = __builtin_shufflevector(r2, r3, 0, 8, 1, 9, 4, 12, 5, 13);   /* x2 x3 y2 y3 | x6 x7 y6 y7 */
+    float8 d = __builtin_shufflevector(r2, r3, 2, 10, 3, 11, 6, 14, 7, 15);
+    Lanes4 r = {__builtin_shufflevector(a, c, 0, 1, 8, 9, 4, 5, 12, 13), __builtin_shufflevector(a, c, 2, 3, 10, 11, 6, 7, 14, 15),
+                __builtin_shufflevector(b, d, 0, 1, 8, 9, 4, 5, 12, 13), __builtin_shufflevector(b, d, 2, 3, 10, 11, 6, 7, 14, 15)};
 #else
     Lanes4 r = {t[0].x, t[0].y, t[0].z, t[0].w};
 #endif
@@ -653,7 +696,7 @@ ALWAYS_INLINE Lanes4 pair_lanes(float8 p0, float8 p1) {
     return r;
 }
 
-#if defined(TAP_GATHER_512) && defined(__AVX512F__)
+#if WIDE_VECTORS
 /* -DTAP_GATHER_512 (pipeline.launch_shading), on a CPU with AVX-512: all eight lanes' pairs of a
  * row in one 512-bit gather, instead of two of four. The same loads, so the same bits. On the
  * thirteenth session's Xeon, against the 256-bit gathers: emboss's and normalmap's passes

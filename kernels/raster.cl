@@ -259,11 +259,17 @@ ALWAYS_INLINE void draw_small_lanes(Lanes4 e0, Lanes4 e1, Lanes4 e2, Lanes4 dq, 
  * Setup on the 1M torus at 1024 took 1.05x as long. */
 #ifdef cl_khr_fp64
 #pragma OPENCL EXTENSION cl_khr_fp64 : enable
+/* in double4 halves: a double8 is a 512-bit vector on an AVX-512 CPU, and with 512-bit
+ * instructions in flight the rest of setup's arithmetic ran on a vector port fewer
+ * (WIDE_VECTORS): setup on the 1M torus took 0.91-0.93 of its time in halves.
+ * __builtin_convertvector: inline conversions (convert_double4 is a library call here) */
+ALWAYS_INLINE float4 difference_of_products4(float4 a, float4 b, float4 c, float4 d) {
+    double4 ab = __builtin_convertvector(a, double4) * __builtin_convertvector(b, double4);
+    double4 cd = __builtin_convertvector(c, double4) * __builtin_convertvector(d, double4);
+    return __builtin_convertvector(ab - cd, float4);
+}
 ALWAYS_INLINE float8 difference_of_products(float8 a, float8 b, float8 c, float8 d) {
-    /* __builtin_convertvector: inline conversions (convert_double8 is a library call here) */
-    double8 ab = __builtin_convertvector(a, double8) * __builtin_convertvector(b, double8);
-    double8 cd = __builtin_convertvector(c, double8) * __builtin_convertvector(d, double8);
-    return __builtin_convertvector(ab - cd, float8);
+    return (float8)(difference_of_products4(a.lo, b.lo, c.lo, d.lo), difference_of_products4(a.hi, b.hi, c.hi, d.hi));
 }
 #else
 ALWAYS_INLINE float8 difference_of_products(float8 a, float8 b, float8 c, float8 d) { return a * b - c * d; }
