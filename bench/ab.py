@@ -8,7 +8,9 @@ the working tree's own kernels), "B" the working tree's. ``--a-define`` / ``--b-
 ``-D`` build options to every kernel of one side (``NAME`` or ``NAME=VALUE``; ``NAME=0`` drops
 a define that the pipeline would set); ``--a-lanes`` / ``--b-lanes`` force a side's shading build
 (``Renderer(lanes=...)``: 1, 8 or gather). Both sides run the working tree's Python, so only kernel
-and build-option changes are A/B'd here; a change in ``clbump/`` needs two processes.
+and build-option changes are A/B'd here: a change in ``clbump/``, or a kernel change that comes
+with a change of how ``clbump/`` launches it (its work-item count, its arguments), needs two
+processes or a side of its own.
 
 Each row (scene, size, method) renders frames with the two sides alternating, which goes first
 alternating too, each timed frame right after ``--warm`` untimed frames of its own side and light
@@ -80,9 +82,10 @@ def device_ms(report) -> dict:
     return {"frame": sum(stages.values()), **stages}
 
 
-def run_row(sides, bs, size: int, method: str, frames: int, warm: int, full: bool):
-    """Alternate the sides' frames for one row; returns per-side lists of stage dicts and the
-    differing-pixel count of each frame."""
+def run_row(sides, bs, size: int, method: str, frames: int, warm: int):
+    """Alternate the sides' frames for one row (full frames or light-only as the sides'
+    renderers were made); returns per-side lists of stage dicts and the differing-pixel count
+    of each frame."""
     scene = dataclasses.replace(bs.scene, method=method,
                                 camera=dataclasses.replace(bs.scene.camera, width=size, height=size))
     lights = bench.lights_around_view(scene, frames)
@@ -105,7 +108,7 @@ def run_row(sides, bs, size: int, method: str, frames: int, warm: int, full: boo
 
 
 def summarize(times, differing) -> dict:
-    (na, ta), (nb, tb) = times.items()
+    ta, tb = times.values()
     row = {"A ms": statistics.median(t["frame"] for t in ta), "B ms": statistics.median(t["frame"] for t in tb)}
     for stage in ta[0]:
         if stage in tb[0]:
@@ -149,7 +152,7 @@ def main(argv=None) -> int:
         for bs in bench.make_scenes(args.scenes.split(",")):
             for size in (int(s) for s in args.sizes.split(",")):
                 for method in args.methods.split(","):
-                    times, differing = run_row(sides, bs, size, method, args.frames, args.warm, args.full_frames)
+                    times, differing = run_row(sides, bs, size, method, args.frames, args.warm)
                     row = {"scene": bs.name, "size": size, "method": method, **summarize(times, differing)}
                     rows.append(row)
                     print("  " + ", ".join(f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}"

@@ -701,9 +701,10 @@ ALWAYS_INLINE Lanes4 pair_lanes(float8 p0, float8 p1) {
  * row in one 512-bit gather, instead of two of four. The same loads, so the same bits. On the
  * thirteenth session's Xeon, against the 256-bit gathers: emboss's and normalmap's passes
  * 0.77-0.97 of their time; blinn's 1.03-1.11 where its triangles' data is in the caches (its
- * arithmetic bounds it: while 512-bit instructions are in flight, Intel cores run 256-bit ones
- * on one vector port fewer, which would explain it; not measured, the guest has no counters)
- * and 0.89-0.94 on the 1M torus, where it waits on memory (bench/RESULTS.md). */
+ * arithmetic bounds it, and 512-bit instructions cost arithmetic a vector port: WIDE_VECTORS)
+ * and 0.89-0.94 on the 1M torus, where it waits on memory (bench/RESULTS.md). Measured before
+ * the rest of the kernels kept to 256 bits; after it, emboss and normalmap with 256-bit
+ * gathers took 0.87-1.08 of their time (no clear winner), blinn on the 1M torus 1.12-1.22. */
 typedef double gather_v8df __attribute__((vector_size(64)));
 typedef int gather_v8si __attribute__((vector_size(32)));
 typedef union { gather_v8df v; float16 f; } gather_pairs16;
