@@ -258,6 +258,27 @@ typedef struct {
 /* The index of the run's pixel k */
 inline int run_pixel(const Run *run, int k) { return run->i0 + (k / RUN_COLS) * run->width + k % RUN_COLS; }
 
+#if LANES == 8
+/* A whole run's keys, its two rows of four: each pixel's triangle (the key's low half), and
+ * where there is a surface (-1). As two 256-bit halves unless the build uses 512-bit vectors
+ * anyway (WIDE_VECTORS: a ulong8 is one 512-bit vector) */
+ALWAYS_INLINE uint8 key_triangles(ulong4 top, ulong4 bottom) {
+#if WIDE_VECTORS
+    return TO_UINT8((ulong8)(top, bottom));
+#else
+    return (uint8)(__builtin_convertvector(top, uint4), __builtin_convertvector(bottom, uint4));
+#endif
+}
+ALWAYS_INLINE int8 key_surfaces(ulong4 top, ulong4 bottom) {
+#if WIDE_VECTORS
+    return TO_INT8((ulong8)(top, bottom) != (ulong8)(NO_TRIANGLE));
+#else
+    return (int8)(__builtin_convertvector(top != (ulong4)(NO_TRIANGLE), int4),
+                  __builtin_convertvector(bottom != (ulong4)(NO_TRIANGLE), int4));
+#endif
+}
+#endif
+
 /* The work-item's run; false where it lies outside the image (the grid is padded). */
 ALWAYS_INLINE bool run_at(__global const ulong *vis, int width, int height, Run *run) {
     int c0 = get_global_id(0) * RUN_COLS, r = get_global_id(1) * RUN_ROWS;
@@ -275,30 +296,15 @@ ALWAYS_INLINE bool run_at(__global const ulong *vis, int width, int height, Run 
         LOAD_UNALIGNED4(top, vis + run->i0);
         LOAD_UNALIGNED4(bottom, vis + run->i0 + width);
         run->inside = (1 << RUN) - 1;
-#if !WIDE_VECTORS
-        run->tri_lanes = (uint8)(__builtin_convertvector(top, uint4), __builtin_convertvector(bottom, uint4));
-        run->todo = MASK_BITS((int8)(__builtin_convertvector(top != (ulong4)(NO_TRIANGLE), int4),
-                                     __builtin_convertvector(bottom != (ulong4)(NO_TRIANGLE), int4)));
-#else
-        ulong8 keys = (ulong8)(top, bottom);
-        run->tri_lanes = TO_UINT8(keys); /* the key's low half: the triangle */
-        run->todo = MASK_BITS(TO_INT8(keys != (ulong8)(NO_TRIANGLE)));
-#endif
+        run->tri_lanes = key_triangles(top, bottom);
+        run->todo = MASK_BITS(key_surfaces(top, bottom));
 #if defined(GATHER) && defined(PREFETCH_NEXT)
         run->has_next = c0 + 2 * RUN_COLS <= width; /* the next run, whole, for prefetch_next_triangles */
         if (run->has_next) {
             LOAD_UNALIGNED4(top, vis + run->i0 + RUN_COLS);
             LOAD_UNALIGNED4(bottom, vis + run->i0 + RUN_COLS + width);
             /* triangle 0 (it exists when any pixel is covered) for the background: an address in the arrays */
-#if !WIDE_VECTORS
-            int8 hit_ = (int8)(__builtin_convertvector(top != (ulong4)(NO_TRIANGLE), int4),
-                               __builtin_convertvector(bottom != (ulong4)(NO_TRIANGLE), int4));
-            run->next_tri = hit_ ? (uint8)(__builtin_convertvector(top, uint4), __builtin_convertvector(bottom, uint4))
-                                 : (laneu)(0);
-#else
-            ulong8 keys = (ulong8)(top, bottom);
-            run->next_tri = TO_INT8(keys != (ulong8)(NO_TRIANGLE)) ? TO_UINT8(keys) : (laneu)(0);
-#endif
+            run->next_tri = key_surfaces(top, bottom) ? key_triangles(top, bottom) : (laneu)(0);
         }
 #endif
         return true;
