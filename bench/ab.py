@@ -145,8 +145,9 @@ def main(argv=None) -> int:
                                        lanes=lanes["A"])),
                  ("B", clbump.Renderer(DefinesRuntime(None, parse_defines(args.b_define)), reuse_visibility=reuse,
                                        lanes=lanes["B"]))]
-        print(f"A: kernels of {args.base or 'the working tree'} {args.a_define or ''} lanes {lanes['A'] or 'chosen'}; "
-              f"B: the working tree's {args.b_define or ''} lanes {lanes['B'] or 'chosen'}; {sides[1][1].rt.describe()}")
+        (_, ra), (_, rb) = sides
+        print(f"A: kernels of {args.base or 'the working tree'} {args.a_define or ''} lanes {ra.lanes or 'chosen'}; "
+              f"B: the working tree's {args.b_define or ''} lanes {rb.lanes or 'chosen'}; {rb.rt.describe()}")
         print(f"{'full' if args.full_frames else 'light-only'} frames, {args.frames} each, {args.warm} untimed before each")
         rows, per_frame = [], []
         for bs in bench.make_scenes(args.scenes.split(",")):

@@ -323,3 +323,13 @@ def test_ab_extracts_a_revisions_kernels(tmp_path):
     assert os.path.isfile(os.path.join(folder, "clbump.h"))
     with pytest.raises(SystemExit, match="no-such-revision"):
         ab.extract_kernels("no-such-revision", str(tmp_path / "x"))
+
+
+def test_ab_forces_a_sides_shading_build():
+    """--a-lanes / --b-lanes: one pixel a work-item against 8 lanes, which give the same bits
+    (tests/test_lanes.py), so the row finds no differing frame and says which builds ran."""
+    proc = _ab("--a-lanes", "1", "--b-lanes", "8")
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "lanes 1" in proc.stdout and "lanes 8" in proc.stdout
+    row = [line for line in proc.stdout.splitlines() if line.startswith("| plane | 64 | blinn")][0]
+    assert row.rstrip(" |").split("| ")[-1] == "0"
