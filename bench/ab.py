@@ -77,9 +77,8 @@ def extract_kernels(rev: str, dest: str) -> str:
 
 
 def device_ms(report) -> dict:
-    """The frame's device time per stage, and their sum as "frame"."""
-    stages = {k: v for k, v in report.stage_ms.items() if k not in ("load", "build")}
-    return {"frame": sum(stages.values()), **stages}
+    """The frame's device time per stage (its profiling events), and their sum as "frame"."""
+    return {"frame": report.frame_ms, **report.events.milliseconds()}
 
 
 def run_row(sides, bs, size: int, method: str, frames: int, warm: int):

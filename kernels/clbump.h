@@ -167,8 +167,12 @@ inline void put_pixel(__global float *out, int i, float value, float weight) {
  * meshes; with those and its coverage edges in double4 halves, setup on the 1M torus 0.81-0.87.
  * Where a pass gathers 512 bits wide anyway, the wide forms were the faster ones (the ulong8
  * keys 0.94-0.98, the float16 transposes 0.95-1.01). */
-#if LANES == 8 && defined(__AVX2__) && defined(__AVX512F__) && !defined(CHECKER) && defined(TAP_GATHER) && \
-    defined(TAP_GATHER_512)
+#if LANES == 8 && defined(__AVX2__) && !defined(CHECKER) && defined(TAP_GATHER)
+#define TAPS_GATHERED 1 /* the texture taps are loaded by gathers (-DTAP_GATHER, below) */
+#else
+#define TAPS_GATHERED 0
+#endif
+#if TAPS_GATHERED && defined(__AVX512F__) && defined(TAP_GATHER_512)
 #define WIDE_VECTORS 1
 #else
 #define WIDE_VECTORS 0
@@ -387,6 +391,25 @@ ALWAYS_INLINE void float4_of_lanes(float8 x, float8 y, float8 z, float8 w, float
     float8 r2 = INTERLEAVE_LO(xz_hi, yw_hi), r3 = INTERLEAVE_HI(xz_hi, yw_hi);
     t[0] = r0.lo, t[1] = r0.hi, t[2] = r1.lo, t[3] = r1.hi, t[4] = r2.lo, t[5] = r2.hi, t[6] = r3.lo, t[7] = r3.hi;
 }
+
+/* out[stride (t0 + k) + offset] = (X, Y, Z, W) of lane k, for k < n (raster.cl's setup, tangent.cl's
+ * per-vertex kernels). A whole group's loop has a constant count (2-5 % of setup, A/B, against
+ * one loop for both), unrolled (UNROLL: left rolled, its values went through the stack; 0.93 of
+ * setup's time on the 1M torus); its stores are non-temporal with -DSTREAM_STORES (raster.cl). */
+#ifdef STREAM_STORES
+#define STORE_WHOLE(p, v) __builtin_nontemporal_store((v), (p))
+#else
+#define STORE_WHOLE(p, v) (*(p) = (v))
+#endif
+#define STORE_LANES(out, stride, offset, t0, n, X, Y, Z, W)                          \
+    {                                                                                \
+        float4 texels[8];                                                            \
+        float4_of_lanes((X), (Y), (Z), (W), texels);                                 \
+        if ((n) == 8)                                                                \
+            UNROLL for (int k = 0; k < 8; ++k) STORE_WHOLE(&(out)[(stride) * ((t0) + k) + (offset)], texels[k]); \
+        else                                                                         \
+            for (int k = 0; k < (n); ++k) (out)[(stride) * ((t0) + k) + (offset)] = texels[k]; \
+    }
 #endif
 
 /* Per-triangle and per-vertex data as a visit of a run holds it: with one triangle per
@@ -680,7 +703,7 @@ ALWAYS_INLINE Lanes4 bilinear_lanes(Lanes4 a, Lanes4 b, Lanes4 d, Lanes4 e, lane
  * emboss and normalmap and 0.90-0.92 for blinn on the small meshes at 1024, 0.90-1.01 on
  * the 1M torus, whose gathered pass waits on its triangles' data; gathers of 8 floats,
  * one per tap and component, had gained less (the pairs took 0.79-0.91 of their time). */
-#if LANES == 8 && defined(__AVX2__) && !defined(CHECKER) && defined(TAP_GATHER)
+#if TAPS_GATHERED
 typedef double gather_v4df __attribute__((vector_size(32)));
 typedef int gather_v4si __attribute__((vector_size(16)));
 typedef union { gather_v4df v; float8 f; } gather_pairs;
@@ -723,13 +746,9 @@ typedef union { gather_v8si v; int8 i; } gather_index8;
         r_.v = __builtin_ia32_gathersiv8df(zero_.v, (const void *)(ulong)(base), at_.v,       \
                                            (unsigned char)0xff, (scale));                     \
         r_.f; })
-ALWAYS_INLINE Lanes4 pair_lanes_512(float16 p) {
-    Lanes4 r = {p.even, p.odd, 0.0f, 0.0f};
-    return r;
-}
 /* A row of a fetch, the pairs at base + i[k] * scale bytes, in lanes: .x the pairs' first
- * floats, .y their second (pair_lanes) */
-#define GATHERED_ROW(base, i, scale) pair_lanes_512(GATHER_PAIRS_512(base, i, scale))
+ * floats, .y their second (pair_lanes, on the gather's halves: lanes 0-3, 4-7) */
+#define GATHERED_ROW(base, i, scale) ({ float16 p_ = GATHER_PAIRS_512(base, i, scale); pair_lanes(p_.lo, p_.hi); })
 #else
 #define GATHERED_ROW(base, i, scale) pair_lanes(GATHER_PAIRS(base, (i).lo, scale), GATHER_PAIRS(base, (i).hi, scale))
 #endif

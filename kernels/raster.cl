@@ -147,30 +147,13 @@ inline Lanes3 project_lanes(Lanes4 p, float4 m0, float4 m1, float4 m2) {
 }
 #define FINITE_LANES(x) ((x) - (x) == 0.0f) /* isfinite: inf - inf and NaN - NaN are NaN */
 
-/* out[stride (t0 + k) + offset] = (X, Y, Z, W) of lane k, for k < n. A whole group's loop
- * has a constant count (2-5 % of setup, A/B, against one loop for both), unrolled
- * (UNROLL: left rolled, its values went through the stack; 0.93 of setup's time on the
- * 1M torus). With -DSTREAM_STORES (a mesh of pipeline.STREAM_STORES_MIN_TRIANGLES or
- * more) a whole group's stores are non-temporal: setup writes 128 B per triangle, 128 MB
- * on the 1M torus, far more than the caches hold, so they skip the caches and the reads
- * for ownership: setup took 0.87-0.90 of its time on tori of 65,536 to 1,048,576
- * triangles, and 1.25x as long on one of 16,384, whose 2 MB the caches hold
+/* setup's stores go through clbump.h's STORE_LANES; with -DSTREAM_STORES (a mesh of
+ * pipeline.STREAM_STORES_MIN_TRIANGLES or more) a whole group's stores are non-temporal: setup
+ * writes 128 B per triangle, 128 MB on the 1M torus, far more than the caches hold, so they
+ * skip the caches and the reads for ownership: setup took 0.87-0.90 of its time on tori of
+ * 65,536 to 1,048,576 triangles, and 1.25x as long on one of 16,384, whose 2 MB the caches hold
  * (bench/RESULTS.md, optimisation log). Not with -DSMALL_IN_SETUP (pipeline.raster_defines):
  * there each atomic of the drawing would wait for the streaming stores to drain. */
-#ifdef STREAM_STORES
-#define STORE_WHOLE(p, v) __builtin_nontemporal_store((v), (p))
-#else
-#define STORE_WHOLE(p, v) (*(p) = (v))
-#endif
-#define STORE_LANES(out, stride, offset, t0, n, X, Y, Z, W)                          \
-    {                                                                                \
-        float4 texels[8];                                                            \
-        float4_of_lanes((X), (Y), (Z), (W), texels);                                 \
-        if ((n) == 8)                                                                \
-            UNROLL for (int k = 0; k < 8; ++k) STORE_WHOLE(&(out)[(stride) * ((t0) + k) + (offset)], texels[k]); \
-        else                                                                         \
-            for (int k = 0; k < (n); ++k) (out)[(stride) * ((t0) + k) + (offset)] = texels[k]; \
-    }
 
 /* raster.cl is built with clbump.h's default LANES = 8: its lane helpers are float8 ones. */
 

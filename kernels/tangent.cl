@@ -110,7 +110,8 @@ __kernel void vertex_frames(__global const long *acc, __global const float4 *nor
  * is built with clbump.h's default LANES = 8). One vertex a work-item, PoCL compiled them as
  * scalar code (two scalar divisions a vertex for the shift), far from their bandwidth floor:
  * 56 B a vertex in, 16 out. Each lane does the per-vertex operations in the same order, so the
- * same bits. Vertices v0 .. v0 + n - 1; a group past the mesh's end repeats its first vertex. */
+ * same bits. Vertices v0 .. v0 + n - 1; a group past the mesh's end repeats its first vertex
+ * (and clbump.h's STORE_LANES writes only the n). */
 ALWAYS_INLINE Lanes4 vertex_lanes4(__global const float4 *a, int v0, int n) {
     float4 t[8];
     UNROLL for (int k = 0; k < 8; ++k) t[k] = a[k < n ? v0 + k : v0];
@@ -121,15 +122,6 @@ ALWAYS_INLINE Lanes4 vertex_lanes2(__global const float2 *a, int v0, int n) {
     UNROLL for (int k = 0; k < 8; ++k) t[k] = a[k < n ? v0 + k : v0];
     return lanes_of_float2(t);
 }
-ALWAYS_INLINE void store_vertex_lanes(__global float4 *out, int v0, int n, float8 x, float8 y, float8 z, float8 w) {
-    float4 t[8];
-    float4_of_lanes(x, y, z, w, t);
-    if (n == 8)
-        UNROLL for (int k = 0; k < 8; ++k) out[v0 + k] = t[k];
-    else
-        for (int k = 0; k < n; ++k) out[v0 + k] = t[k];
-}
-
 /* The unit light vector at each lane's vertex in its tangent frame: (L.T, L.B, L.N). */
 ALWAYS_INLINE Lanes3 tangent_space_light_lanes(__global const float4 *pos, __global const float4 *normals,
                                                __global const float4 *tangents, __global const float4 *bitangents,
@@ -168,7 +160,7 @@ __kernel void shift_coords(__global const float4 *pos, __global const float4 *no
     Lanes4 len = vertex_lanes2(lengths, v0, n);
     lanef ds = len.x > 0.0f ? eps * L.x / len.x : 0.0f;
     lanef dt = len.y > 0.0f ? eps * L.y / len.y : 0.0f;
-    store_vertex_lanes(shifts, v0, n, ds, dt, L.z, 0.0f);
+    STORE_LANES(shifts, 1, 0, v0, n, ds, dt, L.z, 0.0f)
 }
 
 /* Per frame, per vertex, for the normal map: lights[v] = (L_x, L_y, L_z, 0). */
@@ -179,5 +171,5 @@ __kernel void tangent_light(__global const float4 *pos, __global const float4 *n
     if (v0 >= nv) return;
     int n = nv - v0 < 8 ? nv - v0 : 8;
     Lanes3 L = tangent_space_light_lanes(pos, normals, tangents, bitangents, v0, n, light);
-    store_vertex_lanes(lights, v0, n, L.x, L.y, L.z, 0.0f);
+    STORE_LANES(lights, 1, 0, v0, n, L.x, L.y, L.z, 0.0f)
 }
