@@ -379,18 +379,19 @@ def launch_shading(rt, frame: Frame, source: str, entry: str, defines: dict, *ar
     return rt.launch_runs(k, *RUN_SHAPES[build["LANES"]], frame.width, frame.height, *args)
 
 
-# Where "gather" stops paying, in image pixels per triangle, for all three methods.
-# Measured with the gathered loads unrolled and run_next inlined (the eighth session;
-# bench/RESULTS.md, optimisation log), the builds alternating frame by frame, device time,
-# gather's time over the 4 x 2 lanes': at 4 pixels per triangle (the sphere and the torus
-# at 128 x 128) 0.60-0.75; at 8 (at 181, and the 1M torus at 2896) 0.60-0.80; at 16 (the
-# sphere and the torus at 256, the cylinder at 128, the 1M torus at 4096) 0.78-0.91; at 32
-# 0.88-1.04; at 64 (the sphere and the torus at 512, the cylinder at 256) 0.99-1.13; the
-# plane's two triangles 1.41-1.61 at 128-256. So up to 16. (The seventh session, with
-# those loads left rolled, measured gather slower from 8 up, and chose 4.) One pixel per
-# work-item is not chosen: it was at most 3 % ahead of both anywhere in the seventh
-# session's sweep, before gathering got cheaper.
-GATHER_MAX_PIXELS_PER_TRIANGLE = 16
+# Where "gather" stops paying, in image pixels per triangle, for all three methods. Measured
+# on the AMD EPYC (Zen 3) with the kernels of the fourteenth session (bench/ab.py, the builds
+# alternating frame by frame, device time, gather's time over the 4 x 2 lanes'; bench/RESULTS.md,
+# optimisation log): at 16 pixels per triangle (the sphere and the torus at 256, the cylinder
+# at 128) 0.69-0.80; at 24-33 (the sphere at 308 and 362, the torus at 314 and 362, the
+# cylinder at 181) 0.73-0.87; at 45 (the sphere at 423, the torus at 429) 0.80-0.91; at 64-66
+# (the sphere and the torus at 512, the cylinder at 256) 0.87-1.04, the sphere's emboss and
+# normalmap slower; at 128-132 0.94-1.08. So up to 48. (The eighth session, before later
+# changes to both builds, had found 0.88-1.04 at 32 and chosen 16; the seventh, with the
+# gathered loads left rolled, 4.) Not measured again on an Intel CPU, whose taps both builds
+# gather (-DTAP_GATHER). One pixel per work-item is not chosen: it was at most 3 % ahead of
+# both anywhere in the seventh session's sweep, before gathering got cheaper.
+GATHER_MAX_PIXELS_PER_TRIANGLE = 48
 
 
 def shading_build(width: int, height: int, n_faces: int):

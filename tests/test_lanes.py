@@ -226,15 +226,15 @@ def test_lanes_are_chosen_by_pixels_per_triangle(renderer, monkeypatch, built_ke
     assert pipeline.shading_build(1024, 1024, 1 << 20) == "gather"
     assert pipeline.shading_build(g * 100, 1, 100) == "gather"
     assert pipeline.shading_build(g * 100 + 1, 1, 100) == 8
-    # what a frame builds and launches: the cylinder's 1024 triangles at 16 and at 16.1
+    # what a frame builds and launches: the cylinder's 1024 triangles at 48 and at 48.1
     # pixels per triangle, each method's shading kernel
     built, launched = built_kernels, []
     launch_runs = renderer.rt.launch_runs
     monkeypatch.setattr(renderer.rt, "launch_runs", lambda k, cols, rows, *a: (
         launched.append((k.function_name, cols, rows)), launch_runs(k, cols, rows, *a))[1])
     shading = {"blinn": "shade_blinn", "emboss": "emboss_fused", "normalmap": "shade_normalmap"}
-    assert g == 16
-    for size, build in (((128, 128), "gather"), ((129, 128), 8)):
+    assert g == 48
+    for size, build in (((384, 128), "gather"), ((385, 128), 8)):
         for method, entry in shading.items():
             built.clear(), launched.clear()
             scene = make_scene("cylinder.obj", "bricks.png", size=size, method=method)
