@@ -168,8 +168,8 @@ class Frame:
         self.tile_counts = rt.buffer(np.zeros(self.n_tiles, dtype=np.int32))
         self.tile_offsets = rt.buffer(4 * (self.n_tiles + 1))
         self.grow_bins(rt, 2 * n_faces + 8 * self.n_tiles)
-        self.image = rt.buffer(4 * n)
-        self.buffers = {}  # method-specific: accumulation buffers, built when a pass needs them
+        self.buffers = {}  # built when a frame needs them: accumulation buffers, the image's own
+        # ("image": where the kernels cannot write the host's array, Renderer.render)
         self.visibility_of = None  # the camera whose pixel centres vis holds (one sample), or None
         self.visibility_counts = None  # the counts (drawn, clipped, culled, bins used) read with it
         self.n_faces = n_faces
@@ -209,9 +209,11 @@ class Events:
 
     def __init__(self):
         self.by_stage: dict[str, list] = {}
+        self.last = None  # the event added last
 
     def add(self, stage: str, event):
         self.by_stage.setdefault(stage, []).append(event)
+        self.last = event
         return event
 
     def milliseconds(self) -> dict[str, float]:

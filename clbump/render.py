@@ -141,7 +141,8 @@ class Renderer:
         self._meshes: dict = {}
         self._textures: dict = {}        # of height-map files, by path and modification time
         self._array_textures: list = []  # (heights, texture) of height arrays, the newest last
-        self._images = ImagePool()
+        self._images = ImagePool(align=self.rt.base_align)
+        self._host_images_checked = False  # the first frame written into its array is checked (render)
 
     # -- inputs -------------------------------------------------------------
     def mesh_for(self, scene: Scene, need_derivatives: bool) -> P.DeviceMesh:
@@ -238,19 +239,36 @@ class Renderer:
         frame = self.frame_for(dm, scene.camera.width, scene.camera.height)
         image = self._images.take(frame.height, frame.width)
         cl = self.rt.cl
+        # One sample a pixel: where the device's memory is the host's, the shading kernels
+        # write this array itself, and no readback command runs (runtime.images_in_host_memory).
+        # The first such frame starts with every pixel unwritten and must end with none.
+        direct = scene.samples == 1 and self.rt.host_images
+        check = direct and not self._host_images_checked
+        if check:
+            image.view(np.uint32).fill(UNWRITTEN)
         while True:
             ev = P.Events()
-            image_buf, passes, frameless, reused = self._run_frame(scene, dm, tex, frame, ev)
+            target = self.rt.host_buffer(image) if direct else None
+            image_buf, passes, frameless, reused = self._run_frame(scene, dm, tex, frame, ev, target)
             if reused:  # no setup ran: the counts are those the visibility was drawn with
                 counts = frame.visibility_counts
             else:
                 counts = np.empty(4, dtype=np.int32)
                 ev.add("readback", cl.enqueue_copy(self.rt.queue, counts, frame.counts, is_blocking=False))
-            ev.add("readback", cl.enqueue_copy(self.rt.queue, image, image_buf, is_blocking=False)).wait()
+            if not direct:
+                ev.add("readback", cl.enqueue_copy(self.rt.queue, image, image_buf, is_blocking=False))
+            ev.last.wait()  # the queue is in order: every command of the frame is done
+            if target is not None:
+                target.release()
             if counts[3] <= frame.bin_capacity:
                 break
             # more (triangle, tile) pairs than bins: grow them and draw the frame again
             frame.grow_bins(self.rt, int(counts[3] * 1.25) + 1024)
+        if check:
+            if np.any(image.view(np.uint32) == UNWRITTEN):  # the device kept the buffer elsewhere
+                self.rt.host_images = False
+                return self.render(scene, mesh, height_map)
+            self._host_images_checked = True
         if scene.samples == 1:  # the buffer holds this camera's pixel centres: a light-only frame reuses it
             frame.visibility_of, frame.visibility_counts = scene.camera, counts
         wall_ms = (time.perf_counter() - t_frame) * 1e3
@@ -292,9 +310,10 @@ class Renderer:
         ids[keys == np.uint64(0xFFFFFFFFFFFFFFFF)] = -1
         return ids.reshape(frame.height, frame.width)
 
-    def _run_frame(self, scene, dm, tex, frame, ev):
-        """Enqueue one frame's stages; returns (image buffer, passes, frameless vertices,
-        whether it shaded the visibility buffer it had)."""
+    def _run_frame(self, scene, dm, tex, frame, ev, target=None):
+        """Enqueue one frame's stages, the image into ``target`` (a buffer around the host
+        array, one sample a pixel) or the frame's own buffer; returns (image buffer, passes,
+        frameless vertices, whether it shaded the visibility buffer it had)."""
         rt = self.rt
         k = scene.samples
         # Visibility depends on the mesh, the camera and the sample grid, not on the light:
@@ -311,7 +330,7 @@ class Renderer:
             out = frame.get(rt, "supersample", 4 * n)
             ev.add("accum", rt.launch(rt.kernel("accum.cl", "accum_clear"), n, out, np.int32(n)))
         else:
-            out = frame.image
+            out = frame.get(rt, "image", 4 * n) if target is None else target
         passes, frameless = [], None
         # the per-vertex light (emboss's shifts, normalmap's tangent-space light): once a frame,
         # whatever the sample offset
@@ -336,6 +355,19 @@ class Renderer:
         return out, passes, frameless, reuse
 
 
+UNWRITTEN = np.uint32(0x7FC0DEAD)  # a NaN: no shading kernel writes one
+
+
+def aligned_empty(shape: tuple[int, int], align: int) -> np.ndarray:
+    """An uninitialised float32 array of ``shape`` whose data starts on a multiple of
+    ``align`` bytes (a device buffer made from it needs the device's base alignment; numpy
+    aligns to 16)."""
+    n = 4 * shape[0] * shape[1]
+    raw = np.empty(n + align, dtype=np.uint8)
+    start = -raw.ctypes.data % align
+    return raw[start:start + n].view(np.float32).reshape(shape)
+
+
 class ImagePool:
     """The host arrays that ``render`` returns its images in, their memory reused once no
     array made from it is left.
@@ -354,15 +386,15 @@ class ImagePool:
     not depend on reference counts, which interpreters count differently.
     """
 
-    def __init__(self, min_bytes: int = 8 << 20, per_shape: int = 2, shapes: int = 2):
-        self.min_bytes, self.per_shape, self.shapes = min_bytes, per_shape, shapes
+    def __init__(self, min_bytes: int = 8 << 20, per_shape: int = 2, shapes: int = 2, align: int = 128):
+        self.min_bytes, self.per_shape, self.shapes, self.align = min_bytes, per_shape, shapes, align
         # by shape, the most recent shape last: [memory, weak reference to its lease]
         self._kept: dict[tuple[int, int], list] = {}
 
     def take(self, height: int, width: int) -> np.ndarray:
         """A (height, width) float32 array that nothing else uses (its values undefined)."""
         if 4 * height * width < self.min_bytes:
-            return np.empty((height, width), dtype=np.float32)
+            return aligned_empty((height, width), self.align)
         shape = (height, width)
         kept = self._kept.pop(shape, [])
         self._kept[shape] = kept  # now the most recent
@@ -371,7 +403,7 @@ class ImagePool:
         for entry in kept:
             if entry[1]() is None:
                 return self._lend(entry)
-        entry = [np.empty(shape, dtype=np.float32), None]
+        entry = [aligned_empty(shape, self.align), None]
         if len(kept) < self.per_shape:
             kept.append(entry)
         return self._lend(entry)

@@ -64,6 +64,21 @@ def fast_gathers(cpu: bool, vendor: str, gds_status: str | None, env: str | None
     return gds_status.startswith(("Not affected", "Vulnerable"))
 
 
+def images_in_host_memory(platform: str, cpu: bool, unified: bool, env: str | None = None) -> bool:
+    """Whether the shading kernels write a frame's image straight into the numpy array that
+    ``render`` returns (a ``CL_MEM_USE_HOST_PTR`` buffer around it), with no readback command:
+    on PoCL's CPU devices, whose buffers made from a host pointer use that memory itself as
+    the device's (PoCL's common driver: the device pointer is the host pointer), so the
+    kernels' stores are in the array once their event completes. The OpenCL specification
+    lets an implementation keep such a buffer elsewhere until it is mapped, so only PoCL on a
+    CPU with host-unified memory qualifies, and ``Renderer`` checks the first such frame
+    (render.py). A 256 x 256 frame took 0.85-0.92 of its time without the readback (bench/RESULTS.md,
+    optimisation log). ``env``, the variable ``CLBUMP_HOST_IMAGES``, overrides: "1" or "0"."""
+    if env in ("0", "1"):
+        return env == "1"
+    return cpu and unified and "portable computing language" in platform.lower()
+
+
 class Runtime:
     """Context, profiling queue and the program cache.
 
@@ -79,6 +94,8 @@ class Runtime:
         PoCL was asked to pin its worker threads, one per core (``pocl_worker_affinity``).
     fast_gathers : bool
         The shading kernels load texture taps by gathers (``fast_gathers``).
+    host_images : bool
+        The shading kernels write images into the host arrays (``images_in_host_memory``).
 
     Parameters
     ----------
@@ -107,6 +124,11 @@ class Runtime:
         self.fast_gathers = fast_gathers(
             self.device.type == cl.device_type.CPU and not self.checker, self.device.vendor,
             _read_text(GDS_STATUS), os.environ.get("CLBUMP_TAP_GATHERS"))
+        self.host_images = images_in_host_memory(
+            self.device.platform.name, self.device.type == cl.device_type.CPU and not self.checker,
+            bool(self.device.host_unified_memory), os.environ.get("CLBUMP_HOST_IMAGES"))
+        # buffers made from host memory must start on the device's base address alignment
+        self.base_align = max(int(self.device.mem_base_addr_align) // 8, 16)
         self._description = None
 
     def describe(self) -> str:
@@ -160,6 +182,15 @@ class Runtime:
             a = np.ascontiguousarray(array_or_nbytes)
             return self.cl.Buffer(self.ctx, flags | mf.COPY_HOST_PTR, hostbuf=a if a.nbytes else np.zeros(1, a.dtype))
         return self.cl.Buffer(self.ctx, flags, max(int(array_or_nbytes), 4))
+
+    def host_buffer(self, array: np.ndarray):
+        """A write-only device buffer whose memory is ``array``'s (``CL_MEM_USE_HOST_PTR``):
+        C-contiguous, its start aligned to ``base_align``. Only where ``host_images`` do
+        the kernels' stores reach the array without a map (``images_in_host_memory``)."""
+        if not array.flags.c_contiguous or array.ctypes.data % self.base_align:
+            raise ValueError(f"a host buffer needs a C-contiguous array aligned to {self.base_align} bytes")
+        mf = self.cl.mem_flags
+        return self.cl.Buffer(self.ctx, mf.WRITE_ONLY | mf.USE_HOST_PTR, hostbuf=array)
 
     def launch_image(self, kernel, width: int, height: int, *args, local=(8, 8)):
         """Enqueue an image-space kernel on a 2D grid of work-groups of ``local`` items (padded)."""

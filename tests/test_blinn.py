@@ -261,9 +261,14 @@ def test_a_moving_light_reuses_visibility_and_gives_the_same_bits(renderer, meth
     assert not rep.reused_visibility
 
 
-def test_a_frame_that_reuses_visibility_reads_back_only_the_image(renderer, monkeypatch):
+@pytest.mark.parametrize("host_images", [False, True])
+def test_a_frame_that_reuses_visibility_reads_back_only_the_image(renderer, monkeypatch, host_images):
     """Its counts are those of the frame that drew the visibility: a light-only frame
-    copies nothing but the image off the device (and triangle_ids' visibility serves too)."""
+    copies nothing but the image off the device (and triangle_ids' visibility serves too),
+    and nothing at all where the kernels write the host's array (runtime.host_images)."""
+    if host_images and not renderer.rt.host_images:
+        pytest.skip(f"this device's kernels do not write host arrays ({renderer.rt.describe()})")
+    monkeypatch.setattr(renderer.rt, "host_images", host_images)
     scene = make_scene("torus.obj", "bricks.png", size=(40, 32), camera={"eye": [0, 3, 3]})
     r = clbump.Renderer(renderer.rt)
     copies = []
@@ -274,19 +279,20 @@ def test_a_frame_that_reuses_visibility_reads_back_only_the_image(renderer, monk
         return enqueue_copy(queue, dest, src, **kw)
 
     monkeypatch.setattr(renderer.rt.cl, "enqueue_copy", counted)
+    image = [] if host_images else [40 * 32 * 4]
     _, first = r.render(scene)
-    assert sorted(copies[-2:]) == [16, 40 * 32 * 4]  # the counts, then the image
+    assert copies[-1 - len(image):] == [16] + image  # the counts, then the image unless written in place
     for i, scene_i in enumerate([scene.with_(to_light=(-1.0, 0.5, 0.2)), scene.with_(to_light=(0.3, 1.0, 0.4))]):
         n = len(copies)
         _, rep = r.render(scene_i)
-        assert rep.reused_visibility and copies[n:] == [40 * 32 * 4]
+        assert rep.reused_visibility and copies[n:] == image
         assert (rep.drawn, rep.clipped, rep.culled, rep.tile_pairs) == (
             first.drawn, first.clipped, first.culled, first.tile_pairs)
     moved = scene.with_(eye=(0.2, 3.0, 3.0))
     r.triangle_ids(moved)
     n = len(copies)
     _, rep = r.render(moved)
-    assert rep.reused_visibility and copies[n:] == [40 * 32 * 4]
+    assert rep.reused_visibility and copies[n:] == image
     _, full = clbump.Renderer(renderer.rt, reuse_visibility=False).render(moved)
     assert (rep.drawn, rep.clipped, rep.culled, rep.tile_pairs) == (full.drawn, full.clipped, full.culled,
                                                                    full.tile_pairs)
