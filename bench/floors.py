@@ -69,7 +69,8 @@ MODEL = {
     # shade_normalmap: 4 normal-map taps (two slopes each) 32 B; visit: corners 16, local
     # edges 48, uvs 24, lights 48 = 136 B; ~70 operations
     "shade:normalmap": ("covered pixels", 44, 136, 70),
-    # the image, read from the device buffer and written into numpy
+    # the image, read from the device buffer and written into numpy (where it is copied: where
+    # the kernels write the host's array, runtime.host_images, the frame reads back its counts only)
     "readback": ("pixels", 8, 0),
 }
 
@@ -143,7 +144,8 @@ def shading_visits(ids: np.ndarray, build) -> int:
     return int(np.sum(distinct) + np.sum(runs[:, 0] >= 0))
 
 
-def stage_items(stage, method, report, covered, n_tiles, small_samples=0, drawn_in_setup=False):
+def stage_items(stage, method, report, covered, n_tiles, small_samples=0, drawn_in_setup=False,
+                image_copied=True):
     if stage == "setup":
         return report.triangles
     if stage == "bin":
@@ -153,7 +155,7 @@ def stage_items(stage, method, report, covered, n_tiles, small_samples=0, drawn_
     if stage in ("passes (fused)", "shade"):
         return covered * report.samples ** 2
     if stage == "readback":
-        return report.width * report.height
+        return report.width * report.height if image_copied else None
     return None
 
 
@@ -199,7 +201,8 @@ def main(argv=None):
                 key = f"shade:{method}" if stage == "shade" else stage
                 if stage == "setup" and drawn_in_setup:
                     key = "setup, drawing"
-                items = stage_items(stage, method, rep, covered, n_tiles, small, drawn_in_setup)
+                items = stage_items(stage, method, rep, covered, n_tiles, small, drawn_in_setup,
+                                    image_copied=not (renderer.rt.host_images and sc.samples == 1))
                 if key not in MODEL or items is None:
                     print(f"| {name} | {method} | {stage} | {ms:.2f} | | | | | |")
                     continue

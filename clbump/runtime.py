@@ -72,8 +72,9 @@ def images_in_host_memory(platform: str, cpu: bool, unified: bool, env: str | No
     kernels' stores are in the array once their event completes. The OpenCL specification
     lets an implementation keep such a buffer elsewhere until it is mapped, so only PoCL on a
     CPU with host-unified memory qualifies, and ``Renderer`` checks the first such frame
-    (render.py). A 256 x 256 frame took 0.85-0.92 of its time without the readback (bench/RESULTS.md,
-    optimisation log). ``env``, the variable ``CLBUMP_HOST_IMAGES``, overrides: "1" or "0"."""
+    (render.py). On the AMD EPYC a frame took 0.74-0.96 of its wall time without the readback
+    (bench/RESULTS.md, optimisation log). ``env``, the variable ``CLBUMP_HOST_IMAGES``,
+    overrides: "1" or "0"."""
     if env in ("0", "1"):
         return env == "1"
     return cpu and unified and "portable computing language" in platform.lower()
