@@ -174,7 +174,7 @@ class Frame:
         self.visibility_counts = None  # the counts (drawn, clipped, culled, bins used) read with it
         self.n_faces = n_faces
         # the shading kernels' build (a key of SHADING_BUILDS): forced, or by pixels per triangle
-        self.shading_build = lanes or shading_build(width, height, n_faces)
+        self.shading_build = lanes or shading_build(width, height, n_faces, rt.fast_gathers)
         self.shading_defines = shading_defines(self.shading_build, n_faces)
         self.raster_defines = raster_defines(n_faces, width, height)  # of every raster.cl kernel: one build
         self.small_in_setup = self.raster_defines["SMALL_IN_SETUP"]  # setup can draw the small triangles
@@ -381,26 +381,31 @@ def launch_shading(rt, frame: Frame, source: str, entry: str, defines: dict, *ar
     return rt.launch_runs(k, *RUN_SHAPES[build["LANES"]], frame.width, frame.height, *args)
 
 
-# Where "gather" stops paying, in image pixels per triangle, for all three methods. Measured
-# on the AMD EPYC (Zen 3) with the kernels of the fourteenth session (bench/ab.py, the builds
-# alternating frame by frame, device time, gather's time over the 4 x 2 lanes'; bench/RESULTS.md,
-# optimisation log): at 16 pixels per triangle (the sphere and the torus at 256, the cylinder
-# at 128) 0.69-0.80; at 24-33 (the sphere at 308 and 362, the torus at 314 and 362, the
-# cylinder at 181) 0.73-0.87; at 45 (the sphere at 423, the torus at 429) 0.80-0.91; at 64-66
-# (the sphere and the torus at 512, the cylinder at 256) 0.87-1.04, the sphere's emboss and
-# normalmap slower; at 128-132 0.94-1.08. So up to 48. (The eighth session, before later
-# changes to both builds, had found 0.88-1.04 at 32 and chosen 16; the seventh, with the
-# gathered loads left rolled, 4.) Not measured again on an Intel CPU, whose taps both builds
-# gather (-DTAP_GATHER). One pixel per work-item is not chosen: it was at most 3 % ahead of
-# both anywhere in the seventh session's sweep, before gathering got cheaper.
+# Where "gather" stops paying, in image pixels per triangle, for all three methods; it
+# depends on how the taps are loaded, one load per lane or by gathers (runtime.fast_gathers),
+# which both builds then use. Measured with bench/ab.py, the builds alternating frame by frame,
+# device time, gather's time over the 4 x 2 lanes' (bench/RESULTS.md, optimisation log).
+# The taps loaded (the AMD EPYC, Zen 3, the fourteenth session's kernels): at 16 pixels per
+# triangle (the sphere and the torus at 256, the cylinder at 128) 0.69-0.80; at 24-33 (the
+# sphere at 308 and 362, the torus at 314 and 362, the cylinder at 181) 0.73-0.87; at 45 (the
+# sphere at 423, the torus at 429) 0.80-0.91; at 64-66 (the sphere and the torus at 512, the
+# cylinder at 256) 0.87-1.04, the sphere's emboss and normalmap slower; at 128-132 0.94-1.08.
+# So up to 48. (The eighth session, before later changes to both builds, had found 0.88-1.04
+# at 32 and chosen 16; the seventh, with the gathered loads left rolled, 4.)
 GATHER_MAX_PIXELS_PER_TRIANGLE = 48
+# The taps gathered (the Intel Xeon, the thirteenth session): at 16 pixels per triangle
+# 0.85-0.94, at 64 1.01-1.29; not measured in between, so 16, as the eighth session chose.
+GATHER_MAX_PIXELS_TAPS_GATHERED = 16
+# One pixel per work-item is not chosen: it was at most 3 % ahead of both anywhere in the
+# seventh session's sweep, before gathering got cheaper.
 
 
-def shading_build(width: int, height: int, n_faces: int):
+def shading_build(width: int, height: int, n_faces: int, taps_gathered: bool = False):
     """The build (a key of SHADING_BUILDS) of the shading kernels for a frame of this size
-    and mesh: "gather" where the image has at most GATHER_MAX_PIXELS_PER_TRIANGLE pixels
-    per triangle, else 8."""
-    return "gather" if width * height <= GATHER_MAX_PIXELS_PER_TRIANGLE * n_faces else 8
+    and mesh: "gather" where the image has at most GATHER_MAX_PIXELS_PER_TRIANGLE pixels per
+    triangle (GATHER_MAX_PIXELS_TAPS_GATHERED where the taps are gathered), else 8."""
+    most = GATHER_MAX_PIXELS_TAPS_GATHERED if taps_gathered else GATHER_MAX_PIXELS_PER_TRIANGLE
+    return "gather" if width * height <= most * n_faces else 8
 
 
 # From how many triangles the gathered build prefetches the next run's triangle data

@@ -221,20 +221,22 @@ def test_only_the_gathered_build_of_a_large_mesh_prefetches():
 
 
 def test_lanes_are_chosen_by_pixels_per_triangle(renderer, monkeypatch, built_kernels):
-    g = pipeline.GATHER_MAX_PIXELS_PER_TRIANGLE
-    assert pipeline.shading_build(1024, 1024, 1024) == 8
-    assert pipeline.shading_build(1024, 1024, 1 << 20) == "gather"
-    assert pipeline.shading_build(g * 100, 1, 100) == "gather"
-    assert pipeline.shading_build(g * 100 + 1, 1, 100) == 8
-    # what a frame builds and launches: the cylinder's 1024 triangles at 48 and at 48.1
-    # pixels per triangle, each method's shading kernel
+    for taps_gathered, g in ((False, 48), (True, 16)):
+        assert g == (pipeline.GATHER_MAX_PIXELS_TAPS_GATHERED if taps_gathered
+                     else pipeline.GATHER_MAX_PIXELS_PER_TRIANGLE)
+        assert pipeline.shading_build(1024, 1024, 1024, taps_gathered) == 8
+        assert pipeline.shading_build(1024, 1024, 1 << 20, taps_gathered) == "gather"
+        assert pipeline.shading_build(g * 100, 1, 100, taps_gathered) == "gather"
+        assert pipeline.shading_build(g * 100 + 1, 1, 100, taps_gathered) == 8
+    # what a frame builds and launches: the cylinder's 1024 triangles at g and at g + 1/128
+    # pixels per triangle (g as this device loads its taps), each method's shading kernel
+    g = pipeline.GATHER_MAX_PIXELS_TAPS_GATHERED if renderer.rt.fast_gathers else pipeline.GATHER_MAX_PIXELS_PER_TRIANGLE
     built, launched = built_kernels, []
     launch_runs = renderer.rt.launch_runs
     monkeypatch.setattr(renderer.rt, "launch_runs", lambda k, cols, rows, *a: (
         launched.append((k.function_name, cols, rows)), launch_runs(k, cols, rows, *a))[1])
     shading = {"blinn": "shade_blinn", "emboss": "emboss_fused", "normalmap": "shade_normalmap"}
-    assert g == 48
-    for size, build in (((384, 128), "gather"), ((385, 128), 8)):
+    for size, build in (((8 * g, 128), "gather"), ((8 * g + 1, 128), 8)):
         for method, entry in shading.items():
             built.clear(), launched.clear()
             scene = make_scene("cylinder.obj", "bricks.png", size=size, method=method)
