@@ -118,7 +118,7 @@ class Runtime:
         self.device = self.ctx.devices[0]
         self.queue = cl.CommandQueue(self.ctx, properties=cl.command_queue_properties.PROFILING_ENABLE)
         self._programs: dict[tuple[str, tuple[str, ...]], object] = {}
-        self._kernels: dict[tuple[int, str], object] = {}
+        self._kernels: dict[tuple, object] = {}  # by (source, entry, defines' items)
         self.build_seconds = 0.0
         self.checker = "oclgrind" in self.device.platform.name.lower()
         self.has_fp64 = bool(self.device.double_fp_config)
@@ -163,16 +163,20 @@ class Runtime:
         return prog
 
     def kernel(self, name: str, entry: str, defines: dict | None = None):
-        """A ``cl.Kernel`` object, one per (program, entry), kept for reuse."""
-        prog = self.program(name, defines)
-        k = self._kernels.get((id(prog), entry))
+        """A ``cl.Kernel`` object, one per (program, entry, defines as given), kept for reuse.
+
+        Looked up by the defines' items as the caller ordered them, before the program's
+        sorted options are formatted: a frame asks for two or three kernels, and formatting
+        the options was about 5 us a lookup (a 256 x 256 frame is 0.3 ms)."""
+        key = (name, entry, tuple(defines.items()) if defines else ())
+        k = self._kernels.get(key)
         if k is None:
-            k = self.cl.Kernel(prog, entry)
+            k = self.cl.Kernel(self.program(name, defines), entry)
             # With its scalar types declared, pyopencl packs a kernel's arguments in one
             # generated function: ~1 us for 20 arguments, where its generic path takes
             # ~10 us per numpy scalar: 0.1 ms of a 1 ms frame at 256 x 256.
             k.set_scalar_arg_dtypes(scalar_arg_dtypes(self.cl, k))
-            self._kernels[id(prog), entry] = k
+            self._kernels[key] = k
         return k
 
     def buffer(self, array_or_nbytes, write: bool = True):
