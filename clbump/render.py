@@ -126,8 +126,8 @@ class Renderer:
         work-item; 8 pixels (4 x 2) in float8 lanes, one triangle's lanes at a time; or
         "gather", those 8 at once, each lane loading its own triangle. None (default)
         chooses per frame (``pipeline.shading_build``: 8 where triangles cover more than
-        48 image pixels each, 16 where the taps are gathered, "gather" where they are smaller). The image is the same bits
-        either way.
+        48 image pixels each, 16 where the taps are gathered, "gather" where they are
+        smaller). The image is the same bits either way.
     """
 
     def __init__(self, runtime: Runtime | None = None, fused: bool = True, reuse_visibility: bool = True,
