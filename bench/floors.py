@@ -70,7 +70,7 @@ MODEL = {
     # edges 48, uvs 24, lights 48 = 136 B; ~70 operations
     "shade:normalmap": ("covered pixels", 44, 136, 70),
     # the image, read from the device buffer and written into numpy (where it is copied: where
-    # the kernels write the host's array, runtime.host_images, the frame reads back its counts only)
+    # the kernels write the host's array, report.image_in_place, the frame reads back its counts only)
     "readback": ("pixels", 8, 0),
 }
 
@@ -202,7 +202,7 @@ def main(argv=None):
                 if stage == "setup" and drawn_in_setup:
                     key = "setup, drawing"
                 items = stage_items(stage, method, rep, covered, n_tiles, small, drawn_in_setup,
-                                    image_copied=not (renderer.rt.host_images and sc.samples == 1))
+                                    image_copied=not rep.image_in_place)
                 if key not in MODEL or items is None:
                     print(f"| {name} | {method} | {stage} | {ms:.2f} | | | | | |")
                     continue

@@ -400,12 +400,17 @@ GATHER_MAX_PIXELS_TAPS_GATHERED = 16
 # seventh session's sweep, before gathering got cheaper.
 
 
+def gather_max_pixels(taps_gathered: bool) -> int:
+    """Up to how many image pixels per triangle the gathered build is chosen: where the taps
+    are gathered (``runtime.fast_gathers``) or loaded one per lane."""
+    return GATHER_MAX_PIXELS_TAPS_GATHERED if taps_gathered else GATHER_MAX_PIXELS_PER_TRIANGLE
+
+
 def shading_build(width: int, height: int, n_faces: int, taps_gathered: bool = False):
     """The build (a key of SHADING_BUILDS) of the shading kernels for a frame of this size
-    and mesh: "gather" where the image has at most GATHER_MAX_PIXELS_PER_TRIANGLE pixels per
-    triangle (GATHER_MAX_PIXELS_TAPS_GATHERED where the taps are gathered), else 8."""
-    most = GATHER_MAX_PIXELS_TAPS_GATHERED if taps_gathered else GATHER_MAX_PIXELS_PER_TRIANGLE
-    return "gather" if width * height <= most * n_faces else 8
+    and mesh: "gather" where the image has at most ``gather_max_pixels`` pixels per
+    triangle, else 8."""
+    return "gather" if width * height <= gather_max_pixels(taps_gathered) * n_faces else 8
 
 
 # From how many triangles the gathered build prefetches the next run's triangle data

@@ -56,6 +56,9 @@ class RenderReport:
     reused_visibility : bool
         The frame shaded the previous frame's visibility buffer (same mesh, size and
         camera): no setup, binning or rasterization ran.
+    image_in_place : bool
+        The kernels wrote the image into the returned array, and it was not read back
+        (``runtime.images_in_host_memory``).
     """
 
     method: str
@@ -75,6 +78,7 @@ class RenderReport:
     wall_ms: float = 0.0
     tile_pairs: int = 0
     reused_visibility: bool = False
+    image_in_place: bool = False
     notes: list = field(default_factory=list)
     _stage_ms: dict | None = field(default=None, init=False, repr=False, compare=False)
 
@@ -281,6 +285,7 @@ class Renderer:
             degenerate_uv=dm.degenerate_uv, frameless_vertices=frameless,
             width=frame.width, height=frame.height, samples=scene.samples, device=self.rt.describe(),
             wall_ms=wall_ms - build, tile_pairs=int(counts[3]), reused_visibility=reused,
+            image_in_place=direct,
             notes=list(dm.mesh.notes),
         )
         return image, report

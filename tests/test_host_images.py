@@ -72,6 +72,7 @@ def test_images_written_in_place_have_the_copied_bits(renderer, monkeypatch, mes
         assert a.shape == (size[1], size[0]) and np.isfinite(a).all()
         assert a.tobytes() == b.tobytes(), (mesh, method, lanes, to_light)
         assert rep_a.reused_visibility == rep_b.reused_visibility
+        assert rep_a.image_in_place == (scene.samples == 1) and not rep_b.image_in_place
         # no image readback where it was written in place (one sample a pixel)
         assert ("readback" in rep_a.stage_ms) == (not rep_a.reused_visibility or scene.samples > 1)
     assert in_place._host_images_checked == (scene.samples == 1)

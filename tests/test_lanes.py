@@ -230,7 +230,7 @@ def test_lanes_are_chosen_by_pixels_per_triangle(renderer, monkeypatch, built_ke
         assert pipeline.shading_build(g * 100 + 1, 1, 100, taps_gathered) == 8
     # what a frame builds and launches: the cylinder's 1024 triangles at g and at g + 1/128
     # pixels per triangle (g as this device loads its taps), each method's shading kernel
-    g = pipeline.GATHER_MAX_PIXELS_TAPS_GATHERED if renderer.rt.fast_gathers else pipeline.GATHER_MAX_PIXELS_PER_TRIANGLE
+    g = pipeline.gather_max_pixels(renderer.rt.fast_gathers)
     built, launched = built_kernels, []
     launch_runs = renderer.rt.launch_runs
     monkeypatch.setattr(renderer.rt, "launch_runs", lambda k, cols, rows, *a: (
