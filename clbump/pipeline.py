@@ -20,6 +20,7 @@ the k^2 sub-images into an accumulation buffer. Nothing goes back to the host
 inside a frame but the final image and four counters, read together at the end;
 ``Renderer`` skips setup, bin and rasterize when only the light changed (and keeps
 the counters of the frame that drew the visibility, so it reads back only the image).
+The stages record their commands in the frame's ``Events``, which enqueues them together.
 """
 
 from __future__ import annotations
@@ -172,6 +173,7 @@ class Frame:
         # ("image": where the kernels cannot write the host's array, Renderer.render)
         self.visibility_of = None  # the camera whose pixel centres vis holds (one sample), or None
         self.visibility_counts = None  # the counts (drawn, clipped, culled, bins used) read with it
+        self.light_plan = None  # the last light-only frame's commands (render.LightPlan), to record again
         self.n_faces = n_faces
         # the shading kernels' build (a key of SHADING_BUILDS): forced, or by pixels per triangle
         self.shading_build = lanes or shading_build(width, height, n_faces, rt.fast_gathers)
@@ -205,19 +207,91 @@ def sample_offsets(k: int):
 
 
 class Events:
-    """Profiling events grouped by stage; summed into milliseconds at the end."""
+    """A frame's commands, by stage: recorded as the stages are called, enqueued together by
+    ``submit``, and then their profiling events, summed into milliseconds at the end.
 
-    def __init__(self):
+    Recorded rather than enqueued one by one, because on a CPU the calling thread shares the
+    cores with PoCL's workers: Python run after a kernel is enqueued slows the kernels running
+    beside it, and Python run between two enqueues lets the workers finish the first kernel
+    and sleep, to be woken again for the next. So the stages' Python (choosing kernels and
+    forming arguments) runs first, then every command is enqueued back to back, then the
+    host waits. Each command's arguments are set just before it is enqueued: a kernel may be
+    recorded more than once, with other arguments (supersampling's offsets).
+    """
+
+    def __init__(self, rt: Runtime):
+        self.rt = rt
         self.by_stage: dict[str, list] = {}
-        self.last = None  # the event added last
+        self._commands = []  # (stage, kernel, grid, args), or (stage, None, dest, src) for a copy
 
-    def add(self, stage: str, event):
-        self.by_stage.setdefault(stage, []).append(event)
-        self.last = event
+    def enqueue(self, stage: str, kernel, grid, *args):
+        """Record ``kernel`` on ``grid`` ((global, local) sizes, ``Runtime.grid_*``) with ``args``."""
+        self._commands.append((stage, kernel, grid, args))
+
+    def launch(self, stage: str, kernel, n_items: int, *args):
+        """Record a 1-D kernel over ``n_items`` (``Runtime.launch``)."""
+        self.enqueue(stage, kernel, Runtime.grid_1d(n_items), *args)
+
+    def launch_image(self, stage: str, kernel, width: int, height: int, *args):
+        """Record an image-space kernel, one work-item a pixel (``Runtime.grid_image``)."""
+        self.enqueue(stage, kernel, Runtime.grid_image(width, height), *args)
+
+    def launch_runs(self, stage: str, kernel, cols: int, rows: int, width: int, height: int, *args):
+        """Record an image-space kernel over runs of ``cols`` x ``rows`` pixels (``Runtime.grid_runs``)."""
+        self.enqueue(stage, kernel, Runtime.grid_runs(cols, rows, width, height), *args)
+
+    def copy(self, stage: str, dest, src):
+        """Record a copy between a buffer and a host array (which must live until the frame is
+        waited for), not blocking."""
+        self._commands.append((stage, None, dest, src))
+
+    def submit(self):
+        """Enqueue the recorded commands in order; returns the last one's event (the queue is
+        in order: when it is complete, so is every command of the frame)."""
+        rt, event = self.rt, None
+        for stage, kernel, a, b in self._commands:
+            if kernel is None:
+                event = rt.cl.enqueue_copy(rt.queue, a, b, is_blocking=False)
+            else:
+                event = rt.enqueue(kernel, a, *b)
+            self.by_stage.setdefault(stage, []).append(event)
+        self._commands.clear()
         return event
+
+    def plan(self, bound: dict) -> "Plan":
+        """The commands recorded so far, as a Plan whose slots are where the values of ``bound``
+        (name -> value) are among their arguments, by identity."""
+        slots = []
+        for i, (_, kernel, _, args) in enumerate(self._commands):
+            if kernel is None:  # a copy: (dest, src) stay
+                continue
+            here = [(j, name) for j, a in enumerate(args) for name, v in bound.items() if a is v]
+            if here:
+                slots.append((i, here))
+        return Plan(list(self._commands), slots)
+
+    def replay(self, plan: "Plan", values: dict):
+        """Record a plan's commands again, with ``values`` (name -> value) in its slots."""
+        commands = list(plan.commands)
+        for i, here in plan.slots:
+            stage, kernel, grid, args = commands[i]
+            args = list(args)
+            for j, name in here:
+                args[j] = values[name]
+            commands[i] = (stage, kernel, grid, args)
+        self._commands.extend(commands)
 
     def milliseconds(self) -> dict[str, float]:
         return {k: sum(event_ms(e) for e in v) for k, v in self.by_stage.items()}
+
+
+@dataclass
+class Plan:
+    """Recorded commands to record again (``Events.replay``), with the values named in ``slots``
+    bound anew: [(command index, [(argument index, name)])]."""
+
+    commands: list
+    slots: list
 
 
 def near_plane(dm: DeviceMesh) -> float:
@@ -268,8 +342,7 @@ def clear_visibility(rt: Runtime, frame: Frame, ev: Events, stage: str):
     """vis = no surface, before the small triangles are drawn (SMALL_IN_SETUP builds); its
     time counts to ``stage``, the one that draws them."""
     n = frame.width * frame.height
-    ev.add(stage, rt.launch(rt.kernel("raster.cl", "clear_visibility", frame.raster_defines), n, frame.vis,
-                            np.int32(n)))
+    ev.launch(stage, rt.kernel("raster.cl", "clear_visibility", frame.raster_defines), n, frame.vis, np.int32(n))
 
 
 def setup(rt: Runtime, dm: DeviceMesh, camera, frame: Frame, ev: Events, samples: int = 1):
@@ -280,17 +353,16 @@ def setup(rt: Runtime, dm: DeviceMesh, camera, frame: Frame, ev: Events, samples
     the one sample offset, into a cleared visibility buffer."""
     M = pixel_projection(camera, dm.centre).astype(np.float32)
     near = near_plane(dm)
-    rt.cl.enqueue_copy(rt.queue, frame.counts, ZEROS4)  # not fill_buffer: PoCL compiles a kernel for it
+    ev.copy("setup", frame.counts, ZEROS4)  # not fill_buffer: PoCL compiles a kernel for it
     draw = frame.small_drawn_by_setup(samples)
     if draw:
         clear_visibility(rt, frame, ev, "setup")
     (sx, sy), = sample_offsets(1)
     k = rt.kernel("raster.cl", "setup_triangles", frame.raster_defines)
-    ev.add("setup", rt.launch(k, triangle_items(dm), dm.faces, dm.pos, M[0], M[1], M[2], np.int32(dm.n_faces),
-                              np.float32(near), np.int32(frame.width), np.int32(frame.height),
-                              np.int32(frame.tiles_x), frame.edges, frame.local_edges, frame.depth_planes,
-                              frame.bbox, frame.counts, frame.tile_counts, frame.large_masks, np.int32(draw),
-                              np.float32(sx), np.float32(sy), np.float32(1.0 / near), frame.vis))
+    ev.launch("setup", k, triangle_items(dm), dm.faces, dm.pos, M[0], M[1], M[2], np.int32(dm.n_faces),
+              np.float32(near), np.int32(frame.width), np.int32(frame.height), np.int32(frame.tiles_x),
+              frame.edges, frame.local_edges, frame.depth_planes, frame.bbox, frame.counts, frame.tile_counts,
+              frame.large_masks, np.int32(draw), np.float32(sx), np.float32(sy), np.float32(1.0 / near), frame.vis)
 
 
 def bin_triangles(rt: Runtime, dm: DeviceMesh, frame: Frame, ev: Events):
@@ -299,11 +371,10 @@ def bin_triangles(rt: Runtime, dm: DeviceMesh, frame: Frame, ev: Events):
     exceeds the bins' capacity the frame is redone with larger bins (Renderer.render)."""
     common = (frame.bbox, frame.edges, frame.large_masks, np.int32(dm.n_faces), np.int32(frame.width),
               np.int32(frame.height), np.int32(frame.tiles_x))
-    k = rt.kernel("raster.cl", "bin_offsets", frame.raster_defines)
-    k.set_args(frame.tile_counts, np.int32(frame.n_tiles), frame.tile_offsets, frame.counts)
-    ev.add("bin", rt.cl.enqueue_nd_range_kernel(rt.queue, k, (1,), (1,)))
-    ev.add("bin", rt.launch(rt.kernel("raster.cl", "bin_fill", frame.raster_defines), triangle_items(dm), *common,
-                            frame.tile_offsets, frame.tile_counts, np.int32(frame.bin_capacity), frame.bins))
+    ev.enqueue("bin", rt.kernel("raster.cl", "bin_offsets", frame.raster_defines), ((1,), (1,)), frame.tile_counts,
+               np.int32(frame.n_tiles), frame.tile_offsets, frame.counts)
+    ev.launch("bin", rt.kernel("raster.cl", "bin_fill", frame.raster_defines), triangle_items(dm), *common,
+              frame.tile_offsets, frame.tile_counts, np.int32(frame.bin_capacity), frame.bins)
 
 
 def rasterize(rt: Runtime, dm: DeviceMesh, frame: Frame, offset, ev: Events, samples: int = 1):
@@ -316,14 +387,14 @@ def rasterize(rt: Runtime, dm: DeviceMesh, frame: Frame, offset, ev: Events, sam
     if frame.small_in_setup and not small_drawn:
         clear_visibility(rt, frame, ev, "rasterize")  # raster_tiles keeps what it finds there
     tiles = rt.kernel("raster.cl", "raster_tiles", frame.raster_defines)
-    ev.add("rasterize", rt.launch(tiles, frame.n_tiles, frame.edges, frame.local_edges, frame.depth_planes,
-                                  frame.tile_offsets, frame.bins, np.int32(frame.bin_capacity), *size,
-                                  np.int32(frame.tiles_x), np.int32(frame.n_tiles), ox, oy, inv_near, frame.vis))
+    ev.launch("rasterize", tiles, frame.n_tiles, frame.edges, frame.local_edges, frame.depth_planes,
+              frame.tile_offsets, frame.bins, np.int32(frame.bin_capacity), *size, np.int32(frame.tiles_x),
+              np.int32(frame.n_tiles), ox, oy, inv_near, frame.vis)
     if small_drawn:
         return
     small = rt.kernel("raster.cl", "rasterize_small", frame.raster_defines)
-    ev.add("rasterize", rt.launch(small, triangle_items(dm), frame.edges, frame.local_edges, frame.depth_planes,
-                                  frame.bbox, np.int32(dm.n_faces), *size, ox, oy, inv_near, frame.vis))
+    ev.launch("rasterize", small, triangle_items(dm), frame.edges, frame.local_edges, frame.depth_planes, frame.bbox,
+              np.int32(dm.n_faces), *size, ox, oy, inv_near, frame.vis)
 
 
 def light_vector(scene, dm: DeviceMesh) -> np.ndarray:
@@ -367,9 +438,10 @@ SHADING_BUILDS = {1: {"LANES": 1}, 8: {"LANES": 8}, "gather": {"LANES": 8, "GATH
 RUN_SHAPES = {1: (1, 1), 8: (4, 2)}
 
 
-def launch_shading(rt, frame: Frame, source: str, entry: str, defines: dict, *args, wide_taps: bool = True):
-    """Enqueue the image-space kernel ``entry`` of ``source``, built for this frame's
-    shading build (``Frame.shading_defines``), over the image's runs.
+def launch_shading(rt, frame: Frame, ev: Events, stage: str, source: str, entry: str, defines: dict, *args,
+                   wide_taps: bool = True):
+    """Record, as ``stage`` of ``ev``, the image-space kernel ``entry`` of ``source``, built for
+    this frame's shading build (``Frame.shading_defines``), over the image's runs.
 
     ``wide_taps``: where taps are gathered, gather all 8 lanes' at once on a CPU with AVX-512
     (``-DTAP_GATHER_512``, clbump.h) rather than 4 at a time: faster for a pass bound by its
@@ -378,7 +450,7 @@ def launch_shading(rt, frame: Frame, source: str, entry: str, defines: dict, *ar
     if build["LANES"] == 8 and rt.fast_gathers:  # texture taps by gathers, where they are fast (clbump.h)
         build = dict(build, TAP_GATHER=True, TAP_GATHER_512=wide_taps)
     k = rt.kernel(source, entry, dict(defines, **build))
-    return rt.launch_runs(k, *RUN_SHAPES[build["LANES"]], frame.width, frame.height, *args)
+    ev.launch_runs(stage, k, *RUN_SHAPES[build["LANES"]], frame.width, frame.height, *args)
 
 
 # Where "gather" stops paying, in image pixels per triangle, for all three methods; it
@@ -471,24 +543,24 @@ class HeightTexture:
         return buf
 
 
-def shade_blinn(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: Frame, offset, out, weight, ev):
-    """Blinn pass: perturbed normal per pixel from the visibility buffer."""
+def shade_blinn(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: Frame, light, offset, out, weight, ev):
+    """Blinn pass: perturbed normal per pixel from the visibility buffer, lit by ``light``
+    (``light_vector``)."""
     defines = dict(common_defines(scene, tex), HAS_BUMP=tex is not None)
     dummy = frame.get(rt, "dummy", 16)
     # Blinn's pass does more arithmetic per tap than the others: gathering 8 lanes' taps at once
     # slowed it (1.03-1.11) except where it waits on memory, on the meshes whose triangles'
     # data it prefetches (the 1M torus 0.89-0.94 of its time; bench/RESULTS.md, thirteenth session)
     wide_taps = bool(frame.shading_defines.get("PREFETCH_NEXT"))
-    ev.add("shade", launch_shading(
-        rt, frame, "shade.cl", "shade_blinn", defines, frame.vis, frame.local_edges, dm.faces, dm.pos, dm.normals,
-        dm.uvs_for(scene),
-        dm.tri_pu or dummy, dm.tri_pv or dummy, tex.differences(scene.bump.wrap) if tex else dummy,
+    launch_shading(
+        rt, frame, ev, "shade", "shade.cl", "shade_blinn", defines, frame.vis, frame.local_edges, dm.faces, dm.pos,
+        dm.normals, dm.uvs_for(scene), dm.tri_pu or dummy, dm.tri_pv or dummy, tex.differences(scene.bump.wrap) if tex else dummy,
         np.int32(tex.width if tex else 1), np.int32(tex.height if tex else 1),
         np.float32(scene.bump.scale if tex else 0.0),
         np.int32(frame.width), np.int32(frame.height), np.float32(offset[0]), np.float32(offset[1]),
-        light_vector(scene, dm), np.float32(scene.albedo), np.float32(scene.ambient),
+        light, np.float32(scene.albedo), np.float32(scene.ambient),
         np.float32(scene.light.intensity), np.float32(scene.background), np.float32(weight), out,
-        wide_taps=wide_taps))
+        wide_taps=wide_taps)
 
 
 # -- tangent frames, shifts, emboss passes, normal map ---------------------------------
@@ -576,26 +648,25 @@ def vertex_groups(dm: DeviceMesh) -> int:
     return -(-dm.n_vertices // 8)
 
 
-def shift_coords(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: Frame, ev: Events):
+def shift_coords(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: Frame, light, ev: Events):
     """Per frame (not per sample offset: they do not depend on it), emboss's (ds, dt, L_z) per
-    vertex, (nv, 4) float32, in the frame's buffer, for ``emboss_passes``."""
+    vertex for ``light`` (``light_vector``), (nv, 4) float32, in the frame's buffer, for
+    ``emboss_passes``."""
     frames = tangent_frames(rt, dm)
     shifts = frame.get(rt, "shifts", 16 * dm.n_vertices)
     k = rt.kernel("tangent.cl", "shift_coords", tangent_defines(rt))
-    ev.add("shift", rt.launch(k, vertex_groups(dm), dm.pos, dm.normals, frames.tangents, frames.bitangents,
-                              frames.lengths, np.int32(dm.n_vertices), light_vector(scene, dm),
-                              np.float32(emboss_shift_length(scene, dm, tex)), shifts))
+    ev.launch("shift", k, vertex_groups(dm), dm.pos, dm.normals, frames.tangents, frames.bitangents, frames.lengths,
+              np.int32(dm.n_vertices), light, np.float32(emboss_shift_length(scene, dm, tex)), shifts)
     return shifts
 
 
-def tangent_lights(rt, scene, dm: DeviceMesh, frame: Frame, ev: Events):
-    """Per frame, normalmap's unit light in each vertex's tangent frame, (nv, 4) float32, in the
-    frame's buffer, for ``shade_normalmap``."""
+def tangent_lights(rt, scene, dm: DeviceMesh, frame: Frame, light, ev: Events):
+    """Per frame, normalmap's unit ``light`` (``light_vector``) in each vertex's tangent frame,
+    (nv, 4) float32, in the frame's buffer, for ``shade_normalmap``."""
     frames = tangent_frames(rt, dm)
     lights = frame.get(rt, "tangent_lights", 16 * dm.n_vertices)
-    ev.add("light", rt.launch(rt.kernel("tangent.cl", "tangent_light", tangent_defines(rt)), vertex_groups(dm),
-                              dm.pos, dm.normals, frames.tangents, frames.bitangents, np.int32(dm.n_vertices),
-                              light_vector(scene, dm), lights))
+    ev.launch("light", rt.kernel("tangent.cl", "tangent_light", tangent_defines(rt)), vertex_groups(dm), dm.pos,
+              dm.normals, frames.tangents, frames.bitangents, np.int32(dm.n_vertices), light, lights)
     return lights
 
 
@@ -650,26 +721,24 @@ def emboss_passes(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: F
                np.float32(scene.background), np.float32(weight), out)
     passes = (EMBOSS_PASSES[:2] if bumped else []) + [EMBOSS_PASSES[2]] + ([EMBOSS_PASSES[3]] if normalize else [])
     if fused:
-        ev.add("passes (fused)", launch_shading(rt, frame, "emboss.cl", "emboss_fused",
-                                                dict(defines, BUMP=bumped, NORMALIZE=normalize), *common, shifts,
-                                                hmap, inverse_length, hw, hh, w, *shading))
+        launch_shading(rt, frame, ev, "passes (fused)", "emboss.cl", "emboss_fused",
+                       dict(defines, BUMP=bumped, NORMALIZE=normalize), *common, shifts, hmap, inverse_length, hw, hh,
+                       w, *shading)
         return [p + " (fused)" for p in passes] + ["return (fused)"]
     acc = frame.get(rt, "accum", 4 * n)
     one = dict(defines, LANES=1)  # the separate passes: one pixel per work-item (emboss.cl)
     if bumped:
-        ev.add("pass1 height", rt.launch_image(rt.kernel("emboss.cl", "emboss_height", one), *wh, *common,
-                                               hmap, hw, hh, w, acc))
-        ev.add("pass2 shifted", rt.launch_image(rt.kernel("emboss.cl", "emboss_shifted", one), *wh, *common,
-                                                shifts, hmap, hw, hh, -w, acc))
+        ev.launch_image("pass1 height", rt.kernel("emboss.cl", "emboss_height", one), *wh, *common, hmap, hw, hh, w,
+                        acc)
+        ev.launch_image("pass2 shifted", rt.kernel("emboss.cl", "emboss_shifted", one), *wh, *common, shifts, hmap,
+                        hw, hh, -w, acc)
     else:
-        ev.add("accum", rt.launch(rt.kernel("accum.cl", "accum_clear"), n, acc, np.int32(n)))
-    ev.add("pass3 diffuse", rt.launch_image(rt.kernel("emboss.cl", "emboss_diffuse", one), *wh, *common,
-                                            shifts, acc))
+        ev.launch("accum", rt.kernel("accum.cl", "accum_clear"), n, acc, np.int32(n))
+    ev.launch_image("pass3 diffuse", rt.kernel("emboss.cl", "emboss_diffuse", one), *wh, *common, shifts, acc)
     if normalize:
-        ev.add("pass4 normalize", rt.launch_image(rt.kernel("emboss.cl", "emboss_normalize", one), *wh, *common,
-                                                  inverse_length, hw, hh, acc))
-    ev.add("return", rt.launch(rt.kernel("emboss.cl", "emboss_return", defines), n, frame.vis, acc, np.int32(n),
-                               *shading))
+        ev.launch_image("pass4 normalize", rt.kernel("emboss.cl", "emboss_normalize", one), *wh, *common,
+                        inverse_length, hw, hh, acc)
+    ev.launch("return", rt.kernel("emboss.cl", "emboss_return", defines), n, frame.vis, acc, np.int32(n), *shading)
     return passes + ["return"]
 
 
@@ -685,10 +754,9 @@ def shade_normalmap(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame:
         if nm is None:
             nm = frame.buffers["flat_normal"] = rt.buffer(np.zeros((1 + 2 * TEX_PAD, 1 + 2 * TEX_PAD, 2), np.float32))
         hw = hh = 1
-    ev.add("shade", launch_shading(rt, frame, "normalmap.cl", "shade_normalmap", common_defines(scene, tex),
-                                   frame.vis, frame.local_edges, dm.faces, dm.uvs_for(scene), lights, nm,
-                                   np.int32(hw), np.int32(hh), np.int32(frame.width), np.int32(frame.height),
-                                   np.float32(offset[0]), np.float32(offset[1]), np.float32(scene.albedo),
-                                   np.float32(scene.ambient), np.float32(scene.light.intensity),
-                                   np.float32(scene.background), np.float32(weight), out))
+    launch_shading(rt, frame, ev, "shade", "normalmap.cl", "shade_normalmap", common_defines(scene, tex), frame.vis,
+                   frame.local_edges, dm.faces, dm.uvs_for(scene), lights, nm, np.int32(hw), np.int32(hh),
+                   np.int32(frame.width), np.int32(frame.height), np.float32(offset[0]), np.float32(offset[1]),
+                   np.float32(scene.albedo), np.float32(scene.ambient), np.float32(scene.light.intensity),
+                   np.float32(scene.background), np.float32(weight), out)
     return ["normal map"]

@@ -5,7 +5,9 @@ from __future__ import annotations
 import os
 import time
 import weakref
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
+from operator import attrgetter
+from typing import NamedTuple
 
 import numpy as np
 
@@ -14,7 +16,7 @@ from .errors import InputError
 from .memory import check_memory
 from .mesh import Mesh, load_mesh
 from .runtime import Runtime, get_runtime
-from .scene import Scene
+from .scene import Light, Scene
 from .textures import load_height_map
 
 
@@ -242,7 +244,6 @@ class Renderer:
         t_frame = time.perf_counter()
         frame = self.frame_for(dm, scene.camera.width, scene.camera.height)
         image = self._images.take(frame.height, frame.width)
-        cl = self.rt.cl
         # One sample a pixel: where the device's memory is the host's, the shading kernels
         # write this array itself, and no readback command runs (runtime.images_in_host_memory).
         # The first such frame starts with every pixel unwritten and must end with none.
@@ -251,17 +252,17 @@ class Renderer:
         if check:
             image.view(np.uint32).fill(UNWRITTEN)
         while True:
-            ev = P.Events()
+            ev = P.Events(self.rt)
             target = self.rt.host_buffer(image) if direct else None
             image_buf, passes, frameless, reused = self._run_frame(scene, dm, tex, frame, ev, target)
             if reused:  # no setup ran: the counts are those the visibility was drawn with
                 counts = frame.visibility_counts
             else:
                 counts = np.empty(4, dtype=np.int32)
-                ev.add("readback", cl.enqueue_copy(self.rt.queue, counts, frame.counts, is_blocking=False))
+                ev.copy("readback", counts, frame.counts)
             if not direct:
-                ev.add("readback", cl.enqueue_copy(self.rt.queue, image, image_buf, is_blocking=False))
-            ev.last.wait()  # the queue is in order: every command of the frame is done
+                ev.copy("readback", image, image_buf)
+            ev.submit().wait()  # the frame's commands, enqueued together, and every one done
             if target is not None:
                 target.release()
             if counts[3] <= frame.bin_capacity:
@@ -298,13 +299,14 @@ class Renderer:
         """
         dm = self.device_mesh(mesh, False) if mesh is not None else self.mesh_for(scene, False)
         frame = self.frame_for(dm, scene.camera.width, scene.camera.height)
-        ev = P.Events()
+        ev = P.Events(self.rt)
         counts = np.empty(4, dtype=np.int32)
         while True:
             P.setup(self.rt, dm, scene.camera, frame, ev)
             P.bin_triangles(self.rt, dm, frame, ev)
             P.rasterize(self.rt, dm, frame, P.sample_offsets(1)[0], ev)
-            self.rt.cl.enqueue_copy(self.rt.queue, counts, frame.counts, is_blocking=True)
+            ev.copy("readback", counts, frame.counts)
+            ev.submit().wait()
             if counts[3] <= frame.bin_capacity:
                 break
             frame.grow_bins(self.rt, int(counts[3] * 1.25) + 1024)
@@ -316,7 +318,7 @@ class Renderer:
         return ids.reshape(frame.height, frame.width)
 
     def _run_frame(self, scene, dm, tex, frame, ev, target=None):
-        """Enqueue one frame's stages, the image into ``target`` (a buffer around the host
+        """Record one frame's stages in ``ev``, the image into ``target`` (a buffer around the host
         array, one sample a pixel) or the frame's own buffer; returns (image buffer, passes,
         frameless vertices, whether it shaded the visibility buffer it had)."""
         rt = self.rt
@@ -333,22 +335,34 @@ class Renderer:
         n = frame.width * frame.height
         if k > 1:
             out = frame.get(rt, "supersample", 4 * n)
-            ev.add("accum", rt.launch(rt.kernel("accum.cl", "accum_clear"), n, out, np.int32(n)))
+            ev.launch("accum", rt.kernel("accum.cl", "accum_clear"), n, out, np.int32(n))
         else:
             out = frame.get(rt, "image", 4 * n) if target is None else target
+        light = P.light_vector(scene, dm)
+        # A light-only frame whose scene is the last light-only frame's but for the light's
+        # direction or position would record that frame's commands but for the light vector and
+        # the image: it records those again with these two (Frame.light_plan), and the kernels
+        # and their arguments are not chosen anew. The Python of a 256 x 256 frame of the sphere's
+        # emboss took 40 us so, 90 us before (its enqueues stubbed out; the AMD EPYC).
+        if reuse:
+            key = self._light_plan_key(scene, target is None)
+            plan = frame.light_plan
+            if plan is not None and plan.key == key and plan.mesh is dm and plan.texture is tex:
+                ev.replay(plan.commands, {"light": light, "out": out})
+                return out, list(plan.passes), plan.frameless, reuse
         passes, frameless = [], None
         # the per-vertex light (emboss's shifts, normalmap's tangent-space light): once a frame,
         # whatever the sample offset
         vertex_light = None  # (blinn has none)
         if scene.method == "emboss":
-            vertex_light = P.shift_coords(rt, scene, dm, tex, frame, ev)
+            vertex_light = P.shift_coords(rt, scene, dm, tex, frame, light, ev)
         elif scene.method == "normalmap":
-            vertex_light = P.tangent_lights(rt, scene, dm, frame, ev)
+            vertex_light = P.tangent_lights(rt, scene, dm, frame, light, ev)
         for offset in P.sample_offsets(k):
             if not reuse:
                 P.rasterize(rt, dm, frame, offset, ev, k)
             if scene.method == "blinn":
-                P.shade_blinn(rt, scene, dm, tex, frame, offset, out, 1.0 / (k * k), ev)
+                P.shade_blinn(rt, scene, dm, tex, frame, light, offset, out, 1.0 / (k * k), ev)
                 passes = ["blinn"]
             elif scene.method == "emboss":
                 passes = P.emboss_passes(rt, scene, dm, tex, frame, vertex_light, offset, out, 1.0 / (k * k), ev,
@@ -357,7 +371,33 @@ class Renderer:
                 passes = P.shade_normalmap(rt, scene, dm, tex, frame, vertex_light, offset, out, 1.0 / (k * k), ev)
         if scene.method != "blinn":
             frameless = P.tangent_frames(rt, dm).frameless
+        if reuse:
+            frame.light_plan = LightPlan(key, dm, tex, ev.plan({"light": light, "out": out}), passes, frameless)
         return out, passes, frameless, reuse
+
+    def _light_plan_key(self, scene, image_copied: bool) -> tuple:
+        """What a light-only frame's commands depend on, but for the light vector and the image
+        they write into: every field of the scene but the light's direction and position, and
+        how this renderer runs its passes."""
+        return _SCENE_BUT_LIGHT(scene), _LIGHT_BUT_WHERE(scene.light), self.fused, self.lanes, image_copied
+
+
+# the fields of a light-only frame's key (_light_plan_key), as tuples (attrgetter of two names or more)
+_SCENE_BUT_LIGHT = attrgetter(*(f.name for f in fields(Scene) if f.name != "light"))
+_LIGHT_BUT_WHERE = attrgetter(*(f.name for f in fields(Light) if f.name not in ("to_light", "position")))
+
+
+class LightPlan(NamedTuple):
+    """A light-only frame's commands (``Frame.light_plan``), for the next light-only frame of
+    the same ``key`` (``Renderer._light_plan_key``), mesh and texture (held, not only compared,
+    so that no other object can take their ids) to record again."""
+
+    key: tuple
+    mesh: P.DeviceMesh
+    texture: P.HeightTexture | None
+    commands: P.Plan  # "light" and "out" in its slots
+    passes: list
+    frameless: int | None
 
 
 UNWRITTEN = np.uint32(0x7FC0DEAD)  # a NaN: no shading kernel writes one
@@ -369,7 +409,7 @@ def aligned_empty(shape: tuple[int, int], align: int) -> np.ndarray:
     aligns to 16)."""
     n = 4 * shape[0] * shape[1]
     raw = np.empty(n + align, dtype=np.uint8)
-    start = -raw.ctypes.data % align
+    start = -raw.__array_interface__["data"][0] % align  # (``ctypes.data`` takes 3 us)
     return raw[start:start + n].view(np.float32).reshape(shape)
 
 

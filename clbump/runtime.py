@@ -192,33 +192,44 @@ class Runtime:
         """A write-only device buffer whose memory is ``array``'s (``CL_MEM_USE_HOST_PTR``):
         C-contiguous, its start aligned to ``base_align``. Only where ``host_images`` do
         the kernels' stores reach the array without a map (``images_in_host_memory``)."""
-        if not array.flags.c_contiguous or array.ctypes.data % self.base_align:
+        if not array.flags.c_contiguous or array.__array_interface__["data"][0] % self.base_align:
             raise ValueError(f"a host buffer needs a C-contiguous array aligned to {self.base_align} bytes")
         mf = self.cl.mem_flags
         return self.cl.Buffer(self.ctx, mf.WRITE_ONLY | mf.USE_HOST_PTR, hostbuf=array)
 
-    def launch_image(self, kernel, width: int, height: int, *args, local=(8, 8)):
-        """Enqueue an image-space kernel on a 2D grid of work-groups of ``local`` items (padded)."""
-        kernel.set_args(*args)
-        gsize = (-(-int(width) // local[0]) * local[0], -(-int(height) // local[1]) * local[1])
-        return self.cl.enqueue_nd_range_kernel(self.queue, kernel, gsize, local)
+    # Launches: ``launch`` sets a kernel's arguments and enqueues it now (for the work done once
+    # per mesh or texture); a frame's stages record theirs instead (pipeline.Events) and enqueue
+    # them together. Both size their grids with the ``grid_*`` functions.
+    @staticmethod
+    def grid_1d(n_items: int):
+        """(global, local) sizes of a 1-D kernel over ``n_items``, padded to the work-group size."""
+        return (max(LOCAL_SIZE, -(-int(n_items) // LOCAL_SIZE) * LOCAL_SIZE),), (LOCAL_SIZE,)
 
-    def launch_runs(self, kernel, cols: int, rows: int, width: int, height: int, *args):
-        """Enqueue an image-space kernel whose work-items take runs of ``cols`` x ``rows``
-        pixels (``RUN_COLS`` x ``RUN_ROWS`` in clbump.h): a 2D grid of (width / cols) x
+    @staticmethod
+    def grid_image(width: int, height: int, local=(8, 8)):
+        """(global, local) sizes of an image-space kernel: a 2D grid of work-groups of ``local``
+        items over ``width`` x ``height`` items (padded)."""
+        return (-(-int(width) // local[0]) * local[0], -(-int(height) // local[1]) * local[1]), local
+
+    @staticmethod
+    def grid_runs(cols: int, rows: int, width: int, height: int):
+        """(global, local) sizes of an image-space kernel whose work-items take runs of ``cols`` x
+        ``rows`` pixels (``RUN_COLS`` x ``RUN_ROWS`` in clbump.h): a 2D grid of (width / cols) x
         (height / rows) items, in work-groups of 64 that cover 8 rows of the image (8 x 8
         items of one pixel, 16 x 4 of 4 x 2 pixels). A work-group's pixels in 8 long rows,
         not 16 short ones, matter where a pass is bound by memory: 4 x 2 runs in groups of
         8 x 8 items took 1.17-1.30x the time of 8 x 1 runs on the plane at 1024, in 16 x 4
         1.02-1.04x (bench/RESULTS.md, optimisation log)."""
-        local = (8 * rows, 8 // rows)
-        return self.launch_image(kernel, -(-int(width) // cols), -(-int(height) // rows), *args, local=local)
+        return Runtime.grid_image(-(-int(width) // cols), -(-int(height) // rows), local=(8 * rows, 8 // rows))
+
+    def enqueue(self, kernel, grid, *args):
+        """Set ``kernel``'s arguments and enqueue it on ``grid`` ((global, local) sizes)."""
+        kernel.set_args(*args)
+        return self.cl.enqueue_nd_range_kernel(self.queue, kernel, *grid)
 
     def launch(self, kernel, n_items: int, *args):
         """Enqueue a 1-D kernel over ``n_items`` (padded to the work-group size)."""
-        kernel.set_args(*args)
-        gsize = max(LOCAL_SIZE, -(-int(n_items) // LOCAL_SIZE) * LOCAL_SIZE)
-        return self.cl.enqueue_nd_range_kernel(self.queue, kernel, (gsize,), (LOCAL_SIZE,))
+        return self.enqueue(kernel, self.grid_1d(n_items), *args)
 
 
 def scalar_arg_dtypes(cl, kernel) -> list:

@@ -214,7 +214,9 @@ def test_a_supersampled_frame_lights_its_vertices_once(renderer, monkeypatch, me
     per_frame, per_offset = getattr(pipeline, vertex), getattr(pipeline, shading)
 
     def light_then_pass(rt, scene, dm, tex, frame, _, offset, out, weight, ev, *fused):
-        light = per_frame(rt, scene, dm, tex, frame, ev) if method == "emboss" else per_frame(rt, scene, dm, frame, ev)
+        lv = pipeline.light_vector(scene, dm)
+        light = (per_frame(rt, scene, dm, tex, frame, lv, ev) if method == "emboss"
+                 else per_frame(rt, scene, dm, frame, lv, ev))
         return per_offset(rt, scene, dm, tex, frame, light, offset, out, weight, ev, *fused)
 
     monkeypatch.setattr(pipeline, vertex, lambda *args: None)

@@ -232,9 +232,9 @@ def test_lanes_are_chosen_by_pixels_per_triangle(renderer, monkeypatch, built_ke
     # pixels per triangle (g as this device loads its taps), each method's shading kernel
     g = pipeline.gather_max_pixels(renderer.rt.fast_gathers)
     built, launched = built_kernels, []
-    launch_runs = renderer.rt.launch_runs
-    monkeypatch.setattr(renderer.rt, "launch_runs", lambda k, cols, rows, *a: (
-        launched.append((k.function_name, cols, rows)), launch_runs(k, cols, rows, *a))[1])
+    launch_runs = pipeline.Events.launch_runs
+    monkeypatch.setattr(pipeline.Events, "launch_runs", lambda ev, stage, k, cols, rows, *a: (
+        launched.append((k.function_name, cols, rows)), launch_runs(ev, stage, k, cols, rows, *a))[1])
     shading = {"blinn": "shade_blinn", "emboss": "emboss_fused", "normalmap": "shade_normalmap"}
     for size, build in (((8 * g, 128), "gather"), ((8 * g + 1, 128), 8)):
         for method, entry in shading.items():

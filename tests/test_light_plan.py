@@ -1,0 +1,89 @@
+"""Light-only frames that record the last light-only frame's commands again (Renderer._run_frame).
+
+A frame of the camera before (one sample a pixel) whose scene differs from the last such frame's
+only in the light's direction or position records that frame's commands again, with the new light
+vector and image bound in. Such a frame must give the bits a renderer that chooses its commands
+anew gives, and any other change of the scene must make it choose them anew."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import clbump
+from clbump import pipeline
+from conftest import make_scene
+
+LIGHTS = [(1.0, 1.0, 1.0), (-0.5, 0.2, 1.0), (0.3, -0.8, 0.6), (0.0, 0.0, 1.0)]
+
+
+def fresh(renderer, scene):
+    """The image of a renderer that has drawn nothing before (so no plan)."""
+    image, _ = clbump.Renderer(renderer.rt).render(scene)
+    return image
+
+
+@pytest.mark.parametrize("method, tables", [
+    ("blinn", {}), ("emboss", {}), ("normalmap", {}),
+    ("emboss", {"light": {"type": "point", "position": [2.0, 1.0, 3.0]}}),
+    ("blinn", {"light": {"type": "point", "position": [-1.0, 2.0, 3.0]}}),
+    ("emboss", {"render": {"normalize": True}, "bump": {"wrap": "clamp"}}),
+])
+def test_replayed_frames_have_the_bits_of_frames_chosen_anew(renderer, monkeypatch, method, tables):
+    scene = make_scene("torus.obj", "bricks.png", size=(48, 40), method=method, camera={"eye": [0.0, 3.0, 3.0]},
+                       **tables)
+    where = "position" if scene.light.type == "point" else "to_light"
+    lit = [scene.with_(**{where: tuple(2.0 * x for x in L) if where == "position" else L}) for L in LIGHTS]
+    expected = [fresh(renderer, s) for s in lit]
+    r = clbump.Renderer(renderer.rt)
+    r.render(scene)  # draws the visibility buffer
+    for i, (s, want) in enumerate(zip(lit, expected)):
+        if i == 2:  # from here on the stages are not called: their commands are replayed
+            for stage in ("shift_coords", "tangent_lights", "emboss_passes", "shade_blinn", "shade_normalmap"):
+                monkeypatch.setattr(pipeline, stage, None)  # calling one fails
+        image, rep = r.render(s)
+        assert rep.reused_visibility
+        assert image.tobytes() == want.tobytes(), (method, i)
+        assert np.isfinite(image).all() and (image > s.background).mean() > 0.02
+        assert rep.passes and all(len(v) == 1 for v in rep.events.by_stage.values())
+    monkeypatch.undo()
+    # the images differ from light to light: the new light vector reached the kernels
+    a, _ = r.render(scene.with_(**{where: (1.0, 0.0, 1.0)}))
+    b, _ = r.render(scene.with_(**{where: (0.0, 1.0, 1.0)}))
+    assert np.abs(a - b).max() > 0.05
+
+
+CHANGES = [
+    {"albedo": 0.5}, {"ambient": 0.1}, {"background": 0.25}, {"shift": 2.0}, {"normalize": True},
+    {"intensity": 0.7}, {"method": "normalmap"}, {"method": "blinn"},
+]
+
+
+@pytest.mark.parametrize("change", CHANGES, ids=lambda c: ",".join(f"{k}={v}" for k, v in c.items()))
+def test_any_other_change_chooses_the_commands_anew(renderer, change):
+    scene = make_scene("sphere.obj", "bricks.png", size=(40, 40), method="emboss")
+    r = clbump.Renderer(renderer.rt)
+    r.render(scene)
+    r.render(scene.with_(to_light=(0.2, 0.4, 1.0)))  # a light-only frame: its commands are kept
+    changed = scene.with_(to_light=(0.3, 0.1, 1.0), **change)
+    image, rep = r.render(changed)
+    assert rep.reused_visibility
+    expected = fresh(renderer, changed)
+    assert image.tobytes() == expected.tobytes(), change
+    assert image.tobytes() != fresh(renderer, scene.with_(to_light=(0.3, 0.1, 1.0))).tobytes(), change
+
+
+def test_bump_changes_choose_the_commands_anew(renderer):
+    """A new height map (another texture) or scale, and the wrap mode, are the scene's too."""
+    scene = make_scene("sphere.obj", "bricks.png", size=(40, 40), method="emboss")
+    r = clbump.Renderer(renderer.rt)
+    h = clbump.load_height_map(scene.bump.path)
+    r.render(scene, height_map=h)
+    r.render(scene.with_(to_light=(0.2, 0.4, 1.0)), height_map=h)
+    lit = scene.with_(to_light=(0.3, 0.1, 1.0))
+    for heights, s in ((1.0 - h, lit), (h, lit.with_(bump=clbump.scene.Bump(scene.bump.path, 0.05, "repeat"))),
+                       (h, lit.with_(bump=clbump.scene.Bump(scene.bump.path, 0.02, "clamp")))):
+        image, rep = r.render(s, height_map=heights)
+        assert rep.reused_visibility
+        expected, _ = clbump.Renderer(renderer.rt).render(s, height_map=heights)
+        assert image.tobytes() == expected.tobytes()
