@@ -338,11 +338,15 @@ def raster_defines(n_faces: int, width: int, height: int) -> dict:
             "SMALL_IN_SETUP": small_in_setup}
 
 
+CLEAR_KEYS = 8  # visibility keys a work-item of clear_visibility writes (raster.cl)
+
+
 def clear_visibility(rt: Runtime, frame: Frame, ev: Events, stage: str):
     """vis = no surface, before the small triangles are drawn (SMALL_IN_SETUP builds); its
     time counts to ``stage``, the one that draws them."""
     n = frame.width * frame.height
-    ev.launch(stage, rt.kernel("raster.cl", "clear_visibility", frame.raster_defines), n, frame.vis, np.int32(n))
+    ev.launch(stage, rt.kernel("raster.cl", "clear_visibility", frame.raster_defines), -(-n // CLEAR_KEYS), frame.vis,
+              np.int32(n))
 
 
 def setup(rt: Runtime, dm: DeviceMesh, camera, frame: Frame, ev: Events, samples: int = 1):

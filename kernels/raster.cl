@@ -517,8 +517,18 @@ __kernel void rasterize_small(__global const float4 *edges, __global const float
 }
 
 /* vis = no surface anywhere (-DSMALL_IN_SETUP): before the small triangles are drawn,
- * since raster_tiles then keeps what it finds instead of writing every pixel */
+ * since raster_tiles then keeps what it finds instead of writing every pixel. CLEAR_KEYS keys a
+ * work-item, one 64-byte store (the buffer is aligned to the device's base alignment): one key a
+ * work-item took 3x as long, 0.78 ms at 1024 x 1024, for PoCL's work-group overhead (16,384
+ * groups). Ordinary stores: non-temporal ones cleared faster still, but setup's drawing then
+ * found the keys in memory, not in the cache, and setup took 1.014x as long (bench/RESULTS.md,
+ * optimisation log, fifteenth session). */
+#define CLEAR_KEYS 8 /* (pipeline.CLEAR_KEYS) */
 __kernel void clear_visibility(__global ulong *vis, int n) {
-    int i = get_global_id(0);
-    if (i < n) vis[i] = NO_TRIANGLE;
+    int i = get_global_id(0) * CLEAR_KEYS;
+    if (i + CLEAR_KEYS <= n) {
+        *(__global ulong8 *)(vis + i) = (ulong8)(NO_TRIANGLE);
+    } else {
+        for (; i < n; ++i) vis[i] = NO_TRIANGLE;
+    }
 }

@@ -378,3 +378,19 @@ def test_small_triangles_drawn_by_setup_give_the_same_bits(renderer, monkeypatch
     for (a, ca), (b, cb) in zip(images, out[True][1]):
         assert np.isfinite(a).all() and a.max() > 0.3
         assert a.tobytes() == b.tobytes() and ca == cb
+
+
+@pytest.mark.parametrize("size", [(61, 43), (64, 48), (3, 5)])
+def test_the_visibility_is_cleared_to_its_last_key(renderer, monkeypatch, size):
+    """clear_visibility writes CLEAR_KEYS keys a work-item, and the image's last keys one by
+    one: after a frame that covered the whole image, a frame that covers its middle only must
+    find no key of the first anywhere (here at the bottom right, the last keys, too)."""
+    _small_in_setup(monkeypatch, True)
+    near = make_scene("plane.obj", "bricks.png", size=size, method="blinn", camera={"eye": [0.0, 0.0, 0.4]})
+    far = near.with_(eye=(0.0, 0.0, 12.0))
+    r = clbump.Renderer(renderer.rt, reuse_visibility=False)
+    ids_near = r.triangle_ids(near)
+    assert (ids_near >= 0).all()
+    ids_far = r.triangle_ids(far)
+    assert ids_far[-1, -1] == -1 and (ids_far >= 0).any()
+    assert np.array_equal(ids_far, clbump.Renderer(renderer.rt).triangle_ids(far))
