@@ -8,15 +8,18 @@ the working tree's own kernels), "B" the working tree's. ``--a-define`` / ``--b-
 ``-D`` build options to every kernel of one side (``NAME`` or ``NAME=VALUE``; ``NAME=0`` drops
 a define that the pipeline would set); ``--a-lanes`` / ``--b-lanes`` force a side's shading build
 (``Renderer(lanes=...)``: 1, 8 or gather). Both sides run the working tree's Python, so only kernel
-and build-option changes are A/B'd here: a change in ``clbump/``, or a kernel change that comes
-with a change of how ``clbump/`` launches it (its work-item count, its arguments), needs two
-processes or a side of its own.
+and build-option changes are A/B'd so. With ``--base-python``, A runs the whole package of
+``--base`` instead, its Python and its kernels (``clbump/`` extracted and imported under another
+name, with its own runtime): for a change in ``clbump/``, or a kernel change that comes with a
+change of how ``clbump/`` launches it. Then the wall time of ``render`` counts most ("paired
+wall"), and A takes none of the other options.
 
 Each row (scene, size, method) renders frames with the two sides alternating, which goes first
 alternating too, each timed frame right after ``--warm`` untimed frames of its own side and light
 (so it finds the caches as an animation's frame would, not as the other side left them). Times are
 device time from the profiling events: the frame (every stage, the readback included) and each
-stage. "paired" is the median over frames of B's time / A's in the same frame, which cancels
+stage, and the wall time of the ``render`` call ("wall"). "paired" is the median over frames of
+B's time / A's in the same frame, which cancels
 the machine's slow and fast spells that two separate runs would see. Every timed frame's two images
 are compared bit for bit, and a row whose images differ says at how many pixels.
 
@@ -28,11 +31,13 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
+import importlib
 import os
 import statistics
 import subprocess
 import sys
 import tempfile
+import time
 
 import numpy as np
 
@@ -67,13 +72,32 @@ def parse_defines(items) -> dict:
     return out
 
 
+def extract(rev: str, dest: str, *folders) -> None:
+    """``folders`` of git revision ``rev`` into ``dest``."""
+    archive = subprocess.run(["git", "archive", rev, *folders], cwd=ROOT, capture_output=True)
+    if archive.returncode:
+        raise SystemExit(f"ab.py: git archive {rev} {' '.join(folders)}: {archive.stderr.decode().strip()}")
+    subprocess.run(["tar", "-x", "-C", dest], input=archive.stdout, check=True)
+
+
 def extract_kernels(rev: str, dest: str) -> str:
     """``kernels/`` of git revision ``rev`` into ``dest``; returns the folder."""
-    archive = subprocess.run(["git", "archive", rev, "kernels"], cwd=ROOT, capture_output=True)
-    if archive.returncode:
-        raise SystemExit(f"ab.py: git archive {rev} kernels: {archive.stderr.decode().strip()}")
-    subprocess.run(["tar", "-x", "-C", dest], input=archive.stdout, check=True)
+    extract(rev, dest, "kernels")
     return os.path.join(dest, "kernels")
+
+
+def base_renderer(rev: str, dest: str, reuse: bool):
+    """A Renderer of revision ``rev``'s own package (its ``clbump/``, imported as
+    ``clbump_base``, on a runtime of its own that builds that revision's kernels). The package's
+    modules import each other relatively, so it runs under another name beside the tree's."""
+    extract(rev, dest, "clbump", "kernels")
+    os.rename(os.path.join(dest, "clbump"), os.path.join(dest, "clbump_base"))
+    sys.path.insert(0, dest)
+    render = importlib.import_module("clbump_base.render")
+    runtime = importlib.import_module("clbump_base.runtime")
+    from pathlib import Path
+
+    return render.Renderer(runtime.Runtime(Path(dest) / "kernels"), reuse_visibility=reuse)
 
 
 def device_ms(report) -> dict:
@@ -99,8 +123,10 @@ def run_row(sides, bs, size: int, method: str, frames: int, warm: int):
         for name, r in (sides if i % 2 == 0 else sides[::-1]):
             for _ in range(warm):
                 r.render(s, mesh=bs.mesh)
+            t0 = time.perf_counter()
             images[name], report = r.render(s, mesh=bs.mesh)
-            times[name].append(device_ms(report))
+            wall = (time.perf_counter() - t0) * 1e3
+            times[name].append({**device_ms(report), "wall": wall})
         a, b = (images[name] for name, _ in sides)
         differing.append(int(np.count_nonzero(a.view(np.uint32) != b.view(np.uint32))))
     return times, differing
@@ -120,6 +146,7 @@ def summarize(times, differing) -> dict:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--base", help="git revision whose kernels A builds (default: the working tree's)")
+    p.add_argument("--base-python", action="store_true", help="A runs the whole package of --base, not only its kernels")
     p.add_argument("--a-define", action="append", help="-D option for A's kernels (NAME or NAME=VALUE)")
     p.add_argument("--b-define", action="append", help="-D option for B's kernels")
     p.add_argument("--a-lanes", choices=("1", "8", "gather"), help="A's shading build (default: chosen per frame)")
@@ -132,20 +159,26 @@ def main(argv=None) -> int:
     p.add_argument("--full-frames", action="store_true", help="setup, binning and rasterization every frame")
     p.add_argument("--csv", help="write every frame's stage times here")
     args = p.parse_args(argv)
+    if args.base_python and (args.base is None or args.a_define or args.a_lanes):
+        p.error("--base-python needs --base, and A then takes no --a-define or --a-lanes")
     if args.base is None and not (args.a_define or args.b_define or args.a_lanes or args.b_lanes):
         p.error("nothing to compare: give --base, --a-define, --b-define, --a-lanes or --b-lanes")
     lanes = {side: None if v is None else (v if v == "gather" else int(v))
              for side, v in (("A", args.a_lanes), ("B", args.b_lanes))}
 
     with tempfile.TemporaryDirectory() as tmp:
-        kernels_a = extract_kernels(args.base, tmp) if args.base else None
         reuse = not args.full_frames
-        sides = [("A", clbump.Renderer(DefinesRuntime(kernels_a, parse_defines(args.a_define)), reuse_visibility=reuse,
-                                       lanes=lanes["A"])),
-                 ("B", clbump.Renderer(DefinesRuntime(None, parse_defines(args.b_define)), reuse_visibility=reuse,
-                                       lanes=lanes["B"]))]
-        (_, ra), (_, rb) = sides
-        print(f"A: kernels of {args.base or 'the working tree'} {args.a_define or ''} lanes {ra.lanes or 'chosen'}; "
+        if args.base_python:
+            ra = base_renderer(args.base, tmp, reuse)
+        else:
+            kernels_a = extract_kernels(args.base, tmp) if args.base else None
+            ra = clbump.Renderer(DefinesRuntime(kernels_a, parse_defines(args.a_define)), reuse_visibility=reuse,
+                                 lanes=lanes["A"])
+        rb = clbump.Renderer(DefinesRuntime(None, parse_defines(args.b_define)), reuse_visibility=reuse,
+                             lanes=lanes["B"])
+        sides = [("A", ra), ("B", rb)]
+        a_is = f"the package of {args.base}" if args.base_python else f"kernels of {args.base or 'the working tree'}"
+        print(f"A: {a_is} {args.a_define or ''} lanes {ra.lanes or 'chosen'}; "
               f"B: the working tree's {args.b_define or ''} lanes {rb.lanes or 'chosen'}; {rb.rt.describe()}")
         print(f"{'full' if args.full_frames else 'light-only'} frames, {args.frames} each, {args.warm} untimed before each")
         rows, per_frame = [], []

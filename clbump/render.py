@@ -126,7 +126,9 @@ class Renderer:
         A frame whose mesh, size and camera are those of the frame before (one
         sample per pixel) skips setup, binning and rasterization and shades the
         visibility buffer it already has: an animated light costs only the shading.
-        The image is the same bits either way.
+        Where such a frame's scene differs from the last one's only in the light's
+        direction or position, it also enqueues that frame's kernels and arguments
+        again, with the new light bound in. The image is the same bits either way.
     lanes : {None, 1, 8, "gather"}
         How the shading kernels are built (``pipeline.SHADING_BUILDS``): one pixel per
         work-item; 8 pixels (4 x 2) in float8 lanes, one triangle's lanes at a time; or

@@ -333,3 +333,21 @@ def test_ab_forces_a_sides_shading_build():
     assert "lanes 1" in proc.stdout and "lanes 8" in proc.stdout
     row = [line for line in proc.stdout.splitlines() if line.startswith("| plane | 64 | blinn")][0]
     assert row.rstrip(" |").split("| ")[-1] == "0"
+
+
+def test_ab_runs_a_revisions_whole_package_beside_the_tree():
+    """--base-python: A is HEAD's own package (its Python and kernels, imported under another
+    name), B the working tree's; their images have the same bits and the row pairs wall times."""
+    root = os.path.dirname(BENCH)
+    if subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True).returncode:
+        pytest.skip(f"not a git checkout with a HEAD ({root})")
+    proc = _ab("--base", "HEAD", "--base-python")
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "A: the package of HEAD" in proc.stdout
+    lines = proc.stdout.splitlines()
+    head = [line for line in lines if line.startswith("| scene |")][0]
+    cells = [c.strip() for c in head.strip("|").split("|")]
+    row = [c.strip() for c in [line for line in lines if line.startswith("| plane | 64 | blinn")][0].strip("|").split("|")]
+    assert row[-1] == "0" and 0.2 < float(row[cells.index("paired wall")]) < 5
+    bad = _ab("--base-python")
+    assert bad.returncode == 2 and "--base-python needs --base" in bad.stderr
