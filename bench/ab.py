@@ -146,7 +146,8 @@ def summarize(times, differing) -> dict:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--base", help="git revision whose kernels A builds (default: the working tree's)")
-    p.add_argument("--base-python", action="store_true", help="A runs the whole package of --base, not only its kernels")
+    p.add_argument("--base-python", action="store_true",
+                   help="A runs the whole package of --base, not only its kernels")
     p.add_argument("--a-define", action="append", help="-D option for A's kernels (NAME or NAME=VALUE)")
     p.add_argument("--b-define", action="append", help="-D option for B's kernels")
     p.add_argument("--a-lanes", choices=("1", "8", "gather"), help="A's shading build (default: chosen per frame)")

@@ -210,13 +210,13 @@ class Events:
     """A frame's commands, by stage: recorded as the stages are called, enqueued together by
     ``submit``, and then their profiling events, summed into milliseconds at the end.
 
-    Recorded rather than enqueued one by one, because on a CPU the calling thread shares the
-    cores with PoCL's workers: Python run after a kernel is enqueued slows the kernels running
-    beside it, and Python run between two enqueues lets the workers finish the first kernel
-    and sleep, to be woken again for the next. So the stages' Python (choosing kernels and
-    forming arguments) runs first, then every command is enqueued back to back, then the
-    host waits. Each command's arguments are set just before it is enqueued: a kernel may be
-    recorded more than once, with other arguments (supersampling's offsets).
+    Recorded first, so that a frame's commands can be kept and recorded again with other
+    values in some arguments (``plan``, ``replay``: a light-only frame, ``Renderer``), and so
+    that no Python runs between or after the enqueues: on a CPU the calling thread shares the
+    cores with PoCL's workers, and Python there costs its time as it does before the first
+    enqueue, and slows the kernels running beside it too (bench/RESULTS.md, fifteenth session).
+    Each command's arguments are set just before it is enqueued: a kernel may be recorded more
+    than once, with other arguments (supersampling's offsets).
     """
 
     def __init__(self, rt: Runtime):
@@ -558,8 +558,9 @@ def shade_blinn(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: Fra
     wide_taps = bool(frame.shading_defines.get("PREFETCH_NEXT"))
     launch_shading(
         rt, frame, ev, "shade", "shade.cl", "shade_blinn", defines, frame.vis, frame.local_edges, dm.faces, dm.pos,
-        dm.normals, dm.uvs_for(scene), dm.tri_pu or dummy, dm.tri_pv or dummy, tex.differences(scene.bump.wrap) if tex else dummy,
-        np.int32(tex.width if tex else 1), np.int32(tex.height if tex else 1),
+        dm.normals, dm.uvs_for(scene), dm.tri_pu or dummy, dm.tri_pv or dummy,
+        tex.differences(scene.bump.wrap) if tex else dummy, np.int32(tex.width if tex else 1),
+        np.int32(tex.height if tex else 1),
         np.float32(scene.bump.scale if tex else 0.0),
         np.int32(frame.width), np.int32(frame.height), np.float32(offset[0]), np.float32(offset[1]),
         light, np.float32(scene.albedo), np.float32(scene.ambient),

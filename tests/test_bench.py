@@ -347,7 +347,8 @@ def test_ab_runs_a_revisions_whole_package_beside_the_tree():
     lines = proc.stdout.splitlines()
     head = [line for line in lines if line.startswith("| scene |")][0]
     cells = [c.strip() for c in head.strip("|").split("|")]
-    row = [c.strip() for c in [line for line in lines if line.startswith("| plane | 64 | blinn")][0].strip("|").split("|")]
+    (row,) = [line for line in lines if line.startswith("| plane | 64 | blinn")]
+    row = [c.strip() for c in row.strip("|").split("|")]
     assert row[-1] == "0" and 0.2 < float(row[cells.index("paired wall")]) < 5
     bad = _ab("--base-python")
     assert bad.returncode == 2 and "--base-python needs --base" in bad.stderr
