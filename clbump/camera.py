@@ -28,14 +28,23 @@ import numpy as np
 NEAR_FRACTION = 1e-5
 
 
+def cross3(a, b) -> np.ndarray:
+    """a x b of two 3-vectors, (3,) float64: ``np.cross``'s products and differences, in its
+    order, so the same bits, without its ~23 us of axis handling (two a frame:
+    ``pixel_projection`` runs once per full frame)."""
+    a0, a1, a2 = (float(x) for x in a)
+    b0, b1, b2 = (float(x) for x in b)
+    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
+
+
 def view_basis(eye, target, up) -> np.ndarray:
     """Rows r, u, f of the view rotation, (3, 3) float64."""
     eye, target, up = (np.asarray(a, dtype=np.float64) for a in (eye, target, up))
     f = target - eye
     f /= np.linalg.norm(f)
-    r = np.cross(f, up)
+    r = cross3(f, up)
     r /= np.linalg.norm(r)
-    u = np.cross(r, f)
+    u = cross3(r, f)
     return np.stack([r, u, f])
 
 

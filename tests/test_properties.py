@@ -155,3 +155,17 @@ def test_random_scenes_are_finite_and_repeatable(renderer, mesh, view, method, s
     assert report.degenerate_uv == n_degenerate
     if method != "blinn":
         assert 0 <= report.frameless_vertices <= mesh.n_vertices
+
+
+finite = st.floats(min_value=-1e6, max_value=1e6, allow_nan=False, allow_infinity=False, width=64)
+
+
+@settings(max_examples=200, deadline=None, derandomize=PROFILE == "ci", database=None)
+@given(a=st.tuples(finite, finite, finite), b=st.tuples(finite, finite, finite))
+def test_camera_cross_has_numpys_bits(a, b):
+    """camera.cross3 (the view basis's cross products, without np.cross's overhead) is np.cross
+    bit for bit, so the projection matrix, and every image, stays the same."""
+    from clbump.camera import cross3
+
+    assert cross3(a, b).tobytes() == np.cross(np.array(a), np.array(b)).tobytes()
+    assert cross3(np.array(a), b).dtype == np.float64
