@@ -38,6 +38,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -95,8 +96,6 @@ def base_renderer(rev: str, dest: str, reuse: bool):
     sys.path.insert(0, dest)
     render = importlib.import_module("clbump_base.render")
     runtime = importlib.import_module("clbump_base.runtime")
-    from pathlib import Path
-
     return render.Renderer(runtime.Runtime(Path(dest) / "kernels"), reuse_visibility=reuse)
 
 

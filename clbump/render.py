@@ -348,10 +348,10 @@ class Renderer:
         # emboss took 40 us so, 90 us before (its enqueues stubbed out; the AMD EPYC).
         if reuse:
             key = self._light_plan_key(scene, target is None)
-            plan = frame.light_plan
-            if plan is not None and plan.key == key and plan.mesh is dm and plan.texture is tex:
-                ev.replay(plan.commands, {"light": light, "out": out})
-                return out, list(plan.passes), plan.frameless, reuse
+            kept = frame.light_plan
+            if kept is not None and kept.key == key and kept.mesh is dm and kept.texture is tex:
+                ev.replay(kept.plan, {"light": light, "out": out})
+                return out, list(kept.passes), kept.frameless, reuse
         passes, frameless = [], None
         # the per-vertex light (emboss's shifts, normalmap's tangent-space light): once a frame,
         # whatever the sample offset
@@ -397,7 +397,7 @@ class LightPlan(NamedTuple):
     key: tuple
     mesh: P.DeviceMesh
     texture: P.HeightTexture | None
-    commands: P.Plan  # "light" and "out" in its slots
+    plan: P.Plan  # the commands, "light" and "out" in its slots
     passes: list
     frameless: int | None
 
