@@ -224,22 +224,7 @@ class Renderer:
         """Render a scene; see :func:`clbump.render`."""
         host = {}
         t0 = time.perf_counter()
-        # P_u, P_v per triangle: only blinn's perturbation needs them on the device
-        bumped = (scene.bump is not None or height_map is not None) and scene.method == "blinn"
-        dm = self.device_mesh(mesh, bumped) if mesh is not None else self.mesh_for(scene, bumped)
-        tex = None
-        if height_map is not None:
-            tex = self.texture_from_array(height_map)
-        elif scene.bump is not None:
-            tex = self.texture_for(scene.bump.path)
-        if tex is not None and scene.bump is None:
-            raise ValueError("a height_map needs scene.bump (its scale and wrap)")
-        if (scene.camera.width, scene.camera.height) not in dm.extras.get("frame_buffers", {}):
-            # before this size's buffers are allocated; a frame that reuses them needs no more
-            check_memory(scene, dm.n_vertices, dm.n_faces, None if tex is None else (tex.height, tex.width))
-        if tex is not None and dm.n_faces and dm.degenerate_uv == dm.n_faces and scene.bump.scale != 0:
-            raise InputError(dm.mesh.source, f"all {dm.n_faces} triangles have zero UV area; "
-                                             "bump mapping needs a UV parameterization")
+        dm, tex = self._inputs(scene, mesh, height_map)
         host["load"] = (time.perf_counter() - t0) * 1e3
 
         build0 = self.rt.build_seconds
@@ -292,6 +277,38 @@ class Renderer:
             notes=list(dm.mesh.notes),
         )
         return image, report
+
+    def _inputs(self, scene: Scene, mesh: Mesh | None, height_map: np.ndarray | None):
+        """The scene's device mesh and height texture (None without a bump), uploaded once and
+        checked: (DeviceMesh, HeightTexture or None)."""
+        # P_u, P_v per triangle: only blinn's perturbation needs them on the device
+        bumped = (scene.bump is not None or height_map is not None) and scene.method == "blinn"
+        dm = self.device_mesh(mesh, bumped) if mesh is not None else self.mesh_for(scene, bumped)
+        tex = None
+        if height_map is not None:
+            tex = self.texture_from_array(height_map)
+        elif scene.bump is not None:
+            tex = self.texture_for(scene.bump.path)
+        if tex is not None and scene.bump is None:
+            raise ValueError("a height_map needs scene.bump (its scale and wrap)")
+        if (scene.camera.width, scene.camera.height) not in dm.extras.get("frame_buffers", {}):
+            # before this size's buffers are allocated; a frame that reuses them needs no more
+            check_memory(scene, dm.n_vertices, dm.n_faces, None if tex is None else (tex.height, tex.width))
+        if tex is not None and dm.n_faces and dm.degenerate_uv == dm.n_faces and scene.bump.scale != 0:
+            raise InputError(dm.mesh.source, f"all {dm.n_faces} triangles have zero UV area; "
+                                             "bump mapping needs a UV parameterization")
+        return dm, tex
+
+    def record(self, scene: Scene) -> P.Events:
+        """The commands of a first frame of ``scene`` (its mesh and texture from its files),
+        recorded in a ``pipeline.Events`` and not enqueued; the mesh's own work (its tangent
+        frames, derived textures) is launched as ``render`` launches it. For
+        ``warmup.kernel_launches``, whose runtime builds and runs none of them."""
+        dm, tex = self._inputs(scene, None, None)
+        frame = self.frame_for(dm, scene.camera.width, scene.camera.height)
+        ev = P.Events(self.rt)
+        self._run_frame(scene, dm, tex, frame, ev)
+        return ev
 
     def triangle_ids(self, scene: Scene, mesh: Mesh | None = None) -> np.ndarray:
         """Visible triangle per pixel centre, (H, W) int64, -1 for background.

@@ -172,6 +172,21 @@ def image_digest(img) -> str:
     return hashlib.sha256(np.ascontiguousarray(img, dtype=np.float32).tobytes()).hexdigest()[:16]
 
 
+def _record_launches(rt) -> list:
+    """From now on, every kernel ``rt`` launches, as warmup.Launch, in order (duplicates kept)."""
+    from clbump.warmup import Launch
+
+    launches, enqueue = [], rt.enqueue
+
+    def recording(kernel, grid, *args):
+        key = next(key for key, k in rt._kernels.items() if k is kernel)
+        launches.append(Launch(*key, tuple(grid[1])))
+        return enqueue(kernel, grid, *args)
+
+    rt.enqueue = recording
+    return launches
+
+
 def child() -> int:
     """Render every scene on the device PYOPENCL_CTX names; markers on stderr."""
     sys.path.insert(0, HERE)
@@ -181,6 +196,7 @@ def child() -> int:
     if not renderer.rt.checker:
         print("not running on Oclgrind", file=sys.stderr, flush=True)
         return 3
+    launches = _record_launches(renderer.rt)
     for name in SCENES:
         sys.stderr.write(f"{MARK}{name}\n")
         sys.stderr.flush()
@@ -192,6 +208,13 @@ def child() -> int:
               flush=True)
         if not ok:
             sys.stderr.write(f"image not finite or outside [0, 1] (min {img.min()}, max {img.max()})\n")
+    # every kernel the scenes launched, as the helper that compiles ahead launches it: one
+    # work-group on zeros (clbump/warmup.py)
+    from clbump.warmup import compile_launches
+
+    sys.stderr.write(f"{MARK}<compiling launches>\n")
+    sys.stderr.flush()
+    print(f"compiling launches: {compile_launches(renderer.rt, list(dict.fromkeys(launches)))} kernels", flush=True)
     # the canary: a kernel that writes past its buffer must be reported, or the scenes'
     # empty reports prove nothing
     sys.stderr.write(f"{MARK}<canary>\n")
@@ -246,6 +269,16 @@ def test_oclgrind_ran_every_scene(oclgrind_run):
     assert sections[None] == [], "\n".join(sections[None][:40])  # nothing before the first scene
     assert sections["<end>"] == [], "\n".join(sections["<end>"][:40])
     assert sum(line.startswith("ok ") for line in proc.stdout.splitlines()) == len(SCENES)
+
+
+def test_no_oclgrind_report_compiling_launches(oclgrind_run):
+    """The helper's launches on zeros (clbump/warmup.py), of every kernel the scenes launched,
+    read and write nothing outside their buffers."""
+    proc, sections = oclgrind_run
+    assert "<compiling launches>" in sections, proc.stderr[-2000:]
+    counts = [line for line in proc.stdout.splitlines() if line.startswith("compiling launches: ")]
+    assert counts and int(counts[0].split()[2]) >= 20, counts  # the scenes' kernel variants
+    assert sections["<compiling launches>"] == [], "\n".join(sections["<compiling launches>"][:40])
 
 
 def test_oclgrind_reports_reach_the_tests(oclgrind_run):

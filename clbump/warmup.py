@@ -1,0 +1,216 @@
+"""Compile a scene's kernels in a second process, so that a cold start uses two cores.
+
+On an empty kernel cache most of a first render is LLVM inside PoCL: building the programs
+(``clBuildProgram``) and, at each kernel's first launch, compiling its work-group function for
+that work-group size. PoCL does both behind one lock per process, so in one process they take
+turns on one core, whatever the threads. Both results go to disk caches that every process
+shares: pyopencl's cache of program binaries and PoCL's kernel cache, which keys a work-group
+function by program, kernel and work-group size. So ``clbump render`` starts a helper process
+(``python -m clbump.warmup``) that compiles the same scene's kernels while it renders: the
+helper takes them from the last the render launches to the first, the render from the first,
+and once they meet each finds the rest in the caches. Nothing needs coordinating: a job both
+start at once is compiled twice, and the caches' writes are atomic.
+
+The helper learns which kernels the render launches, on which work-group sizes and with which
+``-D`` defines, from the renderer itself: it records a frame of the scene with a runtime that
+builds and runs nothing (``kernel_launches``). It compiles each by building its program and
+launching it once, one work-group, on zeros (``compile_launches``): every count and size zero,
+so every kernel returns at once, but PoCL compiles the work-group function the render needs.
+The helper can only fill caches, which key on everything that makes a kernel; the render's
+images are the same bits with or without it (tests/test_warmup.py).
+
+A cold ``clbump render`` of the default scene on the AMD EPYC (2 cores) took 0.56-0.84 of its
+time without the helper, paired run by run (bench/cold.py, bench/RESULTS.md), and a warm one
+the same. The helper is started only for a process's first render, with more than one core; it
+gives up on a device other than PoCL's CPU; ``CLBUMP_COMPILE_AHEAD=0`` turns it off.
+"""
+
+from __future__ import annotations
+
+import os
+import pickle
+import struct
+import subprocess
+import sys
+import threading
+from typing import NamedTuple
+
+import numpy as np
+
+from .runtime import Runtime, get_runtime, scalar_arg_dtypes
+
+ENV_SWITCH = "CLBUMP_COMPILE_AHEAD"  # "0": no helper
+DUMMY_BYTES = 1 << 16  # each buffer argument of a compiling launch
+
+
+class Launch(NamedTuple):
+    """A kernel as a render launches it: ``kernels/<source>``'s ``entry``, built with
+    ``defines``, on work-groups of ``local`` work-items."""
+
+    source: str
+    entry: str
+    defines: tuple  # the defines' (name, value) items, as the caller gave them
+    local: tuple
+
+
+class _KernelName(NamedTuple):
+    source: str
+    entry: str
+    defines: tuple
+
+
+class _Recorder:
+    """The runtime ``rt`` but for its kernels: ``kernel`` builds nothing and ``enqueue`` runs
+    nothing, and the launches are kept in ``launches``, in order. Buffers, copies and
+    everything else are ``rt``'s own."""
+
+    def __init__(self, rt: Runtime):
+        self._rt = rt
+        self.launches: list[Launch] = []
+
+    def __getattr__(self, name):
+        return getattr(self._rt, name)
+
+    def kernel(self, name: str, entry: str, defines: dict | None = None):
+        return _KernelName(name, entry, tuple(defines.items()) if defines else ())
+
+    def enqueue(self, kernel, grid, *args):
+        self.launches.append(Launch(*kernel, tuple(grid[1])))
+
+    def launch(self, kernel, n_items: int, *args):
+        self.enqueue(kernel, Runtime.grid_1d(n_items), *args)
+
+
+def kernel_launches(rt: Runtime, scene, fused: bool = True) -> list[Launch]:
+    """The kernels a first render of ``scene`` launches (``Renderer(rt, fused)``), each once,
+    in the order of their first launch: the mesh's own work, then the frame's.
+
+    Recorded from the renderer's own stages with a runtime that builds and runs nothing; the
+    mesh and the height map are read and uploaded as the render does.
+    """
+    from .render import Renderer
+
+    recorder = _Recorder(rt)
+    Renderer(recorder, fused=fused).record(scene).submit()
+    return list(dict.fromkeys(recorder.launches))
+
+
+def compile_launches(rt: Runtime, launches, stop=None) -> int:
+    """Compile each launch as PoCL compiles it for a render: build its program, then launch the
+    kernel once, on one work-group of its size, with every buffer argument a zeroed buffer and
+    every scalar zero (each kernel then has no work). ``stop()``, asked before each, ends it
+    early. Returns how many were compiled."""
+    zeros = []  # a buffer of its own for each buffer argument: none aliases another
+    done = 0
+    for launch in launches:
+        if stop is not None and stop():
+            break
+        k = rt.kernel(launch.source, launch.entry, dict(launch.defines))
+        args, buffers = [], 0
+        for dtype in scalar_arg_dtypes(rt.cl, k):
+            if dtype is not None:
+                args.append(np.zeros(1, dtype)[0])
+                continue
+            if buffers == len(zeros):
+                zeros.append(rt.buffer(np.zeros(DUMMY_BYTES // 4, np.int32)))
+            args.append(zeros[buffers])
+            buffers += 1
+        rt.enqueue(k, (launch.local, launch.local), *args).wait()
+        done += 1
+    return done
+
+
+def helper_wanted(env=os.environ) -> bool:
+    """Whether a render in this process should start a helper: this process has not made its
+    runtime yet (its first render, so its caches may be cold), more than one core, and not
+    ``CLBUMP_COMPILE_AHEAD=0``. (The helper itself gives up on a device other than PoCL's CPU.)"""
+    return (env.get(ENV_SWITCH) != "0" and (os.cpu_count() or 1) > 1
+            and get_runtime.cache_info().currsize == 0)
+
+
+class Helper:
+    """The parent's end of a helper process: ``start`` it for a scene when the render starts,
+    ``close`` it when the render is done. The helper stops before its next kernel once closed;
+    it is never killed (it may be writing a cache file), and a thread reaps it."""
+
+    def __init__(self, proc: subprocess.Popen):
+        self._proc = proc
+        self._closed = False
+
+    @classmethod
+    def start(cls, scene, fused: bool = True) -> Helper | None:
+        """Start ``python -m clbump.warmup`` for a ``Renderer(fused=fused)`` render of ``scene``,
+        silent, and give it the scene. Its PoCL threads are left unpinned (it runs no real work,
+        and pinned they would share the render's cores: ``runtime.pocl_worker_affinity``), and
+        its numpy's BLAS gets one thread (whose idle spinning took a warm render 1.1x as long).
+        None if it cannot be started."""
+        env = dict(os.environ, POCL_AFFINITY="0", OPENBLAS_NUM_THREADS="1")
+        data = pickle.dumps((scene, fused))
+        try:
+            proc = subprocess.Popen([sys.executable, "-m", "clbump.warmup"], stdin=subprocess.PIPE,
+                                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+        except OSError:
+            return None
+        helper = cls(proc)
+        try:
+            proc.stdin.write(struct.pack("<Q", len(data)) + data)
+            proc.stdin.flush()
+        except OSError:  # it has exited: the render compiles everything itself
+            pass
+        return helper
+
+    def close(self):
+        """Tell the helper to stop (it finishes the kernel it is compiling); idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self._proc.stdin.close()
+        except OSError:
+            pass
+        threading.Thread(target=self._proc.wait, daemon=True).start()
+
+
+def _read_exactly(fd: int, n: int) -> bytes | None:
+    data = b""
+    while len(data) < n:
+        chunk = os.read(fd, n - len(data))
+        if not chunk:
+            return None
+        data += chunk
+    return data
+
+
+def _closed(fd: int) -> bool:
+    """Whether the parent has closed its end of the pipe (it writes nothing after the scene)."""
+    import select
+
+    readable, _, _ = select.select([fd], [], [], 0)
+    return bool(readable) and os.read(fd, 1) == b""
+
+
+def main() -> int:
+    """The helper: make the runtime, read (scene, fused) from the parent on stdin, compile the
+    scene's launches from the last, until done or until the parent closes stdin."""
+    rt = get_runtime()
+    cpu = rt.device.type == rt.cl.device_type.CPU
+    if not cpu or "portable computing language" not in rt.device.platform.name.lower():
+        return 0
+    head = _read_exactly(0, 8)
+    if head is None:
+        return 0
+    data = _read_exactly(0, struct.unpack("<Q", head)[0])
+    if data is None:
+        return 0
+    scene, fused = pickle.loads(data)
+    launches = kernel_launches(rt, scene, fused)
+    compile_launches(rt, reversed(launches), stop=lambda: _closed(0))
+    return 0
+
+
+if __name__ == "__main__":
+    try:
+        code = main()
+    except Exception:  # a helper that fails leaves the render to compile on its own
+        code = 1
+    raise SystemExit(code)

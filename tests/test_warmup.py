@@ -1,0 +1,205 @@
+"""The helper that compiles a scene's kernels in a second process (clbump/warmup.py).
+
+What it must do: compile exactly the kernels, work-group sizes and builds that the render then
+needs, so that the render finds every one in the caches, and never change an image. The cache
+tests read PoCL's kernel cache (``kcache/<2>/<program hash>/<kernel>/<local size>-goffs0...``),
+in folders of their own (``XDG_CACHE_HOME``, ``POCL_CACHE_DIR``), and skip, saying why, where
+PoCL lays it out otherwise. That dummy launches touch no memory outside their buffers is
+checked under Oclgrind (tests/test_oclgrind.py, "<compiling launches>").
+"""
+
+from __future__ import annotations
+
+import os
+import pickle
+import re
+import struct
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import clbump
+from clbump import cli, warmup
+from clbump.render import Renderer
+from clbump.runtime import Runtime, get_runtime
+
+from conftest import make_scene
+
+WG_DIR = re.compile(r"^\d+-\d+-\d+-goffs0")
+
+
+def _scenes():
+    """Scenes whose first renders launch different kernels, builds and work-group sizes."""
+    return {
+        "default": (clbump.load_scene(clbump.default_scene_path()).with_(width=96, height=64), True),
+        "default separate passes": (clbump.load_scene(clbump.default_scene_path()).with_(width=96, height=64), False),
+        "blinn": (make_scene(method="blinn"), True),
+        "normalmap": (make_scene(method="normalmap"), True),
+        "emboss normalize clamp samples=2": (make_scene(method="emboss", render={"normalize": True, "samples": 2},
+                                                        bump={"wrap": "clamp"}), True),
+        "emboss point light": (make_scene(method="emboss", light={"type": "point", "position": [1.0, 2.0, 3.0]}),
+                               True),
+        "blinn no bump": (make_scene(bump_map=None, method="blinn"), True),
+        # pixel-sized triangles: setup draws the small ones (-DSMALL_IN_SETUP), and gather shading
+        "sphere small": (make_scene("sphere.obj", size=(24, 24), method="normalmap"), True),
+        "torus blinn odd size": (make_scene("torus.obj", size=(37, 29), method="blinn"), True),
+    }
+
+
+SCENES = _scenes()
+
+
+def _launched(monkeypatch, rt: Runtime, scene, fused: bool) -> list:
+    """The kernels a first render of ``scene`` by a new Renderer really launches, as Launches,
+    each once, in order."""
+    seen = []
+    real_enqueue = Runtime.enqueue
+
+    def enqueue(self, kernel, grid, *args):
+        key = next(key for key, k in self._kernels.items() if k is kernel)
+        seen.append(warmup.Launch(*key, tuple(grid[1])))
+        return real_enqueue(self, kernel, grid, *args)
+
+    monkeypatch.setattr(Runtime, "enqueue", enqueue)
+    Renderer(rt, fused=fused).render(scene)
+    monkeypatch.undo()
+    return list(dict.fromkeys(seen))
+
+
+@pytest.mark.parametrize("name", list(SCENES))
+def test_recorded_launches_are_the_renders(monkeypatch, name):
+    """kernel_launches, which builds and runs nothing, lists the kernels, defines and work-group
+    sizes that a render then launches, in the same order."""
+    scene, fused = SCENES[name]
+    rt = get_runtime()
+    recorded = warmup.kernel_launches(rt, scene, fused)
+    assert recorded == _launched(monkeypatch, rt, scene, fused)
+    assert len(recorded) >= 4  # the mesh's frames or setup, binning, rasterization, shading
+
+
+def test_recording_builds_and_runs_nothing():
+    rt = Runtime()  # its own program cache, empty
+    launches = warmup.kernel_launches(rt, SCENES["default"][0])
+    assert rt._programs == {} and rt._kernels == {}
+    assert {la.entry for la in launches} >= {"setup_triangles", "raster_tiles", "emboss_fused"}
+
+
+def test_compiling_launches_runs_each_kernel_on_zeros():
+    """Every kernel of every scene above, launched as the helper launches it, without error; the
+    stop function is asked before each launch."""
+    rt = get_runtime()
+    launches = list(dict.fromkeys(la for scene, fused in SCENES.values()
+                                  for la in warmup.kernel_launches(rt, scene, fused)))
+    assert warmup.compile_launches(rt, launches) == len(launches)
+    asked = []
+    assert warmup.compile_launches(rt, launches, stop=lambda: len(asked.append(1) or asked) > 3) == 3
+    assert len(asked) == 4
+
+
+def test_helper_wanted(monkeypatch):
+    monkeypatch.delenv(warmup.ENV_SWITCH, raising=False)
+    get_runtime()  # made in this process: not a first render
+    assert not warmup.helper_wanted()
+    monkeypatch.setattr(get_runtime, "cache_info", lambda: type("Info", (), {"currsize": 0})())
+    monkeypatch.setattr(os, "cpu_count", lambda: 2)
+    assert warmup.helper_wanted()
+    assert not warmup.helper_wanted({warmup.ENV_SWITCH: "0"})
+    monkeypatch.setattr(os, "cpu_count", lambda: 1)
+    assert not warmup.helper_wanted()
+
+
+class _FakeHelper:
+    started = []
+
+    def __init__(self):
+        self.closed = False
+
+    @classmethod
+    def start(cls, scene, fused=True):
+        helper = cls()
+        cls.started.append((scene, fused, helper))
+        return helper
+
+    def close(self):
+        self.closed = True
+
+
+def test_cli_starts_a_helper_for_the_scene_and_closes_it(monkeypatch, tmp_path):
+    _FakeHelper.started = []
+    monkeypatch.setattr(warmup, "helper_wanted", lambda: True)
+    monkeypatch.setattr(warmup, "Helper", _FakeHelper)
+    assert cli.main(["render", "--size", "40x30", "--separate-passes", "-o", str(tmp_path / "a.png")]) == 0
+    (scene, fused, helper), = _FakeHelper.started
+    assert (scene.camera.width, scene.camera.height, fused, helper.closed) == (40, 30, False, True)
+    assert scene.mesh_path == clbump.load_scene(clbump.default_scene_path()).mesh_path
+    # bad input: no helper (it starts once the inputs are read and checked)
+    assert cli.main(["render", str(tmp_path / "missing.toml"), "-o", str(tmp_path / "b.png")]) == 2
+    assert len(_FakeHelper.started) == 1
+
+
+# ---------------------------------------------------------------- processes, caches of their own
+
+def _env(cache, helper: bool) -> dict:
+    return dict(os.environ, XDG_CACHE_HOME=str(cache), POCL_CACHE_DIR=str(cache / "pocl"),
+                **{warmup.ENV_SWITCH: "1" if helper else "0"})
+
+
+def _work_group_functions(cache) -> set:
+    """PoCL's compiled work-group functions in ``cache``: (program hash, kernel, local size)."""
+    top = cache / "pocl"
+    found = set()
+    for root, dirs, _ in os.walk(top):
+        for d in dirs:
+            if WG_DIR.match(d):
+                found.add(os.path.relpath(os.path.join(root, d), top))
+    return found
+
+
+def _render(cache, out, helper: bool, *args) -> bytes:
+    proc = subprocess.run([sys.executable, "-m", "clbump", "render", *args, "-o", str(out)], env=_env(cache, helper),
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    return out.read_bytes()
+
+
+def _run_helper(cache, scene, fused=True, close_first=False) -> int:
+    """``python -m clbump.warmup`` for ``scene``; stdin held open until it exits, unless
+    ``close_first``. Returns its exit code."""
+    proc = subprocess.Popen([sys.executable, "-m", "clbump.warmup"], stdin=subprocess.PIPE, env=_env(cache, False))
+    data = pickle.dumps((scene, fused))
+    proc.stdin.write(struct.pack("<Q", len(data)) + data)
+    proc.stdin.flush()
+    if close_first:
+        proc.stdin.close()
+    code = proc.wait(timeout=600)
+    if not close_first:
+        proc.stdin.close()
+    return code
+
+
+def test_helper_compiles_what_the_render_needs(tmp_path):
+    """From empty caches: the helper alone compiles the same work-group functions as a render
+    alone, the render after it compiles none, and every image is the same bytes, with the
+    helper beside the render too (the command line's default)."""
+    size = ("--size", "96x64")
+    scene = clbump.load_scene(clbump.default_scene_path()).with_(width=96, height=64)  # as cli builds it
+    alone = _render(tmp_path / "a", tmp_path / "a.png", False, *size)
+    wanted = _work_group_functions(tmp_path / "a")
+    if not wanted:
+        pytest.skip("PoCL's kernel cache is not laid out as this test reads it (kcache/../<kernel>/<local>-goffs0..)")
+    assert _run_helper(tmp_path / "b", scene) == 0
+    assert _work_group_functions(tmp_path / "b") == wanted
+    assert _render(tmp_path / "b", tmp_path / "b.png", False, *size) == alone
+    assert _work_group_functions(tmp_path / "b") == wanted  # nothing more compiled
+    assert _render(tmp_path / "c", tmp_path / "c.png", True, *size) == alone
+    assert _work_group_functions(tmp_path / "c") >= wanted
+
+
+def test_a_closed_helper_stops_before_compiling(tmp_path):
+    """The parent closes the pipe when its render is done: a helper that finds it closed
+    compiles nothing more (here: nothing at all)."""
+    assert _run_helper(tmp_path, SCENES["default"][0], close_first=True) == 0
+    assert _work_group_functions(tmp_path) == set()
+    assert not np.any([name.endswith(".so") for _, _, files in os.walk(tmp_path) for name in files])
