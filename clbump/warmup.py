@@ -19,9 +19,9 @@ so every kernel returns at once, but PoCL compiles the work-group function the r
 The helper can only fill caches, which key on everything that makes a kernel; the render's
 images are the same bits with or without it (tests/test_warmup.py).
 
-A cold ``clbump render`` of the default scene on the AMD EPYC (2 cores) took 0.56-0.84 of its
-time without the helper, paired run by run (bench/cold.py, bench/RESULTS.md), and a warm one
-the same. The helper is started only for a process's first render, with more than one core; it
+A cold ``clbump render`` of the default scene on the AMD EPYC (2 cores), from a plain ``pip
+install .``, took 0.55-0.78 of its time without the helper (median 0.69, 8 runs paired:
+bench/cold.py, bench/RESULTS.md), and a warm one about the same. The helper is started only for a process's first render, with more than one core; it
 gives up on a device other than PoCL's CPU; ``CLBUMP_COMPILE_AHEAD=0`` turns it off.
 """
 
