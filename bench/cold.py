@@ -35,7 +35,7 @@ from run import code_info, machine_info  # noqa: E402
 def helpers_of(cache: str) -> list[int]:
     """Pids of the helper processes (``python -m clbump.warmup``) whose caches are ``cache``."""
     pids = []
-    for pid in filter(str.isdigit, os.listdir("/proc")):
+    for pid in filter(str.isdigit, os.listdir("/proc") if os.path.isdir("/proc") else ()):
         try:
             with open(f"/proc/{pid}/cmdline", "rb") as f:
                 if b"clbump.warmup" not in f.read():
@@ -61,6 +61,8 @@ def render_once(python: str, args: list[str], cache: str, workdir: str, helper: 
     wall = time.perf_counter() - t0
     if proc.returncode:
         raise SystemExit(f"clbump render failed ({proc.returncode}): {proc.stderr.strip()}")
+    if not os.path.isdir("/proc"):  # no way to see the helper here: give it time to stop
+        time.sleep(2.0)
     deadline = time.monotonic() + 60
     while helpers_of(cache) and time.monotonic() < deadline:
         time.sleep(0.05)

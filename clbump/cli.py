@@ -299,7 +299,8 @@ def _cmd_render(args) -> int:
         if scene.transform is not None:
             mesh = mesh.transformed(np.array(scene.transform))
     height_map = load_height_map(scene.bump.path) if scene.bump is not None else None
-    check_memory(scene, mesh.n_vertices, mesh.n_faces, None if height_map is None else height_map.shape)
+    render_bytes = check_memory(scene, mesh.n_vertices, mesh.n_faces,
+                                None if height_map is None else height_map.shape)
 
     cam = scene.camera
     print(f"rendering {what} with method {scene.method}, {cam.width}x{cam.height}, "
@@ -310,7 +311,7 @@ def _cmd_render(args) -> int:
 
     # A first render in this process: a helper process compiles the scene's kernels beside it,
     # on the second core (warmup.py: most of a cold start is compiling, one core a process).
-    helper = Helper.start(scene, fused=not args.separate_passes) if helper_wanted() else None
+    helper = Helper.start(scene, fused=not args.separate_passes) if helper_wanted(render_bytes) else None
     try:
         if args.separate_passes:
             from .render import Renderer

@@ -120,12 +120,18 @@ def compile_launches(rt: Runtime, launches, stop=None) -> int:
     return done
 
 
-def helper_wanted(env=os.environ) -> bool:
+def helper_wanted(render_bytes: int = 0, env=os.environ) -> bool:
     """Whether a render in this process should start a helper: this process has not made its
-    runtime yet (its first render, so its caches may be cold), more than one core, and not
+    runtime yet (its first render, so its caches may be cold), more than one core, room in
+    memory for the render twice over (``render_bytes``, ``memory.estimate_render_bytes``: the
+    helper reads and uploads the scene's mesh and texture too), and not
     ``CLBUMP_COMPILE_AHEAD=0``. (The helper itself gives up on a device other than PoCL's CPU.)"""
-    return (env.get(ENV_SWITCH) != "0" and (os.cpu_count() or 1) > 1
-            and get_runtime.cache_info().currsize == 0)
+    from .memory import available_bytes
+
+    if env.get(ENV_SWITCH) == "0" or (os.cpu_count() or 1) < 2 or get_runtime.cache_info().currsize:
+        return False
+    available = available_bytes()
+    return available is None or 2 * render_bytes <= available
 
 
 class Helper:

@@ -352,3 +352,26 @@ def test_ab_runs_a_revisions_whole_package_beside_the_tree():
     assert row[-1] == "0" and 0.2 < float(row[cells.index("paired wall")]) < 5
     bad = _ab("--base-python")
     assert bad.returncode == 2 and "--base-python needs --base" in bad.stderr
+
+
+def test_cold_runs_each_side_in_caches_of_its_own(tmp_path):
+    """bench/cold.py: one run of a small default scene, cold and warm, with and without the
+    helper, each from empty caches; the same image every time, and the user's caches (here the
+    test's own XDG_CACHE_HOME) left alone."""
+    home_cache = tmp_path / "user-cache"
+    env = dict(os.environ, XDG_CACHE_HOME=str(home_cache), POCL_CACHE_DIR=str(home_cache / "pocl"))
+    out = tmp_path / "cold.json"
+    proc = subprocess.run([sys.executable, os.path.join(BENCH, "cold.py"), "--runs", "1", "--out", str(out), "--",
+                           "--size", "48x32"], capture_output=True, text=True, timeout=600, env=env)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    with open(out) as f:
+        result = json.load(f)
+    (run,) = result["runs"]
+    for key in ("alone_cold_s", "alone_warm_s", "helper_cold_s", "helper_warm_s"):
+        assert 0 < run[key] < 600, key
+    assert run["paired"] == pytest.approx(run["helper_cold_s"] / run["alone_cold_s"])
+    assert result["summary"]["images_identical"] and result["render_args"] == ["--size", "48x32"]
+    # every render used caches of its own (the benchmark's own process starts PoCL, which makes
+    # its cache folder, but compiles nothing)
+    assert not [f for _, _, files in os.walk(home_cache) for f in files if not f.startswith("tempfile")]
+    assert "medians of 1 runs" in proc.stdout

@@ -99,13 +99,17 @@ def test_compiling_launches_runs_each_kernel_on_zeros():
 
 
 def test_helper_wanted(monkeypatch):
+    from clbump import memory
+
     monkeypatch.delenv(warmup.ENV_SWITCH, raising=False)
     get_runtime()  # made in this process: not a first render
     assert not warmup.helper_wanted()
     monkeypatch.setattr(get_runtime, "cache_info", lambda: type("Info", (), {"currsize": 0})())
     monkeypatch.setattr(os, "cpu_count", lambda: 2)
-    assert warmup.helper_wanted()
-    assert not warmup.helper_wanted({warmup.ENV_SWITCH: "0"})
+    monkeypatch.setattr(memory, "available_bytes", lambda: 1000)
+    assert warmup.helper_wanted(500)
+    assert not warmup.helper_wanted(501)  # no room for the render twice over
+    assert not warmup.helper_wanted(0, {warmup.ENV_SWITCH: "0"})
     monkeypatch.setattr(os, "cpu_count", lambda: 1)
     assert not warmup.helper_wanted()
 
@@ -128,7 +132,7 @@ class _FakeHelper:
 
 def test_cli_starts_a_helper_for_the_scene_and_closes_it(monkeypatch, tmp_path):
     _FakeHelper.started = []
-    monkeypatch.setattr(warmup, "helper_wanted", lambda: True)
+    monkeypatch.setattr(warmup, "helper_wanted", lambda render_bytes: render_bytes > 0)
     monkeypatch.setattr(warmup, "Helper", _FakeHelper)
     assert cli.main(["render", "--size", "40x30", "--separate-passes", "-o", str(tmp_path / "a.png")]) == 0
     (scene, fused, helper), = _FakeHelper.started
