@@ -261,7 +261,10 @@ def _same_file(p: str, q: str) -> bool:
 
 
 def _cmd_render(args) -> int:
-    from .images import check_writable
+    from . import default_scene_path
+    from .images import check_writable, npy_bytes, png_bytes, write_atomically
+    from .render import render
+    from .warmup import Helper, helper_wanted
 
     out_png, out_npy = args.output, args.float_output
     if out_png.lower().endswith(".npy"):
@@ -272,11 +275,6 @@ def _cmd_render(args) -> int:
     check_writable(out_png)
     if out_npy is not None:
         check_writable(out_npy)
-
-    from . import default_scene_path
-    from .images import npy_bytes, png_bytes, write_atomically
-    from .render import render
-    from .warmup import Helper, helper_wanted
 
     path = args.input if args.input is not None else default_scene_path()
     if path.lower().endswith(".toml"):

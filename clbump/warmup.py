@@ -148,8 +148,9 @@ class Helper:
         """Start ``python -m clbump.warmup`` for a ``Renderer(fused=fused)`` render of ``scene``,
         silent, and give it the scene. Its PoCL threads are left unpinned (it runs no real work,
         and pinned they would share the render's cores: ``runtime.pocl_worker_affinity``), and
-        its numpy's BLAS gets one thread (whose idle spinning took a warm render 1.1x as long).
-        None if it cannot be started."""
+        its numpy's BLAS one thread (OpenBLAS's threads spin a while after they start: in a few
+        warm runs the render took 0.55 s with the helper against 0.50 without, and 0.49 against
+        0.48 with one BLAS thread). None if it cannot be started."""
         env = dict(os.environ, POCL_AFFINITY="0", OPENBLAS_NUM_THREADS="1")
         data = pickle.dumps((scene, fused))
         try:
