@@ -14,8 +14,9 @@ start at once is compiled twice, and the caches' writes are atomic.
 The helper learns which kernels the render launches, on which work-group sizes and with which
 ``-D`` defines, from the renderer itself: it records a frame of the scene with a runtime that
 builds and runs nothing (``kernel_launches``). It compiles each by building its program and
-launching it once, one work-group, on zeros (``compile_launches``): every count and size zero,
-so every kernel returns at once, but PoCL compiles the work-group function the render needs.
+launching it once on the render's grid, on zeros (``compile_launches``): every count and size
+zero, so every work-item returns at once, but PoCL compiles the work-group function the render
+needs.
 The helper can only fill caches, which key on everything that makes a kernel; the render's
 images are the same bits with or without it (tests/test_warmup.py).
 
@@ -45,12 +46,13 @@ DUMMY_BYTES = 1 << 16  # each buffer argument of a compiling launch
 
 class Launch(NamedTuple):
     """A kernel as a render launches it: ``kernels/<source>``'s ``entry``, built with
-    ``defines``, on work-groups of ``local`` work-items."""
+    ``defines``, on a grid of ``size`` work-items in work-groups of ``local``."""
 
     source: str
     entry: str
     defines: tuple  # the defines' (name, value) items, as the caller gave them
     local: tuple
+    size: tuple
 
 
 class _KernelName(NamedTuple):
@@ -75,7 +77,7 @@ class _Recorder:
         return _KernelName(name, entry, tuple(defines.items()) if defines else ())
 
     def enqueue(self, kernel, grid, *args):
-        self.launches.append(Launch(*kernel, tuple(grid[1])))
+        self.launches.append(Launch(*kernel, tuple(grid[1]), tuple(grid[0])))
 
     def launch(self, kernel, n_items: int, *args):
         self.enqueue(kernel, Runtime.grid_1d(n_items), *args)
@@ -97,9 +99,11 @@ def kernel_launches(rt: Runtime, scene, fused: bool = True) -> list[Launch]:
 
 def compile_launches(rt: Runtime, launches, stop=None) -> int:
     """Compile each launch as PoCL compiles it for a render: build its program, then launch the
-    kernel once, on one work-group of its size, with every buffer argument a zeroed buffer and
-    every scalar zero (each kernel then has no work). ``stop()``, asked before each, ends it
-    early. Returns how many were compiled."""
+    kernel once on the launch's grid, with every buffer argument a zeroed buffer and every
+    scalar zero, so that each work-item has no work. The grid is the render's own, not one
+    work-group: PoCL compiles a work-group function for its work-group size and also for
+    whether each of the grid's sizes is below 65,536 (``...-smallgrid`` in its cache). ``stop()``,
+    asked before each, ends it early. Returns how many were compiled."""
     zeros = []  # a buffer of its own for each buffer argument: none aliases another
     done = 0
     for launch in launches:
@@ -115,7 +119,7 @@ def compile_launches(rt: Runtime, launches, stop=None) -> int:
                 zeros.append(rt.buffer(np.zeros(DUMMY_BYTES // 4, np.int32)))
             args.append(zeros[buffers])
             buffers += 1
-        rt.enqueue(k, (launch.local, launch.local), *args).wait()
+        rt.enqueue(k, (launch.size, launch.local), *args).wait()
         done += 1
     return done
 

@@ -21,11 +21,13 @@
 
 /* Blinn's N' in the tangent frame at padded texel i, and whether i is in the texture.
  * The padded layout is written directly: padded texel (px, py) holds the value of source
- * texel (wrap(px - TEX_PAD), wrap(py - TEX_PAD)), so the maps wrap or clamp like h. */
+ * texel (wrap(px - TEX_PAD), wrap(py - TEX_PAD)), so the maps wrap or clamp like h. An
+ * empty texture has no texels (the helper's launches on zeros, clbump/warmup.py: its
+ * padding's would wrap by a zero width). */
 inline bool tangent_normal_at(int i, __global const float *hmap, int hw, int hh, float bump_scale, float mean_pu,
                               float mean_pv, float3 *N) {
     int stride = hw + 2 * TEX_PAD;
-    if (i >= stride * (hh + 2 * TEX_PAD)) return false;
+    if (hw < 1 || hh < 1 || i >= stride * (hh + 2 * TEX_PAD)) return false;
     int x = wrap_texel(i % stride - TEX_PAD, hw), y = wrap_texel(i / stride - TEX_PAD, hh);
     float Fu = (texel(hmap, hw, x + 1, y) - texel(hmap, hw, x - 1, y)) * (0.5f * (float)hw) * bump_scale;
     float Fv = (texel(hmap, hw, x, y - 1) - texel(hmap, hw, x, y + 1)) * (0.5f * (float)hh) * bump_scale;

@@ -180,7 +180,7 @@ def _record_launches(rt) -> list:
 
     def recording(kernel, grid, *args):
         key = next(key for key, k in rt._kernels.items() if k is kernel)
-        launches.append(Launch(*key, tuple(grid[1])))
+        launches.append(Launch(*key, tuple(grid[1]), tuple(grid[0])))
         return enqueue(kernel, grid, *args)
 
     rt.enqueue = recording

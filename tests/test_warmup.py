@@ -59,7 +59,7 @@ def _launched(monkeypatch, rt: Runtime, scene, fused: bool) -> list:
 
     def enqueue(self, kernel, grid, *args):
         key = next(key for key, k in self._kernels.items() if k is kernel)
-        seen.append(warmup.Launch(*key, tuple(grid[1])))
+        seen.append(warmup.Launch(*key, tuple(grid[1]), tuple(grid[0])))
         return real_enqueue(self, kernel, grid, *args)
 
     monkeypatch.setattr(Runtime, "enqueue", enqueue)
@@ -183,12 +183,14 @@ def _run_helper(cache, scene, fused=True, close_first=False) -> int:
     return code
 
 
-def test_helper_compiles_what_the_render_needs(tmp_path):
+@pytest.mark.parametrize("method", ["emboss", "normalmap"])
+def test_helper_compiles_what_the_render_needs(tmp_path, method):
     """From empty caches: the helper alone compiles the same work-group functions as a render
     alone, the render after it compiles none, and every image is the same bytes, with the
-    helper beside the render too (the command line's default)."""
-    size = ("--size", "96x64")
-    scene = clbump.load_scene(clbump.default_scene_path()).with_(width=96, height=64)  # as cli builds it
+    helper beside the render too (the command line's default). The normal map's derivation
+    runs on a grid of 65,536 items or more, for which PoCL compiles another function."""
+    size = ("--size", "96x64", "--method", method)
+    scene = clbump.load_scene(clbump.default_scene_path()).with_(width=96, height=64, method=method)  # as cli does
     alone = _render(tmp_path / "a", tmp_path / "a.png", False, *size)
     wanted = _work_group_functions(tmp_path / "a")
     if not wanted:
