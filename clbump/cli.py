@@ -261,9 +261,7 @@ def _same_file(p: str, q: str) -> bool:
 
 
 def _cmd_render(args) -> int:
-    from . import default_scene_path
-    from .images import check_writable, npy_bytes, png_bytes, write_atomically
-    from .render import render
+    from .images import check_writable
     from .warmup import Helper, helper_wanted
 
     out_png, out_npy = args.output, args.float_output
@@ -275,6 +273,22 @@ def _cmd_render(args) -> int:
     check_writable(out_png)
     if out_npy is not None:
         check_writable(out_npy)
+
+    # A first render in this process: a helper process compiles its kernels beside it, on the
+    # second core (warmup.py: most of a cold start is compiling, one core a process). Started
+    # now, so that it starts up while the inputs are read; it gets them once they are checked.
+    helper = Helper.start() if helper_wanted() else None
+    try:
+        return _render(args, out_png, out_npy, helper)
+    finally:
+        if helper is not None:
+            helper.close()  # every kernel is compiled now, or the command failed
+
+
+def _render(args, out_png: str, out_npy: str | None, helper) -> int:
+    from . import default_scene_path
+    from .images import npy_bytes, png_bytes, write_atomically
+    from .render import render
 
     path = args.input if args.input is not None else default_scene_path()
     if path.lower().endswith(".toml"):
@@ -307,9 +321,8 @@ def _cmd_render(args) -> int:
         print(f"  {line}")
     sys.stdout.flush()
 
-    # A first render in this process: a helper process compiles the scene's kernels beside it,
-    # on the second core (warmup.py: most of a cold start is compiling, one core a process).
-    helper = Helper.start(scene, fused=not args.separate_passes) if helper_wanted(render_bytes) else None
+    if helper is not None:
+        helper.send(scene, not args.separate_passes, mesh, height_map, render_bytes)
     try:
         if args.separate_passes:
             from .render import Renderer
@@ -319,9 +332,8 @@ def _cmd_render(args) -> int:
             image, report = render(scene, mesh=mesh, height_map=height_map)
     except NotImplementedError as exc:
         raise InputError(scene.source, f"cannot be rendered: {exc}") from None
-    finally:
-        if helper is not None:
-            helper.close()  # every kernel is compiled now, or the render failed
+    if helper is not None:
+        helper.close()  # every kernel is compiled now
 
     # Encode everything in memory, then write all files at once, atomically.
     files = [(out_png, png_bytes(image, out_png))]

@@ -299,12 +299,12 @@ class Renderer:
                                              "bump mapping needs a UV parameterization")
         return dm, tex
 
-    def record(self, scene: Scene) -> P.Events:
-        """The commands of a first frame of ``scene`` (its mesh and texture from its files),
-        recorded in a ``pipeline.Events`` and not enqueued; the mesh's own work (its tangent
-        frames, derived textures) is launched as ``render`` launches it. For
-        ``warmup.kernel_launches``, whose runtime builds and runs none of them."""
-        dm, tex = self._inputs(scene, None, None)
+    def record(self, scene: Scene, mesh: Mesh | None = None, height_map: np.ndarray | None = None) -> P.Events:
+        """The commands of a first frame of ``render(scene, mesh, height_map)``, recorded in a
+        ``pipeline.Events`` and not enqueued; the mesh's own work (its tangent frames, derived
+        textures) is launched as ``render`` launches it. For ``warmup.kernel_launches``, whose
+        runtime builds and runs none of them."""
+        dm, tex = self._inputs(scene, mesh, height_map)
         frame = self.frame_for(dm, scene.camera.width, scene.camera.height)
         ev = P.Events(self.rt)
         self._run_frame(scene, dm, tex, frame, ev)

@@ -83,17 +83,18 @@ class _Recorder:
         self.enqueue(kernel, Runtime.grid_1d(n_items), *args)
 
 
-def kernel_launches(rt: Runtime, scene, fused: bool = True) -> list[Launch]:
-    """The kernels a first render of ``scene`` launches (``Renderer(rt, fused)``), each once,
-    in the order of their first launch: the mesh's own work, then the frame's.
+def kernel_launches(rt: Runtime, scene, fused: bool = True, mesh=None, height_map=None) -> list[Launch]:
+    """The kernels a first render of ``scene`` launches (``Renderer(rt, fused).render(scene,
+    mesh, height_map)``), each once, in the order of their first launch: the mesh's own work,
+    then the frame's.
 
     Recorded from the renderer's own stages with a runtime that builds and runs nothing; the
-    mesh and the height map are read and uploaded as the render does.
+    mesh and the height map are read (where not given) and uploaded as the render does.
     """
     from .render import Renderer
 
     recorder = _Recorder(rt)
-    Renderer(recorder, fused=fused).record(scene).submit()
+    Renderer(recorder, fused=fused).record(scene, mesh, height_map).submit()
     return list(dict.fromkeys(recorder.launches))
 
 
@@ -124,62 +125,90 @@ def compile_launches(rt: Runtime, launches, stop=None) -> int:
     return done
 
 
-def helper_wanted(render_bytes: int = 0, env=os.environ) -> bool:
+def helper_wanted(env=os.environ) -> bool:
     """Whether a render in this process should start a helper: this process has not made its
-    runtime yet (its first render, so its caches may be cold), more than one core, room in
-    memory for the render twice over (``render_bytes``, ``memory.estimate_render_bytes``: the
-    helper reads and uploads the scene's mesh and texture too), and not
-    ``CLBUMP_COMPILE_AHEAD=0``. (The helper itself gives up on a device other than PoCL's CPU.)"""
-    from .memory import available_bytes
-
-    if env.get(ENV_SWITCH) == "0" or (os.cpu_count() or 1) < 2 or get_runtime.cache_info().currsize:
-        return False
-    available = available_bytes()
-    return available is None or 2 * render_bytes <= available
+    runtime yet (its first render, so its caches may be cold), more than one core, and not
+    ``CLBUMP_COMPILE_AHEAD=0``. (The helper itself gives up on a device other than PoCL's CPU,
+    and ``Helper.send`` where memory is short.)"""
+    return env.get(ENV_SWITCH) != "0" and (os.cpu_count() or 1) > 1 and not get_runtime.cache_info().currsize
 
 
 class Helper:
-    """The parent's end of a helper process: ``start`` it for a scene when the render starts,
-    ``close`` it when the render is done. The helper stops before its next kernel once closed;
-    it is never killed (it may be writing a cache file), and a thread reaps it."""
+    """The parent's end of a helper process. ``start`` it as early as possible: it imports and
+    makes its runtime while the parent reads its inputs. ``send`` it those inputs once they are
+    read and checked, and ``close`` it when the render is done (or has failed): the helper then
+    stops before its next kernel. It is never killed (it may be writing a cache file), and a
+    thread reaps it."""
 
     def __init__(self, proc: subprocess.Popen):
         self._proc = proc
-        self._closed = False
+        self._lock = threading.Lock()
+        self._writing = False  # a thread is writing the inputs to the pipe
+        self._closing = False
 
     @classmethod
-    def start(cls, scene, fused: bool = True) -> Helper | None:
-        """Start ``python -m clbump.warmup`` for a ``Renderer(fused=fused)`` render of ``scene``,
-        silent, and give it the scene. Its PoCL threads are left unpinned (it runs no real work,
-        and pinned they would share the render's cores: ``runtime.pocl_worker_affinity``), and
-        its numpy's BLAS one thread (OpenBLAS's threads spin a while after they start: in a few
-        warm runs the render took 0.55 s with the helper against 0.50 without, and 0.49 against
-        0.48 with one BLAS thread). None if it cannot be started."""
+    def start(cls) -> Helper | None:
+        """Start ``python -m clbump.warmup``, silent. Its PoCL threads are left unpinned (it runs
+        no real work, and pinned they would share the render's cores:
+        ``runtime.pocl_worker_affinity``), and its numpy's BLAS has one thread (OpenBLAS's threads
+        spin a while after they start: in a few warm runs the render took 0.55 s with the helper
+        against 0.50 without, and 0.49 against 0.48 with one BLAS thread). None if it cannot be
+        started."""
         env = dict(os.environ, POCL_AFFINITY="0", OPENBLAS_NUM_THREADS="1")
-        data = pickle.dumps((scene, fused))
         try:
             proc = subprocess.Popen([sys.executable, "-m", "clbump.warmup"], stdin=subprocess.PIPE,
                                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
         except OSError:
             return None
-        helper = cls(proc)
+        return cls(proc)
+
+    def send(self, scene, fused: bool, mesh=None, height_map=None, render_bytes: int = 0):
+        """Give the helper the render's inputs: ``Renderer(fused=fused).render(scene, mesh,
+        height_map)``. Written by a thread (a large mesh fills the pipe long before the helper
+        reads it), so the render starts at once. Where memory has no room for the render twice
+        over (``render_bytes``, ``memory.estimate_render_bytes``: the helper uploads the mesh and
+        texture too), the helper is closed instead."""
+        from .memory import available_bytes
+
+        available = available_bytes()
+        if available is not None and 2 * render_bytes > available:
+            self.close()
+            return
+        with self._lock:
+            if self._closing:
+                return
+            self._writing = True
+        threading.Thread(target=self._write, args=((scene, fused, mesh, height_map),), daemon=True).start()
+
+    def _write(self, inputs):
         try:
-            proc.stdin.write(struct.pack("<Q", len(data)) + data)
-            proc.stdin.flush()
+            data = pickle.dumps(inputs, protocol=pickle.HIGHEST_PROTOCOL)
+            self._proc.stdin.write(struct.pack("<Q", len(data)))
+            self._proc.stdin.write(data)
+            self._proc.stdin.flush()
         except OSError:  # it has exited: the render compiles everything itself
             pass
-        return helper
+        with self._lock:
+            self._writing = False
+            if self._closing:
+                self._close_pipe()
 
     def close(self):
-        """Tell the helper to stop (it finishes the kernel it is compiling); idempotent."""
-        if self._closed:
-            return
-        self._closed = True
+        """Tell the helper to stop, once its inputs are written (it finishes the kernel it is
+        compiling); idempotent."""
+        with self._lock:
+            if self._closing:
+                return
+            self._closing = True
+            if not self._writing:
+                self._close_pipe()
+        threading.Thread(target=self._proc.wait, daemon=True).start()
+
+    def _close_pipe(self):
         try:
             self._proc.stdin.close()
         except OSError:
             pass
-        threading.Thread(target=self._proc.wait, daemon=True).start()
 
 
 def _read_exactly(fd: int, n: int) -> bytes | None:
@@ -201,8 +230,9 @@ def _closed(fd: int) -> bool:
 
 
 def main() -> int:
-    """The helper: make the runtime, read (scene, fused) from the parent on stdin, compile the
-    scene's launches from the last, until done or until the parent closes stdin."""
+    """The helper: make the runtime, read the render's inputs (scene, fused, mesh, height map)
+    from the parent on stdin, compile the render's launches from the last, until done or until
+    the parent closes stdin."""
     rt = get_runtime()
     cpu = rt.device.type == rt.cl.device_type.CPU
     if not cpu or "portable computing language" not in rt.device.platform.name.lower():
@@ -213,8 +243,8 @@ def main() -> int:
     data = _read_exactly(0, struct.unpack("<Q", head)[0])
     if data is None:
         return 0
-    scene, fused = pickle.loads(data)
-    launches = kernel_launches(rt, scene, fused)
+    scene, fused, mesh, height_map = pickle.loads(data)
+    launches = kernel_launches(rt, scene, fused, mesh, height_map)
     compile_launches(rt, reversed(launches), stop=lambda: _closed(0))
     return 0
 

@@ -11,6 +11,11 @@ import clbump
 from clbump import reference
 from clbump.render import Renderer
 
+# No helper processes compiling ahead (clbump/warmup.py) unless a test asks for them
+# (tests/test_warmup.py): the command line starts one for a process's first render, and the
+# bad-input tests, which call it in this process before any render, would each start one.
+os.environ.setdefault("CLBUMP_COMPILE_AHEAD", "0")
+
 MESHES = os.path.dirname(clbump.default_scene_path())
 SHARED = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..", "shared"))
 

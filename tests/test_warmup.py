@@ -16,6 +16,7 @@ import re
 import struct
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -99,48 +100,102 @@ def test_compiling_launches_runs_each_kernel_on_zeros():
 
 
 def test_helper_wanted(monkeypatch):
-    from clbump import memory
-
     monkeypatch.delenv(warmup.ENV_SWITCH, raising=False)
     get_runtime()  # made in this process: not a first render
     assert not warmup.helper_wanted()
     monkeypatch.setattr(get_runtime, "cache_info", lambda: type("Info", (), {"currsize": 0})())
     monkeypatch.setattr(os, "cpu_count", lambda: 2)
-    monkeypatch.setattr(memory, "available_bytes", lambda: 1000)
-    assert warmup.helper_wanted(500)
-    assert not warmup.helper_wanted(501)  # no room for the render twice over
-    assert not warmup.helper_wanted(0, {warmup.ENV_SWITCH: "0"})
+    assert warmup.helper_wanted()
+    assert not warmup.helper_wanted({warmup.ENV_SWITCH: "0"})
     monkeypatch.setattr(os, "cpu_count", lambda: 1)
     assert not warmup.helper_wanted()
+
+
+class _Pipe:
+    def __init__(self):
+        self.data, self.closed = b"", False
+
+    def write(self, data):
+        assert not self.closed
+        self.data += data
+
+    def flush(self):
+        pass
+
+    def close(self):
+        self.closed = True
+
+
+class _Process:
+    def __init__(self):
+        self.stdin = _Pipe()
+
+    def wait(self):
+        return 0
+
+
+def _closed_pipe(helper) -> _Pipe:
+    for _ in range(1000):
+        if helper._proc.stdin.closed:
+            return helper._proc.stdin
+        time.sleep(0.01)
+    raise AssertionError("the helper's pipe was never closed")
+
+
+def test_helper_gets_the_inputs_then_the_close(monkeypatch):
+    """send writes (scene, fused, mesh, height map) after a length, close closes the pipe once it
+    is written; where memory has no room for the render twice over, nothing is sent."""
+    from clbump import memory
+
+    monkeypatch.setattr(memory, "available_bytes", lambda: 1000)
+    helper = warmup.Helper(_Process())
+    heights = np.arange(6, dtype=np.float32).reshape(2, 3)
+    helper.send(SCENES["default"][0], False, None, heights, render_bytes=500)
+    helper.close()
+    pipe = _closed_pipe(helper)
+    (n,) = struct.unpack("<Q", pipe.data[:8])
+    assert len(pipe.data) == 8 + n
+    scene, fused, mesh, h = pickle.loads(pipe.data[8:])
+    assert (scene, fused, mesh) == (SCENES["default"][0], False, None) and np.array_equal(h, heights)
+    short = warmup.Helper(_Process())
+    short.send(SCENES["default"][0], True, render_bytes=501)
+    assert _closed_pipe(short).data == b""
+    short.close()  # idempotent
 
 
 class _FakeHelper:
     started = []
 
     def __init__(self):
-        self.closed = False
+        self.sent, self.closed = None, False
 
     @classmethod
-    def start(cls, scene, fused=True):
+    def start(cls):
         helper = cls()
-        cls.started.append((scene, fused, helper))
+        cls.started.append(helper)
         return helper
+
+    def send(self, scene, fused, mesh=None, height_map=None, render_bytes=0):
+        assert not self.closed
+        self.sent = (scene, fused, mesh, height_map, render_bytes)
 
     def close(self):
         self.closed = True
 
 
-def test_cli_starts_a_helper_for_the_scene_and_closes_it(monkeypatch, tmp_path):
+def test_cli_starts_a_helper_and_sends_it_the_inputs(monkeypatch, tmp_path):
     _FakeHelper.started = []
-    monkeypatch.setattr(warmup, "helper_wanted", lambda render_bytes: render_bytes > 0)
+    monkeypatch.setattr(warmup, "helper_wanted", lambda: True)
     monkeypatch.setattr(warmup, "Helper", _FakeHelper)
     assert cli.main(["render", "--size", "40x30", "--separate-passes", "-o", str(tmp_path / "a.png")]) == 0
-    (scene, fused, helper), = _FakeHelper.started
+    (helper,) = _FakeHelper.started
+    scene, fused, mesh, height_map, render_bytes = helper.sent
     assert (scene.camera.width, scene.camera.height, fused, helper.closed) == (40, 30, False, True)
     assert scene.mesh_path == clbump.load_scene(clbump.default_scene_path()).mesh_path
-    # bad input: no helper (it starts once the inputs are read and checked)
+    assert mesh.n_faces > 0 and height_map.shape == (320, 1024) and render_bytes > 0
+    # bad input: the helper (started before the inputs are read) gets nothing and is closed
     assert cli.main(["render", str(tmp_path / "missing.toml"), "-o", str(tmp_path / "b.png")]) == 2
-    assert len(_FakeHelper.started) == 1
+    assert len(_FakeHelper.started) == 2 and _FakeHelper.started[1].sent is None and _FakeHelper.started[1].closed
 
 
 # ---------------------------------------------------------------- processes, caches of their own
@@ -172,7 +227,7 @@ def _run_helper(cache, scene, fused=True, close_first=False) -> int:
     """``python -m clbump.warmup`` for ``scene``; stdin held open until it exits, unless
     ``close_first``. Returns its exit code."""
     proc = subprocess.Popen([sys.executable, "-m", "clbump.warmup"], stdin=subprocess.PIPE, env=_env(cache, False))
-    data = pickle.dumps((scene, fused))
+    data = pickle.dumps((scene, fused, None, None))
     proc.stdin.write(struct.pack("<Q", len(data)) + data)
     proc.stdin.flush()
     if close_first:
