@@ -232,7 +232,10 @@ def _closed(fd: int) -> bool:
 def main() -> int:
     """The helper: make the runtime, read the render's inputs (scene, fused, mesh, height map)
     from the parent on stdin, compile the render's launches from the last, until done or until
-    the parent closes stdin."""
+    the parent closes stdin. Ctrl-C is the parent's to handle: it closes stdin then."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # (the terminal sends it to both processes)
     rt = get_runtime()
     cpu = rt.device.type == rt.cl.device_type.CPU
     if not cpu or "portable computing language" not in rt.device.platform.name.lower():
