@@ -5,7 +5,7 @@ On an empty kernel cache most of a first render is LLVM inside PoCL: building th
 that work-group size. PoCL does both behind one lock per process, so in one process they take
 turns on one core, whatever the threads. Both results go to disk caches that every process
 shares: pyopencl's cache of program binaries and PoCL's kernel cache, which keys a work-group
-function by program, kernel and work-group size. So ``clbump render`` starts a helper process
+function by program, kernel, work-group size and grid (``compile_launches``). So ``clbump render`` starts a helper process
 (``python -m clbump.warmup``) that compiles the same scene's kernels while it renders: the
 helper takes them from the last the render launches to the first, the render from the first,
 and once they meet each finds the rest in the caches. Nothing needs coordinating: a job both
@@ -16,14 +16,15 @@ The helper learns which kernels the render launches, on which work-group sizes a
 builds and runs nothing (``kernel_launches``). It compiles each by building its program and
 launching it once on the render's grid, on zeros (``compile_launches``): every count and size
 zero, so every work-item returns at once, but PoCL compiles the work-group function the render
-needs.
-The helper can only fill caches, which key on everything that makes a kernel; the render's
+needs. The helper can only fill caches, which key on everything that makes a kernel; the render's
 images are the same bits with or without it (tests/test_warmup.py).
 
 A cold ``clbump render`` of the default scene on the AMD EPYC (2 cores), from a plain ``pip
-install .``, took 0.55-0.78 of its time without the helper (median 0.69, 8 runs paired:
-bench/cold.py, bench/RESULTS.md), and a warm one about the same. The helper is started only for a process's first render, with more than one core; it
-gives up on a device other than PoCL's CPU; ``CLBUMP_COMPILE_AHEAD=0`` turns it off.
+install .``, took 0.51-1.00 of its time without the helper, paired run by run (medians 0.73 and
+0.83 in two runs of bench/cold.py in slow spells; bench/RESULTS.md), and a warm one about the
+same. The helper is started only for a process's first render, with more than one core; it
+gives up on a device other than PoCL's CPU, and is sent nothing where memory cannot hold the
+render twice over; ``CLBUMP_COMPILE_AHEAD=0`` turns it off.
 """
 
 from __future__ import annotations
