@@ -42,6 +42,7 @@ import numpy as np
 from .runtime import Runtime, get_runtime, scalar_arg_dtypes
 
 ENV_SWITCH = "CLBUMP_COMPILE_AHEAD"  # "0": no helper
+ENV_LOG = "CLBUMP_WARMUP_LOG"  # a file the helper appends to: each kernel it compiled, or why it stopped
 DUMMY_BYTES = 1 << 16  # each buffer argument of a compiling launch
 
 
@@ -99,15 +100,16 @@ def kernel_launches(rt: Runtime, scene, fused: bool = True, mesh=None, height_ma
     return list(dict.fromkeys(recorder.launches))
 
 
-def compile_launches(rt: Runtime, launches, stop=None) -> int:
+def compile_launches(rt: Runtime, launches, stop=None, done=None) -> int:
     """Compile each launch as PoCL compiles it for a render: build its program, then launch the
     kernel once on the launch's grid, with every buffer argument a zeroed buffer and every
     scalar zero, so that each work-item has no work. The grid is the render's own, not one
     work-group: PoCL compiles a work-group function for its work-group size and also for
     whether each of the grid's sizes is below 65,536 (``...-smallgrid`` in its cache). ``stop()``,
-    asked before each, ends it early. Returns how many were compiled."""
+    asked before each, ends it early; ``done(launch)`` is called after each. Returns how many
+    were compiled."""
     zeros = []  # a buffer of its own for each buffer argument: none aliases another
-    done = 0
+    compiled = 0
     for launch in launches:
         if stop is not None and stop():
             break
@@ -122,8 +124,10 @@ def compile_launches(rt: Runtime, launches, stop=None) -> int:
             args.append(zeros[buffers])
             buffers += 1
         rt.enqueue(k, (launch.size, launch.local), *args).wait()
-        done += 1
-    return done
+        compiled += 1
+        if done is not None:
+            done(launch)
+    return compiled
 
 
 def helper_wanted(env=os.environ) -> bool:
@@ -156,9 +160,12 @@ class Helper:
         against 0.50 without, and 0.49 against 0.48 with one BLAS thread). None if it cannot be
         started."""
         env = dict(os.environ, POCL_AFFINITY="0", OPENBLAS_NUM_THREADS="1")
+        # run from the folder that holds this clbump package: ``-m`` looks in the current folder
+        # first, and another clbump there (a source checkout) would compile other kernels
+        here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
         try:
             proc = subprocess.Popen([sys.executable, "-m", "clbump.warmup"], stdin=subprocess.PIPE,
-                                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+                                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env, cwd=here)
         except OSError:
             return None
         return cls(proc)
@@ -249,13 +256,23 @@ def main() -> int:
         return 0
     scene, fused, mesh, height_map = pickle.loads(data)
     launches = kernel_launches(rt, scene, fused, mesh, height_map)
-    compile_launches(rt, reversed(launches), stop=lambda: _closed(0))
+    n = compile_launches(rt, reversed(launches), stop=lambda: _closed(0),
+                         done=lambda la: _log(f"compiled {la.source} {la.entry} {la.local} {la.size}"))
+    _log(f"done: {n} of {len(launches)} kernels" + ("" if n == len(launches) else " (the render closed the pipe)"))
     return 0
+
+
+def _log(line: str):
+    path = os.environ.get(ENV_LOG)
+    if path:
+        with open(path, "a") as f:
+            f.write(f"{os.getpid()} {line}\n")
 
 
 if __name__ == "__main__":
     try:
         code = main()
-    except Exception:  # a helper that fails leaves the render to compile on its own
+    except Exception as exc:  # a helper that fails leaves the render to compile on its own
+        _log(f"failed: {type(exc).__name__}: {exc}")
         code = 1
     raise SystemExit(code)

@@ -216,11 +216,25 @@ def _work_group_functions(cache) -> set:
     return found
 
 
-def _render(cache, out, helper: bool, *args) -> bytes:
-    proc = subprocess.run([sys.executable, "-m", "clbump", "render", *args, "-o", str(out)], env=_env(cache, helper),
+def _render(cache, out, helper: bool, *args, log=None) -> bytes:
+    env = _env(cache, helper)
+    if log is not None:
+        env[warmup.ENV_LOG] = str(log)
+    proc = subprocess.run([sys.executable, "-m", "clbump", "render", *args, "-o", str(out)], env=env,
                           capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr
     return out.read_bytes()
+
+
+def _helper_log(log, timeout=60.0) -> list:
+    """The helper's log once it has exited (it stops at its next kernel after the render)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        lines = log.read_text().splitlines() if log.exists() else []
+        if any(" done: " in line or " failed: " in line for line in lines):
+            return lines
+        time.sleep(0.05)
+    raise AssertionError(f"the helper wrote no last line in {timeout} s: {lines}")
 
 
 def _run_helper(cache, scene, fused=True, close_first=False) -> int:
@@ -254,8 +268,13 @@ def test_helper_compiles_what_the_render_needs(tmp_path, method):
     assert _work_group_functions(tmp_path / "b") == wanted
     assert _render(tmp_path / "b", tmp_path / "b.png", False, *size) == alone
     assert _work_group_functions(tmp_path / "b") == wanted  # nothing more compiled
-    assert _render(tmp_path / "c", tmp_path / "c.png", True, *size) == alone
+    log = tmp_path / "helper.log"
+    assert _render(tmp_path / "c", tmp_path / "c.png", True, *size, log=log) == alone
     assert _work_group_functions(tmp_path / "c") >= wanted
+    # the command line's helper ran, and compiled some of the render's kernels itself
+    lines = _helper_log(log)
+    compiled = [line for line in lines if line.split()[1] == "compiled"]
+    assert compiled and not [line for line in lines if " failed: " in line], lines
 
 
 def test_a_closed_helper_stops_before_compiling(tmp_path):
