@@ -5,10 +5,10 @@ On an empty kernel cache most of a first render is LLVM inside PoCL: building th
 that work-group size. PoCL does both behind one lock per process, so in one process they take
 turns on one core, whatever the threads. Both results go to disk caches that every process
 shares: pyopencl's cache of program binaries and PoCL's kernel cache, which keys a work-group
-function by program, kernel, work-group size and grid (``compile_launches``). So ``clbump render`` starts a helper process
-(``python -m clbump.warmup``) that compiles the same scene's kernels while it renders: the
-helper takes them from the last the render launches to the first, the render from the first,
-and once they meet each finds the rest in the caches. Nothing needs coordinating: a job both
+function by program, kernel, work-group size and grid (``compile_launches``). So ``clbump
+render`` starts a helper process (``python -m clbump.warmup``) that compiles the same scene's
+kernels while it renders: the helper takes them from the last the render launches to the first,
+the render from the first, and once they meet each finds the rest in the caches. Nothing needs coordinating: a job both
 start at once is compiled twice, and the caches' writes are atomic.
 
 The helper learns which kernels the render launches, on which work-group sizes and with which
@@ -194,7 +194,7 @@ class Helper:
             self._proc.stdin.write(struct.pack("<Q", len(data)))
             self._proc.stdin.write(data)
             self._proc.stdin.flush()
-        except OSError:  # it has exited: the render compiles everything itself
+        except Exception:  # it has exited (or the inputs would not pickle): the render compiles alone
             pass
         with self._lock:
             self._writing = False
