@@ -64,6 +64,11 @@ def fast_gathers(cpu: bool, vendor: str, gds_status: str | None, env: str | None
     return gds_status.startswith(("Not affected", "Vulnerable"))
 
 
+def is_pocl(platform: str) -> bool:
+    """Whether an OpenCL platform of this name is PoCL."""
+    return "portable computing language" in platform.lower()
+
+
 def images_in_host_memory(platform: str, cpu: bool, unified: bool, env: str | None = None) -> bool:
     """Whether the shading kernels write a frame's image straight into the numpy array that
     ``render`` returns (a ``CL_MEM_USE_HOST_PTR`` buffer around it), with no readback command:
@@ -77,7 +82,7 @@ def images_in_host_memory(platform: str, cpu: bool, unified: bool, env: str | No
     overrides: "1" or "0"."""
     if env in ("0", "1"):
         return env == "1"
-    return cpu and unified and "portable computing language" in platform.lower()
+    return cpu and unified and is_pocl(platform)
 
 
 class Runtime:
@@ -304,7 +309,7 @@ def _pick_device(cl):
 
     def rank(pd):
         p, d = pd
-        pocl = "portable computing language" in p.name.lower() or "pocl" in p.version.lower()
+        pocl = is_pocl(p.name) or "pocl" in p.version.lower()
         return (not pocl, d.type != cl.device_type.CPU)
 
     return sorted(devices, key=rank)[0][1]

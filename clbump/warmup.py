@@ -39,7 +39,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .runtime import Runtime, get_runtime, scalar_arg_dtypes
+from .runtime import Runtime, get_runtime, is_pocl, scalar_arg_dtypes
 
 ENV_SWITCH = "CLBUMP_COMPILE_AHEAD"  # "0": no helper
 ENV_LOG = "CLBUMP_WARMUP_LOG"  # a file the helper appends to: each kernel it compiled, or why it stopped
@@ -81,8 +81,7 @@ class _Recorder:
     def enqueue(self, kernel, grid, *args):
         self.launches.append(Launch(*kernel, tuple(grid[1]), tuple(grid[0])))
 
-    def launch(self, kernel, n_items: int, *args):
-        self.enqueue(kernel, Runtime.grid_1d(n_items), *args)
+    launch = Runtime.launch  # through this enqueue
 
 
 def kernel_launches(rt: Runtime, scene, fused: bool = True, mesh=None, height_map=None) -> list[Launch]:
@@ -245,8 +244,7 @@ def main() -> int:
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # (the terminal sends it to both processes)
     rt = get_runtime()
-    cpu = rt.device.type == rt.cl.device_type.CPU
-    if not cpu or "portable computing language" not in rt.device.platform.name.lower():
+    if rt.device.type != rt.cl.device_type.CPU or not is_pocl(rt.device.platform.name):
         return 0
     head = _read_exactly(0, 8)
     if head is None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from contextlib import contextmanager
 
 import numpy as np
 import pytest
@@ -81,3 +82,24 @@ def compare_with_reference(renderer, scene, mesh=None, h=None):
     differ = float((covered & (ids != centre)).sum()) / max(1, int(covered.sum()))
     max_diff = float(np.abs(img - ref)[same].max()) if same.any() else 0.0
     return img, ref, report, max_diff, differ
+
+
+@contextmanager
+def launches_of(rt):
+    """Every kernel ``rt`` launches while the block runs, as ``warmup.Launch`` (kernel, defines,
+    work-group size, grid), in order, repeats kept: what the helper that compiles ahead must
+    compile (tests/test_warmup.py, tests/test_oclgrind.py)."""
+    from clbump.warmup import Launch
+
+    launches, enqueue = [], rt.enqueue
+
+    def recording(kernel, grid, *args):
+        key = next(key for key, k in rt._kernels.items() if k is kernel)
+        launches.append(Launch(*key, tuple(grid[1]), tuple(grid[0])))
+        return enqueue(kernel, grid, *args)
+
+    rt.enqueue = recording  # Runtime.launch and Events.submit both go through it
+    try:
+        yield launches
+    finally:
+        del rt.enqueue

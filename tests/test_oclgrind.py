@@ -172,21 +172,6 @@ def image_digest(img) -> str:
     return hashlib.sha256(np.ascontiguousarray(img, dtype=np.float32).tobytes()).hexdigest()[:16]
 
 
-def _record_launches(rt) -> list:
-    """From now on, every kernel ``rt`` launches, as warmup.Launch, in order (duplicates kept)."""
-    from clbump.warmup import Launch
-
-    launches, enqueue = [], rt.enqueue
-
-    def recording(kernel, grid, *args):
-        key = next(key for key, k in rt._kernels.items() if k is kernel)
-        launches.append(Launch(*key, tuple(grid[1]), tuple(grid[0])))
-        return enqueue(kernel, grid, *args)
-
-    rt.enqueue = recording
-    return launches
-
-
 def child() -> int:
     """Render every scene on the device PYOPENCL_CTX names; markers on stderr."""
     sys.path.insert(0, HERE)
@@ -196,20 +181,22 @@ def child() -> int:
     if not renderer.rt.checker:
         print("not running on Oclgrind", file=sys.stderr, flush=True)
         return 3
-    launches = _record_launches(renderer.rt)
-    for name in SCENES:
-        sys.stderr.write(f"{MARK}{name}\n")
-        sys.stderr.flush()
-        t0 = time.perf_counter()
-        img, report = scenes.render(name)
-        ok = bool(np.all(np.isfinite(img)) and img.min() >= 0.0 and img.max() <= 1.0)
-        print(f"{'ok' if ok else 'BAD'} {name}: {time.perf_counter() - t0:.2f} s, "
-              f"drawn {report.drawn} clipped {report.clipped} culled {report.culled}, image {image_digest(img)}",
-              flush=True)
-        if not ok:
-            sys.stderr.write(f"image not finite or outside [0, 1] (min {img.min()}, max {img.max()})\n")
-    # every kernel the scenes launched, as the helper that compiles ahead launches it: one
-    # work-group on zeros (clbump/warmup.py)
+    from conftest import launches_of
+
+    with launches_of(renderer.rt) as launches:
+        for name in SCENES:
+            sys.stderr.write(f"{MARK}{name}\n")
+            sys.stderr.flush()
+            t0 = time.perf_counter()
+            img, report = scenes.render(name)
+            ok = bool(np.all(np.isfinite(img)) and img.min() >= 0.0 and img.max() <= 1.0)
+            print(f"{'ok' if ok else 'BAD'} {name}: {time.perf_counter() - t0:.2f} s, "
+                  f"drawn {report.drawn} clipped {report.clipped} culled {report.culled}, image {image_digest(img)}",
+                  flush=True)
+            if not ok:
+                sys.stderr.write(f"image not finite or outside [0, 1] (min {img.min()}, max {img.max()})\n")
+    # every kernel the scenes launched, as the helper that compiles ahead launches it: on its
+    # grid, every argument zero (clbump/warmup.py)
     from clbump.warmup import compile_launches
 
     sys.stderr.write(f"{MARK}<compiling launches>\n")

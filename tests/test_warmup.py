@@ -26,7 +26,7 @@ from clbump import cli, warmup
 from clbump.render import Renderer
 from clbump.runtime import Runtime, get_runtime
 
-from conftest import make_scene
+from conftest import launches_of, make_scene
 
 WG_DIR = re.compile(r"^\d+-\d+-\d+-goffs0")
 
@@ -52,31 +52,22 @@ def _scenes():
 SCENES = _scenes()
 
 
-def _launched(monkeypatch, rt: Runtime, scene, fused: bool) -> list:
+def _launched(rt: Runtime, scene, fused: bool) -> list:
     """The kernels a first render of ``scene`` by a new Renderer really launches, as Launches,
     each once, in order."""
-    seen = []
-    real_enqueue = Runtime.enqueue
-
-    def enqueue(self, kernel, grid, *args):
-        key = next(key for key, k in self._kernels.items() if k is kernel)
-        seen.append(warmup.Launch(*key, tuple(grid[1]), tuple(grid[0])))
-        return real_enqueue(self, kernel, grid, *args)
-
-    monkeypatch.setattr(Runtime, "enqueue", enqueue)
-    Renderer(rt, fused=fused).render(scene)
-    monkeypatch.undo()
-    return list(dict.fromkeys(seen))
+    with launches_of(rt) as launches:
+        Renderer(rt, fused=fused).render(scene)
+    return list(dict.fromkeys(launches))
 
 
 @pytest.mark.parametrize("name", list(SCENES))
-def test_recorded_launches_are_the_renders(monkeypatch, name):
+def test_recorded_launches_are_the_renders(name):
     """kernel_launches, which builds and runs nothing, lists the kernels, defines and work-group
     sizes that a render then launches, in the same order."""
     scene, fused = SCENES[name]
     rt = get_runtime()
     recorded = warmup.kernel_launches(rt, scene, fused)
-    assert recorded == _launched(monkeypatch, rt, scene, fused)
+    assert recorded == _launched(rt, scene, fused)
     assert len(recorded) >= 4  # the mesh's frames or setup, binning, rasterization, shading
 
 
