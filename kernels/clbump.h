@@ -348,8 +348,11 @@ ALWAYS_INLINE Lanes4 lanes_of_float(const float *t) {
 }
 ALWAYS_INLINE Lanes4 lanes_of_float2(const float2 *t) {
 #if LANES == 8
-    float8 a = (float8)(t[0], t[1], t[2], t[3]), b = (float8)(t[4], t[5], t[6], t[7]);
-    Lanes4 r = {(float8)(a.even, b.even), (float8)(a.odd, b.odd), 0.0f, 0.0f};
+    /* texels 0, 1 | 4, 5 and 2, 3 | 6, 7: each 128-bit half's even and odd floats are then its
+     * lanes' x and y in order, one in-half shuffle each (vshufps) */
+    float8 a = (float8)(t[0], t[1], t[4], t[5]), b = (float8)(t[2], t[3], t[6], t[7]);
+    Lanes4 r = {__builtin_shufflevector(a, b, 0, 2, 8, 10, 4, 6, 12, 14),
+                __builtin_shufflevector(a, b, 1, 3, 9, 11, 5, 7, 13, 15), 0.0f, 0.0f};
 #else
     Lanes4 r = {t[0].x, t[0].y, 0.0f, 0.0f};
 #endif
