@@ -384,15 +384,18 @@ ALWAYS_INLINE Lanes4 lanes_of_float4(const float4 *t) {
 #if LANES == 8
 /* Lanes (x, y, z, w) back to 8 float4s, float4 k = (x_k, y_k, z_k, w_k): the inverse of
  * lanes_of_float4, as interleaving shuffles (extracting the 32 values one by one cost
- * raster.cl's setup more than all its arithmetic). */
-#define INTERLEAVE_LO(a, b) __builtin_shufflevector((a), (b), 0, 8, 1, 9, 2, 10, 3, 11)
-#define INTERLEAVE_HI(a, b) __builtin_shufflevector((a), (b), 4, 12, 5, 13, 6, 14, 7, 15)
+ * raster.cl's setup more than all its arithmetic), each within 128-bit halves (vunpcklps,
+ * vunpcklpd and their high forms), so that half h of a result is float4 k or k + 4. */
 ALWAYS_INLINE void float4_of_lanes(float8 x, float8 y, float8 z, float8 w, float4 *t) {
-    float8 xz_lo = INTERLEAVE_LO(x, z), xz_hi = INTERLEAVE_HI(x, z); /* x0 z0 x1 z1 ... */
-    float8 yw_lo = INTERLEAVE_LO(y, w), yw_hi = INTERLEAVE_HI(y, w); /* y0 w0 y1 w1 ... */
-    float8 r0 = INTERLEAVE_LO(xz_lo, yw_lo), r1 = INTERLEAVE_HI(xz_lo, yw_lo); /* x0 y0 z0 w0 x1 ... */
-    float8 r2 = INTERLEAVE_LO(xz_hi, yw_hi), r3 = INTERLEAVE_HI(xz_hi, yw_hi);
-    t[0] = r0.lo, t[1] = r0.hi, t[2] = r1.lo, t[3] = r1.hi, t[4] = r2.lo, t[5] = r2.hi, t[6] = r3.lo, t[7] = r3.hi;
+    float8 xy_lo = __builtin_shufflevector(x, y, 0, 8, 1, 9, 4, 12, 5, 13);   /* x0 y0 x1 y1 | x4 y4 x5 y5 */
+    float8 xy_hi = __builtin_shufflevector(x, y, 2, 10, 3, 11, 6, 14, 7, 15); /* x2 y2 x3 y3 | x6 y6 x7 y7 */
+    float8 zw_lo = __builtin_shufflevector(z, w, 0, 8, 1, 9, 4, 12, 5, 13);
+    float8 zw_hi = __builtin_shufflevector(z, w, 2, 10, 3, 11, 6, 14, 7, 15);
+    float8 r0 = __builtin_shufflevector(xy_lo, zw_lo, 0, 1, 8, 9, 4, 5, 12, 13);   /* float4s 0 | 4 */
+    float8 r1 = __builtin_shufflevector(xy_lo, zw_lo, 2, 3, 10, 11, 6, 7, 14, 15); /* 1 | 5 */
+    float8 r2 = __builtin_shufflevector(xy_hi, zw_hi, 0, 1, 8, 9, 4, 5, 12, 13);   /* 2 | 6 */
+    float8 r3 = __builtin_shufflevector(xy_hi, zw_hi, 2, 3, 10, 11, 6, 7, 14, 15); /* 3 | 7 */
+    t[0] = r0.lo, t[4] = r0.hi, t[1] = r1.lo, t[5] = r1.hi, t[2] = r2.lo, t[6] = r2.hi, t[3] = r3.lo, t[7] = r3.hi;
 }
 
 /* out[stride (t0 + k) + offset] = (X, Y, Z, W) of lane k, for k < n (raster.cl's setup, tangent.cl's
