@@ -385,7 +385,7 @@ ALWAYS_INLINE Lanes4 lanes_of_float4(const float4 *t) {
 /* Lanes (x, y, z, w) back to 8 float4s, float4 k = (x_k, y_k, z_k, w_k): the inverse of
  * lanes_of_float4, as interleaving shuffles (extracting the 32 values one by one cost
  * raster.cl's setup more than all its arithmetic), each within 128-bit halves (vunpcklps,
- * vunpcklpd and their high forms), so that half h of a result is float4 k or k + 4. */
+ * vunpcklpd and their high forms): result r's low half is float4 r, its high half float4 r + 4. */
 ALWAYS_INLINE void float4_of_lanes(float8 x, float8 y, float8 z, float8 w, float4 *t) {
     float8 xy_lo = __builtin_shufflevector(x, y, 0, 8, 1, 9, 4, 12, 5, 13);   /* x0 y0 x1 y1 | x4 y4 x5 y5 */
     float8 xy_hi = __builtin_shufflevector(x, y, 2, 10, 3, 11, 6, 14, 7, 15); /* x2 y2 x3 y3 | x6 y6 x7 y7 */
