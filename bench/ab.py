@@ -8,7 +8,7 @@ the working tree's own kernels), "B" the working tree's. ``--a-define`` / ``--b-
 ``-D`` build options to every kernel of one side (``NAME`` or ``NAME=VALUE``; ``NAME=0`` drops
 a define that the pipeline would set); ``--a-lanes`` / ``--b-lanes`` force a side's shading build
 (``Renderer(lanes=...)``: 1, 8 or gather). Both sides run the working tree's Python, so only kernel
-and build-option changes are A/B'd so. With ``--base-python``, A runs the whole package of
+and build-option changes are A/B'd that way. With ``--base-python``, A runs the whole package of
 ``--base`` instead, its Python and its kernels (``clbump/`` extracted and imported under another
 name, with its own runtime): for a change in ``clbump/``, or a kernel change that comes with a
 change of how ``clbump/`` launches it. Then the wall time of ``render`` counts most ("paired

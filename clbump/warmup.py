@@ -20,9 +20,9 @@ needs. The helper can only fill caches, which key on everything that makes a ker
 images are the same bits with or without it (tests/test_warmup.py).
 
 A cold ``clbump render`` of the default scene on the AMD EPYC (2 cores), from a plain ``pip
-install .``, took 0.51-1.00 of its time without the helper, paired run by run (medians 0.68-0.83
-over three runs of bench/cold.py; 2.05-2.30 s in the last, against 2.87-3.75; bench/RESULTS.md),
-and a warm one about the same. The helper is started only for a process's first render, with more than one core; it
+install .``, took 0.51-1.05 of its time without the helper, paired run by run (medians 0.68-0.83
+over five runs of bench/cold.py: README, bench/RESULTS.md), and a warm one about the same. The
+helper is started only for a process's first render, with more than one core; it
 gives up on a device other than PoCL's CPU, and is sent nothing where memory cannot hold the
 render twice over; ``CLBUMP_COMPILE_AHEAD=0`` turns it off.
 """
