@@ -20,8 +20,11 @@
 #define TO_INT8(x) convert_int8(x)
 #define TO_FLOAT8(x) convert_float8(x)
 #define TO_UINT8(x) convert_uint8(x)
+#define TO_ULONG8(x) convert_ulong8(x)
 #define LOAD_UNALIGNED4(v, p) ((v) = vload4(0, (p)))
 #define STORE_UNALIGNED4(p, v) vstore4((v), 0, (p))
+#define LOAD_UNALIGNED8(v, p) ((v) = vload8(0, (p)))
+#define STORE_UNALIGNED8(p, v) vstore8((v), 0, (p))
 #else
 #define SQRT(x) __builtin_sqrtf(x)
 #define FLOOR(x) __builtin_floorf(x)
@@ -29,11 +32,14 @@
 #define TO_INT8(x) __builtin_convertvector((x), int8) /* truncation, like (int) on each lane */
 #define TO_FLOAT8(x) __builtin_convertvector((x), float8)
 #define TO_UINT8(x) __builtin_convertvector((x), uint8) /* ulong8 -> low halves */
-/* 4-element loads and stores at any element alignment. Not vload4/vstore4: those are
+#define TO_ULONG8(x) __builtin_convertvector((x), ulong8)
+/* 4- and 8-element loads and stores at any element alignment. Not vload4/vstore4: those are
  * calls into PoCL's builtin library, built for another target (POCL-NOTES), and with
  * wide vectors the two have disagreed on how to pass them (a wrong ulong8, a crash). */
 #define LOAD_UNALIGNED4(v, p) __builtin_memcpy(&(v), (p), sizeof(v))
 #define STORE_UNALIGNED4(p, v) __builtin_memcpy((p), &(v), sizeof(v))
+#define LOAD_UNALIGNED8 LOAD_UNALIGNED4
+#define STORE_UNALIGNED8 STORE_UNALIGNED4
 #endif
 
 /* The runs' helpers (below) are forced inline. Left to itself, PoCL's LLVM kept the

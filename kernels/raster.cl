@@ -473,20 +473,29 @@ __kernel void raster_tiles(__global const float4 *edges, __global const float4 *
             tri[r] = nearer ? (uint8)(t) : tri[r];
         }
     }
-    for (int r = 0; r < TILE; ++r) {
-        uint dr[TILE] = {depth[r].s0, depth[r].s1, depth[r].s2, depth[r].s3, depth[r].s4, depth[r].s5, depth[r].s6,
-                         depth[r].s7};
-        uint tr[TILE] = {tri[r].s0, tri[r].s1, tri[r].s2, tri[r].s3, tri[r].s4, tri[r].s5, tri[r].s6, tri[r].s7};
-        for (int k = 0; k < TILE; ++k) {
-            int c = x0 + k, row = y0 + r;
+    /* The keys into vis a row at a time: a tile row inside the image as one 64-byte store (at
+     * any alignment: the width need not be a multiple of 8), the image's partial last column of
+     * tiles key by key. Key by key everywhere (the compiler kept 64 scalar stores and their
+     * packing), rasterization took 1.3-2x as long on the small meshes at 1024 (optimisation log). */
+    for (int r = 0; r < TILE && y0 + r < height; ++r) {
+        __global ulong *row = vis + (y0 + r) * width + x0;
+        ulong8 key = (TO_ULONG8(depth[r]) << 32) | TO_ULONG8(tri[r]);
+        if (x0 + TILE <= width) {
 #ifdef SMALL_IN_SETUP /* small triangles are drawn already: keep the nearer */
-            if (c < width && row < height) {
-                ulong key = ((ulong)dr[k] << 32) | (ulong)tr[k], was = vis[row * width + c];
-                vis[row * width + c] = key < was ? key : was;
-            }
-#else
-            if (c < width && row < height) vis[row * width + c] = ((ulong)dr[k] << 32) | (ulong)tr[k];
+            ulong8 was;
+            LOAD_UNALIGNED8(was, row);
+            key = key < was ? key : was;
 #endif
+            STORE_UNALIGNED8(row, key);
+        } else {
+            ulong k8[TILE] = TO_ARRAY(key);
+            for (int k = 0; k < width - x0; ++k) {
+#ifdef SMALL_IN_SETUP
+                row[k] = k8[k] < row[k] ? k8[k] : row[k];
+#else
+                row[k] = k8[k];
+#endif
+            }
         }
     }
 }
