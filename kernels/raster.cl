@@ -120,19 +120,27 @@ inline int4 tile_range(float4 box, int width, int height) {
     return p / TILE;
 }
 
-/* False when one edge function is negative over the whole tile, by more than half a
- * pixel's worth: then no sample of the tile is inside (E is linear, so its largest
- * value on the tile's square is at a corner; the half pixel dwarfs float error). */
-inline bool tile_touched(float4 e0, float4 e1, float4 e2, int tx, int ty) {
-    float x0 = (float)(tx * TILE) - 0.5f, y0 = (float)(ty * TILE) - 0.5f, x1 = x0 + TILE + 1.0f, y1 = y0 + TILE + 1.0f;
+/* Which of the eight tiles (tx + k, ty), k = 0..7, a large triangle may touch, lane by lane:
+ * bit k clear when one edge function is negative over the whole of tile tx + k, by more than
+ * half a pixel's worth; then no sample of the tile is inside (E is linear, so its largest value
+ * on the tile's square is at a corner; the half pixel dwarfs float error). Binning tests a
+ * triangle's tiles a row of eight at a time: tile by tile, setup and binning took 1.4-2.2x and
+ * 1.1-1.9x as long on the small meshes at 1024 (optimisation log). */
+ALWAYS_INLINE int tiles_touched(float4 e0, float4 e1, float4 e2, int tx, int ty) {
+    float8 x0 = TO_FLOAT8((tx + LANE_INDEX) * TILE) - 0.5f, x1 = x0 + TILE + 1.0f;
+    float y0 = (float)(ty * TILE) - 0.5f, y1 = y0 + TILE + 1.0f;
     float4 e[3] = {e0, e1, e2};
+    int8 touched = -1;
     for (int k = 0; k < 3; ++k) {
-        float m = MAXF(MAXF(e[k].x * x0 + e[k].y * y0, e[k].x * x1 + e[k].y * y0),
-                       MAXF(e[k].x * x0 + e[k].y * y1, e[k].x * x1 + e[k].y * y1)) + e[k].z;
-        if (m < 0.0f) return false;
+        float8 m = MAXF(MAXF(e[k].x * x0 + e[k].y * y0, e[k].x * x1 + e[k].y * y0),
+                        MAXF(e[k].x * x0 + e[k].y * y1, e[k].x * x1 + e[k].y * y1)) + e[k].z;
+        touched &= ~(m < 0.0f);
     }
-    return true;
+    return MASK_BITS(touched);
 }
+
+/* Bits 0 .. tx1 - tx (at most 7): which of tiles_touched's eight tiles from tx are in a tile range's row tx .. tx1 */
+#define ROW_BITS(tx, tx1) ((tx1) - (tx) >= 7 ? 0xff : (1 << ((tx1) - (tx) + 1)) - 1)
 
 /* V = M (p, 1), lane by lane: a local position (relative to the mesh centre) -> homogeneous pixel
  * coordinates. M (3x4, rows m0..m2) is formed on the host in float64; in float32 the
@@ -386,8 +394,9 @@ __kernel void setup_triangles(__global const int4 *faces, __global const float4 
         int4 tr = tile_range((float4)(bx[k], by[k], bz[k], bw[k]), width, height);
         float4 f0 = edges[3 * t], f1 = edges[3 * t + 1], f2 = edges[3 * t + 2];
         for (int ty = tr.y; ty <= tr.w; ++ty)
-            for (int tx = tr.x; tx <= tr.z; ++tx)
-                if (tile_touched(f0, f1, f2, tx, ty)) atomic_inc(&tile_counts[ty * tiles_x + tx]);
+            for (int tx = tr.x; tx <= tr.z; tx += 8)
+                for (int hit = tiles_touched(f0, f1, f2, tx, ty) & ROW_BITS(tx, tr.z); hit; hit &= hit - 1)
+                    atomic_inc(&tile_counts[ty * tiles_x + tx + NEXT_BIT(hit)]);
     }
 #ifdef SMALL_IN_SETUP
     if (draw_small) {
@@ -426,12 +435,12 @@ __kernel void bin_fill(__global const float4 *bbox, __global const float4 *edges
         int4 tr = tile_range(bbox[t], width, height);
         float4 e0 = edges[3 * t], e1 = edges[3 * t + 1], e2 = edges[3 * t + 2];
         for (int ty = tr.y; ty <= tr.w; ++ty)
-            for (int tx = tr.x; tx <= tr.z; ++tx) {
-                if (!tile_touched(e0, e1, e2, tx, ty)) continue;
-                int tile = ty * tiles_x + tx;
-                int slot = tile_offsets[tile] + atomic_dec(&tile_counts[tile]) - 1;
-                if (slot < capacity) bins[slot] = (uint)t;
-            }
+            for (int tx = tr.x; tx <= tr.z; tx += 8)
+                for (int hit = tiles_touched(e0, e1, e2, tx, ty) & ROW_BITS(tx, tr.z); hit; hit &= hit - 1) {
+                    int tile = ty * tiles_x + tx + NEXT_BIT(hit);
+                    int slot = tile_offsets[tile] + atomic_dec(&tile_counts[tile]) - 1;
+                    if (slot < capacity) bins[slot] = (uint)t;
+                }
     }
 }
 
