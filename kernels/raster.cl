@@ -125,17 +125,28 @@ inline int4 tile_range(float4 box, int width, int height) {
  * half a pixel's worth; then no sample of the tile is inside (E is linear, so its largest value
  * on the tile's square is at a corner; the half pixel dwarfs float error). Binning tests a
  * triangle's tiles a row of eight at a time: tile by tile, setup and binning took 1.4-2.2x and
- * 1.1-1.9x as long on the small meshes at 1024 (optimisation log). */
-ALWAYS_INLINE int tiles_touched(float4 e0, float4 e1, float4 e2, int tx, int ty) {
+ * 1.1-1.9x as long on the small meshes at 1024 (optimisation log).
+ * *covered gets the tiles that lie inside all three edges by more than half a pixel: every
+ * E_i is positive at the corners of the square, so at each of the tile's samples, which lie
+ * half a pixel or more inside it along both axes, E_i exceeds |e_i.x| / 2 + |e_i.y| / 2 less
+ * the corner's rounding. Rounding, at a corner or a sample, is a few ulps of E_i's largest
+ * term; where E_i is within a few pixels' worth of zero, the edge's line passes near the tile,
+ * and that term is at most about (width + height) |e_i|: a few 1e-4 |e_i| even at 16384 x 16384.
+ * So each sample's own test finds it inside too, exactly where it is not on an edge (E_i > 0),
+ * and raster_tiles skips the edge tests there (BIN_COVERED). */
+ALWAYS_INLINE int tiles_touched(float4 e0, float4 e1, float4 e2, int tx, int ty, int *covered) {
     float8 x0 = TO_FLOAT8((tx + LANE_INDEX) * TILE) - 0.5f, x1 = x0 + TILE + 1.0f;
     float y0 = (float)(ty * TILE) - 0.5f, y1 = y0 + TILE + 1.0f;
     float4 e[3] = {e0, e1, e2};
-    int8 touched = -1;
+    int8 touched = -1, inside = -1;
     for (int k = 0; k < 3; ++k) {
-        float8 m = MAXF(MAXF(e[k].x * x0 + e[k].y * y0, e[k].x * x1 + e[k].y * y0),
-                        MAXF(e[k].x * x0 + e[k].y * y1, e[k].x * x1 + e[k].y * y1)) + e[k].z;
-        touched &= ~(m < 0.0f);
+        float8 c00 = e[k].x * x0 + e[k].y * y0, c10 = e[k].x * x1 + e[k].y * y0, c01 = e[k].x * x0 + e[k].y * y1,
+               c11 = e[k].x * x1 + e[k].y * y1;
+        float8 most = MAXF(MAXF(c00, c10), MAXF(c01, c11)) + e[k].z, least = MINF(MINF(c00, c10), MINF(c01, c11)) + e[k].z;
+        touched &= ~(most < 0.0f);
+        inside &= least > 0.0f;
     }
+    *covered = MASK_BITS(inside);
     return MASK_BITS(touched);
 }
 
@@ -395,7 +406,8 @@ __kernel void setup_triangles(__global const int4 *faces, __global const float4 
         float4 f0 = edges[3 * t], f1 = edges[3 * t + 1], f2 = edges[3 * t + 2];
         for (int ty = tr.y; ty <= tr.w; ++ty)
             for (int tx = tr.x; tx <= tr.z; tx += 8)
-                for (int hit = tiles_touched(f0, f1, f2, tx, ty) & ROW_BITS(tx, tr.z); hit; hit &= hit - 1)
+                for (int covered, hit = tiles_touched(f0, f1, f2, tx, ty, &covered) & ROW_BITS(tx, tr.z); hit;
+                     hit &= hit - 1)
                     atomic_inc(&tile_counts[ty * tiles_x + tx + NEXT_BIT(hit)]);
     }
 #ifdef SMALL_IN_SETUP
@@ -422,6 +434,10 @@ __kernel void bin_offsets(__global const int *tile_counts, int n_tiles, __global
     counts[3] = run;
 }
 
+/* A bin entry's top bit: the tile lies inside the triangle's edges (tiles_touched's covered);
+ * the rest, the triangle (meshes have fewer than 2^31 triangles: their faces alone would be 32 GB) */
+#define BIN_COVERED 0x80000000u
+
 /* The large triangles into their tiles' bins, eight triangles a work-item as in setup,
  * found from setup's masks: a pass over every triangle's box cost 1.0-1.3 ms on the 1M
  * torus, with none to bin. */
@@ -435,12 +451,17 @@ __kernel void bin_fill(__global const float4 *bbox, __global const float4 *edges
         int4 tr = tile_range(bbox[t], width, height);
         float4 e0 = edges[3 * t], e1 = edges[3 * t + 1], e2 = edges[3 * t + 2];
         for (int ty = tr.y; ty <= tr.w; ++ty)
-            for (int tx = tr.x; tx <= tr.z; tx += 8)
-                for (int hit = tiles_touched(e0, e1, e2, tx, ty) & ROW_BITS(tx, tr.z); hit; hit &= hit - 1) {
-                    int tile = ty * tiles_x + tx + NEXT_BIT(hit);
+            for (int tx = tr.x; tx <= tr.z; tx += 8) {
+                int covered, hit = tiles_touched(e0, e1, e2, tx, ty, &covered) & ROW_BITS(tx, tr.z);
+#ifdef NO_COVERED_TILES /* (a test's build: raster_tiles tests every sample's edges) */
+                covered = 0;
+#endif
+                for (; hit; hit &= hit - 1) {
+                    int k = NEXT_BIT(hit), tile = ty * tiles_x + tx + k;
                     int slot = tile_offsets[tile] + atomic_dec(&tile_counts[tile]) - 1;
-                    if (slot < capacity) bins[slot] = (uint)t;
+                    if (slot < capacity) bins[slot] = (uint)t | (covered & (1 << k) ? BIN_COVERED : 0u);
                 }
+            }
     }
 }
 
@@ -450,6 +471,15 @@ __kernel void bin_fill(__global const float4 *bbox, __global const float4 *edges
  * computed once per triangle; the sums in the same order, so the same bits). The
  * nearest key per sample is kept as its two halves, (~bits(1/w), triangle), compared
  * lexicographically like the 64-bit key. */
+/* Row r's nearest keys so far, (depth[r], tri[r]), updated with triangle t's where `in`:
+ * nearer, or as near and of a lower index */
+#define KEEP_NEARER(in)                                                                        \
+    {                                                                                          \
+        uint8 d = ~as_uint8(inv_w);                                                            \
+        int8 nearer = (in) & ((d < depth[r]) | ((d == depth[r]) & ((uint8)(t) < tri[r])));     \
+        depth[r] = nearer ? d : depth[r];                                                      \
+        tri[r] = nearer ? (uint8)(t) : tri[r];                                                 \
+    }
 __kernel void raster_tiles(__global const float4 *edges, __global const float4 *local_edges,
                            __global const float4 *depth_planes, __global const int *tile_offsets,
                            __global const uint *bins, int capacity, int width, int height, int tiles_x, int n_tiles,
@@ -466,20 +496,26 @@ __kernel void raster_tiles(__global const float4 *edges, __global const float4 *
     for (int r = 0; r < TILE; ++r) depth[r] = tri[r] = (uint8)(0xffffffffu);
     float8 px = TO_FLOAT8(x0 + LANE_INDEX) + ox;
     for (int j = begin; j < end; ++j) {
-        uint t = bins[j];
-        float4 e0 = edges[3 * t], e1 = edges[3 * t + 1], e2 = edges[3 * t + 2], q = depth_planes[t];
+        uint t = bins[j] & ~BIN_COVERED;
+        float4 q = depth_planes[t];
         float qx = local_edges[3 * t].w, qy = local_edges[3 * t + 1].w;
+        float8 aw = q.x * (px - qx);
+        if (bins[j] & BIN_COVERED) { /* every sample inside the edges: only the near plane to test */
+            for (int r = 0; r < TILE; ++r) {
+                float py = (float)(y0 + r) + oy;
+                float8 inv_w = (aw + q.y * (py - qy)) + q.z;
+                KEEP_NEARER((inv_w > 0.0f) & (inv_w <= inv_near));
+            }
+            continue;
+        }
+        float4 e0 = edges[3 * t], e1 = edges[3 * t + 1], e2 = edges[3 * t + 2];
         int8 tl0 = top_left(e0) ? -1 : 0, tl1 = top_left(e1) ? -1 : 0, tl2 = top_left(e2) ? -1 : 0;
-        float8 a0 = e0.x * px, a1 = e1.x * px, a2 = e2.x * px, aw = q.x * (px - qx);
+        float8 a0 = e0.x * px, a1 = e1.x * px, a2 = e2.x * px;
         for (int r = 0; r < TILE; ++r) {
             float py = (float)(y0 + r) + oy;
             float8 E0 = (a0 + e0.y * py) + e0.z, E1 = (a1 + e1.y * py) + e1.z, E2 = (a2 + e2.y * py) + e2.z;
             float8 inv_w = (aw + q.y * (py - qy)) + q.z;
-            int8 in = inside_lanes(E0, E1, E2, inv_w, tl0, tl1, tl2, inv_near);
-            uint8 d = ~as_uint8(inv_w);
-            int8 nearer = in & ((d < depth[r]) | ((d == depth[r]) & ((uint8)(t) < tri[r])));
-            depth[r] = nearer ? d : depth[r];
-            tri[r] = nearer ? (uint8)(t) : tri[r];
+            KEEP_NEARER(inside_lanes(E0, E1, E2, inv_w, tl0, tl1, tl2, inv_near));
         }
     }
     /* The keys into vis a row at a time: a tile row inside the image as one 64-byte store (at

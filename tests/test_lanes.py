@@ -394,3 +394,59 @@ def test_the_visibility_is_cleared_to_its_last_key(renderer, monkeypatch, size):
     ids_far = r.triangle_ids(far)
     assert ids_far[-1, -1] == -1 and (ids_far >= 0).any()
     assert np.array_equal(ids_far, clbump.Renderer(renderer.rt).triangle_ids(far))
+
+
+def _covered_bins(r: clbump.Renderer, size) -> tuple[int, int]:
+    """(bin entries, those flagged BIN_COVERED) of the renderer's last frame at ``size``."""
+    import pyopencl as cl
+    (dm,) = r._meshes.values()
+    frame = r.frame_for(dm, *size)
+    offsets = np.empty(frame.n_tiles + 1, np.int32)
+    cl.enqueue_copy(r.rt.queue, offsets, frame.tile_offsets)
+    bins = np.empty(frame.bin_capacity, np.uint32)
+    cl.enqueue_copy(r.rt.queue, bins, frame.bins)
+    used = bins[:min(int(offsets[-1]), frame.bin_capacity)]
+    return len(used), int((used >> 31).sum())
+
+
+COVERED_CASES = [
+    # a plane of two triangles seen at a slant, most tiles inside one; the floor from just
+    # above it, whose large triangles cross the near plane (off the image); the cylinder close up, with two
+    # samples a pixel (the covered tiles' samples off the pixel centres)
+    ("plane", lambda: shapes.plane(size=2.0, divisions=1), "plane.obj", (96, 80),
+     {"camera": {"eye": [0.4, -1.2, 1.6]}}, 1),
+    ("floor", _floor, "plane.obj", (64, 48), {"camera": {"eye": [0.0, 0.0, 0.05], "target": [0.0, 1.0, 0.05],
+                                                        "up": [0.0, 0.0, 1.0]}}, 1),
+    # the same two triangles seen from 1e-5 above (the near plane is 1.4e-5 away): the image's
+    # lower half is nearer than the near plane, inside tiles that the triangle covers
+    ("plane at the near plane", lambda: shapes.plane(size=2.0, divisions=1), "plane.obj", (96, 80),
+     {"camera": {"eye": [0.0, 0.0, 1e-5], "target": [0.0, 1.0, -1.0]}}, 1),
+    ("cylinder", lambda: None, "cylinder.obj", (320, 240), {"camera": {"eye": [0.0, 0.3, 2.2]}}, 2),
+]
+
+
+@pytest.mark.parametrize("name,make_mesh,mesh_file,size,tables,samples", COVERED_CASES,
+                         ids=[c[0] for c in COVERED_CASES])
+def test_tiles_inside_a_triangle_skip_its_edge_tests_with_the_same_bits(renderer, monkeypatch, name, make_mesh,
+                                                                        mesh_file, size, tables, samples):
+    """bin_fill flags the tiles that lie inside a large triangle's three edges (BIN_COVERED),
+    and raster_tiles tests only the near plane there: against a build that flags none
+    (-DNO_COVERED_TILES), the same triangle per pixel and the same image."""
+    mesh = make_mesh()
+    scene = make_scene(mesh_file, "bricks.png", size=size, method="blinn", render={"samples": samples}, **tables)
+    out = {}
+    for flagged in (True, False):
+        if not flagged:
+            plain = pipeline.raster_defines
+            monkeypatch.setattr(pipeline, "raster_defines", lambda *a: dict(plain(*a), NO_COVERED_TILES=True))
+        r = clbump.Renderer(renderer.rt, reuse_visibility=False)
+        img, _ = r.render(scene, mesh=mesh)
+        out[flagged] = r.triangle_ids(scene.with_(samples=1), mesh=mesh), img, _covered_bins(r, size)
+    ids, img, (entries, covered) = out[True]
+    assert 0 < covered <= entries
+    assert covered < entries or name == "plane at the near plane"  # both kinds of tile (there the diagonal is off the image)
+    assert out[False][2] == (entries, 0)
+    assert 0.2 < (ids >= 0).mean() < (0.6 if name == "plane at the near plane" else 1.01)
+    assert np.isfinite(img).all() and img.max() > 0.3
+    assert np.array_equal(out[False][0], ids)
+    assert img.tobytes() == out[False][1].tobytes()
