@@ -181,13 +181,18 @@ inline Lanes3 project_lanes(Lanes4 p, float4 m0, float4 m1, float4 m2) {
  * loop's vectors were spilled; the compiler's own builtin is the same operation inline:
  * rasterize_small took 0.96 of its time on the 1M torus (optimisation log). The checker
  * keeps the standard builtin. Relaxed order is enough: a key's atomic updates are ordered
- * among themselves, and nothing else reads the keys before the kernel ends. */
+ * among themselves, and nothing else reads the keys before the kernel ends.
+ * ATOMIC_ADD_INT(p, v), *p += v returning the old value, is the same for binning's 32-bit
+ * counters: atomic_inc, atomic_dec and atomic_add are library calls too, and inline, setup
+ * took 0.88-0.94 of its time on the small meshes and binning 0.92-0.99. */
 #ifdef CHECKER
 #define ATOMIC_MIN_U64(p, v) atom_min((p), (v))
 #define ATOMIC_LOAD_U64(p) atom_or((p), (ulong)0)
+#define ATOMIC_ADD_INT(p, v) atomic_add((p), (v))
 #else
 #define ATOMIC_MIN_U64(p, v) __atomic_fetch_min((p), (v), __ATOMIC_RELAXED)
 #define ATOMIC_LOAD_U64(p) __atomic_load_n((p), __ATOMIC_RELAXED) /* a plain load on x86 */
+#define ATOMIC_ADD_INT(p, v) __atomic_fetch_add((p), (v), __ATOMIC_RELAXED)
 #endif
 /* The same, skipping the locked instruction where the key there is already nearer (keys only
  * fall during a kernel; about half the small triangles' samples are behind another surface).
@@ -394,8 +399,8 @@ __kernel void setup_triangles(__global const int4 *faces, __global const float4 
      * the rare cases touch the shared counters, so they are seldom contended. (Lane by lane, this
      * and the large bits were an eighth of setup's samples on the 1M torus.) */
     int culled_bits = MASK_BITS(valid & culled), clipped_bits = MASK_BITS(valid & !culled & (n_in < 3));
-    if (culled_bits) atomic_add(&counts[2], popcount(culled_bits));
-    if (clipped_bits) atomic_add(&counts[1], popcount(clipped_bits));
+    if (culled_bits) ATOMIC_ADD_INT(&counts[2], popcount(culled_bits));
+    if (clipped_bits) ATOMIC_ADD_INT(&counts[1], popcount(clipped_bits));
     large_masks[get_global_id(0)] = (uchar)large_bits; /* for bin_fill */
     float bx[8] = TO_ARRAY(box.x), by[8] = TO_ARRAY(box.y), bz[8] = TO_ARRAY(box.z), bw[8] = TO_ARRAY(box.w);
     for (int bits = large_bits; bits; bits &= bits - 1) {
@@ -408,7 +413,7 @@ __kernel void setup_triangles(__global const int4 *faces, __global const float4 
             for (int tx = tr.x; tx <= tr.z; tx += 8)
                 for (int covered, hit = tiles_touched(f0, f1, f2, tx, ty, &covered) & ROW_BITS(tx, tr.z); hit;
                      hit &= hit - 1)
-                    atomic_inc(&tile_counts[ty * tiles_x + tx + NEXT_BIT(hit)]);
+                    ATOMIC_ADD_INT(&tile_counts[ty * tiles_x + tx + NEXT_BIT(hit)], 1);
     }
 #ifdef SMALL_IN_SETUP
     if (draw_small) {
@@ -458,7 +463,7 @@ __kernel void bin_fill(__global const float4 *bbox, __global const float4 *edges
 #endif
                 for (; hit; hit &= hit - 1) {
                     int k = NEXT_BIT(hit), tile = ty * tiles_x + tx + k;
-                    int slot = tile_offsets[tile] + atomic_dec(&tile_counts[tile]) - 1;
+                    int slot = tile_offsets[tile] + ATOMIC_ADD_INT(&tile_counts[tile], -1) - 1;
                     if (slot < capacity) bins[slot] = (uint)t | (covered & (1 << k) ? BIN_COVERED : 0u);
                 }
             }
