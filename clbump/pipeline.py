@@ -190,6 +190,7 @@ class Frame:
         """(Re)allocate the triangle bins for ``capacity`` (triangle, tile) pairs."""
         self.bin_capacity = int(capacity)
         self.bins = rt.buffer(4 * self.bin_capacity)
+        self.bin_rows = rt.buffer(self.bin_capacity)  # a byte beside each entry: its rows, whether covered
 
     def get(self, rt: Runtime, name: str, nbytes: int):
         buf = self.buffers.get(name)
@@ -378,7 +379,7 @@ def bin_triangles(rt: Runtime, dm: DeviceMesh, frame: Frame, ev: Events):
     ev.enqueue("bin", rt.kernel("raster.cl", "bin_offsets", frame.raster_defines), ((1,), (1,)), frame.tile_counts,
                np.int32(frame.n_tiles), frame.tile_offsets, frame.counts)
     ev.launch("bin", rt.kernel("raster.cl", "bin_fill", frame.raster_defines), triangle_items(dm), *common,
-              frame.tile_offsets, frame.tile_counts, np.int32(frame.bin_capacity), frame.bins)
+              frame.tile_offsets, frame.tile_counts, np.int32(frame.bin_capacity), frame.bins, frame.bin_rows)
 
 
 def rasterize(rt: Runtime, dm: DeviceMesh, frame: Frame, offset, ev: Events, samples: int = 1):
@@ -392,7 +393,7 @@ def rasterize(rt: Runtime, dm: DeviceMesh, frame: Frame, offset, ev: Events, sam
         clear_visibility(rt, frame, ev, "rasterize")  # raster_tiles keeps what it finds there
     tiles = rt.kernel("raster.cl", "raster_tiles", frame.raster_defines)
     ev.launch("rasterize", tiles, frame.n_tiles, frame.edges, frame.local_edges, frame.depth_planes,
-              frame.tile_offsets, frame.bins, np.int32(frame.bin_capacity), *size, np.int32(frame.tiles_x),
+              frame.tile_offsets, frame.bins, frame.bin_rows, np.int32(frame.bin_capacity), *size, np.int32(frame.tiles_x),
               np.int32(frame.n_tiles), ox, oy, inv_near, frame.vis)
     if small_drawn:
         return

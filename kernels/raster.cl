@@ -439,23 +439,31 @@ __kernel void bin_offsets(__global const int *tile_counts, int n_tiles, __global
     counts[3] = run;
 }
 
-/* A bin entry's top bit: the tile lies inside the triangle's edges (tiles_touched's covered);
- * the rest, the triangle (meshes have fewer than 2^31 triangles: their faces alone would be 32 GB) */
-#define BIN_COVERED 0x80000000u
+/* What bin_fill tells raster_tiles of a bin entry (bin_rows, a byte beside each): the tile's
+ * rows r0 .. r1 that the triangle's box can reach, at any sample offset (bits 0-2 and 3-5), and
+ * BIN_COVERED where the tile lies inside its edges (tiles_touched's covered). Rows outside the
+ * box are never tested: at 256 x 256 on the small meshes, where triangles span few tiles,
+ * rasterization took 0.83-0.87 of its time (optimisation log). */
+#define BIN_ROWS(r0, r1) ((uchar)((r0) | ((r1) << 3)))
+#define BIN_COVERED 0x40
 
 /* The large triangles into their tiles' bins, eight triangles a work-item as in setup,
  * found from setup's masks: a pass over every triangle's box cost 1.0-1.3 ms on the 1M
  * torus, with none to bin. */
 __kernel void bin_fill(__global const float4 *bbox, __global const float4 *edges, __global const uchar *large_masks,
                        int nf, int width, int height, int tiles_x, __global const int *tile_offsets,
-                       volatile __global int *tile_counts, int capacity, __global uint *bins) {
+                       volatile __global int *tile_counts, int capacity, __global uint *bins,
+                       __global uchar *bin_rows) {
     int t0 = get_global_id(0) * 8;
     if (t0 >= nf) return;
     for (int bits = large_masks[get_global_id(0)]; bits; bits &= bits - 1) {
         int t = t0 + NEXT_BIT(bits);
-        int4 tr = tile_range(bbox[t], width, height);
+        float4 box = bbox[t];
+        int4 tr = tile_range(box, width, height);
+        int4 p = pixel_range(box, 0.0f, 0.0f, width, height); /* its samples' rows: from p.y - 1 at any offset */
         float4 e0 = edges[3 * t], e1 = edges[3 * t + 1], e2 = edges[3 * t + 2];
-        for (int ty = tr.y; ty <= tr.w; ++ty)
+        for (int ty = tr.y; ty <= tr.w; ++ty) {
+            int y0 = ty * TILE, r0 = p.y - 1 > y0 ? p.y - 1 - y0 : 0, r1 = p.w < y0 + TILE - 1 ? p.w - y0 : TILE - 1;
             for (int tx = tr.x; tx <= tr.z; tx += 8) {
                 int covered, hit = tiles_touched(e0, e1, e2, tx, ty, &covered) & ROW_BITS(tx, tr.z);
 #ifdef NO_COVERED_TILES /* (a test's build: raster_tiles tests every sample's edges) */
@@ -464,9 +472,13 @@ __kernel void bin_fill(__global const float4 *bbox, __global const float4 *edges
                 for (; hit; hit &= hit - 1) {
                     int k = NEXT_BIT(hit), tile = ty * tiles_x + tx + k;
                     int slot = tile_offsets[tile] + ATOMIC_ADD_INT(&tile_counts[tile], -1) - 1;
-                    if (slot < capacity) bins[slot] = (uint)t | (covered & (1 << k) ? BIN_COVERED : 0u);
+                    if (slot < capacity) {
+                        bins[slot] = (uint)t;
+                        bin_rows[slot] = BIN_ROWS(r0, r1) | (covered & (1 << k) ? BIN_COVERED : 0);
+                    }
                 }
             }
+        }
     }
 }
 
@@ -487,8 +499,9 @@ __kernel void bin_fill(__global const float4 *bbox, __global const float4 *edges
     }
 __kernel void raster_tiles(__global const float4 *edges, __global const float4 *local_edges,
                            __global const float4 *depth_planes, __global const int *tile_offsets,
-                           __global const uint *bins, int capacity, int width, int height, int tiles_x, int n_tiles,
-                           float ox, float oy, float inv_near, __global ulong *vis) {
+                           __global const uint *bins, __global const uchar *bin_rows, int capacity, int width,
+                           int height, int tiles_x, int n_tiles, float ox, float oy, float inv_near,
+                           __global ulong *vis) {
     int tile = get_global_id(0);
     if (tile >= n_tiles) return;
     int x0 = (tile % tiles_x) * TILE, y0 = (tile / tiles_x) * TILE;
@@ -501,11 +514,11 @@ __kernel void raster_tiles(__global const float4 *edges, __global const float4 *
     for (int r = 0; r < TILE; ++r) depth[r] = tri[r] = (uint8)(0xffffffffu);
     float8 px = TO_FLOAT8(x0 + LANE_INDEX) + ox;
     for (int j = begin; j < end; ++j) {
-        uint t = bins[j] & ~BIN_COVERED;
+        uint t = bins[j], rows = bin_rows[j];
         float4 q = depth_planes[t];
         float qx = local_edges[3 * t].w, qy = local_edges[3 * t + 1].w;
         float8 aw = q.x * (px - qx);
-        if (bins[j] & BIN_COVERED) { /* every sample inside the edges: only the near plane to test */
+        if (rows & BIN_COVERED) { /* every sample inside the edges: only the near plane to test */
             for (int r = 0; r < TILE; ++r) {
                 float py = (float)(y0 + r) + oy;
                 float8 inv_w = (aw + q.y * (py - qy)) + q.z;
@@ -516,7 +529,7 @@ __kernel void raster_tiles(__global const float4 *edges, __global const float4 *
         float4 e0 = edges[3 * t], e1 = edges[3 * t + 1], e2 = edges[3 * t + 2];
         int8 tl0 = top_left(e0) ? -1 : 0, tl1 = top_left(e1) ? -1 : 0, tl2 = top_left(e2) ? -1 : 0;
         float8 a0 = e0.x * px, a1 = e1.x * px, a2 = e2.x * px;
-        for (int r = 0; r < TILE; ++r) {
+        for (int r = rows & 7, r1 = (rows >> 3) & 7; r <= r1; ++r) {
             float py = (float)(y0 + r) + oy;
             float8 E0 = (a0 + e0.y * py) + e0.z, E1 = (a1 + e1.y * py) + e1.z, E2 = (a2 + e2.y * py) + e2.z;
             float8 inv_w = (aw + q.y * (py - qy)) + q.z;

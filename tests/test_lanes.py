@@ -397,16 +397,16 @@ def test_the_visibility_is_cleared_to_its_last_key(renderer, monkeypatch, size):
 
 
 def _covered_bins(r: clbump.Renderer, size) -> tuple[int, int]:
-    """(bin entries, those flagged BIN_COVERED) of the renderer's last frame at ``size``."""
+    """(bin entries, those flagged BIN_COVERED in bin_rows) of the renderer's last frame at ``size``."""
     import pyopencl as cl
     (dm,) = r._meshes.values()
     frame = r.frame_for(dm, *size)
     offsets = np.empty(frame.n_tiles + 1, np.int32)
     cl.enqueue_copy(r.rt.queue, offsets, frame.tile_offsets)
-    bins = np.empty(frame.bin_capacity, np.uint32)
-    cl.enqueue_copy(r.rt.queue, bins, frame.bins)
-    used = bins[:min(int(offsets[-1]), frame.bin_capacity)]
-    return len(used), int((used >> 31).sum())
+    rows = np.empty(frame.bin_capacity, np.uint8)
+    cl.enqueue_copy(r.rt.queue, rows, frame.bin_rows)
+    used = rows[:min(int(offsets[-1]), frame.bin_capacity)]
+    return len(used), int((used & 0x40 != 0).sum())
 
 
 COVERED_CASES = [
