@@ -104,7 +104,12 @@ inline int4 pixel_range(float4 box, float ox, float oy, int width, int height) {
 #define TILE 8
 #define LANE_INDEX (int8)(0, 1, 2, 3, 4, 5, 6, 7) /* lane k's k: a tile row's column, a group's triangle */
 #ifndef SMALL /* (-DSMALL=4 in a test draws nearly every triangle by tiles) */
-#define SMALL 48 /* pixels in a triangle's box at most, to be drawn on its own */
+/* Pixels in a triangle's box at most, to be drawn on its own. Each large triangle costs setup
+ * and binning a count and a fill per tile, and the small path a loop as long as the largest box
+ * of its eight: against 48, 128 took frames on the small meshes at 256 to 0.85-0.93 of their time
+ * on the sphere and the torus (0.97-1.03 on the cylinder and the plane), and was within 2 % at
+ * 512 to 2048; 160 and 256 lost up to 6 % at 512 (optimisation log). */
+#define SMALL 128
 #endif
 
 /* whether a box (xmin, ymin, xmax, ymax) is small; of lanes' boxes too (Lanes4) */

@@ -336,11 +336,11 @@ def test_returned_images_never_change_and_their_memory_is_reused_once_let_go(ren
 
 
 def test_bins_that_overflow_are_grown_and_the_frame_redrawn(renderer):
-    scene = make_scene("cylinder.obj", "bricks.png", size=(96, 96), method="emboss")
+    scene = make_scene("cylinder.obj", "bricks.png", size=(192, 192), method="emboss")  # large triangles
     r = clbump.Renderer(renderer.rt)
     reference_image, ref = r.render(scene)
     (dm,) = r._meshes.values()
-    frame = r.frame_for(dm, 96, 96)
+    frame = r.frame_for(dm, 192, 192)
     frame.grow_bins(r.rt, 8)  # far fewer than the frame's (triangle, tile) pairs
     frame.visibility_of = None
     img, rep = r.render(scene.with_(to_light=(1.0, 1.0, 1.0)))
