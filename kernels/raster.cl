@@ -83,9 +83,10 @@ inline int4 pixel_range(float4 box, float ox, float oy, int width, int height) {
 /* ---- rasterization: large triangles by tiles, small ones one by one -----------------
  * The image is cut in 8 x 8 tiles. A triangle whose box holds more than SMALL pixels
  * is binned into the tiles it may touch (count, scan, fill) and drawn by
- * raster_tiles: one work-item per tile runs through the tile's list, testing all 64
- * samples of each triangle as 8 rows of float8 lanes, the nearest keys in private
- * memory; it writes every pixel, so no clearing pass. Then rasterize_small
+ * raster_tiles: one work-item per tile runs through the tile's list, testing each
+ * triangle's samples a row of float8 lanes at a time, in the rows its box can reach and
+ * where the tile lies inside its edges only against the near plane (bin_fill's bin_rows),
+ * the nearest keys in private memory; it writes every pixel, so no clearing pass. Then rasterize_small
  * draws the small triangles, eight to a work-item, each lane over its own triangle's
  * box, with a 64-bit atomic min (64 tests per tiny triangle would waste most of them).
  * The key of every pixel is the minimum over all triangles either way: the order of
@@ -544,7 +545,7 @@ __kernel void raster_tiles(__global const float4 *edges, __global const float4 *
     /* The keys into vis a row at a time: a tile row inside the image as one 64-byte store (at
      * any alignment: the width need not be a multiple of 8), the image's partial last column of
      * tiles key by key. Key by key everywhere (the compiler kept 64 scalar stores and their
-     * packing), rasterization took 1.3-2x as long on the small meshes at 1024 (optimisation log). */
+     * packing), rasterization took 1.3-2.3x as long on the small meshes at 1024 (optimisation log). */
     for (int r = 0; r < TILE && y0 + r < height; ++r) {
         __global ulong *row = vis + (y0 + r) * width + x0;
         ulong8 key = (TO_ULONG8(depth[r]) << 32) | TO_ULONG8(tri[r]);
