@@ -54,7 +54,9 @@ MODEL = {
     "bin": ("tiles+pairs", 8, 2),
     # raster_tiles, per (triangle, tile) pair: 64 samples x (3 edges, depth plane, tests:
     # ~22 operations), the triangle's 64 B (1 B per sample); rasterize_small the same
-    # per sample of a small triangle's box; per pixel an 8 B key out (not counted)
+    # per sample of a small triangle's box; per pixel an 8 B key out (not counted). Since
+    # the eighteenth session raster_tiles tests only the rows a triangle's box reaches, and
+    # in the tiles it covers only the near plane: this counts more work than it does
     "rasterize": ("tested samples", 1, 22),
     # The shading passes, per covered pixel: its key 8 B in, 4 B out, its texture taps,
     # plus the triangle's data once per (run, triangle) visit (shading_visits: once per

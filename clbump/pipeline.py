@@ -393,8 +393,8 @@ def rasterize(rt: Runtime, dm: DeviceMesh, frame: Frame, offset, ev: Events, sam
         clear_visibility(rt, frame, ev, "rasterize")  # raster_tiles keeps what it finds there
     tiles = rt.kernel("raster.cl", "raster_tiles", frame.raster_defines)
     ev.launch("rasterize", tiles, frame.n_tiles, frame.edges, frame.local_edges, frame.depth_planes,
-              frame.tile_offsets, frame.bins, frame.bin_rows, np.int32(frame.bin_capacity), *size, np.int32(frame.tiles_x),
-              np.int32(frame.n_tiles), ox, oy, inv_near, frame.vis)
+              frame.tile_offsets, frame.bins, frame.bin_rows, np.int32(frame.bin_capacity), *size,
+              np.int32(frame.tiles_x), np.int32(frame.n_tiles), ox, oy, inv_near, frame.vis)
     if small_drawn:
         return
     small = rt.kernel("raster.cl", "rasterize_small", frame.raster_defines)

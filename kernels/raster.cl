@@ -109,7 +109,7 @@ inline int4 pixel_range(float4 box, float ox, float oy, int width, int height) {
  * and binning a count and a fill per tile, and the small path a loop as long as the largest box
  * of its eight: against 48, 128 took frames on the small meshes at 256 to 0.85-0.93 of their time
  * on the sphere and the torus (0.97-1.03 on the cylinder and the plane), and was within 2 % at
- * 512 to 2048; 160 and 256 lost up to 6 % at 512 (optimisation log). */
+ * 512 to 2048; 160 lost up to 6 % at 512, 256 up to 3 % at 1024 (optimisation log). */
 #define SMALL 128
 #endif
 
@@ -148,7 +148,8 @@ ALWAYS_INLINE int tiles_touched(float4 e0, float4 e1, float4 e2, int tx, int ty,
     for (int k = 0; k < 3; ++k) {
         float8 c00 = e[k].x * x0 + e[k].y * y0, c10 = e[k].x * x1 + e[k].y * y0, c01 = e[k].x * x0 + e[k].y * y1,
                c11 = e[k].x * x1 + e[k].y * y1;
-        float8 most = MAXF(MAXF(c00, c10), MAXF(c01, c11)) + e[k].z, least = MINF(MINF(c00, c10), MINF(c01, c11)) + e[k].z;
+        float8 most = MAXF(MAXF(c00, c10), MAXF(c01, c11)) + e[k].z;
+        float8 least = MINF(MINF(c00, c10), MINF(c01, c11)) + e[k].z;
         touched &= ~(most < 0.0f);
         inside &= least > 0.0f;
     }
@@ -417,8 +418,9 @@ __kernel void setup_triangles(__global const int4 *faces, __global const float4 
         float4 f0 = edges[3 * t], f1 = edges[3 * t + 1], f2 = edges[3 * t + 2];
         for (int ty = tr.y; ty <= tr.w; ++ty)
             for (int tx = tr.x; tx <= tr.z; tx += 8)
-                for (int covered, hit = tiles_touched(f0, f1, f2, tx, ty, &covered) & ROW_BITS(tx, tr.z); hit;
-                     hit &= hit - 1)
+                for (int covered /* (bin_fill's) */, hit = tiles_touched(f0, f1, f2, tx, ty, &covered) &
+                                                            ROW_BITS(tx, tr.z);
+                     hit; hit &= hit - 1)
                     ATOMIC_ADD_INT(&tile_counts[ty * tiles_x + tx + NEXT_BIT(hit)], 1);
     }
 #ifdef SMALL_IN_SETUP
@@ -449,7 +451,7 @@ __kernel void bin_offsets(__global const int *tile_counts, int n_tiles, __global
  * rows r0 .. r1 that the triangle's box can reach, at any sample offset (bits 0-2 and 3-5), and
  * BIN_COVERED where the tile lies inside its edges (tiles_touched's covered). Rows outside the
  * box are never tested: at 256 x 256 on the small meshes, where triangles span few tiles,
- * rasterization took 0.83-0.87 of its time (optimisation log). */
+ * rasterization took 0.78-0.93 of its time (optimisation log). */
 #define BIN_ROWS(r0, r1) ((uchar)((r0) | ((r1) << 3)))
 #define BIN_COVERED 0x40
 
@@ -488,13 +490,7 @@ __kernel void bin_fill(__global const float4 *bbox, __global const float4 *edges
     }
 }
 
-/* One work-item per tile, the tile's rows in float8 lanes (PoCL does not vectorise
- * across work-items here either): per binned triangle and row, the same edge values,
- * 1/w and tests as inside_lanes says, lane by lane (the terms that do not change along a row
- * computed once per triangle; the sums in the same order, so the same bits). The
- * nearest key per sample is kept as its two halves, (~bits(1/w), triangle), compared
- * lexicographically like the 64-bit key. */
-/* Row r's nearest keys so far, (depth[r], tri[r]), updated with triangle t's where `in`:
+/* Row r's nearest keys so far, (depth[r], tri[r]), updated with triangle t's at the row's inv_w where `in`:
  * nearer, or as near and of a lower index */
 #define KEEP_NEARER(in)                                                                        \
     {                                                                                          \
@@ -503,6 +499,13 @@ __kernel void bin_fill(__global const float4 *bbox, __global const float4 *edges
         depth[r] = nearer ? d : depth[r];                                                      \
         tri[r] = nearer ? (uint8)(t) : tri[r];                                                 \
     }
+
+/* One work-item per tile, the tile's rows in float8 lanes (PoCL does not vectorise
+ * across work-items here either): per binned triangle and row, the same edge values,
+ * 1/w and tests as inside_lanes says, lane by lane (the terms that do not change along a row
+ * computed once per triangle; the sums in the same order, so the same bits). The
+ * nearest key per sample is kept as its two halves, (~bits(1/w), triangle), compared
+ * lexicographically like the 64-bit key. */
 __kernel void raster_tiles(__global const float4 *edges, __global const float4 *local_edges,
                            __global const float4 *depth_planes, __global const int *tile_offsets,
                            __global const uint *bins, __global const uchar *bin_rows, int capacity, int width,

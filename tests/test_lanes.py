@@ -444,7 +444,8 @@ def test_tiles_inside_a_triangle_skip_its_edge_tests_with_the_same_bits(renderer
         out[flagged] = r.triangle_ids(scene.with_(samples=1), mesh=mesh), img, _covered_bins(r, size)
     ids, img, (entries, covered) = out[True]
     assert 0 < covered <= entries
-    assert covered < entries or name == "plane at the near plane"  # both kinds of tile (there the diagonal is off the image)
+    # both kinds of tile (at the near plane the diagonal is off the image)
+    assert covered < entries or name == "plane at the near plane"
     assert out[False][2] == (entries, 0)
     assert 0.2 < (ids >= 0).mean() < (0.6 if name == "plane at the near plane" else 1.01)
     assert np.isfinite(img).all() and img.max() > 0.3
