@@ -56,6 +56,12 @@ class Launch(NamedTuple):
     local: tuple
     size: tuple
 
+    @classmethod
+    def of(cls, kernel: tuple, grid) -> Launch:
+        """The launch of a kernel, named by its (source, entry, defines), on a ``Runtime.enqueue``
+        grid, ((size...), (local...))."""
+        return cls(*kernel, tuple(grid[1]), tuple(grid[0]))
+
 
 class _KernelName(NamedTuple):
     source: str
@@ -79,7 +85,7 @@ class _Recorder:
         return _KernelName(name, entry, tuple(defines.items()) if defines else ())
 
     def enqueue(self, kernel, grid, *args):
-        self.launches.append(Launch(*kernel, tuple(grid[1]), tuple(grid[0])))
+        self.launches.append(Launch.of(kernel, grid))
 
     launch = Runtime.launch  # through this enqueue
 

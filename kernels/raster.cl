@@ -66,8 +66,7 @@ inline int8 inside_lanes(float8 E0, float8 E1, float8 E2, float8 inv_w, int8 tl0
 #endif
 
 /* Pixel columns c0..c1 and rows r0..r1 whose samples (c + ox, r + oy) can fall in the
- * box widened by COVERAGE_PAD; (ox, oy) = (-1, -1) gives the range for any offset in
- * [0, 1) (binning). */
+ * box widened by COVERAGE_PAD (for any offset in [0, 1): any_offset_range). */
 #define PIXEL_RANGE(T, TO_T, FL, box, ox, oy, width, height, c0, r0, c1, r1) /* of one box, or of lanes' (T int8) */ \
     float pad_ = COVERAGE_PAD(width, height);                                                                      \
     T c0 = TO_T(-FL((ox) - ((box).x - pad_))), c1 = TO_T(FL(((box).z + pad_) - (ox)));                            \
@@ -117,13 +116,19 @@ inline int4 pixel_range(float4 box, float ox, float oy, int width, int height) {
 #define BOX_IS_SMALL(box) (((box).z - (box).x + 1.0f) * ((box).w - (box).y + 1.0f) <= (float)SMALL)
 inline bool is_small(float4 box) { return BOX_IS_SMALL(box); }
 
+/* pixel_range for any sample offset in [0, 1): samples sit anywhere in [c, c + 1), so one
+ * pixel of slack below (binning, which runs once for every offset of a frame) */
+inline int4 any_offset_range(float4 box, int width, int height) {
+    int4 p = pixel_range(box, 0.0f, 0.0f, width, height);
+    p.x = p.x > 0 ? p.x - 1 : 0;
+    p.y = p.y > 0 ? p.y - 1 : 0;
+    return p;
+}
+
 /* Tiles (tx0, ty0, tx1, ty1) a large triangle's samples may fall in; empty for small or culled ones. */
 inline int4 tile_range(float4 box, int width, int height) {
     if (!(box.x <= box.z) || is_small(box)) return (int4)(0, 0, -1, -1);
-    int4 p = pixel_range(box, 0.0f, 0.0f, width, height);
-    p.x = p.x > 0 ? p.x - 1 : 0; /* samples sit anywhere in [c, c + 1): one pixel of slack */
-    p.y = p.y > 0 ? p.y - 1 : 0;
-    return p / TILE;
+    return any_offset_range(box, width, height) / TILE;
 }
 
 /* Which of the eight tiles (tx + k, ty), k = 0..7, a large triangle may touch, lane by lane:
@@ -157,8 +162,13 @@ ALWAYS_INLINE int tiles_touched(float4 e0, float4 e1, float4 e2, int tx, int ty,
     return MASK_BITS(touched);
 }
 
-/* Bits 0 .. tx1 - tx (at most 7): which of tiles_touched's eight tiles from tx are in a tile range's row tx .. tx1 */
-#define ROW_BITS(tx, tx1) ((tx1) - (tx) >= 7 ? 0xff : (1 << ((tx1) - (tx) + 1)) - 1)
+/* Binning's tiles of a large triangle, eight of a row at a time: bit k set where tile (tx + k, ty)
+ * of its tile range tr may hold a sample of it, as tiles_touched, and *covered too. Setup counts
+ * these tiles and bin_fill fills them, and the two must find the same ones. */
+ALWAYS_INLINE int binned_tiles(float4 e0, float4 e1, float4 e2, int4 tr, int tx, int ty, int *covered) {
+    int in_range = tr.z - tx >= 7 ? 0xff : (1 << (tr.z - tx + 1)) - 1; /* tiles tx .. tr.z of the eight */
+    return tiles_touched(e0, e1, e2, tx, ty, covered) & in_range;
+}
 
 /* V = M (p, 1), lane by lane: a local position (relative to the mesh centre) -> homogeneous pixel
  * coordinates. M (3x4, rows m0..m2) is formed on the host in float64; in float32 the
@@ -418,9 +428,8 @@ __kernel void setup_triangles(__global const int4 *faces, __global const float4 
         float4 f0 = edges[3 * t], f1 = edges[3 * t + 1], f2 = edges[3 * t + 2];
         for (int ty = tr.y; ty <= tr.w; ++ty)
             for (int tx = tr.x; tx <= tr.z; tx += 8)
-                for (int covered /* (bin_fill's) */, hit = tiles_touched(f0, f1, f2, tx, ty, &covered) &
-                                                            ROW_BITS(tx, tr.z);
-                     hit; hit &= hit - 1)
+                for (int covered /* (bin_fill's) */, hit = binned_tiles(f0, f1, f2, tr, tx, ty, &covered); hit;
+                     hit &= hit - 1)
                     ATOMIC_ADD_INT(&tile_counts[ty * tiles_x + tx + NEXT_BIT(hit)], 1);
     }
 #ifdef SMALL_IN_SETUP
@@ -453,6 +462,8 @@ __kernel void bin_offsets(__global const int *tile_counts, int n_tiles, __global
  * box are never tested: at 256 x 256 on the small meshes, where triangles span few tiles,
  * rasterization took 0.78-0.93 of its time (optimisation log). */
 #define BIN_ROWS(r0, r1) ((uchar)((r0) | ((r1) << 3)))
+#define BIN_ROW0(rows) ((rows) & 7)
+#define BIN_ROW1(rows) (((rows) >> 3) & 7)
 #define BIN_COVERED 0x40
 
 /* The large triangles into their tiles' bins, eight triangles a work-item as in setup,
@@ -467,13 +478,12 @@ __kernel void bin_fill(__global const float4 *bbox, __global const float4 *edges
     for (int bits = large_masks[get_global_id(0)]; bits; bits &= bits - 1) {
         int t = t0 + NEXT_BIT(bits);
         float4 box = bbox[t];
-        int4 tr = tile_range(box, width, height);
-        int4 p = pixel_range(box, 0.0f, 0.0f, width, height); /* its samples' rows: from p.y - 1 at any offset */
+        int4 tr = tile_range(box, width, height), p = any_offset_range(box, width, height); /* p: its rows */
         float4 e0 = edges[3 * t], e1 = edges[3 * t + 1], e2 = edges[3 * t + 2];
         for (int ty = tr.y; ty <= tr.w; ++ty) {
-            int y0 = ty * TILE, r0 = p.y - 1 > y0 ? p.y - 1 - y0 : 0, r1 = p.w < y0 + TILE - 1 ? p.w - y0 : TILE - 1;
+            int y0 = ty * TILE, r0 = p.y > y0 ? p.y - y0 : 0, r1 = p.w < y0 + TILE - 1 ? p.w - y0 : TILE - 1;
             for (int tx = tr.x; tx <= tr.z; tx += 8) {
-                int covered, hit = tiles_touched(e0, e1, e2, tx, ty, &covered) & ROW_BITS(tx, tr.z);
+                int covered, hit = binned_tiles(e0, e1, e2, tr, tx, ty, &covered);
 #ifdef NO_COVERED_TILES /* (a test's build: raster_tiles tests every sample's edges) */
                 covered = 0;
 #endif
@@ -538,7 +548,7 @@ __kernel void raster_tiles(__global const float4 *edges, __global const float4 *
         float4 e0 = edges[3 * t], e1 = edges[3 * t + 1], e2 = edges[3 * t + 2];
         int8 tl0 = top_left(e0) ? -1 : 0, tl1 = top_left(e1) ? -1 : 0, tl2 = top_left(e2) ? -1 : 0;
         float8 a0 = e0.x * px, a1 = e1.x * px, a2 = e2.x * px;
-        for (int r = rows & 7, r1 = (rows >> 3) & 7; r <= r1; ++r) {
+        for (int r = BIN_ROW0(rows), r1 = BIN_ROW1(rows); r <= r1; ++r) {
             float py = (float)(y0 + r) + oy;
             float8 E0 = (a0 + e0.y * py) + e0.z, E1 = (a1 + e1.y * py) + e1.z, E2 = (a2 + e2.y * py) + e2.z;
             float8 inv_w = (aw + q.y * (py - qy)) + q.z;

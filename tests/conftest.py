@@ -95,7 +95,7 @@ def launches_of(rt):
 
     def recording(kernel, grid, *args):
         key = next(key for key, k in rt._kernels.items() if k is kernel)
-        launches.append(Launch(*key, tuple(grid[1]), tuple(grid[0])))
+        launches.append(Launch.of(key, grid))
         return enqueue(kernel, grid, *args)
 
     rt.enqueue = recording  # Runtime.launch and Events.submit both go through it
