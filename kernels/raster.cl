@@ -215,8 +215,11 @@ inline Lanes3 project_lanes(Lanes4 p, float4 m0, float4 m1, float4 m2) {
  * fall during a kernel; about half the small triangles' samples are behind another surface).
  * The load is atomic too: a plain one would race with the other threads' updates. Where setup
  * draws the small triangles a locked instruction also waits for its stores to drain: setup on
- * the 1M torus took 0.97-0.975 of its time (rasterize_small in the eighth session, 1.008). */
-#define VIS_MIN(p, v) if ((v) < ATOMIC_LOAD_U64(p)) ATOMIC_MIN_U64((p), (v))
+ * the 1M torus took 0.97-0.975 of its time (rasterize_small in the eighth session, 1.008).
+ * bits |= bit where the key was the nearer: a triangle that holds a sample when the kernel
+ * ends passed that test there (its key is below every key the sample held before, since
+ * keys only fall and are unique: the triangle is in their low bits). */
+#define VIS_MIN(p, v, bits, bit) if ((v) < ATOMIC_LOAD_U64(p)) { ATOMIC_MIN_U64((p), (v)); (bits) |= (bit); }
 
 /* The samples (c + ox, r + oy) of small triangles' boxes, lane by lane (pixel_range in
  * lanes): columns c0 .. c0 + cols - 1 of the rows from r0, area samples in all; 0 for a
@@ -230,10 +233,32 @@ ALWAYS_INLINE void small_box_sample_lanes(Lanes4 box, int8 valid, float ox, floa
     *area = drawn ? (x1 - x0 + 1) * (y1 - y0 + 1) : 0;
 }
 
+/* The cache line of the key at the top left of each lane's box (box as setup first has it:
+ * a culled lane's is fetched for nothing), asked for as soon as the boxes are known, so that
+ * the misses overlap with the rest of setup's arithmetic: in the drawing, each key's load
+ * waits for the compare that decides whether to take the lock, and a mispredicted compare
+ * serialises the misses. (The first two rows' lines, or three: setup took 1.01 and 1.03x as
+ * long as with one.) */
+#ifdef CHECKER
+#define PREFETCH_FOR_WRITE(p)
+#else
+#define PREFETCH_FOR_WRITE(p) __builtin_prefetch((p), 1, 3)
+#endif
+ALWAYS_INLINE void prefetch_box_keys(Lanes4 box, float ox, float oy, int width, int height, __global const ulong *vis) {
+    PIXEL_RANGE(int8, TO_INT8, FLOOR8, box, ox, oy, width, height, x0, y0, x1, y1)
+    x0 = x0 < width - 1 ? x0 : width - 1, y0 = y0 < height - 1 ? y0 : height - 1; /* an empty box's may lie past the image */
+    int8 at = y0 * width + x0;
+    int ak[8] = TO_ARRAY(at);
+    UNROLL
+    for (int k = 0; k < 8; ++k) PREFETCH_FOR_WRITE(&vis[ak[k]]);
+}
+
 /* Lane k's small triangle t0 + k (edges e_i, depth plane dq from origin (qox, qoy)) over
  * its box's samples (small_box_sample_lanes): each covered sample's key into vis with a 64-bit
- * atomic min. The loop runs as long as the largest box. */
-ALWAYS_INLINE void draw_small_lanes(Lanes4 e0, Lanes4 e1, Lanes4 e2, Lanes4 dq, float8 qox, float8 qoy,
+ * atomic min. The loop runs as long as the largest box. Returns bit k set where lane k's key
+ * was the nearer at one of its samples when it got there (VIS_MIN): only these triangles
+ * can hold a sample at the end. */
+ALWAYS_INLINE int draw_small_lanes(Lanes4 e0, Lanes4 e1, Lanes4 e2, Lanes4 dq, float8 qox, float8 qoy,
                                     int8 c0, int8 r0, int8 w, int8 samples, int t0,
                                     int width, float ox, float oy, float inv_near, __global ulong *vis) {
     /* the largest box, reduced in registers: taken from an array, the compiler stored the
@@ -245,6 +270,7 @@ ALWAYS_INLINE void draw_small_lanes(Lanes4 e0, Lanes4 e1, Lanes4 e2, Lanes4 dq, 
     int n = m2.x > m2.y ? m2.x : m2.y;
     int8 tl0 = top_left_lanes(e0.x, e0.y), tl1 = top_left_lanes(e1.x, e1.y), tl2 = top_left_lanes(e2.x, e2.y);
     int8 dx = 0, dy = 0; /* each lane's sample in its box */
+    int nearer = 0;
     for (int s = 0; s < n; ++s) {
         int8 col = c0 + dx, row = r0 + dy;
         float8 px = TO_FLOAT8(col) + ox, py = TO_FLOAT8(row) + oy;
@@ -261,7 +287,7 @@ ALWAYS_INLINE void draw_small_lanes(Lanes4 e0, Lanes4 e1, Lanes4 e2, Lanes4 dq, 
                 int k = NEXT_BIT(bits);
                 bits &= bits - 1;
                 ulong key = ((ulong)dk[k] << 32) | (ulong)(t0 + k);
-                VIS_MIN(&vis[ak[k]], key);
+                VIS_MIN(&vis[ak[k]], key, nearer, 1 << k);
             }
         }
         dx += 1; /* the next pixel of the box, row by row */
@@ -269,6 +295,7 @@ ALWAYS_INLINE void draw_small_lanes(Lanes4 e0, Lanes4 e1, Lanes4 e2, Lanes4 dq, 
         dx = wrap ? 0 : dx;
         dy -= wrap; /* wrap is -1 where true */
     }
+    return nearer;
 }
 
 /* The coverage edge through homogeneous corners a and b, a x b, lane by lane. In float, a
@@ -323,7 +350,8 @@ ALWAYS_INLINE Lanes3 coverage_edge_lanes(Lanes3 a, Lanes3 b) {
  *   large_masks[t / 8] bit t % 8: triangle t is large (binning takes it).
  *   tile_counts: see the binning below.
  * With -DSMALL_IN_SETUP and draw_small: edges, depth_planes and bbox only for groups of
- * eight with a large triangle, and the small triangles drawn into vis (at (sx, sy)).
+ * eight with a large triangle, local_edges only for the large triangles and the small ones
+ * that may hold a sample at the end, and the small triangles drawn into vis (at (sx, sy)).
  */
 /* Eight triangles per work-item, one per float8 lane (PoCL does not vectorise this
  * kernel across work-items): the same operations as per triangle, lane by lane. */
@@ -365,6 +393,9 @@ __kernel void setup_triangles(__global const int4 *faces, __global const float4 
         }
     }
     Lanes4 box = {MAXF(xmin, 0.0f), MAXF(ymin, 0.0f), MINF(xmax, (float)width), MINF(ymax, (float)height)};
+#ifdef SMALL_IN_SETUP
+    if (draw_small) prefetch_box_keys(box, sx, sy, width, height, vis);
+#endif
 
     /* local origin: vertex 0 on screen when it is in front, else the box centre */
     int8 front = v[0].z >= near;
@@ -408,10 +439,6 @@ __kernel void setup_triangles(__global const int4 *faces, __global const float4 
         STORE_LANES(depth_planes, 1, 0, t0, n, dq.x, dq.y, dq.z, 0.0f)
         STORE_LANES(bbox, 1, 0, t0, n, box.x, box.y, box.z, box.w)
     }
-    STORE_LANES(local_edges, 3, 0, t0, n, s * l0.x, s * l0.y, s * l0.z, ox)
-    STORE_LANES(local_edges, 3, 1, t0, n, s * l1.x, s * l1.y, s * l1.z, oy)
-    STORE_LANES(local_edges, 3, 2, t0, n, s * l2.x, s * l2.y, s * l2.z, det < 0.0f ? 1.0f : -1.0f) /* the facing */
-
     /* counts[1], counts[2] += clipped, culled; drawn = nf - both (host). Decided in lanes: only
      * the rare cases touch the shared counters, so they are seldom contended. (Lane by lane, this
      * and the large bits were an eighth of setup's samples on the 1M torus.) */
@@ -432,13 +459,33 @@ __kernel void setup_triangles(__global const int4 *faces, __global const float4 
                      hit &= hit - 1)
                     ATOMIC_ADD_INT(&tile_counts[ty * tiles_x + tx + NEXT_BIT(hit)], 1);
     }
+    int read_bits = 0xff; /* the lanes whose local edges rasterization or shading reads */
 #ifdef SMALL_IN_SETUP
     if (draw_small) {
         int8 c0, r0, cols, area;
         small_box_sample_lanes(box, valid, sx, sy, width, height, &c0, &r0, &cols, &area);
-        draw_small_lanes(e0, e1, e2, dq, ox, oy, c0, r0, cols, area, t0, width, sx, sy, inv_near, vis);
+        /* the large triangles (raster_tiles reads them), and the small ones that can hold a
+         * sample; the rest no kernel of the frame reads, and most small triangles of a fine
+         * mesh are among them: they cover no sample, or were behind a nearer one */
+        read_bits = large_bits | draw_small_lanes(e0, e1, e2, dq, ox, oy, c0, r0, cols, area, t0, width, sx, sy,
+                                                  inv_near, vis);
     }
 #endif
+    float8 facing = det < 0.0f ? 1.0f : -1.0f;
+    if (read_bits == 0xff) {
+        STORE_LANES(local_edges, 3, 0, t0, n, s * l0.x, s * l0.y, s * l0.z, ox)
+        STORE_LANES(local_edges, 3, 1, t0, n, s * l1.x, s * l1.y, s * l1.z, oy)
+        STORE_LANES(local_edges, 3, 2, t0, n, s * l2.x, s * l2.y, s * l2.z, facing)
+    } else if (read_bits) {
+        float4 a[8], b[8], c[8];
+        float4_of_lanes(s * l0.x, s * l0.y, s * l0.z, ox, a);
+        float4_of_lanes(s * l1.x, s * l1.y, s * l1.z, oy, b);
+        float4_of_lanes(s * l2.x, s * l2.y, s * l2.z, facing, c);
+        for (int bits = read_bits; bits; bits &= bits - 1) {
+            int k = NEXT_BIT(bits);
+            local_edges[3 * (t0 + k)] = a[k], local_edges[3 * (t0 + k) + 1] = b[k], local_edges[3 * (t0 + k) + 2] = c[k];
+        }
+    }
 }
 
 /* Exclusive prefix sum of the counts, by one work-item: a few hundred thousand tiles
