@@ -37,6 +37,7 @@ __kernel void madd8(__global float8 *x, float a, float b, int n) {
 """
 
 # Per-item bytes moved and arithmetic operations, read off the kernels.
+VISIBLE_LOCAL_EDGES = 48  # bytes a triangle holding a pixel: its local edges, which shading reads
 MODEL = {
     # setup_triangles, per triangle: faces 16 B + 3 corner positions 48 B in; edges,
     # local edges (48 B each), depth plane and box (16 B each) out; 3 projections (54),
@@ -44,11 +45,14 @@ MODEL = {
     # at half the rate: 27 more, and ~27 conversions), depth plane and the rest (~40)
     "setup": ("triangles", 192, 234),
     # ... where setup draws the small triangles (Frame.small_in_setup, one sample): the
-    # same in, local edges out (48 B), and the edges, depth planes and boxes only for
-    # groups with a large triangle (not counted: none on the 1M torus); plus the small
-    # triangles' samples at rasterize_small's cost (1 B and ~22 operations a sample), and
-    # the visibility buffer's clearing before it (8 B a pixel)
-    "setup, drawing": ("triangles", 112, 234),
+    # same in; out, the local edges (48 B) of the triangles that shading reads, which are at
+    # least those holding a pixel at the end (counted: VISIBLE_LOCAL_EDGES; since the
+    # nineteenth session setup writes no others' but those of triangles that were the nearer
+    # at a sample for a while), and the edges, depth planes and boxes only for groups with a
+    # large triangle (not counted: none on the 1M torus); plus the small triangles' samples at
+    # rasterize_small's cost (1 B and ~22 operations a sample), and the visibility buffer's
+    # clearing before it (8 B a pixel)
+    "setup, drawing": ("triangles", 64, 234),
     # bin_offsets: a count in and an offset out per tile; bin_fill: box and edges per
     # triangle (64 B), an atomic and a bin entry per pair (~12 B)
     "bin": ("tiles+pairs", 8, 2),
@@ -216,9 +220,12 @@ def main(argv=None):
                 else:
                     _, b, f = MODEL[key]
                     nbytes, flops = items * b, items * f
-                if key == "setup, drawing":  # and the small triangles' samples, and the clearing
+                if key == "setup, drawing":  # the visible triangles' local edges, the small
+                    # triangles' samples, and the clearing
                     _, b, f = MODEL["rasterize"]
-                    nbytes, flops = nbytes + small * b + rep.width * rep.height * 8, flops + small * f
+                    visible = np.unique(ids[ids >= 0]).size
+                    nbytes = nbytes + visible * VISIBLE_LOCAL_EDGES + small * b + rep.width * rep.height * 8
+                    flops = flops + small * f
                     stage = "setup (draws the small triangles)"
                 mb, mflop = nbytes / 1e6, flops / 1e6
                 floor = max(nbytes / bandwidth, flops / rate) * 1e3
