@@ -32,20 +32,26 @@ def cross3(a, b) -> np.ndarray:
     """a x b of two 3-vectors, (3,) float64: ``np.cross``'s products and differences, in its
     order, so the same bits, without its ~23 us of axis handling (two a frame:
     ``pixel_projection`` runs once per full frame)."""
-    a0, a1, a2 = (float(x) for x in a)
-    b0, b1, b2 = (float(x) for x in b)
+    a0, a1, a2 = a.tolist() if isinstance(a, np.ndarray) else (float(x) for x in a)
+    b0, b1, b2 = b.tolist() if isinstance(b, np.ndarray) else (float(x) for x in b)
     return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
+
+
+def _normalise(v: np.ndarray) -> np.ndarray:
+    """v /= |v| in place, (3,) float64, |v| as ``np.linalg.norm`` computes it (the square root
+    of ``v.dot(v)``, so the same bits) without its dispatch: a full frame's Python runs
+    with the caches full of the last frame's data, where each microsecond of it took three."""
+    v /= math.sqrt(v.dot(v))
+    return v
 
 
 def view_basis(eye, target, up) -> np.ndarray:
     """Rows r, u, f of the view rotation, (3, 3) float64."""
-    eye, target, up = (np.asarray(a, dtype=np.float64) for a in (eye, target, up))
-    f = target - eye
-    f /= np.linalg.norm(f)
-    r = cross3(f, up)
-    r /= np.linalg.norm(r)
+    eye = np.asarray(eye, dtype=np.float64)
+    f = _normalise(np.asarray(target, dtype=np.float64) - eye)
+    r = _normalise(cross3(f, up))
     u = cross3(r, f)
-    return np.stack([r, u, f])
+    return np.array([r, u, f])
 
 
 def focal_pixels(fov_y: float, height: int) -> float:
@@ -71,9 +77,10 @@ def pixel_projection(camera, origin=(0.0, 0.0, 0.0)) -> np.ndarray:
     """
     R = view_basis(camera.eye, camera.target, camera.up)
     K = intrinsics(camera.fov_y, camera.width, camera.height)
-    KR = K @ R
-    t = KR @ (np.asarray(origin, dtype=np.float64) - np.asarray(camera.eye, dtype=np.float64))
-    return np.hstack([KR, t[:, None]])
+    M = np.empty((3, 4))
+    M[:, :3] = KR = K @ R
+    M[:, 3] = KR @ (np.asarray(origin, dtype=np.float64) - np.asarray(camera.eye, dtype=np.float64))
+    return M
 
 
 def frame_sphere(centre, radius: float, fov_y: float, width: int, height: int, direction=(0.0, 0.0, 1.0)):
