@@ -240,7 +240,7 @@ class Renderer:
             image.view(np.uint32).fill(UNWRITTEN)
         while True:
             ev = P.Events(self.rt)
-            target = self.rt.host_buffer(image) if direct else None
+            target, kept = self._images.device_buffer(image, self.rt.host_buffer) if direct else (None, False)
             image_buf, passes, frameless, reused = self._run_frame(scene, dm, tex, frame, ev, target)
             if reused:  # no setup ran: the counts are those the visibility was drawn with
                 counts = frame.visibility_counts
@@ -250,7 +250,7 @@ class Renderer:
             if not direct:
                 ev.copy("readback", image, image_buf)
             ev.submit().wait()  # the frame's commands, enqueued together, and every one done
-            if target is not None:
+            if target is not None and not kept:
                 target.release()
             if counts[3] <= frame.bin_capacity:
                 break
@@ -434,15 +434,19 @@ def aligned_empty(shape: tuple[int, int], align: int) -> np.ndarray:
 
 class ImagePool:
     """The host arrays that ``render`` returns its images in, their memory reused once no
-    array made from it is left.
+    array made from it is left, and with each kept memory the device buffer around it.
 
     A large new array comes from the system as fresh pages, which the OS zeroes when the
     image copy first writes them: into a new 4096 x 4096 array (64 MB) the copy took 8.9 ms,
     into one written before 4.1 ms, and 0.98 against 0.87 ms at 2048 x 2048 (at 1024 x 1024,
-    0.153 and 0.146: malloc reuses its own memory there). So images of ``min_bytes`` or more
-    come from kept memory, ``per_shape`` arrays' worth for each of the last ``shapes`` shapes:
-    two, so that ``image = render(...)`` in a loop, which still holds the last image while
-    the next is drawn, alternates between them.
+    0.153 and 0.146: malloc reuses its own memory there). And where the kernels write the
+    image into the array itself, a frame wraps it in a device buffer: kept with the memory,
+    that buffer is made once, not each frame, and a new array's slicing goes too (light-only
+    frames at 256 x 256 took 0.88-0.95 of their wall time: bench/RESULTS.md, nineteenth
+    session). So images of ``min_bytes`` or more (all, by default) come from kept memory,
+    ``per_shape`` arrays' worth for each of the last ``shapes`` shapes: two, so that ``image =
+    render(...)`` in a loop, which still holds the last image while the next is drawn,
+    alternates between them.
 
     Each image handed out is made from a ``_Lease`` of the memory: the image, and every view
     of it (numpy keeps the lease as their ``base``), hold the lease, and the memory is reused
@@ -450,9 +454,10 @@ class ImagePool:
     not depend on reference counts, which interpreters count differently.
     """
 
-    def __init__(self, min_bytes: int = 8 << 20, per_shape: int = 2, shapes: int = 2, align: int = 128):
+    def __init__(self, min_bytes: int = 0, per_shape: int = 2, shapes: int = 2, align: int = 128):
         self.min_bytes, self.per_shape, self.shapes, self.align = min_bytes, per_shape, shapes, align
-        # by shape, the most recent shape last: [memory, weak reference to its lease]
+        # by shape, the most recent shape last: [memory, weak reference to its lease, its device
+        # buffer or None]
         self._kept: dict[tuple[int, int], list] = {}
 
     def take(self, height: int, width: int) -> np.ndarray:
@@ -467,10 +472,22 @@ class ImagePool:
         for entry in kept:
             if entry[1]() is None:
                 return self._lend(entry)
-        entry = [aligned_empty(shape, self.align), None]
+        entry = [aligned_empty(shape, self.align), None, None]
         if len(kept) < self.per_shape:
             kept.append(entry)
         return self._lend(entry)
+
+    def device_buffer(self, image: np.ndarray, make) -> tuple:
+        """(buffer, kept): the device buffer around ``image``'s memory, ``make(array)``. For
+        kept memory made once and kept with it (``kept`` True); for any other image made anew,
+        the caller's to release."""
+        lease = image.base
+        for entry in self._kept.get(image.shape, ()):
+            if isinstance(lease, _Lease) and entry[0] is lease.memory:
+                if entry[2] is None:
+                    entry[2] = make(entry[0])
+                return entry[2], True
+        return make(image), False
 
     @staticmethod
     def _lend(entry) -> np.ndarray:

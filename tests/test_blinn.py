@@ -299,9 +299,8 @@ def test_a_frame_that_reuses_visibility_reads_back_only_the_image(renderer, monk
 
 
 def test_returned_images_never_change_and_their_memory_is_reused_once_let_go(renderer):
-    """Renderer.render's ImagePool (here from 0 bytes, where it normally starts at 8 MB): an
-    image still referred to, or a view of it, keeps its pixels; one let go gives its memory
-    to the next frame of that size."""
+    """Renderer.render's ImagePool: an image still referred to, or a view of it, keeps its
+    pixels; one let go gives its memory to the next frame of that size."""
     from clbump.render import ImagePool
 
     scene = make_scene("torus.obj", "bricks.png", size=(48, 40), camera={"eye": [0, 3, 3]})
@@ -325,14 +324,44 @@ def test_returned_images_never_change_and_their_memory_is_reused_once_let_go(ren
     fourth, _ = r.render(scene.with_(to_light=lights[3]))
     # the first image's array, let go, is reused (the pool's own array: malloc alone might
     # also hand back the freed address)
-    assert fourth.ctypes.data == address and any(fourth.base.memory is m for m, _ in r._images._kept[40, 48])
+    assert fourth.ctypes.data == address and any(fourth.base.memory is m for m, _, _ in r._images._kept[40, 48])
     assert fourth.tobytes() == expected[3].tobytes()
     assert view.tobytes() == expected[1][5:, 3:].tobytes() and third.tobytes() == expected[2].tobytes()
-    # other sizes, and images under min_bytes, are separate arrays
+    # images under min_bytes are separate arrays
     small = clbump.Renderer(renderer.rt)
+    small._images = ImagePool(min_bytes=1 << 30)
     a, _ = small.render(scene)
     b, _ = small.render(scene.with_(to_light=lights[1]))
     assert not np.shares_memory(a, b)
+
+
+def test_kept_image_memory_keeps_its_device_buffer(renderer, monkeypatch):
+    """Where the kernels write the returned array itself, the device buffer around a kept
+    array is made once, not each frame (ImagePool.device_buffer); an array not kept gets a
+    buffer of its own, released after its frame. The images are the same bits either way."""
+    if not renderer.rt.host_images:
+        pytest.skip(f"this device's kernels do not write host arrays ({renderer.rt.describe()})")
+    scene = make_scene("torus.obj", "bricks.png", size=(48, 40), camera={"eye": [0, 3, 3]})
+    lights = [(-1.0, 0.5, 0.2), (0.3, 1.0, 0.4), (0.8, -0.2, 1.0), (0.0, 0.3, 1.0)] * 2
+    made = []
+    make = renderer.rt.host_buffer
+
+    def counting(array):
+        made.append(array.ctypes.data)
+        return make(array)
+
+    fresh = clbump.Renderer(renderer.rt, reuse_visibility=False)
+    expected = [fresh.render(scene.with_(to_light=L))[0].tobytes() for L in lights]
+    r = clbump.Renderer(renderer.rt)
+    monkeypatch.setattr(r.rt, "host_buffer", counting)
+    image = None
+    for L, want in zip(lights, expected):  # the loop holds the last image while the next is drawn:
+        image, _ = r.render(scene.with_(to_light=L))  # two arrays alternate
+        assert image.tobytes() == want
+    assert len(made) == 2 and len(set(made)) == 2
+    held = [image] + [r.render(scene.with_(to_light=L))[0] for L in lights[:2]]  # both kept arrays held
+    assert len(made) == 3 and not np.shares_memory(held[1], held[2])
+    assert held[1].tobytes() == expected[0] and held[2].tobytes() == expected[1]
 
 
 def test_bins_that_overflow_are_grown_and_the_frame_redrawn(renderer):
