@@ -542,7 +542,7 @@ def render(scene: Scene, mesh: Mesh | None = None, height_map: np.ndarray | None
     -------
     image : (height, width) float32
         Values in [0, 1] (``SCENE.md``, "Image"), row 0 at the top. The caller's own: no
-        later render writes into it while anything refers to it (large images' memory is
+        later render writes into it while anything refers to it (an image's memory is
         reused once let go: ``ImagePool``).
     report : RenderReport
 
