@@ -40,7 +40,8 @@ def cross3(a, b) -> np.ndarray:
 def _normalise(v: np.ndarray) -> np.ndarray:
     """v /= |v| in place, (3,) float64, |v| as ``np.linalg.norm`` computes it (the square root
     of ``v.dot(v)``, so the same bits) without its dispatch: a full frame's Python runs
-    with the caches full of the last frame's data, where each microsecond of it took three."""
+    with the caches full of the last frame's data, where each numpy call takes several times
+    as long as in a loop."""
     v /= math.sqrt(v.dot(v))
     return v
 

@@ -320,7 +320,7 @@ STREAM_STORES_MIN_TRIANGLES = 65536
 
 
 # Up to how many image pixels per triangle setup draws the small triangles itself
-# (-DSMALL_IN_SETUP, raster.cl): it then writes 48 B a triangle instead of 128, and
+# (-DSMALL_IN_SETUP, raster.cl): it then writes at most 48 B a triangle instead of 128, and
 # rasterize_small does not run, but the visibility buffer must be cleared first and
 # raster_tiles reads what it merges with. Full frames, the two builds alternating (the
 # ninth session; bench/RESULTS.md, optimisation log), setup, binning and rasterization:

@@ -442,7 +442,7 @@ class ImagePool:
     0.153 and 0.146: malloc reuses its own memory there). And where the kernels write the
     image into the array itself, a frame wraps it in a device buffer: kept with the memory,
     that buffer is made once, not each frame, and a new array's slicing goes too (light-only
-    frames at 256 x 256 took 0.88-0.95 of their wall time: bench/RESULTS.md, nineteenth
+    frames at 256 x 256 took 0.97-0.99 of their wall time: bench/RESULTS.md, nineteenth
     session). So images of ``min_bytes`` or more (all, by default) come from kept memory,
     ``per_shape`` arrays' worth for each of the last ``shapes`` shapes: two, so that ``image =
     render(...)`` in a loop, which still holds the last image while the next is drawn,

@@ -246,7 +246,8 @@ ALWAYS_INLINE void small_box_sample_lanes(Lanes4 box, int8 valid, float ox, floa
 #endif
 ALWAYS_INLINE void prefetch_box_keys(Lanes4 box, float ox, float oy, int width, int height, __global const ulong *vis) {
     PIXEL_RANGE(int8, TO_INT8, FLOOR8, box, ox, oy, width, height, x0, y0, x1, y1)
-    x0 = x0 < width - 1 ? x0 : width - 1, y0 = y0 < height - 1 ? y0 : height - 1; /* an empty box's may lie past the image */
+    x0 = x0 < width - 1 ? x0 : width - 1; /* an empty box's corner may lie past the image */
+    y0 = y0 < height - 1 ? y0 : height - 1;
     int8 at = y0 * width + x0;
     int ak[8] = TO_ARRAY(at);
     UNROLL
@@ -483,7 +484,8 @@ __kernel void setup_triangles(__global const int4 *faces, __global const float4 
         float4_of_lanes(s * l2.x, s * l2.y, s * l2.z, facing, c);
         for (int bits = read_bits; bits; bits &= bits - 1) {
             int k = NEXT_BIT(bits);
-            local_edges[3 * (t0 + k)] = a[k], local_edges[3 * (t0 + k) + 1] = b[k], local_edges[3 * (t0 + k) + 2] = c[k];
+            __global float4 *at = local_edges + 3 * (t0 + k);
+            at[0] = a[k], at[1] = b[k], at[2] = c[k];
         }
     }
 }
