@@ -490,8 +490,9 @@ def shading_build(width: int, height: int, n_faces: int, taps_gathered: bool = F
     return "gather" if width * height <= gather_max_pixels(taps_gathered) * n_faces else 8
 
 
-# From how many triangles the gathered build prefetches the next run's triangle data
-# (-DPREFETCH_NEXT, clbump.h prefetch_next_triangles). Gathered shading, the old kernels
+# From how many triangles the gathered build prefetches a later run's triangle data
+# (-DPREFETCH_NEXT, clbump.h prefetch_ahead_triangles; measured with the next run's, before
+# PREFETCH_RUNS_AHEAD was 2). Gathered shading, the old kernels
 # against the prefetching ones frame by frame (the eighth session; bench/RESULTS.md,
 # optimisation log): tori of 16,384 triangles (1.5 MB of per-triangle data) 0.97-1.02 at
 # 1 and 4 pixels per triangle, of 65,536 0.79-0.98, of 262,144 0.72-0.89, of 1,048,576

@@ -260,10 +260,18 @@ typedef struct {
     laneu tri_lanes; /* each pixel's triangle, in lanes */
     int todo;        /* bit k: pixel k is covered and its triangle not yet shaded */
 #if defined(GATHER) && defined(PREFETCH_NEXT)
-    int has_next;    /* whether next_tri holds the next run's triangles (prefetch_next_triangles) */
-    laneu next_tri;  /* the triangles of the next run in the row, triangle 0 where it is background */
+    int has_ahead;   /* whether ahead_tri holds a later run's triangles (prefetch_ahead_triangles) */
+    laneu ahead_tri; /* the triangles of the run PREFETCH_RUNS_AHEAD on in the row, 0 where background */
 #endif
 } Run;
+
+/* How many runs ahead in its row a gathered run prefetches triangle data for (-DPREFETCH_NEXT,
+ * prefetch_ahead_triangles): two, not the next run. Paired, light-only frames of the 1M
+ * torus, the gathered shading at two runs ahead took 0.94-0.97 of its time at one (at 1024;
+ * 0.90-1.03 at 256-2048; tori of 65,536 and 262,144 triangles at 256 and 512 0.73-1.03,
+ * mostly under 0.97), and at three runs ahead 0.97-0.99 (bench/RESULTS.md, nineteenth
+ * session). */
+#define PREFETCH_RUNS_AHEAD 2
 
 /* The index of the run's pixel k */
 inline int run_pixel(const Run *run, int k) { return run->i0 + (k / RUN_COLS) * run->width + k % RUN_COLS; }
@@ -309,19 +317,20 @@ ALWAYS_INLINE bool run_at(__global const ulong *vis, int width, int height, Run 
         run->tri_lanes = key_triangles(top, bottom);
         run->todo = MASK_BITS(key_surfaces(top, bottom));
 #if defined(GATHER) && defined(PREFETCH_NEXT)
-        run->has_next = c0 + 2 * RUN_COLS <= width; /* the next run, whole, for prefetch_next_triangles */
-        if (run->has_next) {
-            LOAD_UNALIGNED4(top, vis + run->i0 + RUN_COLS);
-            LOAD_UNALIGNED4(bottom, vis + run->i0 + RUN_COLS + width);
+        /* the run PREFETCH_RUNS_AHEAD on, whole, for prefetch_ahead_triangles */
+        run->has_ahead = c0 + (PREFETCH_RUNS_AHEAD + 1) * RUN_COLS <= width;
+        if (run->has_ahead) {
+            LOAD_UNALIGNED4(top, vis + run->i0 + PREFETCH_RUNS_AHEAD * RUN_COLS);
+            LOAD_UNALIGNED4(bottom, vis + run->i0 + PREFETCH_RUNS_AHEAD * RUN_COLS + width);
             /* triangle 0 (it exists when any pixel is covered) for the background: an address in the arrays */
-            run->next_tri = key_surfaces(top, bottom) ? key_triangles(top, bottom) : (laneu)(0);
+            run->ahead_tri = key_surfaces(top, bottom) ? key_triangles(top, bottom) : (laneu)(0);
         }
 #endif
         return true;
     }
 #endif
 #if defined(GATHER) && defined(PREFETCH_NEXT)
-    run->has_next = 0;
+    run->has_ahead = 0;
 #endif
     uint tri[RUN];
     run->inside = 0;
@@ -488,23 +497,23 @@ ALWAYS_INLINE void visit_barycentrics(const Run *run, RunHit *hit, Attr4 e0, Att
     hit->side = e2.w; /* the facing, kept with the local edges by setup */
 }
 
-/* Prefetch, for the next run in the row, its triangles' entries of a per-triangle array of
+/* Prefetch, for a later run in the row (PREFETCH_RUNS_AHEAD), its triangles' entries of a per-triangle array of
  * `stride` float4s each (the first and last float4: both cache lines of one that straddles
  * two). Only in the gathered build of a large mesh (-DGATHER -DPREFETCH_NEXT, which the host
  * gives from pipeline.PREFETCH_MIN_TRIANGLES); elsewhere nothing. Gathered, every lane reads
  * its own triangle's data, and on a large mesh that misses the cache: on the 1M-triangle
- * torus at 1024 x 1024 each pixel has another triangle, ~100 MB of their data in all. The
- * next run is the group's next work-item (PoCL runs a group's items in order along x),
- * which starts some hundreds of nanoseconds later, time for the lines to arrive. There the
- * faces' and local edges' prefetch took the gathered shading to 0.71-0.80 of its time,
+ * torus at 1024 x 1024 each pixel has another triangle, ~100 MB of their data in all. That
+ * run is a later work-item of the group (PoCL runs a group's items in order along x), which
+ * starts some hundreds of nanoseconds later, time for the lines to arrive. There the
+ * faces' and local edges' prefetch for the next run took the gathered shading to 0.71-0.80 of its time,
  * blinn's P_u, P_v besides to 0.71; prefetching the vertices' data (in first-use order,
  * pipeline.first_use_order) gained nothing. On a 4,096-triangle mesh, whose data is in the
  * cache anyway, the prefetches made blinn up to 1.15x slower (bench/RESULTS.md,
  * optimisation log). */
-ALWAYS_INLINE void prefetch_next_triangles(const Run *run, __global const float4 *a, int stride) {
+ALWAYS_INLINE void prefetch_ahead_triangles(const Run *run, __global const float4 *a, int stride) {
 #if defined(GATHER) && defined(PREFETCH_NEXT)
-    if (!run->has_next) return;
-    uint t[RUN] = TO_ARRAY(run->next_tri);
+    if (!run->has_ahead) return;
+    uint t[RUN] = TO_ARRAY(run->ahead_tri);
     for (int k = 0; k < RUN; ++k) {
         PREFETCH(a + stride * t[k]);
         if (stride > 1) PREFETCH(a + stride * t[k] + stride - 1);
@@ -522,8 +531,8 @@ ALWAYS_INLINE bool run_next(Run *run, __global const float4 *local_edges, __glob
     /* a real triangle in every lane, for safe loads: the background's lanes take the first one's */
     hit->t = as_int8(hit->lanes ? run->tri_lanes : (laneu)(tri[NEXT_BIT(run->todo)]));
     run->todo = 0;
-    prefetch_next_triangles(run, (__global const float4 *)faces, 1);
-    prefetch_next_triangles(run, local_edges, 3);
+    prefetch_ahead_triangles(run, (__global const float4 *)faces, 1);
+    prefetch_ahead_triangles(run, local_edges, 3);
     Lanes4 f = fetch4((__global const float4 *)faces, hit->t); /* the int4 faces' bits */
     hit->v[0] = as_int8(f.x), hit->v[1] = as_int8(f.y), hit->v[2] = as_int8(f.z);
     hit->bump = as_int8(f.w) == 0;

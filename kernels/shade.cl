@@ -51,8 +51,8 @@ __kernel void shade_blinn(__global const ulong *vis, __global const float4 *loca
     RunHit hit;
     while (run_next(&run, local_edges, faces, ox, oy, &hit)) {
 #ifdef HAS_BUMP
-        prefetch_next_triangles(&run, tri_pu, 1); /* (-DPREFETCH_NEXT only) */
-        prefetch_next_triangles(&run, tri_pv, 1);
+        prefetch_ahead_triangles(&run, tri_pu, 1); /* (-DPREFETCH_NEXT only) */
+        prefetch_ahead_triangles(&run, tri_pv, 1);
 #endif
         Lanes3 N = shading_normal_lanes(&hit, normals, pos);
         Lanes3 n = N;
