@@ -254,6 +254,18 @@ ALWAYS_INLINE void prefetch_box_keys(Lanes4 box, float ox, float oy, int width, 
     for (int k = 0; k < 8; ++k) PREFETCH_FOR_WRITE(&vis[ak[k]]);
 }
 
+/* The cache lines of the group's local edges (8 triangles' 3 float4s: 6 lines, aligned),
+ * for writing: where setup draws, it stores them after the drawing, for only some lanes, so the
+ * lines are written in part and each is read for ownership first. Asked for early, those reads
+ * overlap with the arithmetic: setup took 0.86-0.89 of its time on the 1M torus at 512,
+ * 0.93-0.98 at 1024, 0.94-0.98 at 2048 (paired; asked for at the kernel's start instead: no
+ * difference). */
+ALWAYS_INLINE void prefetch_local_edges(__global const float4 *local_edges, int t0) {
+    __global const float4 *group = local_edges + 3 * t0;
+    UNROLL
+    for (int k = 0; k < 6; ++k) PREFETCH_FOR_WRITE(group + 4 * k);
+}
+
 /* Lane k's small triangle t0 + k (edges e_i, depth plane dq from origin (qox, qoy)) over
  * its box's samples (small_box_sample_lanes): each covered sample's key into vis with a 64-bit
  * atomic min. The loop runs as long as the largest box. Returns bit k set where lane k's key
@@ -395,7 +407,10 @@ __kernel void setup_triangles(__global const int4 *faces, __global const float4 
     }
     Lanes4 box = {MAXF(xmin, 0.0f), MAXF(ymin, 0.0f), MINF(xmax, (float)width), MINF(ymax, (float)height)};
 #ifdef SMALL_IN_SETUP
-    if (draw_small) prefetch_box_keys(box, sx, sy, width, height, vis);
+    if (draw_small) { /* the lines the group's drawing and stores will write, asked for now */
+        prefetch_box_keys(box, sx, sy, width, height, vis);
+        prefetch_local_edges(local_edges, t0);
+    }
 #endif
 
     /* local origin: vertex 0 on screen when it is in front, else the box centre */
