@@ -57,11 +57,14 @@
 #define ALWAYS_INLINE inline __attribute__((always_inline))
 #endif
 
-/* A hint to fetch the cache line at p (read, keep in all levels); none for the checker. */
+/* A hint to fetch the cache line at p (read, keep in all levels), or to fetch it for writing
+ * (prefetchw: owned, so a store there need not wait to read it); none for the checker. */
 #ifdef CHECKER
 #define PREFETCH(p)
+#define PREFETCH_FOR_WRITE(p)
 #else
 #define PREFETCH(p) __builtin_prefetch((p), 0, 3)
+#define PREFETCH_FOR_WRITE(p) __builtin_prefetch((p), 1, 3)
 #endif
 
 /* A loop of a constant count written out. PoCL's compiler left some loops of 8 loads, one
@@ -413,24 +416,31 @@ ALWAYS_INLINE void float4_of_lanes(float8 x, float8 y, float8 z, float8 w, float
     t[0] = r0.lo, t[4] = r0.hi, t[1] = r1.lo, t[5] = r1.hi, t[2] = r2.lo, t[6] = r2.hi, t[3] = r3.lo, t[7] = r3.hi;
 }
 
-/* out[stride (t0 + k) + offset] = (X, Y, Z, W) of lane k, for k < n (raster.cl's setup, tangent.cl's
- * per-vertex kernels). A whole group's loop has a constant count (2-5 % of setup, A/B, against
- * one loop for both), unrolled (UNROLL: left rolled, its values went through the stack; 0.93 of
- * setup's time on the 1M torus); its stores are non-temporal with -DSTREAM_STORES (raster.cl). */
+/* out[stride (t0 + k) + offset] = (X, Y, Z, W) of lane k, for the lanes k of `bits` (raster.cl's
+ * setup: the local edges that a frame reads); STORE_LANES for k < n (setup's other arrays,
+ * tangent.cl's per-vertex kernels). A whole group's loop has a constant count (2-5 % of setup,
+ * A/B, against one loop for both), unrolled (UNROLL: left rolled, its values went through the
+ * stack; 0.93 of setup's time on the 1M torus); its stores are non-temporal with -DSTREAM_STORES
+ * (raster.cl). */
 #ifdef STREAM_STORES
 #define STORE_WHOLE(p, v) __builtin_nontemporal_store((v), (p))
 #else
 #define STORE_WHOLE(p, v) (*(p) = (v))
 #endif
-#define STORE_LANES(out, stride, offset, t0, n, X, Y, Z, W)                          \
+#define STORE_LANES_WHERE(out, stride, offset, t0, bits, X, Y, Z, W)                 \
     {                                                                                \
         float4 texels[8];                                                            \
         float4_of_lanes((X), (Y), (Z), (W), texels);                                 \
-        if ((n) == 8)                                                                \
+        if ((bits) == 0xff)                                                          \
             UNROLL for (int k = 0; k < 8; ++k) STORE_WHOLE(&(out)[(stride) * ((t0) + k) + (offset)], texels[k]); \
         else                                                                         \
-            for (int k = 0; k < (n); ++k) (out)[(stride) * ((t0) + k) + (offset)] = texels[k]; \
+            for (int b_ = (bits); b_; b_ &= b_ - 1) {                                \
+                int k = NEXT_BIT(b_);                                                \
+                (out)[(stride) * ((t0) + k) + (offset)] = texels[k];                 \
+            }                                                                        \
     }
+#define STORE_LANES(out, stride, offset, t0, n, X, Y, Z, W) \
+    STORE_LANES_WHERE(out, stride, offset, t0, (1 << (n)) - 1, X, Y, Z, W)
 #endif
 
 /* Per-triangle and per-vertex data as a visit of a run holds it: with one triangle per
@@ -497,16 +507,16 @@ ALWAYS_INLINE void visit_barycentrics(const Run *run, RunHit *hit, Attr4 e0, Att
     hit->side = e2.w; /* the facing, kept with the local edges by setup */
 }
 
-/* Prefetch, for a later run in the row (PREFETCH_RUNS_AHEAD), its triangles' entries of a per-triangle array of
- * `stride` float4s each (the first and last float4: both cache lines of one that straddles
+/* Prefetch, for a later run in the row (PREFETCH_RUNS_AHEAD), its triangles' entries of a
+ * per-triangle array of `stride` float4s each (the first and last float4: both cache lines of one that straddles
  * two). Only in the gathered build of a large mesh (-DGATHER -DPREFETCH_NEXT, which the host
  * gives from pipeline.PREFETCH_MIN_TRIANGLES); elsewhere nothing. Gathered, every lane reads
  * its own triangle's data, and on a large mesh that misses the cache: on the 1M-triangle
  * torus at 1024 x 1024 each pixel has another triangle, ~100 MB of their data in all. That
  * run is a later work-item of the group (PoCL runs a group's items in order along x), which
  * starts some hundreds of nanoseconds later, time for the lines to arrive. There the
- * faces' and local edges' prefetch for the next run took the gathered shading to 0.71-0.80 of its time,
- * blinn's P_u, P_v besides to 0.71; prefetching the vertices' data (in first-use order,
+ * faces' and local edges' prefetch for the next run took the gathered shading to 0.71-0.80 of
+ * its time, blinn's P_u, P_v besides to 0.71; prefetching the vertices' data (in first-use order,
  * pipeline.first_use_order) gained nothing. On a 4,096-triangle mesh, whose data is in the
  * cache anyway, the prefetches made blinn up to 1.15x slower (bench/RESULTS.md,
  * optimisation log). */

@@ -239,11 +239,6 @@ ALWAYS_INLINE void small_box_sample_lanes(Lanes4 box, int8 valid, float ox, floa
  * waits for the compare that decides whether to take the lock, and a mispredicted compare
  * serialises the misses. (The first two rows' lines, or three: setup took 1.01 and 1.03x as
  * long as with one.) */
-#ifdef CHECKER
-#define PREFETCH_FOR_WRITE(p)
-#else
-#define PREFETCH_FOR_WRITE(p) __builtin_prefetch((p), 1, 3)
-#endif
 ALWAYS_INLINE void prefetch_box_keys(Lanes4 box, float ox, float oy, int width, int height, __global const ulong *vis) {
     PIXEL_RANGE(int8, TO_INT8, FLOOR8, box, ox, oy, width, height, x0, y0, x1, y1)
     x0 = x0 < width - 1 ? x0 : width - 1; /* an empty box's corner may lie past the image */
@@ -475,7 +470,7 @@ __kernel void setup_triangles(__global const int4 *faces, __global const float4 
                      hit &= hit - 1)
                     ATOMIC_ADD_INT(&tile_counts[ty * tiles_x + tx + NEXT_BIT(hit)], 1);
     }
-    int read_bits = 0xff; /* the lanes whose local edges rasterization or shading reads */
+    int read_bits = (1 << n) - 1; /* the lanes whose local edges rasterization or shading reads */
 #ifdef SMALL_IN_SETUP
     if (draw_small) {
         int8 c0, r0, cols, area;
@@ -487,22 +482,11 @@ __kernel void setup_triangles(__global const int4 *faces, __global const float4 
                                                   inv_near, vis);
     }
 #endif
-    float8 facing = det < 0.0f ? 1.0f : -1.0f;
-    if (read_bits == 0xff) {
-        STORE_LANES(local_edges, 3, 0, t0, n, s * l0.x, s * l0.y, s * l0.z, ox)
-        STORE_LANES(local_edges, 3, 1, t0, n, s * l1.x, s * l1.y, s * l1.z, oy)
-        STORE_LANES(local_edges, 3, 2, t0, n, s * l2.x, s * l2.y, s * l2.z, facing)
-    } else if (read_bits) {
-        float4 a[8], b[8], c[8];
-        float4_of_lanes(s * l0.x, s * l0.y, s * l0.z, ox, a);
-        float4_of_lanes(s * l1.x, s * l1.y, s * l1.z, oy, b);
-        float4_of_lanes(s * l2.x, s * l2.y, s * l2.z, facing, c);
-        for (int bits = read_bits; bits; bits &= bits - 1) {
-            int k = NEXT_BIT(bits);
-            __global float4 *at = local_edges + 3 * (t0 + k);
-            at[0] = a[k], at[1] = b[k], at[2] = c[k];
-        }
-    }
+    if (read_bits) {
+        STORE_LANES_WHERE(local_edges, 3, 0, t0, read_bits, s * l0.x, s * l0.y, s * l0.z, ox)
+        STORE_LANES_WHERE(local_edges, 3, 1, t0, read_bits, s * l1.x, s * l1.y, s * l1.z, oy)
+        STORE_LANES_WHERE(local_edges, 3, 2, t0, read_bits, s * l2.x, s * l2.y, s * l2.z, det < 0.0f ? 1.0f : -1.0f)
+    } /* (the third's w: the facing) */
 }
 
 /* Exclusive prefix sum of the counts, by one work-item: a few hundred thousand tiles
