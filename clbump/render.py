@@ -481,11 +481,11 @@ class ImagePool:
         """(buffer, kept): the device buffer around ``image``'s memory, ``make(array)``. For
         kept memory made once and kept with it (``kept`` True); for any other image made anew,
         the caller's to release."""
-        lease = image.base
+        memory = image.base.memory if isinstance(image.base, _Lease) else None
         for entry in self._kept.get(image.shape, ()):
-            if isinstance(lease, _Lease) and entry[0] is lease.memory:
+            if entry[0] is memory:
                 if entry[2] is None:
-                    entry[2] = make(entry[0])
+                    entry[2] = make(memory)
                 return entry[2], True
         return make(image), False
 
