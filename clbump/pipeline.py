@@ -173,7 +173,8 @@ class Frame:
         # ("image": where the kernels cannot write the host's array, Renderer.render)
         self.visibility_of = None  # the camera whose pixel centres vis holds (one sample), or None
         self.visibility_counts = None  # the counts (drawn, clipped, culled, bins used) read with it
-        self.light_plan = None  # the last light-only frame's commands (render.LightPlan), to record again
+        self.light_plan = None  # the last light-only frame's commands (render.FramePlan), to record again
+        self.full_plan = None  # the last full frame's (with setup, binning and rasterization), the same
         self.n_faces = n_faces
         # the shading kernels' build (a key of SHADING_BUILDS): forced, or by pixels per triangle
         self.shading_build = lanes or shading_build(width, height, n_faces, rt.fast_gathers)
@@ -259,9 +260,9 @@ class Events:
         self._commands.clear()
         return event
 
-    def plan(self, bound: dict) -> "Plan":
+    def plan(self, bound: dict) -> "Plan | None":
         """The commands recorded so far, as a Plan whose slots are where the values of ``bound``
-        (name -> value) are among their arguments, by identity."""
+        (name -> value) are among their arguments, by identity; None where one of them is not."""
         slots = []
         for i, (_, kernel, _, args) in enumerate(self._commands):
             if kernel is None:  # a copy: (dest, src) stay
@@ -269,6 +270,10 @@ class Events:
             here = [(j, name) for j, a in enumerate(args) for name, v in bound.items() if a is v]
             if here:
                 slots.append((i, here))
+        # a value bound to no argument (a frame that launched nothing it reaches) would stay the
+        # recorded frame's in a replay: no plan then
+        if set(bound) - {name for _, here in slots for _, name in here}:
+            return None
         return Plan(list(self._commands), slots)
 
     def replay(self, plan: "Plan", values: dict):
@@ -350,13 +355,21 @@ def clear_visibility(rt: Runtime, frame: Frame, ev: Events, stage: str):
               np.int32(n))
 
 
-def setup(rt: Runtime, dm: DeviceMesh, camera, frame: Frame, ev: Events, samples: int = 1):
-    """Stages 1-2: corners to homogeneous pixel coordinates, then per triangle edge
-    functions, depth plane, bounding box, facing, drawn/clipped/culled counts, and the
-    first binning step (marking the large triangles, counting the tiles each may touch).
-    Where ``frame.small_drawn_by_setup(samples)``, it also draws the small triangles, at
-    the one sample offset, into a cleared visibility buffer."""
+def projection(camera, dm: DeviceMesh) -> tuple:
+    """The camera's pixel projection of the mesh's centred positions (camera.pixel_projection)
+    as setup takes it: its three rows, each a (4,) float32 array. They are the only arguments of
+    a frame's commands that depend on where the camera is (Renderer._run_frame binds them anew
+    in a recorded frame, by identity)."""
     M = pixel_projection(camera, dm.centre).astype(np.float32)
+    return M[0], M[1], M[2]
+
+
+def setup(rt: Runtime, dm: DeviceMesh, rows: tuple, frame: Frame, ev: Events, samples: int = 1):
+    """Stages 1-2: corners to homogeneous pixel coordinates (``rows``, :func:`projection`), then
+    per triangle edge functions, depth plane, bounding box, facing, drawn/clipped/culled
+    counts, and the first binning step (marking the large triangles, counting the tiles each
+    may touch). Where ``frame.small_drawn_by_setup(samples)``, it also draws the small
+    triangles, at the one sample offset, into a cleared visibility buffer."""
     near = near_plane(dm)
     ev.copy("setup", frame.counts, ZEROS4)  # not fill_buffer: PoCL compiles a kernel for it
     draw = frame.small_drawn_by_setup(samples)
@@ -364,7 +377,7 @@ def setup(rt: Runtime, dm: DeviceMesh, camera, frame: Frame, ev: Events, samples
         clear_visibility(rt, frame, ev, "setup")
     (sx, sy), = sample_offsets(1)
     k = rt.kernel("raster.cl", "setup_triangles", frame.raster_defines)
-    ev.launch("setup", k, triangle_items(dm), dm.faces, dm.pos, M[0], M[1], M[2], np.int32(dm.n_faces),
+    ev.launch("setup", k, triangle_items(dm), dm.faces, dm.pos, *rows, np.int32(dm.n_faces),
               np.float32(near), np.int32(frame.width), np.int32(frame.height), np.int32(frame.tiles_x),
               frame.edges, frame.local_edges, frame.depth_planes, frame.bbox, frame.counts, frame.tile_counts,
               frame.large_masks, np.int32(draw), np.float32(sx), np.float32(sy), np.float32(1.0 / near), frame.vis)

@@ -321,7 +321,7 @@ class Renderer:
         ev = P.Events(self.rt)
         counts = np.empty(4, dtype=np.int32)
         while True:
-            P.setup(self.rt, dm, scene.camera, frame, ev)
+            P.setup(self.rt, dm, P.projection(scene.camera, dm), frame, ev)
             P.bin_triangles(self.rt, dm, frame, ev)
             P.rasterize(self.rt, dm, frame, P.sample_offsets(1)[0], ev)
             ev.copy("readback", counts, frame.counts)
@@ -348,27 +348,33 @@ class Renderer:
         # marks the buffer valid again once the frame has fitted its bins.
         reuse = self.reuse_visibility and k == 1 and frame.visibility_of == scene.camera
         frame.visibility_of = None
-        if not reuse:
-            P.setup(rt, dm, scene.camera, frame, ev, k)
-            P.bin_triangles(rt, dm, frame, ev)
         n = frame.width * frame.height
         if k > 1:
             out = frame.get(rt, "supersample", 4 * n)
-            ev.launch("accum", rt.kernel("accum.cl", "accum_clear"), n, out, np.int32(n))
         else:
             out = frame.get(rt, "image", 4 * n) if target is None else target
         light = P.light_vector(scene, dm)
-        # A light-only frame whose scene is the last light-only frame's but for the light's
-        # direction or position would record that frame's commands but for the light vector and
-        # the image: it records those again with these two (Frame.light_plan), and the kernels
-        # and their arguments are not chosen anew. The Python of a 256 x 256 frame of the sphere's
-        # emboss took 40 us so, 90 us before (its enqueues stubbed out; the AMD EPYC).
-        if reuse:
-            key = self._light_plan_key(scene, target is None)
-            kept = frame.light_plan
-            if kept is not None and kept.key == key and kept.mesh is dm and kept.texture is tex:
-                ev.replay(kept.plan, {"light": light, "out": out})
-                return out, list(kept.passes), kept.frameless, reuse
+        # A frame whose scene is the last frame's of its kind (light-only, or full) but for the
+        # light's direction or position and, in a full frame, the camera's pose would record
+        # that frame's commands but for the light vector, the image and setup's projection rows:
+        # it records those again with these bound in (Frame.light_plan, Frame.full_plan), and
+        # the kernels and their arguments are not chosen anew. The Python of a 256 x 256 frame
+        # of the sphere's emboss took 40 us so, 90 us before (light-only, its enqueues stubbed
+        # out; the AMD EPYC).
+        bound = {"light": light, "out": out}
+        if not reuse:
+            rows = P.projection(scene.camera, dm)
+            bound.update(m0=rows[0], m1=rows[1], m2=rows[2])
+        key = self._plan_key(scene, target is None, frame.bin_capacity if not reuse else None)
+        kept = frame.light_plan if reuse else frame.full_plan
+        if kept is not None and kept.key == key and kept.mesh is dm and kept.texture is tex:
+            ev.replay(kept.plan, bound)
+            return out, list(kept.passes), kept.frameless, reuse
+        if not reuse:
+            P.setup(rt, dm, rows, frame, ev, k)
+            P.bin_triangles(rt, dm, frame, ev)
+        if k > 1:
+            ev.launch("accum", rt.kernel("accum.cl", "accum_clear"), n, out, np.int32(n))
         passes, frameless = [], None
         # the per-vertex light (emboss's shifts, normalmap's tangent-space light): once a frame,
         # whatever the sample offset
@@ -390,31 +396,39 @@ class Renderer:
                 passes = P.shade_normalmap(rt, scene, dm, tex, frame, vertex_light, offset, out, 1.0 / (k * k), ev)
         if scene.method != "blinn":
             frameless = P.tangent_frames(rt, dm).frameless
+        recorded = ev.plan(bound)
+        plan = FramePlan(key, dm, tex, recorded, passes, frameless) if recorded is not None else None
         if reuse:
-            frame.light_plan = LightPlan(key, dm, tex, ev.plan({"light": light, "out": out}), passes, frameless)
+            frame.light_plan = plan
+        else:
+            frame.full_plan = plan
         return out, passes, frameless, reuse
 
-    def _light_plan_key(self, scene, image_copied: bool) -> tuple:
-        """What a light-only frame's commands depend on, but for the light vector and the image
-        they write into: every field of the scene but the light's direction and position, and
-        how this renderer runs its passes."""
-        return _SCENE_BUT_LIGHT(scene), _LIGHT_BUT_WHERE(scene.light), self.fused, self.lanes, image_copied
+    def _plan_key(self, scene, image_copied: bool, bin_capacity: int | None) -> tuple:
+        """What a frame's commands depend on, but for the light vector, the image they write
+        into and (a full frame, ``bin_capacity`` given) setup's projection rows: every field of
+        the scene but the light's direction and position and the camera's pose (the frame's
+        size is the Frame's own), how this renderer runs its passes, and the bins' capacity
+        (Frame.grow_bins makes new bins)."""
+        camera = scene.camera if bin_capacity is None else (scene.camera.width, scene.camera.height)
+        return (_SCENE_BUT_LIGHT_AND_CAMERA(scene), camera, _LIGHT_BUT_WHERE(scene.light), self.fused, self.lanes,
+                image_copied, bin_capacity)
 
 
-# the fields of a light-only frame's key (_light_plan_key), as tuples (attrgetter of two names or more)
-_SCENE_BUT_LIGHT = attrgetter(*(f.name for f in fields(Scene) if f.name != "light"))
+# the fields of a frame's key (_plan_key), as tuples (attrgetter of two names or more)
+_SCENE_BUT_LIGHT_AND_CAMERA = attrgetter(*(f.name for f in fields(Scene) if f.name not in ("light", "camera")))
 _LIGHT_BUT_WHERE = attrgetter(*(f.name for f in fields(Light) if f.name not in ("to_light", "position")))
 
 
-class LightPlan(NamedTuple):
-    """A light-only frame's commands (``Frame.light_plan``), for the next light-only frame of
-    the same ``key`` (``Renderer._light_plan_key``), mesh and texture (held, not only compared,
-    so that no other object can take their ids) to record again."""
+class FramePlan(NamedTuple):
+    """A frame's commands (``Frame.light_plan``, ``Frame.full_plan``), for the next frame of
+    its kind of the same ``key`` (``Renderer._plan_key``), mesh and texture (held, not only
+    compared, so that no other object can take their ids) to record again."""
 
     key: tuple
     mesh: P.DeviceMesh
     texture: P.HeightTexture | None
-    plan: P.Plan  # the commands, "light" and "out" in its slots
+    plan: P.Plan  # the commands, "light", "out" (and setup's rows "m0"-"m2") in its slots
     passes: list
     frameless: int | None
 

@@ -87,3 +87,47 @@ def test_bump_changes_choose_the_commands_anew(renderer):
         assert rep.reused_visibility
         expected, _ = clbump.Renderer(renderer.rt).render(s, height_map=heights)
         assert image.tobytes() == expected.tobytes()
+
+
+EYES = [(0.0, 3.0, 3.0), (2.5, 1.0, 2.0), (-1.0, -2.0, 3.5), (0.5, 0.2, 4.0)]
+
+
+@pytest.mark.parametrize("method, samples", [("blinn", 1), ("emboss", 1), ("normalmap", 1), ("emboss", 2)])
+def test_full_frames_replayed_have_the_bits_of_frames_chosen_anew(renderer, monkeypatch, method, samples):
+    """Full frames (setup, binning and rasterization every frame) of a moving camera and light
+    record the last full frame's commands again with setup's projection rows, the light vector
+    and the image bound in: the same bits as a renderer that chooses them anew."""
+    scene = make_scene("torus.obj", "bricks.png", size=(48, 40), method=method, render={"samples": samples})
+    frames = [scene.with_(eye=e, to_light=L) for e, L in zip(EYES, LIGHTS)]
+    expected = [fresh(renderer, s) for s in frames]
+    r = clbump.Renderer(renderer.rt, reuse_visibility=False)
+    r.render(scene)
+    for i, (s, want) in enumerate(zip(frames, expected)):
+        if i == 2:  # from here on no stage is called: the commands are replayed
+            for stage in ("setup", "bin_triangles", "rasterize", "shift_coords", "tangent_lights", "emboss_passes",
+                          "shade_blinn", "shade_normalmap"):
+                monkeypatch.setattr(pipeline, stage, None)
+        image, rep = r.render(s)
+        assert not rep.reused_visibility
+        assert image.tobytes() == want.tobytes(), (method, i)
+        assert np.isfinite(image).all() and (image > s.background).mean() > 0.02
+    # the views differ: the new projection reached setup
+    assert all(np.abs(a - b).max() > 0.05 for a, b in zip(expected, expected[1:]))
+
+
+def test_grown_bins_choose_the_full_frame_commands_anew(renderer):
+    """A frame that overflows the bins grows them (Renderer.render) and draws again: the
+    recorded commands hold the old bins, so that frame must choose its commands anew."""
+    scene = make_scene("plane.obj", "bricks.png", size=(64, 64), method="blinn", camera={"eye": [0.0, 0.0, 8.0]})
+    r = clbump.Renderer(renderer.rt, reuse_visibility=False)
+    _, rep = r.render(scene)
+    frame = r.frame_for(r.mesh_for(scene, True), 64, 64)
+    fitted = rep.tile_pairs
+    frame.grow_bins(renderer.rt, fitted)  # just enough for this view
+    scene = scene.with_(method="emboss")  # another method: its commands are recorded with these bins
+    image, _ = r.render(scene)
+    assert image.tobytes() == fresh(renderer, scene).tobytes()
+    near = scene.with_(eye=(0.0, 0.0, 2.0))  # more tiles: it overflows the bins
+    image, rep = r.render(near)
+    assert rep.tile_pairs > fitted and frame.bin_capacity >= rep.tile_pairs  # (grown)
+    assert image.tobytes() == fresh(renderer, near).tobytes()
