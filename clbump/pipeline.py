@@ -201,6 +201,7 @@ class Frame:
 
 
 ZEROS4 = np.zeros(4, dtype=np.int32)
+ZEROS4F = np.zeros(4, dtype=np.float32)  # a light vector for kernels that do not read it
 
 
 def sample_offsets(k: int):
@@ -662,6 +663,33 @@ def emboss_shift_length(scene, dm: DeviceMesh, tex: HeightTexture | None) -> flo
     return scene.shift * cached_mean_texel(dm, tex)
 
 
+# From how many mesh vertices per image pixel the gathered shading of emboss and normalmap
+# computes the per-vertex light at its visits' corners (-DLIGHT_AT_CORNERS, clbump.h) instead of
+# reading it from a per-frame pass over every vertex (shift_coords, tangent_lights): that pass's
+# cost grows with the mesh, the corners' with the image. The 1M torus (525,312 vertices), paired
+# against the pass, light-only frames (the AMD EPYC, the twentieth session; bench/RESULTS.md):
+# at 8 vertices a pixel (256 x 256) emboss 0.71-0.73 of its time, normalmap 0.66-0.75; at 4
+# (362) 0.815 and 0.769; at 2 (512) 1.00-1.01 and 0.94-1.01; at 1.3 (640) 1.19 and 0.97; at 1
+# (724) 1.18 and 1.01.
+LIGHT_AT_CORNERS_MIN_VERTICES_PER_PIXEL = 3
+
+
+def light_at_corners(frame: Frame, dm: DeviceMesh, samples: int, method: str, fused: bool = True) -> bool:
+    """Whether a frame's emboss or normalmap shading computes the per-vertex light at its
+    corners, so that no per-vertex pass runs: the gathered build, one sample a pixel (several
+    would compute it once per offset), emboss's passes fused, and at least
+    LIGHT_AT_CORNERS_MIN_VERTICES_PER_PIXEL vertices per pixel."""
+    return (method in ("emboss", "normalmap") and frame.shading_build == "gather" and samples == 1 and fused
+            and dm.n_vertices >= LIGHT_AT_CORNERS_MIN_VERTICES_PER_PIXEL * frame.width * frame.height)
+
+
+def vertex_frame_args(rt, dm: DeviceMesh) -> tuple:
+    """What the shading kernels read of each corner with -DLIGHT_AT_CORNERS (passed in every
+    build: one signature): positions, normals, tangents, bitangents."""
+    frames = tangent_frames(rt, dm)
+    return dm.pos, dm.normals, frames.tangents, frames.bitangents
+
+
 def vertex_groups(dm: DeviceMesh) -> int:
     """Work-items of the per-frame vertex kernels (``shift_coords``, ``tangent_light``): eight
     vertices each, one per float8 lane (tangent.cl)."""
@@ -714,9 +742,10 @@ EMBOSS_PASSES = ["height F(s,t) [load]", "shifted F(s+ds,t+dt) [accum -]", "Gour
 
 
 def emboss_passes(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: Frame, shifts, offset, out, weight,
-                  ev: Events, fused: bool = True) -> list[str]:
-    """The seed's recipe for one sample offset, with the frame's ``shifts`` (``shift_coords``);
-    returns the names of the passes run.
+                  ev: Events, fused: bool = True, light=None) -> list[str]:
+    """The seed's recipe for one sample offset, with the frame's ``shifts`` (``shift_coords``),
+    or, where ``shifts`` is None (``light_at_corners``), the shifts computed at the corners
+    from ``light`` (``light_vector``); returns the names of the passes run.
 
     ``fused`` runs the passes in one kernel with the accumulator in a register
     (the same floats, in the same order: the same bits as separate passes);
@@ -741,9 +770,14 @@ def emboss_passes(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: F
                np.float32(scene.background), np.float32(weight), out)
     passes = (EMBOSS_PASSES[:2] if bumped else []) + [EMBOSS_PASSES[2]] + ([EMBOSS_PASSES[3]] if normalize else [])
     if fused:
+        at_corners = shifts is None  # (light_at_corners: the gathered build only, emboss.cl)
+        if at_corners and frame.shading_build != "gather":
+            raise RuntimeError("internal: emboss's shifts at the corners need the gathered build")
+        light = ZEROS4F if light is None else light
         launch_shading(rt, frame, ev, "passes (fused)", "emboss.cl", "emboss_fused",
-                       dict(defines, BUMP=bumped, NORMALIZE=normalize), *common, shifts, hmap, inverse_length, hw, hh,
-                       w, *shading)
+                       dict(defines, BUMP=bumped, NORMALIZE=normalize, LIGHT_AT_CORNERS=at_corners), *common,
+                       dummy if at_corners else shifts, hmap, inverse_length, hw, hh, w, *shading,
+                       *vertex_frame_args(rt, dm), tangent_frames(rt, dm).lengths, light, np.float32(eps))
         return [p + " (fused)" for p in passes] + ["return (fused)"]
     acc = frame.get(rt, "accum", 4 * n)
     one = dict(defines, LANES=1)  # the separate passes: one pixel per work-item (emboss.cl)
@@ -763,9 +797,10 @@ def emboss_passes(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: F
 
 
 def shade_normalmap(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: Frame, lights, offset, out,
-                    weight, ev: Events) -> list[str]:
+                    weight, ev: Events, light=None) -> list[str]:
     """Normal map: one pass, the interpolated tangent-space light (the frame's ``lights``,
-    ``tangent_lights``) dotted with the fetched normal. Without a height map the normal is
+    ``tangent_lights``, or where ``lights`` is None, ``light_at_corners``, computed at the
+    corners from ``light``) dotted with the fetched normal. Without a height map the normal is
     (0, 0, 1): Lambert of L_z."""
     if tex is not None:
         nm, hw, hh = derived_map(rt, scene, dm, tex, "normal_map"), tex.width, tex.height
@@ -774,9 +809,15 @@ def shade_normalmap(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame:
         if nm is None:
             nm = frame.buffers["flat_normal"] = rt.buffer(np.zeros((1 + 2 * TEX_PAD, 1 + 2 * TEX_PAD, 2), np.float32))
         hw = hh = 1
-    launch_shading(rt, frame, ev, "shade", "normalmap.cl", "shade_normalmap", common_defines(scene, tex), frame.vis,
-                   frame.local_edges, dm.faces, dm.uvs_for(scene), lights, nm, np.int32(hw), np.int32(hh),
+    at_corners = lights is None  # (light_at_corners: the gathered build only, normalmap.cl)
+    if at_corners and frame.shading_build != "gather":
+        raise RuntimeError("internal: normalmap's light at the corners needs the gathered build")
+    launch_shading(rt, frame, ev, "shade", "normalmap.cl", "shade_normalmap",
+                   dict(common_defines(scene, tex), LIGHT_AT_CORNERS=at_corners), frame.vis,
+                   frame.local_edges, dm.faces, dm.uvs_for(scene), frame.get(rt, "dummy", 16) if at_corners else lights,
+                   nm, np.int32(hw), np.int32(hh),
                    np.int32(frame.width), np.int32(frame.height), np.float32(offset[0]), np.float32(offset[1]),
                    np.float32(scene.albedo), np.float32(scene.ambient), np.float32(scene.light.intensity),
-                   np.float32(scene.background), np.float32(weight), out)
+                   np.float32(scene.background), np.float32(weight), out,
+                   *vertex_frame_args(rt, dm), ZEROS4F if light is None else light)
     return ["normal map"]

@@ -378,10 +378,12 @@ class Renderer:
         passes, frameless = [], None
         # the per-vertex light (emboss's shifts, normalmap's tangent-space light): once a frame,
         # whatever the sample offset
-        vertex_light = None  # (blinn has none)
-        if scene.method == "emboss":
+        # (blinn has none; where it is computed at the shading's corners, no pass: P.light_at_corners)
+        vertex_light = None
+        at_corners = P.light_at_corners(frame, dm, k, scene.method, self.fused)
+        if scene.method == "emboss" and not at_corners:
             vertex_light = P.shift_coords(rt, scene, dm, tex, frame, light, ev)
-        elif scene.method == "normalmap":
+        elif scene.method == "normalmap" and not at_corners:
             vertex_light = P.tangent_lights(rt, scene, dm, frame, light, ev)
         for offset in P.sample_offsets(k):
             if not reuse:
@@ -391,9 +393,10 @@ class Renderer:
                 passes = ["blinn"]
             elif scene.method == "emboss":
                 passes = P.emboss_passes(rt, scene, dm, tex, frame, vertex_light, offset, out, 1.0 / (k * k), ev,
-                                         self.fused)
+                                         self.fused, light)
             else:
-                passes = P.shade_normalmap(rt, scene, dm, tex, frame, vertex_light, offset, out, 1.0 / (k * k), ev)
+                passes = P.shade_normalmap(rt, scene, dm, tex, frame, vertex_light, offset, out, 1.0 / (k * k), ev,
+                                           light)
         if scene.method != "blinn":
             frameless = P.tangent_frames(rt, dm).frameless
         recorded = ev.plan(bound)

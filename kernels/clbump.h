@@ -638,6 +638,52 @@ ALWAYS_INLINE lanef sqrt_lanes(lanef x) {
 #endif
 }
 
+/* The light at vertices, lane by lane: tangent.cl's per-frame pass over every vertex, and the
+ * gathered shading of a fine mesh in a small image, which computes it at its visits' corners
+ * instead (-DLIGHT_AT_CORNERS, below). The same operations in the same order in both, so the
+ * same bits. */
+
+/* The unit vector toward a point light (position relative to the mesh centre) from positions
+ * p; zero where the light is on the surface (no direction, so no light). */
+ALWAYS_INLINE Lanes3 point_light_lanes(Lanes4 p, float4 light) {
+    Lanes3 d = {light.x - p.x, light.y - p.y, light.z - p.z};
+    lanef len2 = dot3_lanes(d, d);
+    lanef inv = 1.0f / sqrt_lanes(len2);
+    lanei lit = len2 > 0.0f;
+    Lanes3 l = {lit ? d.x * inv : 0.0f, lit ? d.y * inv : 0.0f, lit ? d.z * inv : 0.0f};
+    return l;
+}
+
+/* L in the tangent frame (T, B, N): (L.T, L.B, L.N) */
+ALWAYS_INLINE Lanes3 tangent_components_lanes(Lanes3 L, Lanes4 T, Lanes4 B, Lanes4 N) {
+    Lanes3 T3 = {T.x, T.y, T.z}, B3 = {B.x, B.y, B.z}, N3 = {N.x, N.y, N.z};
+    Lanes3 r = {dot3_lanes(L, T3), dot3_lanes(L, B3), dot3_lanes(L, N3)};
+    return r;
+}
+
+/* Emboss's per-vertex (ds, dt, L_z, 0) from the tangent-space light L and the vertex's mean
+ * |P_u|, |P_v| (len): (ds, dt) = eps (L_x / |P_u|, L_y / |P_v|); no lengths, no shift. */
+ALWAYS_INLINE Lanes4 emboss_shift_lanes(Lanes3 L, Lanes4 len, float eps) {
+    lanef ds = len.x > 0.0f ? eps * L.x / len.x : 0.0f;
+    lanef dt = len.y > 0.0f ? eps * L.y / len.y : 0.0f;
+    Lanes4 r = {ds, dt, L.z, 0.0f};
+    return r;
+}
+
+#if defined(GATHER) && defined(LIGHT_AT_CORNERS)
+/* -DLIGHT_AT_CORNERS (pipeline.light_at_corners: the gathered build where the mesh has many
+ * more vertices than the image has pixels): corner c's tangent-space light, computed at the
+ * visit from the vertex's frame, instead of read from the per-frame pass's output. That pass
+ * reads 48-64 B of every vertex, a million on the 1M torus, to serve 65,536 pixels at 256 x 256. */
+ALWAYS_INLINE Lanes3 corner_tangent_light(const RunHit *hit, int c, __global const float4 *pos,
+                                          __global const float4 *normals, __global const float4 *tangents,
+                                          __global const float4 *bitangents, float4 light) {
+    Lanes3 L = light.w != 0.0f ? point_light_lanes(CORNER4(pos, hit, c), light) : splat3_lanes(light.xyz);
+    return tangent_components_lanes(L, CORNER4(tangents, hit, c), CORNER4(bitangents, hit, c),
+                                    CORNER4(normals, hit, c));
+}
+#endif
+
 /* Unit vectors, lane by lane; a zero vector stays zero (callers fall back before it matters). */
 ALWAYS_INLINE Lanes3 unit3_lanes(Lanes3 a) {
     lanef len2 = dot3_lanes(a, a);

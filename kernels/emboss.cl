@@ -20,7 +20,8 @@
  * output's 4e-3 (the seed's glAccum buffer had 16 bits).
  *
  * Options: -DWRAP_CLAMP, -DOUT_ACCUM (supersampling), -DLANES as in shade.cl (the separate
- * passes exist in the one-lane build only).
+ * passes exist in the one-lane build only), -DLIGHT_AT_CORNERS with -DGATHER (emboss_fused
+ * computes shift_coords' per-vertex shifts at its visits' corners: clbump.h).
  */
 #include "clbump.h"
 
@@ -140,7 +141,10 @@ __kernel void emboss_normalize(EMBOSS_ARGS, __global const float *inverse_length
 __kernel void emboss_fused(EMBOSS_ARGS, __global const float4 *shifts,
                            __global const float *hmap, __global const float *inverse_length, int hw, int hh,
                            float weight, float albedo, float ambient, float intensity, float background,
-                           float out_weight, __global float *out) {
+                           float out_weight, __global float *out, __global const float4 *pos,
+                           __global const float4 *normals, __global const float4 *tangents,
+                           __global const float4 *bitangents, __global const float2 *lengths, float4 light,
+                           float eps) {
     Run run;
     if (!run_at(vis, width, height, &run)) return;
     lanef value = background;
@@ -148,7 +152,13 @@ __kernel void emboss_fused(EMBOSS_ARGS, __global const float4 *shifts,
     while (run_next(&run, local_edges, faces, ox, oy, &hit)) {
         lanef acc = 0.0f, u = 0.0f, v = 0.0f;
         Attr4 shift[3];
+#if defined(GATHER) && defined(LIGHT_AT_CORNERS) /* shift_coords' per-vertex values, at the corners (clbump.h) */
+        UNROLL for (int c = 0; c < 3; ++c)
+            shift[c] = emboss_shift_lanes(corner_tangent_light(&hit, c, pos, normals, tangents, bitangents, light),
+                                          CORNER2(lengths, &hit, c), eps);
+#else
         corner_shifts(hit, shifts, shift);
+#endif
         /* the bump passes where a lane of the visit has a bump; the others keep acc = 0 */
         bool bumped = false;
 #ifdef BUMP

@@ -55,17 +55,29 @@ __kernel void derive_inverse_length(__global const float *hmap, int hw, int hh, 
     }
 }
 
+/* lights: the per-frame pass's per-vertex tangent-space light; with -DLIGHT_AT_CORNERS it is
+ * computed at the visits instead, from pos, normals, tangents, bitangents and light (clbump.h). */
 __kernel void shade_normalmap(__global const ulong *vis, __global const float4 *local_edges, __global const int4 *faces,
                               __global const float2 *uvs,
                               __global const float4 *lights, __global const float2 *normal_map, int hw, int hh,
                               int width, int height, float ox, float oy, float albedo, float ambient,
-                              float intensity, float background, float weight, __global float *out) {
+                              float intensity, float background, float weight, __global float *out,
+                              __global const float4 *pos, __global const float4 *normals,
+                              __global const float4 *tangents, __global const float4 *bitangents, float4 light) {
     Run run; /* LANES pixels at a time (clbump.h, runs) */
     if (!run_at(vis, width, height, &run)) return;
     lanef value = background;
     RunHit hit;
     while (run_next(&run, local_edges, faces, ox, oy, &hit)) {
+#if defined(GATHER) && defined(LIGHT_AT_CORNERS)
+        Lanes3 l0 = corner_tangent_light(&hit, 0, pos, normals, tangents, bitangents, light),
+               l1 = corner_tangent_light(&hit, 1, pos, normals, tangents, bitangents, light),
+               l2 = corner_tangent_light(&hit, 2, pos, normals, tangents, bitangents, light);
+        Lanes3 L = {interp_lanes(l0.x, l1.x, l2.x, hit.b), interp_lanes(l0.y, l1.y, l2.y, hit.b),
+                    interp_lanes(l0.z, l1.z, l2.z, hit.b)}; /* (INTERP3_CORNERS' operations) */
+#else
         Lanes3 L = INTERP3_CORNERS(lights, &hit);
+#endif
         Lanes3 n = {0.0f, 0.0f, 1.0f};
         if (ANY_BUMP(hit)) { /* UV-degenerate triangles: no P_u, P_v, so no bump (n = N, as blinn) */
             lanef u, v;

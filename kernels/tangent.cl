@@ -126,23 +126,10 @@ ALWAYS_INLINE Lanes4 vertex_lanes2(__global const float2 *a, int v0, int n) {
 ALWAYS_INLINE Lanes3 tangent_space_light_lanes(__global const float4 *pos, __global const float4 *normals,
                                                __global const float4 *tangents, __global const float4 *bitangents,
                                                int v0, int n, float4 light) {
-    Lanes3 L;
-    if (light.w != 0.0f) { /* point light (position relative to the mesh centre) */
-        Lanes4 p = vertex_lanes4(pos, v0, n);
-        Lanes3 d = {light.x - p.x, light.y - p.y, light.z - p.z};
-        lanef len2 = dot3_lanes(d, d);
-        lanef inv = 1.0f / sqrt_lanes(len2);
-        /* a point light on the surface: no direction, so no light */
-        lanei lit = len2 > 0.0f;
-        Lanes3 l = {lit ? d.x * inv : 0.0f, lit ? d.y * inv : 0.0f, lit ? d.z * inv : 0.0f};
-        L = l;
-    } else {
-        L = splat3_lanes(light.xyz);
-    }
-    Lanes4 T = vertex_lanes4(tangents, v0, n), B = vertex_lanes4(bitangents, v0, n), N = vertex_lanes4(normals, v0, n);
-    Lanes3 T3 = {T.x, T.y, T.z}, B3 = {B.x, B.y, B.z}, N3 = {N.x, N.y, N.z};
-    Lanes3 r = {dot3_lanes(L, T3), dot3_lanes(L, B3), dot3_lanes(L, N3)};
-    return r;
+    /* (clbump.h: the gathered shading computes the same at its corners, -DLIGHT_AT_CORNERS) */
+    Lanes3 L = light.w != 0.0f ? point_light_lanes(vertex_lanes4(pos, v0, n), light) : splat3_lanes(light.xyz);
+    return tangent_components_lanes(L, vertex_lanes4(tangents, v0, n), vertex_lanes4(bitangents, v0, n),
+                                    vertex_lanes4(normals, v0, n));
 }
 
 /* Per frame, per vertex: the light in tangent space and the shift toward it.
@@ -157,10 +144,8 @@ __kernel void shift_coords(__global const float4 *pos, __global const float4 *no
     if (v0 >= nv) return;
     int n = nv - v0 < 8 ? nv - v0 : 8;
     Lanes3 L = tangent_space_light_lanes(pos, normals, tangents, bitangents, v0, n, light);
-    Lanes4 len = vertex_lanes2(lengths, v0, n);
-    lanef ds = len.x > 0.0f ? eps * L.x / len.x : 0.0f;
-    lanef dt = len.y > 0.0f ? eps * L.y / len.y : 0.0f;
-    STORE_LANES(shifts, 1, 0, v0, n, ds, dt, L.z, 0.0f)
+    Lanes4 s = emboss_shift_lanes(L, vertex_lanes2(lengths, v0, n), eps);
+    STORE_LANES(shifts, 1, 0, v0, n, s.x, s.y, s.z, 0.0f)
 }
 
 /* Per frame, per vertex, for the normal map: lights[v] = (L_x, L_y, L_z, 0). */

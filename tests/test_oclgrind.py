@@ -98,7 +98,8 @@ def _scenes() -> dict:
     # scenes above mostly get "gather" or one lane, having few pixels per triangle), and the
     # builds of large meshes forced on this small one ("lanes=large": the gathered shading
     # that prefetches the next run's triangles, reading its visibility keys, setup's
-    # streaming stores, and the small triangles drawn by setup).
+    # streaming stores, the small triangles drawn by setup, and emboss's and normalmap's
+    # per-vertex light computed at the corners).
     for method in ("blinn", "emboss", "normalmap"):
         for wrap in ("repeat", "clamp"):
             for lanes in (1, 8, "gather", "large"):
@@ -155,15 +156,16 @@ class SceneRenderer:
         scene = make_scene("plane.obj", "dimples.png" if h else None, size=size, **tables)
         r = next((rr for lanes, rr in self.renderers.items() if name.endswith(f"lanes={lanes}")), self.renderer)
         least = (pipeline.PREFETCH_MIN_TRIANGLES, pipeline.STREAM_STORES_MIN_TRIANGLES,
-                 pipeline.SMALL_IN_SETUP_MAX_PIXELS_PER_TRIANGLE)
+                 pipeline.SMALL_IN_SETUP_MAX_PIXELS_PER_TRIANGLE, pipeline.LIGHT_AT_CORNERS_MIN_VERTICES_PER_PIXEL)
         if r is self.renderers["large"]:
             pipeline.PREFETCH_MIN_TRIANGLES = pipeline.STREAM_STORES_MIN_TRIANGLES = 0
             pipeline.SMALL_IN_SETUP_MAX_PIXELS_PER_TRIANGLE = 10 ** 9
+            pipeline.LIGHT_AT_CORNERS_MIN_VERTICES_PER_PIXEL = 0  # emboss's and normalmap's light at the corners
         try:
             return r.render(scene, mesh=mesh, height_map=self.heights if h else None)
         finally:
             (pipeline.PREFETCH_MIN_TRIANGLES, pipeline.STREAM_STORES_MIN_TRIANGLES,
-             pipeline.SMALL_IN_SETUP_MAX_PIXELS_PER_TRIANGLE) = least
+             pipeline.SMALL_IN_SETUP_MAX_PIXELS_PER_TRIANGLE, pipeline.LIGHT_AT_CORNERS_MIN_VERTICES_PER_PIXEL) = least
 
 
 def image_digest(img) -> str:
