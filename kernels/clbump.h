@@ -674,7 +674,7 @@ ALWAYS_INLINE Lanes4 emboss_shift_lanes(Lanes3 L, Lanes4 len, float eps) {
 /* -DLIGHT_AT_CORNERS (pipeline.light_at_corners: the gathered build where the mesh has many
  * more vertices than the image has pixels): corner c's tangent-space light, computed at the
  * visit from the vertex's frame, instead of read from the per-frame pass's output. That pass
- * reads 48-64 B of every vertex, a million on the 1M torus, to serve 65,536 pixels at 256 x 256. */
+ * reads 48-64 B of every vertex, 525,312 on the 1M torus, to serve 65,536 pixels at 256 x 256. */
 ALWAYS_INLINE Lanes3 corner_tangent_light(const RunHit *hit, int c, __global const float4 *pos,
                                           __global const float4 *normals, __global const float4 *tangents,
                                           __global const float4 *bitangents, float4 light) {
