@@ -201,7 +201,6 @@ class Frame:
 
 
 ZEROS4 = np.zeros(4, dtype=np.int32)
-ZEROS4F = np.zeros(4, dtype=np.float32)  # a light vector for kernels that do not read it
 
 
 def sample_offsets(k: int):
@@ -742,7 +741,7 @@ EMBOSS_PASSES = ["height F(s,t) [load]", "shifted F(s+ds,t+dt) [accum -]", "Gour
 
 
 def emboss_passes(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: Frame, shifts, offset, out, weight,
-                  ev: Events, fused: bool = True, light=None) -> list[str]:
+                  ev: Events, fused: bool, light) -> list[str]:
     """The seed's recipe for one sample offset, with the frame's ``shifts`` (``shift_coords``),
     or, where ``shifts`` is None (``light_at_corners``), the shifts computed at the corners
     from ``light`` (``light_vector``); returns the names of the passes run.
@@ -773,7 +772,6 @@ def emboss_passes(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: F
         at_corners = shifts is None  # (light_at_corners: the gathered build only, emboss.cl)
         if at_corners and frame.shading_build != "gather":
             raise RuntimeError("internal: emboss's shifts at the corners need the gathered build")
-        light = ZEROS4F if light is None else light
         launch_shading(rt, frame, ev, "passes (fused)", "emboss.cl", "emboss_fused",
                        dict(defines, BUMP=bumped, NORMALIZE=normalize, LIGHT_AT_CORNERS=at_corners), *common,
                        dummy if at_corners else shifts, hmap, inverse_length, hw, hh, w, *shading,
@@ -797,7 +795,7 @@ def emboss_passes(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: F
 
 
 def shade_normalmap(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: Frame, lights, offset, out,
-                    weight, ev: Events, light=None) -> list[str]:
+                    weight, ev: Events, light) -> list[str]:
     """Normal map: one pass, the interpolated tangent-space light (the frame's ``lights``,
     ``tangent_lights``, or where ``lights`` is None, ``light_at_corners``, computed at the
     corners from ``light``) dotted with the fetched normal. Without a height map the normal is
@@ -819,5 +817,5 @@ def shade_normalmap(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame:
                    np.int32(frame.width), np.int32(frame.height), np.float32(offset[0]), np.float32(offset[1]),
                    np.float32(scene.albedo), np.float32(scene.ambient), np.float32(scene.light.intensity),
                    np.float32(scene.background), np.float32(weight), out,
-                   *vertex_frame_args(rt, dm), ZEROS4F if light is None else light)
+                   *vertex_frame_args(rt, dm), light)
     return ["normal map"]

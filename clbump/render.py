@@ -365,7 +365,7 @@ class Renderer:
         if not reuse:
             rows = P.projection(scene.camera, dm)
             bound.update(m0=rows[0], m1=rows[1], m2=rows[2])
-        key = self._plan_key(scene, target is None, frame.bin_capacity if not reuse else None)
+        key = self._plan_key(scene, target is None, frame.bin_capacity)
         kept = frame.light_plan if reuse else frame.full_plan
         if kept is not None and kept.key == key and kept.mesh is dm and kept.texture is tex:
             ev.replay(kept.plan, bound)
@@ -407,14 +407,13 @@ class Renderer:
             frame.full_plan = plan
         return out, passes, frameless, reuse
 
-    def _plan_key(self, scene, image_copied: bool, bin_capacity: int | None) -> tuple:
+    def _plan_key(self, scene, image_copied: bool, bin_capacity: int) -> tuple:
         """What a frame's commands depend on, but for the light vector, the image they write
-        into and (a full frame, ``bin_capacity`` given) setup's projection rows: every field of
-        the scene but the light's direction and position and the camera's pose (the frame's
-        size is the Frame's own), how this renderer runs its passes, and the bins' capacity
-        (Frame.grow_bins makes new bins)."""
-        camera = scene.camera if bin_capacity is None else (scene.camera.width, scene.camera.height)
-        return (_SCENE_BUT_LIGHT_AND_CAMERA(scene), camera, _LIGHT_BUT_WHERE(scene.light), self.fused, self.lanes,
+        into and (a full frame) setup's projection rows: every field of the scene but the light's
+        direction and position and the camera (whose size is the Frame's own, which keeps the
+        plans, and whose pose reaches only the projection rows), how this renderer runs its
+        passes, and the bins' capacity (Frame.grow_bins makes new bins)."""
+        return (_SCENE_BUT_LIGHT_AND_CAMERA(scene), _LIGHT_BUT_WHERE(scene.light), self.fused, self.lanes,
                 image_copied, bin_capacity)
 
 

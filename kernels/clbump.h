@@ -675,12 +675,14 @@ ALWAYS_INLINE Lanes4 emboss_shift_lanes(Lanes3 L, Lanes4 len, float eps) {
  * more vertices than the image has pixels): corner c's tangent-space light, computed at the
  * visit from the vertex's frame, instead of read from the per-frame pass's output. That pass
  * reads 48-64 B of every vertex, 525,312 on the 1M torus, to serve 65,536 pixels at 256 x 256. */
-ALWAYS_INLINE Lanes3 corner_tangent_light(const RunHit *hit, int c, __global const float4 *pos,
-                                          __global const float4 *normals, __global const float4 *tangents,
-                                          __global const float4 *bitangents, float4 light) {
+ALWAYS_INLINE Attr4 corner_tangent_light(const RunHit *hit, int c, __global const float4 *pos,
+                                         __global const float4 *normals, __global const float4 *tangents,
+                                         __global const float4 *bitangents, float4 light) {
     Lanes3 L = light.w != 0.0f ? point_light_lanes(CORNER4(pos, hit, c), light) : splat3_lanes(light.xyz);
-    return tangent_components_lanes(L, CORNER4(tangents, hit, c), CORNER4(bitangents, hit, c),
-                                    CORNER4(normals, hit, c));
+    Lanes3 l = tangent_components_lanes(L, CORNER4(tangents, hit, c), CORNER4(bitangents, hit, c),
+                                        CORNER4(normals, hit, c));
+    Attr4 r = {l.x, l.y, l.z, 0.0f}; /* as the per-frame pass stores it (tangent.cl) */
+    return r;
 }
 #endif
 

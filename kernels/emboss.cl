@@ -154,7 +154,8 @@ __kernel void emboss_fused(EMBOSS_ARGS, __global const float4 *shifts,
         Attr4 shift[3];
 #if defined(GATHER) && defined(LIGHT_AT_CORNERS) /* shift_coords' per-vertex values, at the corners (clbump.h) */
         UNROLL for (int c = 0; c < 3; ++c)
-            shift[c] = emboss_shift_lanes(corner_tangent_light(&hit, c, pos, normals, tangents, bitangents, light),
+            shift[c] = emboss_shift_lanes(xyz_lanes(corner_tangent_light(&hit, c, pos, normals, tangents, bitangents,
+                                                                         light)),
                                           CORNER2(lengths, &hit, c), eps);
 #else
         corner_shifts(hit, shifts, shift);

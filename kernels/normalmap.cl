@@ -70,11 +70,9 @@ __kernel void shade_normalmap(__global const ulong *vis, __global const float4 *
     RunHit hit;
     while (run_next(&run, local_edges, faces, ox, oy, &hit)) {
 #if defined(GATHER) && defined(LIGHT_AT_CORNERS)
-        Lanes3 l0 = corner_tangent_light(&hit, 0, pos, normals, tangents, bitangents, light),
-               l1 = corner_tangent_light(&hit, 1, pos, normals, tangents, bitangents, light),
-               l2 = corner_tangent_light(&hit, 2, pos, normals, tangents, bitangents, light);
-        Lanes3 L = {interp_lanes(l0.x, l1.x, l2.x, hit.b), interp_lanes(l0.y, l1.y, l2.y, hit.b),
-                    interp_lanes(l0.z, l1.z, l2.z, hit.b)}; /* (INTERP3_CORNERS' operations) */
+        Lanes3 L = interp3_lanes(corner_tangent_light(&hit, 0, pos, normals, tangents, bitangents, light),
+                                 corner_tangent_light(&hit, 1, pos, normals, tangents, bitangents, light),
+                                 corner_tangent_light(&hit, 2, pos, normals, tangents, bitangents, light), hit.b);
 #else
         Lanes3 L = INTERP3_CORNERS(lights, &hit);
 #endif
