@@ -131,3 +131,23 @@ def test_grown_bins_choose_the_full_frame_commands_anew(renderer):
     image, rep = r.render(near)
     assert rep.tile_pairs > fitted and frame.bin_capacity >= rep.tile_pairs  # (grown)
     assert image.tobytes() == fresh(renderer, near).tobytes()
+
+
+def test_light_only_frames_after_the_camera_moved_replay(renderer, monkeypatch):
+    """The light-only plan holds no camera: once a moved camera's visibility is drawn, its
+    light-only frames replay the plan recorded at the camera before, with the same bits as a
+    renderer that chooses the commands anew."""
+    scene = make_scene("torus.obj", "bricks.png", size=(48, 40), method="emboss", camera={"eye": [0.0, 3.0, 3.0]})
+    moved = scene.with_(eye=(2.0, 1.0, 3.0))
+    r = clbump.Renderer(renderer.rt)
+    r.render(scene)
+    r.render(scene.with_(to_light=LIGHTS[1]))  # records the light-only plan
+    r.render(moved)  # a full frame: the moved camera's visibility
+    expected = fresh(renderer, moved.with_(to_light=LIGHTS[2]))
+    before = fresh(renderer, scene.with_(to_light=LIGHTS[2]))
+    for stage in ("shift_coords", "emboss_passes"):
+        monkeypatch.setattr(pipeline, stage, None)  # calling one fails: the commands are replayed
+    image, rep = r.render(moved.with_(to_light=LIGHTS[2]))
+    assert rep.reused_visibility
+    assert image.tobytes() == expected.tobytes()
+    assert np.abs(image - before).max() > 0.05  # the moved view, not the view before
