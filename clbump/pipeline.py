@@ -364,23 +364,54 @@ def projection(camera, dm: DeviceMesh) -> tuple:
     return M[0], M[1], M[2]
 
 
+# Whether setup, where it draws the small triangles, draws their back faces after the front
+# faces, and only where one may show (raster.cl, draw_deferred_back): the same keys and images,
+# and on a closed mesh seen from outside nearly all of the back faces' drawing skipped. Full
+# frames of the 1M torus, paired against drawing every triangle at once (bench/RESULTS.md,
+# optimisation log, twenty-first session): at 1 and 4 image pixels a triangle (1024 and 2048)
+# 0.91 and 0.87 of their time, at 0.25 (512) 1.00, the back faces' loops there too short to
+# pay for testing their keys; so from DEFER_BACK_MIN_PIXELS_PER_TRIANGLE. (Tests turn it off
+# to compare.)
+DEFER_BACK_FACES = True
+DEFER_BACK_MIN_PIXELS_PER_TRIANGLE = 0.5
+
+
+def defers_back_faces(frame: Frame, samples: int) -> bool:
+    """Whether setup draws the small back faces after the front faces (draw_deferred_back):
+    where it draws the small triangles (``frame.small_drawn_by_setup``), the image at least 8
+    pixels wide (the keys' test reads rows of 8) and DEFER_BACK_MIN_PIXELS_PER_TRIANGLE image
+    pixels or more a triangle."""
+    return (DEFER_BACK_FACES and frame.small_drawn_by_setup(samples) and frame.width >= 8
+            and frame.width * frame.height >= DEFER_BACK_MIN_PIXELS_PER_TRIANGLE * frame.n_faces)
+
+
 def setup(rt: Runtime, dm: DeviceMesh, rows: tuple, frame: Frame, ev: Events, samples: int = 1):
     """Stages 1-2: corners to homogeneous pixel coordinates (``rows``, :func:`projection`), then
     per triangle edge functions, depth plane, bounding box, facing, drawn/clipped/culled
     counts, and the first binning step (marking the large triangles, counting the tiles each
     may touch). Where ``frame.small_drawn_by_setup(samples)``, it also draws the small
-    triangles, at the one sample offset, into a cleared visibility buffer."""
+    triangles, at the one sample offset, into a cleared visibility buffer: the back faces
+    after the front ones, where they may show (``DEFER_BACK_FACES``)."""
     near = near_plane(dm)
     ev.copy("setup", frame.counts, ZEROS4)  # not fill_buffer: PoCL compiles a kernel for it
     draw = frame.small_drawn_by_setup(samples)
     if draw:
         clear_visibility(rt, frame, ev, "setup")
+    defer = defers_back_faces(frame, samples)
     (sx, sy), = sample_offsets(1)
+    corners = (dm.faces, dm.pos, *rows, np.int32(dm.n_faces), np.float32(near), np.int32(frame.width),
+               np.int32(frame.height))
+    at = (np.float32(sx), np.float32(sy), np.float32(1.0 / near))
+    # a record a group of triangles (raster.cl deferred_record); without defer the kernel reads no
+    # such buffer, and gets another in its place
+    records = frame.get(rt, "deferred", 16 * triangle_items(dm)) if defer else frame.large_masks
     k = rt.kernel("raster.cl", "setup_triangles", frame.raster_defines)
-    ev.launch("setup", k, triangle_items(dm), dm.faces, dm.pos, *rows, np.int32(dm.n_faces),
-              np.float32(near), np.int32(frame.width), np.int32(frame.height), np.int32(frame.tiles_x),
-              frame.edges, frame.local_edges, frame.depth_planes, frame.bbox, frame.counts, frame.tile_counts,
-              frame.large_masks, np.int32(draw), np.float32(sx), np.float32(sy), np.float32(1.0 / near), frame.vis)
+    ev.launch("setup", k, triangle_items(dm), *corners, np.int32(frame.tiles_x), frame.edges, frame.local_edges,
+              frame.depth_planes, frame.bbox, frame.counts, frame.tile_counts, frame.large_masks, np.int32(draw), *at,
+              frame.vis, np.int32(defer), records)
+    if defer:
+        k = rt.kernel("raster.cl", "draw_deferred_back", frame.raster_defines)
+        ev.launch("setup", k, triangle_items(dm), *corners, frame.local_edges, records, *at, frame.vis)
 
 
 def bin_triangles(rt: Runtime, dm: DeviceMesh, frame: Frame, ev: Events):

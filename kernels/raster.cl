@@ -221,15 +221,35 @@ inline Lanes3 project_lanes(Lanes4 p, float4 m0, float4 m1, float4 m2) {
  * keys only fall and are unique: the triangle is in their low bits). */
 #define VIS_MIN(p, v, bits, bit) if ((v) < ATOMIC_LOAD_U64(p)) { ATOMIC_MIN_U64((p), (v)); (bits) |= (bit); }
 
+/* Lane reductions, in halves in registers: taken from an array, the compiler stored the vector
+ * and loaded it back in pieces that store forwarding cannot serve, and in setup that load
+ * waited for every store before it (its stores of the local edges, misses): 15 % of setup's
+ * samples on the 1M torus (perf), where the drawing reduced its boxes' sizes so */
+ALWAYS_INLINE int lanes_min(int8 v) {
+    int4 m4 = v.lo < v.hi ? v.lo : v.hi;
+    int2 m2 = m4.lo < m4.hi ? m4.lo : m4.hi;
+    return m2.x < m2.y ? m2.x : m2.y;
+}
+ALWAYS_INLINE int lanes_max(int8 v) {
+    int4 m4 = v.lo > v.hi ? v.lo : v.hi;
+    int2 m2 = m4.lo > m4.hi ? m4.lo : m4.hi;
+    return m2.x > m2.y ? m2.x : m2.y;
+}
+ALWAYS_INLINE float lanes_maxf(float8 v) {
+    float4 m4 = MAXF(v.lo, v.hi);
+    float2 m2 = MAXF(m4.lo, m4.hi);
+    return MAXF(m2.x, m2.y);
+}
+
 /* The samples (c + ox, r + oy) of small triangles' boxes, lane by lane (pixel_range in
- * lanes): columns c0 .. c0 + cols - 1 of the rows from r0, area samples in all; 0 for a
+ * lanes): columns c0 .. c0 + cols - 1 of rows r0 .. r0 + rows - 1, area samples in all; 0 for a
  * triangle that is large, culled, has no sample in the image, or is not one (valid 0: past
  * the mesh's end). */
 ALWAYS_INLINE void small_box_sample_lanes(Lanes4 box, int8 valid, float ox, float oy, int width, int height,
-                                          int8 *c0, int8 *r0, int8 *cols, int8 *area) {
+                                          int8 *c0, int8 *r0, int8 *cols, int8 *rows, int8 *area) {
     PIXEL_RANGE(int8, TO_INT8, FLOOR8, box, ox, oy, width, height, x0, y0, x1, y1)
     int8 drawn = valid & (box.x <= box.z) & BOX_IS_SMALL(box) & (x0 <= x1) & (y0 <= y1);
-    *c0 = x0, *r0 = y0, *cols = x1 - x0 + 1;
+    *c0 = x0, *r0 = y0, *cols = x1 - x0 + 1, *rows = y1 - y0 + 1;
     *area = drawn ? (x1 - x0 + 1) * (y1 - y0 + 1) : 0;
 }
 
@@ -269,13 +289,7 @@ ALWAYS_INLINE void prefetch_local_edges(__global const float4 *local_edges, int 
 ALWAYS_INLINE int draw_small_lanes(Lanes4 e0, Lanes4 e1, Lanes4 e2, Lanes4 dq, float8 qox, float8 qoy,
                                     int8 c0, int8 r0, int8 w, int8 samples, int t0,
                                     int width, float ox, float oy, float inv_near, __global ulong *vis) {
-    /* the largest box, reduced in registers: taken from an array, the compiler stored the
-     * vector and loaded it back in pieces that store forwarding cannot serve, and in setup that
-     * load waited for every store before it (its stores of the local edges, misses): 15 % of
-     * setup's samples on the 1M torus (perf) */
-    int4 m4 = samples.lo > samples.hi ? samples.lo : samples.hi;
-    int2 m2 = m4.lo > m4.hi ? m4.lo : m4.hi;
-    int n = m2.x > m2.y ? m2.x : m2.y;
+    int n = lanes_max(samples); /* the largest box */
     int8 tl0 = top_left_lanes(e0.x, e0.y), tl1 = top_left_lanes(e1.x, e1.y), tl2 = top_left_lanes(e2.x, e2.y);
     int8 dx = 0, dy = 0; /* each lane's sample in its box */
     int nearer = 0;
@@ -359,19 +373,33 @@ ALWAYS_INLINE Lanes3 coverage_edge_lanes(Lanes3 a, Lanes3 b) {
  *   tile_counts: see the binning below.
  * With -DSMALL_IN_SETUP and draw_small: edges, depth_planes and bbox only for groups of
  * eight with a large triangle, local_edges only for the large triangles and the small ones
- * that may hold a sample at the end, and the small triangles drawn into vis (at (sx, sy)).
+ * that may hold a sample at the end, and the small triangles drawn into vis (at (sx, sy)),
+ * with defer_back the small back faces only where draw_deferred_back finds they may show.
  */
-/* Eight triangles per work-item, one per float8 lane (PoCL does not vectorise this
- * kernel across work-items): the same operations as per triangle, lane by lane. */
-__kernel void setup_triangles(__global const int4 *faces, __global const float4 *pos, float4 m0, float4 m1,
-                              float4 m2, int nf, float near, int width, int height, int tiles_x,
-                              __global float4 *edges, __global float4 *local_edges, __global float4 *depth_planes,
-                              __global float4 *bbox, volatile __global int *counts,
-                              volatile __global int *tile_counts, __global uchar *large_masks, int draw_small,
-                              float sx, float sy, float inv_near, __global ulong *vis) {
-    int t0 = get_global_id(0) * 8;
-    if (t0 >= nf) return;
-    int n = nf - t0 < 8 ? nf - t0 : 8;
+
+/* A group's eight triangles as setup computes them from their corners, lane by lane: what
+ * setup_triangles stores and draws, and what draw_deferred_back computes again for the lanes
+ * it draws, with the same operations on the same inputs, so the same bits. */
+typedef struct {
+    Lanes4 box;        /* pixel box of the part in front of the near plane, clamped to the image;
+                        * (1, 1, 0, 0) where culled */
+    Lanes4 e0, e1, e2; /* the coverage edges, signed by the facing */
+    Lanes4 dq;         /* the depth plane, from the local origin */
+    Lanes3 l0, l1, l2; /* the local edges, before the facing's sign */
+    float8 ox, oy;     /* the local origin */
+    float8 det, s;     /* det(V), and the facing's sign: -1 or 1 */
+    int8 culled, n_in; /* culled (a mask); corners in front of the near plane, negated (0 .. -3) */
+} GroupLanes;
+
+/* Eight triangles per work-item, one per float8 lane (PoCL does not vectorise these kernels
+ * across work-items): the same operations as per triangle, lane by lane, for t0 .. t0 + 7
+ * (lanes from n on repeat t0). With prefetch, the lines that the drawing and the local edges'
+ * stores will write are asked for as soon as the boxes are known. */
+ALWAYS_INLINE GroupLanes setup_lanes(__global const int4 *faces, __global const float4 *pos, float4 m0, float4 m1,
+                                     float4 m2, int t0, int n, float near, int width, int height, bool prefetch,
+                                     float sx, float sy, __global const ulong *vis,
+                                     __global const float4 *local_edges) {
+    GroupLanes g;
     float4 c0[8], c1[8], c2[8];
     UNROLL /* (left rolled, setup took 1.23-1.27x as long) */
     for (int k = 0; k < 8; ++k) {
@@ -402,7 +430,7 @@ __kernel void setup_triangles(__global const int4 *faces, __global const float4 
     }
     Lanes4 box = {MAXF(xmin, 0.0f), MAXF(ymin, 0.0f), MINF(xmax, (float)width), MINF(ymax, (float)height)};
 #ifdef SMALL_IN_SETUP
-    if (draw_small) { /* the lines the group's drawing and stores will write, asked for now */
+    if (prefetch) { /* the lines the group's drawing and stores will write, asked for now */
         prefetch_box_keys(box, sx, sy, width, height, vis);
         prefetch_local_edges(local_edges, t0);
     }
@@ -434,6 +462,89 @@ __kernel void setup_triangles(__global const int4 *faces, __global const float4 
     float8 k_depth = s * (1.0f / (s * det));
     Lanes4 dq = {((l0.x + l1.x) + l2.x) * k_depth, ((l0.y + l1.y) + l2.y) * k_depth, ((l0.z + l1.z) + l2.z) * k_depth,
                  0.0f};
+    g.box = box, g.e0 = e0, g.e1 = e1, g.e2 = e2, g.dq = dq, g.l0 = l0, g.l1 = l1, g.l2 = l2;
+    g.ox = ox, g.oy = oy, g.det = det, g.s = s, g.culled = culled, g.n_in = n_in;
+    return g;
+}
+
+/* local_edges[3 (t0 + k) + i] for the lanes k of bits: the edges signed by the facing, the
+ * origin in the first two's w, the facing in the third's (+1 front, -1 back) */
+ALWAYS_INLINE void store_local_edges(__global float4 *local_edges, int t0, int bits, GroupLanes g) {
+    STORE_LANES_WHERE(local_edges, 3, 0, t0, bits, g.s * g.l0.x, g.s * g.l0.y, g.s * g.l0.z, g.ox)
+    STORE_LANES_WHERE(local_edges, 3, 1, t0, bits, g.s * g.l1.x, g.s * g.l1.y, g.s * g.l1.z, g.oy)
+    STORE_LANES_WHERE(local_edges, 3, 2, t0, bits, g.s * g.l2.x, g.s * g.l2.y, g.s * g.l2.z, g.det < 0.0f ? 1.0f : -1.0f)
+}
+
+/* ---- small back faces drawn after the front faces (defer_back) ------------------------
+ * Where a mesh is closed and seen from outside, the front faces cover every sample that a
+ * back face covers, nearer; drawn after them, a back face finds every key nearer than its
+ * own, and its loop over its box changes nothing. On the 1M torus at 1024 the back faces'
+ * drawing was a fifth of setup's time (optimisation log, twentieth session). So setup draws
+ * its small front faces and records, for each group, the small back faces with samples,
+ * the union of their sample ranges, and a bound on the 1/w they can give any sample there;
+ * draw_deferred_back, run after setup, computes the group again and draws them only where a
+ * key of that union is not nearer than the bound. That is exact for any mesh, closed or not:
+ * a back face it leaves out would have lost the atomic min at every sample it covers (its key
+ * there is farther than the one found, which keys only fall from), so the keys, and the
+ * image, are the same bits as when setup draws every triangle. */
+#define DEFER_MAX_SIDE 16 /* columns and rows of a group's union at most (keys_nearer); past them
+                          * (a group of scattered triangles) setup draws its back faces at once */
+
+/* An upper bound on the 1/w that the drawing computes for each lane's triangle at any sample
+ * of its range (columns c0 .. c0 + cols - 1, rows r0 .. r0 + rows - 1, sample offset (sx, sy)).
+ * 1/w = (dq.x (px - ox) + dq.y (py - oy)) + dq.z is linear in the sample, so its largest exact
+ * value on the range is at a corner. In float, an evaluation (the differences, the products and
+ * the two sums each rounded) is within 4 S 2^-24 of exact, S = |dq.x (px - ox)| + |dq.y (py - oy)|
+ * + |dq.z|; and `most`, the sum of each axis's larger term in the drawing's order, is at least the
+ * computed value at every corner (rounding is monotonic). So every sample's computed 1/w is at
+ * most `most` + 8 S 2^-24, with S its largest on the range. The margin taken is 32 S 2^-24 (2e-6
+ * of S): a closed mesh's front and back surfaces come that close only at its silhouette, where
+ * the back face is drawn anyway. Not finite (a degenerate plane): infinity, which no key is
+ * nearer than. */
+ALWAYS_INLINE float8 inv_w_bound_lanes(Lanes4 dq, float8 ox, float8 oy, int8 c0, int8 r0, int8 cols, int8 rows,
+                                       float sx, float sy) {
+    float8 xa = (TO_FLOAT8(c0) + sx) - ox, xb = (TO_FLOAT8(c0 + cols - 1) + sx) - ox;
+    float8 ya = (TO_FLOAT8(r0) + sy) - oy, yb = (TO_FLOAT8(r0 + rows - 1) + sy) - oy;
+    float8 ax = dq.x * xa, bx = dq.x * xb, ay = dq.y * ya, by = dq.y * yb;
+    float8 most = (MAXF(ax, bx) + MAXF(ay, by)) + dq.z;
+    float8 size = (MAXF(MAXF(ax, -ax), MAXF(bx, -bx)) + MAXF(MAXF(ay, -ay), MAXF(by, -by))) + MAXF(dq.z, -dq.z);
+    float8 bound = most + size * 0x1p-19f;
+    return bound <= FLT_MAX ? MAXF(bound, 0.0f) : (float8)(INFINITY);
+}
+
+/* A group's record for draw_deferred_back: (lanes | union's columns << 8 | its rows << 16, its
+ * first column, its first row, ~bits of the 1/w bound), the lanes its small back faces with
+ * samples (lanes 0 where there are none, or their union is wider or taller than DEFER_MAX_SIDE).
+ * A key is nearer than every such sample's where its high half is below the record's w. */
+ALWAYS_INLINE int4 deferred_record(GroupLanes g, int8 c0, int8 r0, int8 cols, int8 rows, int8 area, float sx,
+                                   float sy) {
+    int8 back = (area > 0) & (g.det > 0.0f);
+    int lanes = MASK_BITS(back);
+    if (!lanes) return (int4)(0);
+    int u0 = lanes_min(back ? c0 : INT_MAX), v0 = lanes_min(back ? r0 : INT_MAX);
+    int u1 = lanes_max(back ? c0 + cols - 1 : -1), v1 = lanes_max(back ? r0 + rows - 1 : -1);
+    int ucols = u1 - u0 + 1, vrows = v1 - v0 + 1;
+    if (ucols > DEFER_MAX_SIDE || vrows > DEFER_MAX_SIDE) return (int4)(0);
+    float bound = lanes_maxf(back ? inv_w_bound_lanes(g.dq, g.ox, g.oy, c0, r0, cols, rows, sx, sy) : 0.0f);
+    return (int4)(lanes | ucols << 8 | vrows << 16, u0, v0, (int)~as_uint(bound));
+}
+
+/* The record's lanes as a lane mask (-1 where deferred) */
+ALWAYS_INLINE int8 deferred_lanes(int4 record) { return ((int8)(record.x) >> LANE_INDEX & 1) != 0; }
+
+__kernel void setup_triangles(__global const int4 *faces, __global const float4 *pos, float4 m0, float4 m1,
+                              float4 m2, int nf, float near, int width, int height, int tiles_x,
+                              __global float4 *edges, __global float4 *local_edges, __global float4 *depth_planes,
+                              __global float4 *bbox, volatile __global int *counts,
+                              volatile __global int *tile_counts, __global uchar *large_masks, int draw_small,
+                              float sx, float sy, float inv_near, __global ulong *vis, int defer_back,
+                              __global int4 *deferred) {
+    int t0 = get_global_id(0) * 8;
+    if (t0 >= nf) return;
+    int n = nf - t0 < 8 ? nf - t0 : 8;
+    GroupLanes g = setup_lanes(faces, pos, m0, m1, m2, t0, n, near, width, height, draw_small, sx, sy, vis,
+                               local_edges);
+    Lanes4 box = g.box;
     /* bit k: triangle t0 + k is large (binning takes it): not culled and not small, which is
      * where tile_range is not empty (a box that is not culled lies in [0, width] x [0, height]) */
     int8 valid = LANE_INDEX < n;
@@ -444,16 +555,16 @@ __kernel void setup_triangles(__global const int4 *faces, __global const float4 
     coverage_data = !draw_small || large_bits;
 #endif
     if (coverage_data) {
-        STORE_LANES(edges, 3, 0, t0, n, e0.x, e0.y, e0.z, 0.0f)
-        STORE_LANES(edges, 3, 1, t0, n, e1.x, e1.y, e1.z, 0.0f)
-        STORE_LANES(edges, 3, 2, t0, n, e2.x, e2.y, e2.z, 0.0f)
-        STORE_LANES(depth_planes, 1, 0, t0, n, dq.x, dq.y, dq.z, 0.0f)
+        STORE_LANES(edges, 3, 0, t0, n, g.e0.x, g.e0.y, g.e0.z, 0.0f)
+        STORE_LANES(edges, 3, 1, t0, n, g.e1.x, g.e1.y, g.e1.z, 0.0f)
+        STORE_LANES(edges, 3, 2, t0, n, g.e2.x, g.e2.y, g.e2.z, 0.0f)
+        STORE_LANES(depth_planes, 1, 0, t0, n, g.dq.x, g.dq.y, g.dq.z, 0.0f)
         STORE_LANES(bbox, 1, 0, t0, n, box.x, box.y, box.z, box.w)
     }
     /* counts[1], counts[2] += clipped, culled; drawn = nf - both (host). Decided in lanes: only
      * the rare cases touch the shared counters, so they are seldom contended. (Lane by lane, this
      * and the large bits were an eighth of setup's samples on the 1M torus.) */
-    int culled_bits = MASK_BITS(valid & culled), clipped_bits = MASK_BITS(valid & !culled & (n_in < 3));
+    int culled_bits = MASK_BITS(valid & g.culled), clipped_bits = MASK_BITS(valid & !g.culled & (g.n_in < 3));
     if (culled_bits) ATOMIC_ADD_INT(&counts[2], popcount(culled_bits));
     if (clipped_bits) ATOMIC_ADD_INT(&counts[1], popcount(clipped_bits));
     large_masks[get_global_id(0)] = (uchar)large_bits; /* for bin_fill */
@@ -473,20 +584,73 @@ __kernel void setup_triangles(__global const int4 *faces, __global const float4 
     int read_bits = (1 << n) - 1; /* the lanes whose local edges rasterization or shading reads */
 #ifdef SMALL_IN_SETUP
     if (draw_small) {
-        int8 c0, r0, cols, area;
-        small_box_sample_lanes(box, valid, sx, sy, width, height, &c0, &r0, &cols, &area);
+        int8 c0, r0, cols, rows, area;
+        small_box_sample_lanes(box, valid, sx, sy, width, height, &c0, &r0, &cols, &rows, &area);
+        if (defer_back) { /* the small back faces wait for draw_deferred_back */
+            int4 record = deferred_record(g, c0, r0, cols, rows, area, sx, sy);
+            deferred[get_global_id(0)] = record;
+            area = deferred_lanes(record) ? 0 : area;
+        }
         /* the large triangles (raster_tiles reads them), and the small ones that can hold a
          * sample; the rest no kernel of the frame reads, and most small triangles of a fine
          * mesh are among them: they cover no sample, or were behind a nearer one */
-        read_bits = large_bits | draw_small_lanes(e0, e1, e2, dq, ox, oy, c0, r0, cols, area, t0, width, sx, sy,
-                                                  inv_near, vis);
+        read_bits = large_bits | draw_small_lanes(g.e0, g.e1, g.e2, g.dq, g.ox, g.oy, c0, r0, cols, area, t0, width,
+                                                  sx, sy, inv_near, vis);
     }
 #endif
-    if (read_bits) {
-        STORE_LANES_WHERE(local_edges, 3, 0, t0, read_bits, s * l0.x, s * l0.y, s * l0.z, ox)
-        STORE_LANES_WHERE(local_edges, 3, 1, t0, read_bits, s * l1.x, s * l1.y, s * l1.z, oy)
-        STORE_LANES_WHERE(local_edges, 3, 2, t0, read_bits, s * l2.x, s * l2.y, s * l2.z, det < 0.0f ? 1.0f : -1.0f)
-    } /* (the third's w: the facing) */
+    if (read_bits) store_local_edges(local_edges, t0, read_bits, g);
+}
+
+/* Whether every key of columns c0 .. c0 + cols - 1, rows r0 .. r0 + rows - 1 (the image at
+ * least 8 wide) has its high half (~bits of 1/w) below bound: a surface there nearer than what
+ * the bound's triangles can give. Other groups' draws may be lowering these keys meanwhile, which
+ * keeps it true: a key found below the bound stays below. A row's keys in loads of 8 (key by key,
+ * with a branch each, draw_deferred_back took 1.7x as long on the 1M torus at 1024); in the
+ * checker key by key, each load atomic as the draws' are. */
+ALWAYS_INLINE bool keys_nearer(__global ulong *vis, int width, int c0, int r0, int cols, int rows, uint bound) {
+#ifdef CHECKER
+    for (int r = r0; r < r0 + rows; ++r)
+        for (int c = c0; c < c0 + cols; ++c)
+            if ((uint)(ATOMIC_LOAD_U64(&vis[r * width + c]) >> 32) >= bound) return false;
+    return true;
+#else
+    int8 farther = 0;
+    for (int c = c0; c < c0 + cols; c += 8) {
+        int first = c < width - 8 ? c : width - 8; /* eight keys of the row that lie in the image */
+        int8 col = first + LANE_INDEX;
+        int8 far = 0;
+        for (int r = r0; r < r0 + rows; ++r) {
+            ulong8 keys;
+            LOAD_UNALIGNED8(keys, vis + r * width + first);
+            far |= TO_UINT8(keys >> 32) >= bound;
+        }
+        farther |= far & (col >= c) & (col < c0 + cols);
+    }
+    return !MASK_BITS(farther);
+#endif
+}
+
+/* The small back faces that setup_triangles deferred (defer_back), once every group's front
+ * faces are drawn: a group whose union has a key not nearer than its bound computes its
+ * triangles again (setup_lanes) and draws its deferred lanes, storing the local edges of those
+ * that were the nearer at a sample. */
+__kernel void draw_deferred_back(__global const int4 *faces, __global const float4 *pos, float4 m0, float4 m1,
+                                 float4 m2, int nf, float near, int width, int height, __global float4 *local_edges,
+                                 __global const int4 *deferred, float sx, float sy, float inv_near,
+                                 __global ulong *vis) {
+    int t0 = get_global_id(0) * 8;
+    if (t0 >= nf) return;
+    int4 record = deferred[get_global_id(0)];
+    if (!(record.x & 0xff) ||
+        keys_nearer(vis, width, record.y, record.z, record.x >> 8 & 0xff, record.x >> 16, (uint)record.w))
+        return;
+    int n = nf - t0 < 8 ? nf - t0 : 8;
+    GroupLanes g = setup_lanes(faces, pos, m0, m1, m2, t0, n, near, width, height, false, sx, sy, vis, local_edges);
+    int8 c0, r0, cols, rows, area;
+    small_box_sample_lanes(g.box, deferred_lanes(record), sx, sy, width, height, &c0, &r0, &cols, &rows, &area);
+    int nearer = draw_small_lanes(g.e0, g.e1, g.e2, g.dq, g.ox, g.oy, c0, r0, cols, area, t0, width, sx, sy,
+                                  inv_near, vis);
+    if (nearer) store_local_edges(local_edges, t0, nearer, g);
 }
 
 /* Exclusive prefix sum of the counts, by one work-item: a few hundred thousand tiles
@@ -647,9 +811,9 @@ __kernel void rasterize_small(__global const float4 *edges, __global const float
         qx[k] = local_edges[3 * t].w, qy[k] = local_edges[3 * t + 1].w; /* its origin */
         box[k] = bbox[t];
     }
-    int8 c0, r0, cols, area;
+    int8 c0, r0, cols, rows, area;
     small_box_sample_lanes(lanes_of_float4(box), LANE_INDEX < nf - t0, ox, oy, width, height, &c0,
-                           &r0, &cols, &area);
+                           &r0, &cols, &rows, &area);
     draw_small_lanes(lanes_of_float4(a), lanes_of_float4(b), lanes_of_float4(c), lanes_of_float4(q),
                      FROM_ARRAY(float8, qx, ), FROM_ARRAY(float8, qy, ), c0, r0, cols, area, t0, width, ox, oy, inv_near,
                      vis);

@@ -204,7 +204,7 @@ def test_degenerate_triangles_are_counted_and_shaded_unbumped(renderer, method, 
 
 POLES = {
     # name: (mesh, degenerate-UV triangles, frameless vertices)
-    "uv_sphere (a vertex per pole triangle)": (lambda: shapes.uv_sphere(32, 16), 0, 0),
+    "uv_sphere (a vertex per pole triangle)": (lambda: shapes.uv_sphere(segments=32, rings=16), 0, 0),
     "shared pole vertex": (lambda: hc.shared_pole_sphere(32, 16), 64, 2),
     "collapsed pole rows": (lambda: hc.collapsed_pole_sphere(32, 16), 0, 2),
 }

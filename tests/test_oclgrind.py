@@ -119,7 +119,7 @@ def _meshes():
     hc = load_hard_cases()
 
     return {
-        "sphere16": lambda: shapes.uv_sphere(16, 8),
+        "sphere16": lambda: shapes.uv_sphere(segments=16, rings=8),
         "degenerate": hc.degenerate_plane,
         "mirrored": lambda: hc.mirrored_cylinder(16, 2),
         "poles": lambda: hc.shared_pole_sphere(12, 6),
