@@ -475,6 +475,7 @@ ALWAYS_INLINE void store_local_edges(__global float4 *local_edges, int t0, int b
     STORE_LANES_WHERE(local_edges, 3, 2, t0, bits, g.s * g.l2.x, g.s * g.l2.y, g.s * g.l2.z, g.det < 0.0f ? 1.0f : -1.0f)
 }
 
+#ifdef SMALL_IN_SETUP /* (a build without it has no back faces to defer, and builds none of this) */
 /* ---- small back faces drawn after the front faces (defer_back) ------------------------
  * Where a mesh is closed and seen from outside, the front faces cover every sample that a
  * back face covers, nearer; drawn after them, a back face finds every key nearer than its
@@ -531,6 +532,7 @@ ALWAYS_INLINE int4 deferred_record(GroupLanes g, int8 c0, int8 r0, int8 cols, in
 
 /* The record's lanes as a lane mask (-1 where deferred) */
 ALWAYS_INLINE int8 deferred_lanes(int4 record) { return ((int8)(record.x) >> LANE_INDEX & 1) != 0; }
+#endif
 
 __kernel void setup_triangles(__global const int4 *faces, __global const float4 *pos, float4 m0, float4 m1,
                               float4 m2, int nf, float near, int width, int height, int tiles_x,
@@ -601,6 +603,7 @@ __kernel void setup_triangles(__global const int4 *faces, __global const float4 
     if (read_bits) store_local_edges(local_edges, t0, read_bits, g);
 }
 
+#ifdef SMALL_IN_SETUP
 /* Whether every key of columns c0 .. c0 + cols - 1, rows r0 .. r0 + rows - 1 (the image at
  * least 8 wide) has its high half (~bits of 1/w) below bound: a surface there nearer than what
  * the bound's triangles can give. Other groups' draws may be lowering these keys meanwhile, which
@@ -652,6 +655,7 @@ __kernel void draw_deferred_back(__global const int4 *faces, __global const floa
                                   inv_near, vis);
     if (nearer) store_local_edges(local_edges, t0, nearer, g);
 }
+#endif
 
 /* Exclusive prefix sum of the counts, by one work-item: a few hundred thousand tiles
  * at most, well under a millisecond, and no barriers for PoCL to compile (a
