@@ -472,7 +472,8 @@ ALWAYS_INLINE GroupLanes setup_lanes(__global const int4 *faces, __global const 
 ALWAYS_INLINE void store_local_edges(__global float4 *local_edges, int t0, int bits, GroupLanes g) {
     STORE_LANES_WHERE(local_edges, 3, 0, t0, bits, g.s * g.l0.x, g.s * g.l0.y, g.s * g.l0.z, g.ox)
     STORE_LANES_WHERE(local_edges, 3, 1, t0, bits, g.s * g.l1.x, g.s * g.l1.y, g.s * g.l1.z, g.oy)
-    STORE_LANES_WHERE(local_edges, 3, 2, t0, bits, g.s * g.l2.x, g.s * g.l2.y, g.s * g.l2.z, g.det < 0.0f ? 1.0f : -1.0f)
+    float8 facing = g.det < 0.0f ? 1.0f : -1.0f;
+    STORE_LANES_WHERE(local_edges, 3, 2, t0, bits, g.s * g.l2.x, g.s * g.l2.y, g.s * g.l2.z, facing)
 }
 
 #ifdef SMALL_IN_SETUP /* (a build without it has no back faces to defer, and builds none of this) */

@@ -53,8 +53,8 @@ CASES = {  # name: (mesh, size, camera, the back faces (hidden, shown or both), 
     # open, both sides in view: the inside of a tube through its open end
     "open cylinder": (shapes.cylinder(segments=96, rings=24), (72, 72), {"eye": [0.4, 1.6, 2.2]}, None),
     # from inside a closed mesh: the back faces are what the eye sees
-    "inside a sphere": (shapes.uv_sphere(segments=96, rings=48), (96, 96), {"eye": [0.1, 0.0, 0.2], "target": [0.0, 0.0, -1.0],
-                                                              "fov_y": 90.0}, "shown",
+    "inside a sphere": (shapes.uv_sphere(segments=96, rings=48), (96, 96),
+                        {"eye": [0.1, 0.0, 0.2], "target": [0.0, 0.0, -1.0], "fov_y": 90.0}, "shown",
                         {"type": "point", "position": [0.0, 0.2, 0.0]}),
     # scattered groups: most unions too wide to defer
     "scattered torus": (scattered(TORUS), (96, 80), {"eye": [0.0, 2.5, 3.0]}, None),
@@ -70,8 +70,8 @@ def test_deferred_back_faces_keep_every_bit(renderer, monkeypatch, case, method)
     scene = make_scene("torus.obj", "bricks.png", size=size, method=method, camera=camera,
                        **({"light": light[0]} if light else {}))
     (r, deferred, rep), (_, at_once, rep_at_once) = render_both(renderer, monkeypatch, scene, mesh)
-    assert [e for e in rep.events.by_stage["setup"]] and len(rep.events.by_stage["setup"]) == \
-        len(rep_at_once.events.by_stage["setup"]) + 1  # draw_deferred_back ran, only where asked
+    # draw_deferred_back ran, and only where asked
+    assert len(rep.events.by_stage["setup"]) == len(rep_at_once.events.by_stage["setup"]) + 1
     assert deferred.tobytes() == at_once.tobytes(), case
     assert (rep.drawn, rep.clipped, rep.culled) == (rep_at_once.drawn, rep_at_once.clipped, rep_at_once.culled)
     assert np.isfinite(deferred).all() and (deferred > scene.background).mean() > 0.05
