@@ -56,6 +56,11 @@ CASES = {  # name: (mesh, size, camera, the back faces (hidden, shown or both), 
     "inside a sphere": (shapes.uv_sphere(segments=96, rings=48), (96, 96),
                         {"eye": [0.1, 0.0, 0.2], "target": [0.0, 0.0, -1.0], "fov_y": 90.0}, "shown",
                         {"type": "point", "position": [0.0, 0.2, 0.0]}),
+    # open, from just below, looking along it: back faces, large ones cut by the near plane
+    # (clipped) and far ones small, a few groups of them deferred
+    "floor from below, clipped": (shapes.plane(size=20.0, divisions=128), (128, 128),
+                                  {"eye": [0.0, 0.0, -0.05], "target": [0.0, 1.0, -0.05], "up": [0.0, 0.0, 1.0]},
+                                  None, {"type": "directional", "to_light": [0.2, 0.3, -1.0]}),
     # scattered groups: most unions too wide to defer
     "scattered torus": (scattered(TORUS), (96, 80), {"eye": [0.0, 2.5, 3.0]}, None),
     # the narrowest image that defers (its keys' rows of 8 from the image's left edge)
@@ -80,6 +85,8 @@ def test_deferred_back_faces_keep_every_bit(renderer, monkeypatch, case, method)
     groups = int((lanes != 0).sum())
     if back is not None:  # setup found back faces to defer, in a tenth of the groups or more
         assert groups > 0.1 * len(records), (case, groups)
+    if case == "floor from below, clipped":
+        assert rep.clipped > 0 and groups > 0
     if case == "scattered torus":  # few groups' back faces close enough together to defer
         assert groups < 0.1 * len(records), groups
 
