@@ -110,9 +110,13 @@ def measure_machine(rt, reps: int = 9):
     return bandwidth, rate
 
 
-def small_box_samples(renderer, scene, mesh) -> int:
+SMALL = 128  # raster.cl's SMALL: a box of at most this many pixels is drawn on its own (48 before c4fac61)
+
+
+def small_box_samples(renderer, scene, mesh, front_only=False) -> int:
     """Samples in the boxes of the triangles drawn one by one (by rasterize_small, or by
-    setup where it draws them)."""
+    setup where it draws them); with front_only, of the front faces only (where setup draws
+    the back faces after them, it skips those it finds hidden: pipeline.defers_back_faces)."""
     # every box written: a build where setup does not draw the small triangles (it then
     # writes boxes only for groups of eight with a large triangle)
     least = pipeline.SMALL_IN_SETUP_MAX_PIXELS_PER_TRIANGLE
@@ -127,7 +131,11 @@ def small_box_samples(renderer, scene, mesh) -> int:
     box = np.empty((dm.n_faces, 4), np.float32)
     plain.rt.cl.enqueue_copy(plain.rt.queue, box, frame.bbox, is_blocking=True)
     w, h = box[:, 2] - box[:, 0] + 1, box[:, 3] - box[:, 1] + 1
-    small = (box[:, 0] <= box[:, 2]) & (w * h <= 48)
+    small = (box[:, 0] <= box[:, 2]) & (w * h <= SMALL)
+    if front_only:  # the facing, in the third local edge's w (+1 front), which this build writes for all
+        local_edges = np.empty((dm.n_faces, 3, 4), np.float32)
+        plain.rt.cl.enqueue_copy(plain.rt.queue, local_edges, frame.local_edges, is_blocking=True)
+        small &= local_edges[:, 2, 3] > 0
     return int(np.sum(np.ceil(w[small]) * np.ceil(h[small])))
 
 
@@ -198,7 +206,7 @@ def main(argv=None):
             build = frame.shading_build
             drawn_in_setup = frame.small_drawn_by_setup(sc.samples)
             visits = shading_visits(ids, build)
-            small = small_box_samples(renderer, sc, mesh)
+            small = small_box_samples(renderer, sc, mesh, pipeline.defers_back_faces(frame, sc.samples))
             n_tiles = -(-sc.camera.width // 8) * -(-sc.camera.height // 8)
             for stage in stages[0]:
                 if stage in ("load", "build"):
@@ -221,7 +229,7 @@ def main(argv=None):
                     _, b, f = MODEL[key]
                     nbytes, flops = items * b, items * f
                 if key == "setup, drawing":  # the visible triangles' local edges, the small
-                    # triangles' samples, and the clearing
+                    # triangles' samples (the front faces' where the back faces wait), and the clearing
                     _, b, f = MODEL["rasterize"]
                     visible = np.unique(ids[ids >= 0]).size
                     nbytes = nbytes + visible * VISIBLE_LOCAL_EDGES + small * b + rep.width * rep.height * 8
