@@ -369,9 +369,9 @@ def projection(camera, dm: DeviceMesh) -> tuple:
 # and on a closed mesh seen from outside nearly all of the back faces' drawing skipped. Full
 # frames of the 1M torus, paired against drawing every triangle at once (bench/RESULTS.md,
 # optimisation log, twenty-first session): at 1 and 4 image pixels a triangle (1024 and 2048)
-# 0.91 and 0.87 of their time, at 0.25 (512) 1.00, the back faces' loops there too short to
-# pay for testing their keys; so from DEFER_BACK_MIN_PIXELS_PER_TRIANGLE. (Tests turn it off
-# to compare.)
+# 0.90-0.91 and 0.87-0.88 of their time; at 0.25 (512) setup took 1.04x as long, the back faces'
+# loops there too short to pay for testing their keys; so from DEFER_BACK_MIN_PIXELS_PER_TRIANGLE.
+# (Tests turn it off to compare.)
 DEFER_BACK_FACES = True
 DEFER_BACK_MIN_PIXELS_PER_TRIANGLE = 0.5
 
