@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import os
 import platform
+import re
 import sys
 import time
 
@@ -24,7 +25,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import clbump  # noqa: E402
 from clbump import pipeline, shapes  # noqa: E402
-from clbump.runtime import event_ms, get_runtime  # noqa: E402
+from clbump.runtime import event_ms, get_runtime, kernel_source  # noqa: E402
 
 PROBE = r"""
 __kernel void copy4(__global const float4 *a, __global float4 *b) { int i = get_global_id(0); b[i] = a[i]; }
@@ -110,7 +111,13 @@ def measure_machine(rt, reps: int = 9):
     return bandwidth, rate
 
 
-SMALL = 128  # raster.cl's SMALL: a box of at most this many pixels is drawn on its own (48 before c4fac61)
+def raster_small() -> int:
+    """raster.cl's SMALL, read from its source: a box of at most this many pixels is drawn on its
+    own (a copy here had kept 48 after the kernel's became 128 in c4fac61)."""
+    return int(re.search(r"^#define SMALL (\d+)", kernel_source("raster.cl"), re.M).group(1))
+
+
+SMALL = raster_small()
 
 
 def small_box_samples(renderer, scene, mesh, front_only=False) -> int:

@@ -402,9 +402,8 @@ def setup(rt: Runtime, dm: DeviceMesh, rows: tuple, frame: Frame, ev: Events, sa
     corners = (dm.faces, dm.pos, *rows, np.int32(dm.n_faces), np.float32(near), np.int32(frame.width),
                np.int32(frame.height))
     at = (np.float32(sx), np.float32(sy), np.float32(1.0 / near))
-    # a record a group of triangles (raster.cl deferred_record); without defer the kernel reads no
-    # such buffer, and gets another in its place
-    records = frame.get(rt, "deferred", 16 * triangle_items(dm)) if defer else frame.large_masks
+    # a record a group of triangles (raster.cl deferred_record); without defer the kernel reads none
+    records = frame.get(rt, "deferred", 16 * triangle_items(dm)) if defer else frame.get(rt, "dummy", 16)
     k = rt.kernel("raster.cl", "setup_triangles", frame.raster_defines)
     ev.launch("setup", k, triangle_items(dm), *corners, np.int32(frame.tiles_x), frame.edges, frame.local_edges,
               frame.depth_planes, frame.bbox, frame.counts, frame.tile_counts, frame.large_masks, np.int32(draw), *at,
