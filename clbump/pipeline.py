@@ -340,8 +340,11 @@ def raster_defines(n_faces: int, width: int, height: int) -> dict:
     triangle, else STREAM_STORES from STREAM_STORES_MIN_TRIANGLES. Every raster.cl kernel
     of a frame takes the same options, so that the source is built once for them."""
     small_in_setup = width * height <= SMALL_IN_SETUP_MAX_PIXELS_PER_TRIANGLE * n_faces
-    return {"STREAM_STORES": n_faces >= STREAM_STORES_MIN_TRIANGLES and not small_in_setup,
-            "SMALL_IN_SETUP": small_in_setup}
+    defines = {"STREAM_STORES": n_faces >= STREAM_STORES_MIN_TRIANGLES and not small_in_setup,
+               "SMALL_IN_SETUP": small_in_setup}
+    if small_in_setup:  # the back faces' clusters (CULL_BACK_CLUSTERS), in groups of eight
+        defines["CLUSTER_GROUPS"] = CLUSTER_TRIANGLES // TRIANGLES_PER_ITEM
+    return defines
 
 
 CLEAR_KEYS = 8  # visibility keys a work-item of clear_visibility writes (raster.cl)
@@ -370,19 +373,90 @@ def projection(camera, dm: DeviceMesh) -> tuple:
 # frames of the 1M torus, paired against drawing every triangle at once (bench/RESULTS.md,
 # optimisation log, twenty-first session): at 1 and 4 image pixels a triangle (1024 and 2048)
 # 0.90-0.91 and 0.87-0.88 of their time; at 0.25 (512) setup took 1.04x as long, the back faces'
-# loops there too short to pay for testing their keys; so from DEFER_BACK_MIN_PIXELS_PER_TRIANGLE.
+# loops there too short to pay for testing their keys; so from DEFER_BACK_MIN_PIXELS_PER_TRIANGLE,
+# unless clusters of them are left out too (CULL_BACK_CLUSTERS), which pays at any size.
 # (Tests turn it off to compare.)
 DEFER_BACK_FACES = True
 DEFER_BACK_MIN_PIXELS_PER_TRIANGLE = 0.5
 
+# Whether setup, where it defers the back faces, leaves out whole clusters of them, each
+# CLUSTER_TRIANGLES consecutive triangles whose box and cone of normals show every one facing
+# away (raster.cl, cull_clusters), for draw_deferred_back to set up only where a key of the
+# cluster's box is not nearer than the box can be: the same keys, images and counts. On the
+# 1M torus, setup's kernels in one process, the two ways alternating (bench/RESULTS.md,
+# optimisation log, twenty-second session): 0.73 of their time at 256 and 0.74 at 512 (against
+# no deferring there), 0.81 at 1024 and 2048; clusters of 16 or 64 triangles 0.86 and 0.82 at
+# 1024. (Tests turn it off to compare.)
+CULL_BACK_CLUSTERS = True
+CLUSTER_TRIANGLES = 32  # raster.cl's CLUSTER_GROUPS groups of eight
+# A triangle whose area is below this fraction of its longest edge's square (a sliver, or a
+# degenerate one) keeps its cluster in setup: seen edge-on it could be culled there, and the
+# depth plane of a sliver loses digits that the bound's margin would have to cover.
+CLUSTER_MIN_SHAPE = 0.01
+
+
+def cluster_bounds(positions: np.ndarray, faces: np.ndarray, centre, per: int) -> np.ndarray:
+    """The clusters of raster.cl's cull_clusters: (n_clusters, 3, 4) float32.
+
+    Cluster c is triangles ``per`` c .. ``per`` (c + 1) - 1 (``faces``, (n, 3) indices into
+    ``positions``, (V, 3)). Its rows: the low and the high corner of the box of its corners,
+    as setup reads them (float32, relative to ``centre``: the box is exact); the cone of its
+    unit normals, its axis a and the cosine of its half-angle (the smallest n.a, less a margin
+    for float32), or (0, 0, 0, -1) where it has a sliver or a degenerate triangle
+    (``CLUSTER_MIN_SHAPE``) or its normals span a half-space or more."""
+    corners = (positions - centre).astype(np.float32)[faces]  # (n, 3, 3), setup's float32 corners
+    n_faces = len(faces)
+    n_clusters = -(-n_faces // per)
+    pad = n_clusters * per - n_faces  # the last cluster's missing triangles: its last one again
+    if pad:
+        corners = np.concatenate([corners, np.repeat(corners[-1:], pad, axis=0)])
+    box = corners.reshape(n_clusters, 3 * per, 3)
+    c = corners.astype(np.float64)
+    e0, e1, e2 = c[:, 1] - c[:, 0], c[:, 2] - c[:, 1], c[:, 0] - c[:, 2]
+    normal = np.cross(e0, -e2)  # (p1 - p0) x (p2 - p0), setup's facing
+    length = np.linalg.norm(normal, axis=1)
+    longest = np.maximum(np.maximum((e0 * e0).sum(1), (e1 * e1).sum(1)), (e2 * e2).sum(1))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        shaped = np.isfinite(length) & (length > 0) & (length >= CLUSTER_MIN_SHAPE * longest)
+        unit = (normal / np.where(length > 0, length, 1.0)[:, None]).reshape(n_clusters, per, 3)
+        axis = unit.sum(axis=1)
+        axis /= np.linalg.norm(axis, axis=1)[:, None]
+        cos_t = np.einsum("cij,cj->ci", unit, axis).min(axis=1) - 1e-5
+    valid = shaped.reshape(n_clusters, per).all(axis=1) & np.isfinite(cos_t) & (cos_t > 0)
+    out = np.zeros((n_clusters, 3, 4), dtype=np.float32)
+    out[:, 0, :3], out[:, 1, :3] = box.min(axis=1), box.max(axis=1)
+    out[:, 2, :3] = np.where(valid[:, None], axis, 0.0)
+    out[:, 2, 3] = np.where(valid, cos_t, -1.0)
+    return out
+
+
+def back_clusters(rt: Runtime, dm: DeviceMesh, per: int) -> tuple:
+    """(buffer, n_clusters) of :func:`cluster_bounds` for the mesh's clusters of ``per``
+    triangles, built on first use."""
+    key = ("back_clusters", per)
+    got = dm.extras.get(key)
+    if got is None:
+        bounds = cluster_bounds(dm.mesh.positions, dm.mesh.faces, dm.centre, per)
+        got = dm.extras[key] = (rt.buffer(bounds, write=False), len(bounds))
+    return got
+
+
+def culls_back_clusters(frame: Frame, samples: int) -> bool:
+    """Whether setup leaves out whole clusters of back faces (``CULL_BACK_CLUSTERS``), for
+    draw_deferred_back: where it draws the small triangles (``frame.small_drawn_by_setup``), with
+    ``DEFER_BACK_FACES``, and the image at least 8 pixels wide (the keys' test reads rows of 8)."""
+    return (CULL_BACK_CLUSTERS and DEFER_BACK_FACES and frame.small_drawn_by_setup(samples)
+            and frame.width >= 8)
+
 
 def defers_back_faces(frame: Frame, samples: int) -> bool:
     """Whether setup draws the small back faces after the front faces (draw_deferred_back):
-    where it draws the small triangles (``frame.small_drawn_by_setup``), the image at least 8
-    pixels wide (the keys' test reads rows of 8) and DEFER_BACK_MIN_PIXELS_PER_TRIANGLE image
-    pixels or more a triangle."""
-    return (DEFER_BACK_FACES and frame.small_drawn_by_setup(samples) and frame.width >= 8
-            and frame.width * frame.height >= DEFER_BACK_MIN_PIXELS_PER_TRIANGLE * frame.n_faces)
+    where it leaves out clusters of them (:func:`culls_back_clusters`), or, with
+    ``DEFER_BACK_FACES``, where it draws the small triangles, the image at least 8 pixels wide
+    and DEFER_BACK_MIN_PIXELS_PER_TRIANGLE image pixels or more a triangle."""
+    return culls_back_clusters(frame, samples) or (
+        DEFER_BACK_FACES and frame.small_drawn_by_setup(samples) and frame.width >= 8
+        and frame.width * frame.height >= DEFER_BACK_MIN_PIXELS_PER_TRIANGLE * frame.n_faces)
 
 
 def setup(rt: Runtime, dm: DeviceMesh, rows: tuple, frame: Frame, ev: Events, samples: int = 1):
@@ -391,7 +465,8 @@ def setup(rt: Runtime, dm: DeviceMesh, rows: tuple, frame: Frame, ev: Events, sa
     counts, and the first binning step (marking the large triangles, counting the tiles each
     may touch). Where ``frame.small_drawn_by_setup(samples)``, it also draws the small
     triangles, at the one sample offset, into a cleared visibility buffer: the back faces
-    after the front ones, where they may show (``DEFER_BACK_FACES``)."""
+    after the front ones, where they may show (``DEFER_BACK_FACES``), and clusters of them
+    looked at only there (``CULL_BACK_CLUSTERS``)."""
     near = near_plane(dm)
     ev.copy("setup", frame.counts, ZEROS4)  # not fill_buffer: PoCL compiles a kernel for it
     draw = frame.small_drawn_by_setup(samples)
@@ -399,18 +474,31 @@ def setup(rt: Runtime, dm: DeviceMesh, rows: tuple, frame: Frame, ev: Events, sa
         clear_visibility(rt, frame, ev, "setup")
     defer = defers_back_faces(frame, samples)
     (sx, sy), = sample_offsets(1)
-    corners = (dm.faces, dm.pos, *rows, np.int32(dm.n_faces), np.float32(near), np.int32(frame.width),
-               np.int32(frame.height))
+    size = (np.int32(frame.width), np.int32(frame.height))
+    corners = (dm.faces, dm.pos, *rows, np.int32(dm.n_faces), np.float32(near), *size)
     at = (np.float32(sx), np.float32(sy), np.float32(1.0 / near))
-    # a record a group of triangles (raster.cl deferred_record); without defer the kernel reads none
+    # a record a group of triangles (raster.cl deferred_record), and one a cluster; without
+    # defer (and culling) the kernels read none
     records = frame.get(rt, "deferred", 16 * triangle_items(dm)) if defer else frame.get(rt, "dummy", 16)
+    clusters = culls_back_clusters(frame, samples)
+    cluster_records = frame.get(rt, "dummy", 16)
+    if clusters:
+        per = frame.raster_defines["CLUSTER_GROUPS"] * TRIANGLES_PER_ITEM
+        bounds, n_clusters = back_clusters(rt, dm, per)
+        cluster_records = frame.get(rt, "clusters", 16 * n_clusters)
+        ev.launch("setup", rt.kernel("raster.cl", "cull_clusters", frame.raster_defines), -(-n_clusters // 8), bounds,
+                  np.int32(n_clusters), *rows, np.float32(near), *size, np.float32(sx), np.float32(sy),
+                  cluster_records)
+    group = (np.int32(frame.tiles_x), frame.edges, frame.local_edges, frame.depth_planes, frame.bbox, frame.counts,
+             frame.tile_counts, frame.large_masks)
     k = rt.kernel("raster.cl", "setup_triangles", frame.raster_defines)
-    ev.launch("setup", k, triangle_items(dm), *corners, np.int32(frame.tiles_x), frame.edges, frame.local_edges,
-              frame.depth_planes, frame.bbox, frame.counts, frame.tile_counts, frame.large_masks, np.int32(draw), *at,
-              frame.vis, np.int32(defer), records)
+    ev.launch("setup", k, triangle_items(dm), *corners, *group, np.int32(draw), *at, frame.vis, np.int32(defer),
+              records, np.int32(clusters), cluster_records)
     if defer:
         k = rt.kernel("raster.cl", "draw_deferred_back", frame.raster_defines)
-        ev.launch("setup", k, triangle_items(dm), *corners, frame.local_edges, records, *at, frame.vis)
+        per = frame.raster_defines["CLUSTER_GROUPS"] * TRIANGLES_PER_ITEM
+        ev.launch("setup", k, -(-dm.n_faces // per), *corners, *group, *at, frame.vis, records,
+                  np.int32(clusters), cluster_records)
 
 
 def bin_triangles(rt: Runtime, dm: DeviceMesh, frame: Frame, ev: Events):

@@ -533,17 +533,115 @@ ALWAYS_INLINE int4 deferred_record(GroupLanes g, int8 c0, int8 r0, int8 cols, in
 
 /* The record's lanes as a lane mask (-1 where deferred) */
 ALWAYS_INLINE int8 deferred_lanes(int4 record) { return ((int8)(record.x) >> LANE_INDEX & 1) != 0; }
+
+/* ---- back-facing clusters (cull_clusters) ---------------------------------------------
+ * Half of a closed mesh's triangles face away from the eye, and setup computes each of them
+ * (its corners, box, edges and depth plane) only to record it for draw_deferred_back, which on
+ * the 1M torus at 1024 then leaves 93 % of them undrawn. A cluster is CLUSTER_GROUPS consecutive
+ * groups of eight (a mesh's neighbouring triangles are mostly listed together), with its box
+ * and the cone of its normals (pipeline.back_clusters, once per mesh). Where the cone shows
+ * that every triangle of it faces away by a margin, and its box lies in front of the near plane
+ * and inside the image, setup leaves the whole cluster out, and draw_deferred_back tests the
+ * keys of the box's samples against the nearest 1/w the box can give and, only where one is not
+ * nearer, sets the cluster up whole. Exact, as the deferred back faces are: a triangle left out
+ * would have lost every depth test it took. The conditions also make setup count none of a
+ * cluster's triangles as clipped or culled (every corner in front of the near plane, every box
+ * in the image, no triangle edge-on or degenerate), so the counts are the same too. */
+/* CLUSTER_GROUPS: groups of eight a cluster, -D from pipeline.raster_defines (CLUSTER_TRIANGLES / 8) */
+#define CLUSTER_MAX_SIDE 32   /* columns and rows of a cluster's samples at most (keys_nearer) */
+#define CLUSTER_FACING 0.1f   /* cos of the widest angle a triangle makes with the view ray */
+
+/* The eye in the mesh's centred coordinates: where the pixel projection M = (A | b) is 0,
+ * -A^-1 b, by Cramer's rule; in double where the device has it (A's rows are the projection's
+ * float32 rows, whose entries reach thousands: the eye to about 1e-7 of its distance). */
+inline float3 eye_of(float4 m0, float4 m1, float4 m2) {
+#ifdef cl_khr_fp64
+    double3 a0 = convert_double3(m0.xyz), a1 = convert_double3(m1.xyz), a2 = convert_double3(m2.xyz);
+    double3 c0 = cross(a1, a2), c1 = cross(a2, a0), c2 = cross(a0, a1);
+    double det = dot(a0, c0);
+    double3 e = -((double)m0.w * c0 + (double)m1.w * c1 + (double)m2.w * c2) / det;
+    return convert_float3(e);
+#else
+    float3 c0 = cross3(m1.xyz, m2.xyz), c1 = cross3(m2.xyz, m0.xyz), c2 = cross3(m0.xyz, m1.xyz);
+    return -(m0.w * c0 + m1.w * c1 + m2.w * c2) / dot3(m0.xyz, c0);
+#endif
+}
+
+/* Eight clusters a work-item, one per float8 lane as in setup: their records for
+ * setup_triangles and draw_deferred_back, in deferred_record's layout (all eight lanes | sample
+ * columns << 8 | rows << 16, first column, first row, ~bits of the 1/w bound), or 0 where setup
+ * takes a cluster's groups as usual (one cluster a work-item, scalar, took 1 ms on the 1M torus).
+ * bounds[3 c .. 3 c + 2]: the box's low and high corners, and the cone (unit axis a, cos of its
+ * half-angle; -1 where the cluster may never be left out). */
+__kernel void cull_clusters(__global const float4 *bounds, int n_clusters, float4 m0, float4 m1, float4 m2,
+                            float near, int width, int height, float sx, float sy, __global int4 *records) {
+    int first = get_global_id(0) * 8;
+    if (first >= n_clusters) return;
+    int n = n_clusters - first < 8 ? n_clusters - first : 8;
+    float4 lo_[8], hi_[8], cone_[8];
+    for (int k = 0; k < 8; ++k) {
+        int c = k < n ? first + k : first;
+        lo_[k] = bounds[3 * c], hi_[k] = bounds[3 * c + 1], cone_[k] = bounds[3 * c + 2];
+    }
+    Lanes4 lo = lanes_of_float4(lo_), hi = lanes_of_float4(hi_), cone = lanes_of_float4(cone_);
+    /* every triangle faces away: for a point p of the box (within r of its centre) and a normal
+     * n within the cone's half-angle t of a, (p - eye).n >= |d| cos(phi + t) - r, d the centre
+     * from the eye, phi its angle to a (both under 90 degrees, so phi + t under 180) */
+    float3 eye = eye_of(m0, m1, m2);
+    Lanes3 h = {0.5f * (hi.x - lo.x), 0.5f * (hi.y - lo.y), 0.5f * (hi.z - lo.z)};
+    Lanes3 d = {(lo.x + h.x) - eye.x, (lo.y + h.y) - eye.y, (lo.z + h.z) - eye.z}, a = {cone.x, cone.y, cone.z};
+    float8 r = sqrt_lanes(dot3_lanes(h, h)), dl = sqrt_lanes(dot3_lanes(d, d));
+    float8 cos_t = cone.w, cos_phi = dot3_lanes(d, a) / dl;
+    float8 sin_t = sqrt_lanes(MAXF(1.0f - cos_t * cos_t, 0.0f));
+    float8 sin_phi = sqrt_lanes(MAXF(1.0f - cos_phi * cos_phi, 0.0f));
+    int8 away = (LANE_INDEX < n) & (cos_t > 0.0f) & (cos_phi > 0.0f) &
+                (dl * (cos_phi * cos_t - sin_phi * sin_t) - r >= CLUSTER_FACING * (dl + r));
+    int8 cols = 0, rows = 0, c0 = 0, r0 = 0;
+    float8 bound = 0.0f;
+    if (MASK_BITS(away)) {
+        /* the box's corners on screen, each in front of the near plane with a margin */
+        float8 w_min = INFINITY, x0 = INFINITY, y0 = INFINITY, x1 = -INFINITY, y1 = -INFINITY;
+        for (int k = 0; k < 8; ++k) {
+            Lanes4 p = {k & 1 ? hi.x : lo.x, k & 2 ? hi.y : lo.y, k & 4 ? hi.z : lo.z, 0.0f};
+            Lanes3 v = project_lanes(p, m0, m1, m2);
+            away &= v.z >= near * (1.0f + 0x1p-8f);
+            float8 x = v.x / v.z, y = v.y / v.z;
+            w_min = MINF(w_min, v.z);
+            x0 = MINF(x0, x), x1 = MAXF(x1, x), y0 = MINF(y0, y), y1 = MAXF(y1, y);
+        }
+        /* its samples (c + sx, r + sy) and the next one out each side (the corners' projection
+         * and the coverage test round by under 1e-3 pixels); all of them in the image */
+        away &= (x0 >= 1.0f) & (y0 >= 1.0f) & (x1 <= (float)(width - 1)) & (y1 <= (float)(height - 1));
+        x0 = away ? x0 : 1.0f, y0 = away ? y0 : 1.0f, x1 = away ? x1 : 1.0f, y1 = away ? y1 : 1.0f;
+        c0 = MAXF(TO_INT8(FLOOR8(x0 - sx)), 0), r0 = MAXF(TO_INT8(FLOOR8(y0 - sy)), 0);
+        int8 c1 = MINF(TO_INT8(FLOOR8(x1 - sx)) + 1, width - 1), r1 = MINF(TO_INT8(FLOOR8(y1 - sy)) + 1, height - 1);
+        cols = c1 - c0 + 1, rows = r1 - r0 + 1;
+        /* The nearest 1/w of the box, 1 / w_min (w is linear, so least at a corner), with a
+         * margin of 2^-8 for the drawing's rounding: its depth planes come from the corners in
+         * float, and are evaluated at samples inside their triangles, or outside by the
+         * coverage test's rounding (~1e-6 pixels), where the facing bounds their slope. */
+        bound = (1.0f / w_min) * (1.0f + 0x1p-8f);
+        away &= (cols <= CLUSTER_MAX_SIDE) & (rows <= CLUSTER_MAX_SIDE) & (bound <= FLT_MAX);
+    }
+    int8 x = away ? 0xff | cols << 8 | rows << 16 : 0;
+    int xs[8] = TO_ARRAY(x), cs[8] = TO_ARRAY(c0), rs[8] = TO_ARRAY(r0);
+    uint8 bits = ~as_uint8(bound);
+    uint bs[8] = TO_ARRAY(bits);
+    for (int k = 0; k < n; ++k) records[first + k] = (int4)(xs[k], cs[k], rs[k], (int)bs[k]);
+}
 #endif
 
-__kernel void setup_triangles(__global const int4 *faces, __global const float4 *pos, float4 m0, float4 m1,
-                              float4 m2, int nf, float near, int width, int height, int tiles_x,
-                              __global float4 *edges, __global float4 *local_edges, __global float4 *depth_planes,
-                              __global float4 *bbox, volatile __global int *counts,
-                              volatile __global int *tile_counts, __global uchar *large_masks, int draw_small,
-                              float sx, float sy, float inv_near, __global ulong *vis, int defer_back,
-                              __global int4 *deferred) {
-    int t0 = get_global_id(0) * 8;
-    if (t0 >= nf) return;
+/* Group `group` (triangles 8 group .. 8 group + 7) as setup_triangles takes it: setup_lanes, then
+ * what the frame's later kernels read of it, its counts and first binning step, and, with
+ * draw_small, the drawing of its small triangles (with defer_back, the front faces only). */
+ALWAYS_INLINE void setup_group(__global const int4 *faces, __global const float4 *pos, float4 m0, float4 m1,
+                               float4 m2, int nf, float near, int width, int height, int tiles_x,
+                               __global float4 *edges, __global float4 *local_edges, __global float4 *depth_planes,
+                               __global float4 *bbox, volatile __global int *counts,
+                               volatile __global int *tile_counts, __global uchar *large_masks, int draw_small,
+                               float sx, float sy, float inv_near, __global ulong *vis, int defer_back,
+                               __global int4 *deferred, int group) {
+    int t0 = group * 8;
     int n = nf - t0 < 8 ? nf - t0 : 8;
     GroupLanes g = setup_lanes(faces, pos, m0, m1, m2, t0, n, near, width, height, draw_small, sx, sy, vis,
                                local_edges);
@@ -570,7 +668,7 @@ __kernel void setup_triangles(__global const int4 *faces, __global const float4 
     int culled_bits = MASK_BITS(valid & g.culled), clipped_bits = MASK_BITS(valid & !g.culled & (g.n_in < 3));
     if (culled_bits) ATOMIC_ADD_INT(&counts[2], popcount(culled_bits));
     if (clipped_bits) ATOMIC_ADD_INT(&counts[1], popcount(clipped_bits));
-    large_masks[get_global_id(0)] = (uchar)large_bits; /* for bin_fill */
+    large_masks[group] = (uchar)large_bits; /* for bin_fill */
     float bx[8] = TO_ARRAY(box.x), by[8] = TO_ARRAY(box.y), bz[8] = TO_ARRAY(box.z), bw[8] = TO_ARRAY(box.w);
     for (int bits = large_bits; bits; bits &= bits - 1) {
         int k = NEXT_BIT(bits), t = t0 + k;
@@ -602,6 +700,25 @@ __kernel void setup_triangles(__global const int4 *faces, __global const float4 
     }
 #endif
     if (read_bits) store_local_edges(local_edges, t0, read_bits, g);
+}
+
+__kernel void setup_triangles(__global const int4 *faces, __global const float4 *pos, float4 m0, float4 m1,
+                              float4 m2, int nf, float near, int width, int height, int tiles_x,
+                              __global float4 *edges, __global float4 *local_edges, __global float4 *depth_planes,
+                              __global float4 *bbox, volatile __global int *counts,
+                              volatile __global int *tile_counts, __global uchar *large_masks, int draw_small,
+                              float sx, float sy, float inv_near, __global ulong *vis, int defer_back,
+                              __global int4 *deferred, int clusters, __global const int4 *cluster_records) {
+    int group = get_global_id(0);
+    if (group * 8 >= nf) return;
+#ifdef SMALL_IN_SETUP
+    if (clusters && cluster_records[group / CLUSTER_GROUPS].x) { /* the whole cluster waits */
+        large_masks[group] = 0;
+        return;
+    }
+#endif
+    setup_group(faces, pos, m0, m1, m2, nf, near, width, height, tiles_x, edges, local_edges, depth_planes, bbox,
+                counts, tile_counts, large_masks, draw_small, sx, sy, inv_near, vis, defer_back, deferred, group);
 }
 
 #ifdef SMALL_IN_SETUP
@@ -637,24 +754,55 @@ ALWAYS_INLINE bool keys_nearer(__global ulong *vis, int width, int c0, int r0, i
 /* The small back faces that setup_triangles deferred (defer_back), once every group's front
  * faces are drawn: a group whose union has a key not nearer than its bound computes its
  * triangles again (setup_lanes) and draws its deferred lanes, storing the local edges of those
- * that were the nearer at a sample. */
-__kernel void draw_deferred_back(__global const int4 *faces, __global const float4 *pos, float4 m0, float4 m1,
-                                 float4 m2, int nf, float near, int width, int height, __global float4 *local_edges,
-                                 __global const int4 *deferred, float sx, float sy, float inv_near,
-                                 __global ulong *vis) {
-    int t0 = get_global_id(0) * 8;
-    if (t0 >= nf) return;
-    int4 record = deferred[get_global_id(0)];
+ * that were the nearer at a sample. A group of a cluster that setup left out (cluster_records)
+ * tests the cluster's box instead, and where a key there is not nearer than the cluster can be,
+ * is set up whole, as setup_triangles would have (its large triangles binned, its counts
+ * counted), its back faces drawn with its front faces. */
+/* draw_deferred_back's part for one group that setup drew: its deferred back faces, per
+ * its record, where a key of their union is not nearer than their bound. */
+ALWAYS_INLINE void draw_deferred_group(__global const int4 *faces, __global const float4 *pos, float4 m0, float4 m1,
+                                       float4 m2, int nf, float near, int width, int height,
+                                       __global float4 *local_edges, int4 record, float sx, float sy,
+                                       float inv_near, __global ulong *vis, int group) {
     if (!(record.x & 0xff) ||
         keys_nearer(vis, width, record.y, record.z, record.x >> 8 & 0xff, record.x >> 16, (uint)record.w))
         return;
-    int n = nf - t0 < 8 ? nf - t0 : 8;
+    int t0 = group * 8, n = nf - t0 < 8 ? nf - t0 : 8;
     GroupLanes g = setup_lanes(faces, pos, m0, m1, m2, t0, n, near, width, height, false, sx, sy, vis, local_edges);
     int8 c0, r0, cols, rows, area;
     small_box_sample_lanes(g.box, deferred_lanes(record), sx, sy, width, height, &c0, &r0, &cols, &rows, &area);
     int nearer = draw_small_lanes(g.e0, g.e1, g.e2, g.dq, g.ox, g.oy, c0, r0, cols, area, t0, width, sx, sy,
                                   inv_near, vis);
     if (nearer) store_local_edges(local_edges, t0, nearer, g);
+}
+
+/* One cluster's groups a work-item (CLUSTER_GROUPS), once every group's front faces are drawn:
+ * a group that setup drew, its deferred back faces (draw_deferred_group); a cluster that setup
+ * left out (clusters, cluster_records), where a key of its box is not nearer than the cluster
+ * can be, its groups set up whole, as setup_triangles would have (large triangles binned,
+ * counts counted), back faces drawn with the front faces. */
+__kernel void draw_deferred_back(__global const int4 *faces, __global const float4 *pos, float4 m0, float4 m1,
+                                 float4 m2, int nf, float near, int width, int height, int tiles_x,
+                                 __global float4 *edges, __global float4 *local_edges, __global float4 *depth_planes,
+                                 __global float4 *bbox, volatile __global int *counts,
+                                 volatile __global int *tile_counts, __global uchar *large_masks, float sx,
+                                 float sy, float inv_near, __global ulong *vis, __global const int4 *deferred,
+                                 int clusters, __global const int4 *cluster_records) {
+    int cluster = get_global_id(0), g0 = cluster * CLUSTER_GROUPS, groups = (nf + 7) / 8;
+    if (g0 >= groups) return;
+    int g1 = g0 + CLUSTER_GROUPS < groups ? g0 + CLUSTER_GROUPS : groups;
+    int4 record = clusters ? cluster_records[cluster] : (int4)(0);
+    if (record.x) {
+        if (keys_nearer(vis, width, record.y, record.z, record.x >> 8 & 0xff, record.x >> 16, (uint)record.w))
+            return;
+        for (int group = g0; group < g1; ++group)
+            setup_group(faces, pos, m0, m1, m2, nf, near, width, height, tiles_x, edges, local_edges,
+                        depth_planes, bbox, counts, tile_counts, large_masks, 1, sx, sy, inv_near, vis, 0, 0, group);
+        return;
+    }
+    for (int group = g0; group < g1; ++group)
+        draw_deferred_group(faces, pos, m0, m1, m2, nf, near, width, height, local_edges, deferred[group], sx, sy,
+                            inv_near, vis, group);
 }
 #endif
 

@@ -1,10 +1,13 @@
 """Small back faces drawn after the front faces (pipeline.defers_back_faces, raster.cl's
 draw_deferred_back): setup draws the front faces, and a second kernel draws a group's back
-faces only where a key of their boxes is not nearer than they can be. A back face left out
-would have lost every depth test it took, so the keys, and the images, must be the same bits as
-when setup draws every triangle at once, on any mesh: closed (the back faces hidden), open and
-seen from behind (every back face shows), seen from inside, with its triangles in scattered order
-(groups too spread out to defer), at widths that are not a multiple of 8."""
+faces only where a key of their boxes is not nearer than they can be; and whole clusters of back
+faces left out of setup (pipeline.culls_back_clusters, raster.cl's cull_clusters), set up by the
+second kernel only where a key of the cluster's box is not nearer than the cluster can be. A back
+face left out would have lost every depth test it took, so the keys, and the images, must be the
+same bits as when setup draws every triangle at once, and the counts the same, on any mesh: closed
+(the back faces hidden), open and seen from behind (every back face shows), seen from inside,
+with its triangles in scattered order (groups too spread out to defer), with degenerate
+triangles, at widths that are not a multiple of 8."""
 
 from __future__ import annotations
 
@@ -14,26 +17,65 @@ import pytest
 import clbump
 from clbump import pipeline, shapes
 from conftest import make_scene
+from meshes import hard_cases
 
 
-def render_both(renderer, monkeypatch, scene, mesh):
-    """(image, report) with the back faces deferred, then drawn at once; each by a fresh renderer."""
-    out = []
-    for defer in (True, False):
+WAYS = {"clusters": (True, True), "deferred": (True, False), "at once": (False, False)}  # (defer, clusters)
+
+
+def render_ways(renderer, monkeypatch, scene, mesh):
+    """{way: (renderer, image, report)} for each of WAYS; each by a fresh renderer."""
+    out = {}
+    for way, (defer, clusters) in WAYS.items():
         monkeypatch.setattr(pipeline, "DEFER_BACK_FACES", defer)
+        monkeypatch.setattr(pipeline, "CULL_BACK_CLUSTERS", clusters)
         r = clbump.Renderer(renderer.rt, reuse_visibility=False)
         image, rep = r.render(scene, mesh=mesh)
-        out.append((r, image, rep))
+        out[way] = (r, image, rep)
     monkeypatch.setattr(pipeline, "DEFER_BACK_FACES", True)
+    monkeypatch.setattr(pipeline, "CULL_BACK_CLUSTERS", True)
     return out
 
 
-def deferred_records(r, mesh, size):
-    """The last frame's records (raster.cl deferred_record): an (groups, 4) int32 array."""
+def frame_buffer(r, mesh, size, name, n_records):
+    """The last frame's buffer ``name`` of int4 records: an (n_records, 4) int32 array."""
     frame = r.frame_for(r.device_mesh(mesh, False), *size)
-    records = np.empty((-(-mesh.n_faces // 8), 4), np.int32)
-    r.rt.cl.enqueue_copy(r.rt.queue, records, frame.buffers["deferred"]).wait()
+    records = np.empty((n_records, 4), np.int32)
+    r.rt.cl.enqueue_copy(r.rt.queue, records, frame.buffers[name]).wait()
     return records
+
+
+def deferred_records(r, mesh, size):
+    """The last frame's group records (raster.cl deferred_record): an (groups, 4) int32 array
+    (written by groups that setup took, which without clusters is every group)."""
+    return frame_buffer(r, mesh, size, "deferred", -(-mesh.n_faces // 8))
+
+
+def cluster_records(r, mesh, size):
+    """The last frame's cluster records (raster.cl cull_clusters): an (clusters, 4) int32 array."""
+    return frame_buffer(r, mesh, size, "clusters", -(-mesh.n_faces // pipeline.CLUSTER_TRIANGLES))
+
+
+def final_keys_high(r, mesh, size):
+    """The high halves of the last frame's keys (~bits of 1/w), as (height, width) uint32."""
+    vis = np.empty(size[0] * size[1], np.uint64)
+    frame = r.frame_for(r.device_mesh(mesh, False), *size)
+    r.rt.cl.enqueue_copy(r.rt.queue, vis, frame.vis).wait()
+    return (vis >> np.uint64(32)).astype(np.uint32).reshape(size[1], size[0])
+
+
+def drawn_again(records, high):
+    """For each record with lanes (deferred_record's layout), whether a key of its box is not
+    nearer than its bound in the final keys: (tested, of them drawn again)."""
+    tested = drawn = 0
+    for lanes_etc, c0, r0, bound in records:
+        if not lanes_etc & 0xFF:
+            continue
+        cols, rows = lanes_etc >> 8 & 0xFF, lanes_etc >> 16
+        keys = high[r0:r0 + rows, c0:c0 + cols]
+        tested += 1
+        drawn += bool((keys >= np.int32(bound).view(np.uint32)).any())
+    return tested, drawn
 
 
 def scattered(mesh, seed=3):
@@ -48,7 +90,7 @@ CASES = {  # name: (mesh, size, camera, the back faces (hidden, shown or both), 
     "closed torus": (TORUS, (96, 80), {"eye": [0.0, 2.5, 3.0]}, "hidden"),
     "closed torus, odd width": (TORUS, (101, 67), {"eye": [1.0, 2.0, 3.0]}, "hidden"),
     # open, from behind: every face is a back face, and each one shows
-    "plane from behind": (shapes.plane(divisions=48), (80, 80), {"eye": [0.3, 0.2, -2.0]}, "shown",
+    "plane from behind": (shapes.plane(divisions=96), (96, 96), {"eye": [0.3, 0.2, -2.0]}, "shown",
                           {"type": "directional", "to_light": [0.3, 0.2, -1.0]}),
     # open, both sides in view: the inside of a tube through its open end
     "open cylinder": (shapes.cylinder(segments=96, rings=24), (72, 72), {"eye": [0.4, 1.6, 2.2]}, None),
@@ -61,11 +103,20 @@ CASES = {  # name: (mesh, size, camera, the back faces (hidden, shown or both), 
     "floor from below, clipped": (shapes.plane(size=20.0, divisions=128), (128, 128),
                                   {"eye": [0.0, 0.0, -0.05], "target": [0.0, 1.0, -0.05], "up": [0.0, 0.0, 1.0]},
                                   None, {"type": "directional", "to_light": [0.2, 0.3, -1.0]}),
-    # scattered groups: most unions too wide to defer
+    # scattered groups: most unions too wide to defer, no cluster's cone narrow enough to leave out
     "scattered torus": (scattered(TORUS), (96, 80), {"eye": [0.0, 2.5, 3.0]}, None),
+    # zero-area triangles at both poles, the far one's among back faces: culled and counted
+    "collapsed poles": (hard_cases.collapsed_pole_sphere(segments=128, rings=64), (112, 112),
+                        {"eye": [0.0, 2.2, 1.2]}, "hidden"),
     # the narrowest image that defers (its keys' rows of 8 from the image's left edge)
     "8 wide": (TORUS, (8, 256), {"eye": [0.0, 2.5, 3.0]}, None),
 }
+
+
+# the cases with clusters of back faces left out of setup: the others' clusters are too coarse
+# (the cone of a strip of 32 triangles of a 48-ring sphere spans 60 degrees), too large on screen,
+# scattered, cut by the near plane or at the image's edges
+LEFT_OUT = {"closed torus", "closed torus, odd width", "plane from behind", "open cylinder", "collapsed poles"}
 
 
 @pytest.mark.parametrize("method", ["blinn", "emboss"])
@@ -74,45 +125,54 @@ def test_deferred_back_faces_keep_every_bit(renderer, monkeypatch, case, method)
     mesh, size, camera, back, *light = CASES[case]
     scene = make_scene("torus.obj", "bricks.png", size=size, method=method, camera=camera,
                        **({"light": light[0]} if light else {}))
-    (r, deferred, rep), (_, at_once, rep_at_once) = render_both(renderer, monkeypatch, scene, mesh)
-    # draw_deferred_back ran, and only where asked
-    assert len(rep.events.by_stage["setup"]) == len(rep_at_once.events.by_stage["setup"]) + 1
-    assert deferred.tobytes() == at_once.tobytes(), case
-    assert (rep.drawn, rep.clipped, rep.culled) == (rep_at_once.drawn, rep_at_once.clipped, rep_at_once.culled)
-    assert np.isfinite(deferred).all() and (deferred > scene.background).mean() > 0.05
-    records = deferred_records(r, mesh, size)
+    ways = render_ways(renderer, monkeypatch, scene, mesh)
+    _, at_once, rep_at_once = ways["at once"]
+    for way, launches in (("deferred", 1), ("clusters", 2)):
+        r, image, rep = ways[way]
+        # draw_deferred_back ran, and cull_clusters with it where asked
+        assert len(rep.events.by_stage["setup"]) == len(rep_at_once.events.by_stage["setup"]) + launches
+        assert image.tobytes() == at_once.tobytes(), (case, way)
+        assert (rep.drawn, rep.clipped, rep.culled) == (rep_at_once.drawn, rep_at_once.clipped, rep_at_once.culled)
+    assert np.isfinite(at_once).all() and (at_once > scene.background).mean() > 0.05
+    records = deferred_records(ways["deferred"][0], mesh, size)
     lanes = records[:, 0] & 0xFF
     groups = int((lanes != 0).sum())
     if back is not None:  # setup found back faces to defer, in a tenth of the groups or more
         assert groups > 0.1 * len(records), (case, groups)
+    left_out = int((cluster_records(ways["clusters"][0], mesh, size)[:, 0] != 0).sum())
     if case == "floor from below, clipped":
-        assert rep.clipped > 0 and groups > 0
+        assert rep_at_once.clipped > 0 and groups > 0
     if case == "scattered torus":  # few groups' back faces close enough together to defer
-        assert groups < 0.1 * len(records), groups
+        assert groups < 0.1 * len(records) and left_out == 0, (groups, left_out)
+    if case == "collapsed poles":
+        assert rep_at_once.culled > 0
+    if case in LEFT_OUT:  # clusters of back faces left out of setup (and where they show, set up again)
+        assert left_out > 0, case
 
 
-def test_hidden_back_faces_are_tested_not_drawn(renderer):
-    """On the closed torus from outside, most deferred groups' unions hold only keys nearer than
-    their bound, in the frame's final keys: their back faces were not drawn. (The rest lie on a
-    silhouette: over the background, or over a farther part of the torus.)"""
-    size, torus = (256, 256), shapes.torus(segments=256, rings=128)  # a pixel a triangle, as the 1M torus at 1024
+@pytest.mark.parametrize("clusters", [False, True])
+def test_hidden_back_faces_are_tested_not_drawn(renderer, monkeypatch, clusters):
+    """On the closed torus from outside, most deferred groups' unions (or, with clusters, most
+    left-out clusters' boxes) hold only keys nearer than their bound, in the frame's final keys:
+    their back faces were not drawn. (The rest lie on a silhouette: over the background, or over a
+    farther part of the torus.)"""
+    monkeypatch.setattr(pipeline, "CULL_BACK_CLUSTERS", clusters)
+    # a pixel a triangle, as the 1M torus at 1024 (with clusters, its strips of 32 triangles as long)
+    size, torus = ((512, 512), shapes.torus(segments=512, rings=256)) if clusters else \
+        ((256, 256), shapes.torus(segments=256, rings=128))
     scene = make_scene("torus.obj", "bricks.png", size=size, method="blinn", camera={"eye": [0.0, 2.5, 3.0]})
     r = clbump.Renderer(renderer.rt, reuse_visibility=False)
-    image, _ = r.render(scene, mesh=torus)
-    records = deferred_records(r, torus, size)
-    vis = np.empty(size[0] * size[1], np.uint64)
-    frame = r.frame_for(r.device_mesh(torus, False), *size)
-    r.rt.cl.enqueue_copy(r.rt.queue, vis, frame.vis).wait()
-    high = (vis >> np.uint64(32)).astype(np.uint32).reshape(size[1], size[0])
-    tested = drawn = 0
-    for lanes_etc, c0, r0, bound in records:
-        if not lanes_etc & 0xFF:
-            continue
-        cols, rows = lanes_etc >> 8 & 0xFF, lanes_etc >> 16
-        assert 1 <= cols <= 16 and 1 <= rows <= 16
-        keys = high[r0:r0 + rows, c0:c0 + cols]
-        tested += 1
-        drawn += bool((keys >= np.int32(bound).view(np.uint32)).any())
+    r.render(scene, mesh=torus)
+    high = final_keys_high(r, torus, size)
+    if clusters:
+        records = cluster_records(r, torus, size)
+        assert 0.2 < (records[:, 0] != 0).mean() < 0.6  # (the 1M torus at 1024: 0.49)
+        sides = 32  # raster.cl's CLUSTER_MAX_SIDE
+    else:
+        records, sides = deferred_records(r, torus, size), 16
+    boxes = records[(records[:, 0] & 0xFF) != 0]
+    assert ((boxes[:, 0] >> 8 & 0xFF) <= sides).all() and ((boxes[:, 0] >> 16) <= sides).all()
+    tested, drawn = drawn_again(records, high)
     assert tested > 100 and drawn < 0.3 * tested, (tested, drawn)
 
 
@@ -125,7 +185,8 @@ def test_full_frames_replayed_with_deferred_back_faces(renderer, monkeypatch, me
     expected = [clbump.Renderer(renderer.rt).render(s)[0] for s in frames]
     r = clbump.Renderer(renderer.rt, reuse_visibility=False)
     _, rep = r.render(scene)
-    assert len(rep.events.by_stage["setup"]) == 4  # counts, clearing, setup_triangles, draw_deferred_back
+    # counts, clearing, cull_clusters, setup_triangles, draw_deferred_back
+    assert len(rep.events.by_stage["setup"]) == 5
     for i, (s, want) in enumerate(zip(frames, expected)):
         if i == 1:
             monkeypatch.setattr(pipeline, "setup", None)  # from here on replayed: calling it fails
@@ -134,11 +195,55 @@ def test_full_frames_replayed_with_deferred_back_faces(renderer, monkeypatch, me
     assert all(np.abs(a - b).max() > 0.05 for a, b in zip(expected, expected[1:]))
 
 
-def test_the_rule(renderer):
+@pytest.mark.parametrize("clusters", [False, True])
+def test_the_rule(renderer, monkeypatch, clusters):
+    monkeypatch.setattr(pipeline, "CULL_BACK_CLUSTERS", clusters)
     n = 4096
-    assert pipeline.defers_back_faces(pipeline.Frame(renderer.rt, n, 64, 64), 1)  # 1 pixel a triangle
-    assert pipeline.defers_back_faces(pipeline.Frame(renderer.rt, n, 64, 32), 1)  # 0.5
-    assert not pipeline.defers_back_faces(pipeline.Frame(renderer.rt, n, 63, 32), 1)  # under 0.5
-    assert not pipeline.defers_back_faces(pipeline.Frame(renderer.rt, n, 64, 64), 2)  # samples: not drawn by setup
-    assert not pipeline.defers_back_faces(pipeline.Frame(renderer.rt, n, 7, 600), 1)  # under 8 wide
-    assert not pipeline.defers_back_faces(pipeline.Frame(renderer.rt, n, 256, 256), 1)  # 16 a triangle: not setup's
+    def frame(w, h):
+        return pipeline.Frame(renderer.rt, n, w, h)
+    assert pipeline.defers_back_faces(frame(64, 64), 1)  # 1 pixel a triangle
+    assert pipeline.defers_back_faces(frame(64, 32), 1)  # 0.5
+    # under 0.5: only with clusters, which pay at any size
+    assert pipeline.defers_back_faces(frame(63, 32), 1) == clusters == pipeline.culls_back_clusters(frame(63, 32), 1)
+    assert pipeline.culls_back_clusters(frame(64, 64), 1) == clusters
+    for w, h, samples in ((64, 64, 2),  # samples: not drawn by setup
+                          (7, 600, 1),  # under 8 wide
+                          (256, 256, 1)):  # 16 a triangle: not setup's
+        assert not pipeline.defers_back_faces(frame(w, h), samples)
+        assert not pipeline.culls_back_clusters(frame(w, h), samples)
+    monkeypatch.setattr(pipeline, "DEFER_BACK_FACES", False)  # no clusters without deferring
+    assert not pipeline.culls_back_clusters(frame(64, 64), 1) and not pipeline.defers_back_faces(frame(64, 64), 1)
+
+
+def test_cluster_bounds():
+    """Each cluster's box holds its triangles' float32 corners, its cone their unit normals;
+    clusters with a degenerate triangle or a sliver, or normals too spread, are never left out."""
+    mesh = shapes.torus(segments=40, rings=20)  # 1,600 triangles: 50 clusters of 32
+    per = pipeline.CLUSTER_TRIANGLES
+    centre = mesh.positions.mean(axis=0)
+    b = pipeline.cluster_bounds(mesh.positions, mesh.faces, centre, per)
+    assert b.shape == (-(-mesh.n_faces // per), 3, 4) and b.dtype == np.float32
+    corners = (mesh.positions - centre).astype(np.float32)[mesh.faces]
+    c = corners.astype(np.float64)
+    normals = np.cross(c[:, 1] - c[:, 0], c[:, 2] - c[:, 0])
+    normals /= np.linalg.norm(normals, axis=1)[:, None]
+    for k in range(len(b)):
+        tri = slice(k * per, (k + 1) * per)
+        assert (corners[tri] >= b[k, 0, :3]).all() and (corners[tri] <= b[k, 1, :3]).all()
+        lo, hi = corners[tri].reshape(-1, 3).min(0), corners[tri].reshape(-1, 3).max(0)
+        assert np.array_equal(b[k, 0, :3], lo) and np.array_equal(b[k, 1, :3], hi)  # the box is exact
+        if b[k, 2, 3] > 0:
+            assert (normals[tri] @ b[k, 2, :3].astype(np.float64) >= b[k, 2, 3]).all()
+    assert (b[:, 2, 3] > 0.4).all()  # narrow cones: a strip of 32 triangles turns through 72 degrees at most
+    # a last cluster short of triangles: its box and cone from the ones it has
+    part = pipeline.cluster_bounds(mesh.positions, mesh.faces[: per + 5], centre, per)
+    assert len(part) == 2 and np.array_equal(part[1, 0, :3], corners[per:per + 5].reshape(-1, 3).min(0))
+    # a zero-area triangle, a sliver, or normals facing every way: never left out
+    faces = mesh.faces.copy()
+    faces[3] = [faces[3][0], faces[3][0], faces[3][1]]
+    p = mesh.positions.copy()
+    p[faces[per + 2][2]] = 0.5 * (p[faces[per + 2][0]] + p[faces[per + 2][1]]) + 1e-4 * np.array([0.0, 0.0, 1.0])
+    bad = pipeline.cluster_bounds(p, faces, centre, per)
+    assert bad[0, 2, 3] == -1.0 and bad[1, 2, 3] == -1.0
+    sphere = shapes.uv_sphere(segments=8, rings=4)
+    assert (pipeline.cluster_bounds(sphere.positions, sphere.faces, np.zeros(3), len(sphere.faces))[:, 2, 3] == -1).all()

@@ -305,7 +305,10 @@ def test_raster_kernels_of_a_mesh_share_one_build(renderer, monkeypatch, built_k
     clbump.Renderer(renderer.rt, reuse_visibility=False).render(scene)
     raster = [(e, d) for e, d in built_kernels if e in RASTER_ENTRIES | {"clear_visibility"}]
     assert {e for e, _ in raster} == (SMALL_IN_SETUP_ENTRIES if small else RASTER_ENTRIES)
-    assert [d for _, d in raster] == [{"STREAM_STORES": large and not small, "SMALL_IN_SETUP": small}] * len(raster)
+    defines = {"STREAM_STORES": large and not small, "SMALL_IN_SETUP": small}
+    if small:  # and the size of the back faces' clusters (pipeline.CLUSTER_TRIANGLES)
+        defines["CLUSTER_GROUPS"] = pipeline.CLUSTER_TRIANGLES // 8
+    assert [d for _, d in raster] == [defines] * len(raster)
 
 
 def test_small_triangles_are_drawn_by_setup_where_pixels_per_triangle_are_few():
@@ -324,7 +327,8 @@ def test_setup_streams_its_stores_where_a_large_mesh_writes_them_all():
     n = pipeline.STREAM_STORES_MIN_TRIANGLES
     assert pipeline.raster_defines(n, 1024, 1024) == {"STREAM_STORES": True, "SMALL_IN_SETUP": False}
     assert pipeline.raster_defines(n - 1, 1024, 1024) == {"STREAM_STORES": False, "SMALL_IN_SETUP": False}
-    assert pipeline.raster_defines(1048576, 1024, 1024) == {"STREAM_STORES": False, "SMALL_IN_SETUP": True}
+    assert pipeline.raster_defines(1048576, 1024, 1024) == {"STREAM_STORES": False, "SMALL_IN_SETUP": True,
+                                                            "CLUSTER_GROUPS": pipeline.CLUSTER_TRIANGLES // 8}
     assert pipeline.raster_defines(1048576, 4096, 4096) == {"STREAM_STORES": True, "SMALL_IN_SETUP": False}
 
 

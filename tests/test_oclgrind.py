@@ -88,6 +88,11 @@ def _scenes() -> dict:
         # several samples leaves them to rasterize_small after a clearing per offset
         "pixel-sized triangles emboss samples=2": ("sphere16", "heights", {"render": {"method": "emboss",
                                                                                      "samples": 2}}),
+        # a plane seen from far behind, two pixels a triangle: setup leaves its clusters of back
+        # faces out (cull_clusters), and draw_deferred_back, finding the background, sets them up
+        "back-face clusters drawn again blinn": ("plane16", "heights", {
+            "render": {"method": "blinn"}, "camera": {"eye": [0.1, 0.1, -6.0]},
+            "light": {"type": "directional", "to_light": [0.2, 0.3, -1.0]}}),
     }
     for name, (mesh, h, tables) in special.items():
         scenes[name] = (mesh, h, tables, (32, 32))
