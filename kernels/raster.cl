@@ -549,7 +549,7 @@ ALWAYS_INLINE int8 deferred_lanes(int4 record) { return ((int8)(record.x) >> LAN
  * in the image, no triangle edge-on or degenerate), so the counts are the same too. */
 /* CLUSTER_GROUPS: groups of eight a cluster, -D from pipeline.raster_defines (CLUSTER_TRIANGLES / 8) */
 #define CLUSTER_MAX_SIDE 32   /* columns and rows of a cluster's samples at most (keys_nearer) */
-#define CLUSTER_FACING 0.1f   /* cos of the widest angle a triangle makes with the view ray */
+#define CLUSTER_FACING 0.2f   /* cos of the widest angle a triangle makes with the view ray (0.1-0.3 as fast) */
 
 /* The eye in the mesh's centred coordinates: where the pixel projection M = (A | b) is 0,
  * -A^-1 b, by Cramer's rule; in double where the device has it (A's rows are the projection's
@@ -689,7 +689,7 @@ ALWAYS_INLINE void setup_group(__global const int4 *faces, __global const float4
         small_box_sample_lanes(box, valid, sx, sy, width, height, &c0, &r0, &cols, &rows, &area);
         if (defer_back) { /* the small back faces wait for draw_deferred_back */
             int4 record = deferred_record(g, c0, r0, cols, rows, area, sx, sy);
-            deferred[get_global_id(0)] = record;
+            deferred[group] = record;
             area = deferred_lanes(record) ? 0 : area;
         }
         /* the large triangles (raster_tiles reads them), and the small ones that can hold a
@@ -751,15 +751,10 @@ ALWAYS_INLINE bool keys_nearer(__global ulong *vis, int width, int c0, int r0, i
 #endif
 }
 
-/* The small back faces that setup_triangles deferred (defer_back), once every group's front
- * faces are drawn: a group whose union has a key not nearer than its bound computes its
- * triangles again (setup_lanes) and draws its deferred lanes, storing the local edges of those
- * that were the nearer at a sample. A group of a cluster that setup left out (cluster_records)
- * tests the cluster's box instead, and where a key there is not nearer than the cluster can be,
- * is set up whole, as setup_triangles would have (its large triangles binned, its counts
- * counted), its back faces drawn with its front faces. */
-/* draw_deferred_back's part for one group that setup drew: its deferred back faces, per
- * its record, where a key of their union is not nearer than their bound. */
+/* draw_deferred_back's part for one group that setup drew, once every group's front faces are
+ * drawn: where a key of its deferred back faces' union is not nearer than their bound, it computes
+ * the group again (setup_lanes) and draws them, storing the local edges of those that were the
+ * nearer at a sample. */
 ALWAYS_INLINE void draw_deferred_group(__global const int4 *faces, __global const float4 *pos, float4 m0, float4 m1,
                                        float4 m2, int nf, float near, int width, int height,
                                        __global float4 *local_edges, int4 record, float sx, float sy,
@@ -797,7 +792,8 @@ __kernel void draw_deferred_back(__global const int4 *faces, __global const floa
             return;
         for (int group = g0; group < g1; ++group)
             setup_group(faces, pos, m0, m1, m2, nf, near, width, height, tiles_x, edges, local_edges,
-                        depth_planes, bbox, counts, tile_counts, large_masks, 1, sx, sy, inv_near, vis, 0, 0, group);
+                        depth_planes, bbox, counts, tile_counts, large_masks, 1, sx, sy, inv_near, vis, 0, 0,
+                        group);
         return;
     }
     for (int group = g0; group < g1; ++group)
