@@ -404,27 +404,30 @@ def cluster_bounds(positions: np.ndarray, faces: np.ndarray, centre, per: int) -
     unit normals, its axis a and the cosine of its half-angle (the smallest n.a, less a margin
     for float32), or (0, 0, 0, -1) where it has a sliver or a degenerate triangle
     (``CLUSTER_MIN_SHAPE``) or its normals span a half-space or more."""
-    corners = (positions - centre).astype(np.float32)[faces]  # (n, 3, 3), setup's float32 corners
     n_faces = len(faces)
     n_clusters = -(-n_faces // per)
     pad = n_clusters * per - n_faces  # the last cluster's missing triangles: its last one again
     if pad:
-        corners = np.concatenate([corners, np.repeat(corners[-1:], pad, axis=0)])
-    box = corners.reshape(n_clusters, 3 * per, 3)
-    c = corners.astype(np.float64)
-    e0, e1, e2 = c[:, 1] - c[:, 0], c[:, 2] - c[:, 1], c[:, 0] - c[:, 2]
-    normal = np.cross(e0, -e2)  # (p1 - p0) x (p2 - p0), setup's facing
-    length = np.linalg.norm(normal, axis=1)
-    longest = np.maximum(np.maximum((e0 * e0).sum(1), (e1 * e1).sum(1)), (e2 * e2).sum(1))
+        faces = np.concatenate([faces, np.repeat(faces[-1:], pad, axis=0)])
+    p32 = (positions - centre).astype(np.float32)  # setup's corners
+    q = [p32[faces[:, i]] for i in range(3)]  # (n, 3) each
+    out = np.zeros((n_clusters, 3, 4), dtype=np.float32)
+    out[:, 0, :3] = np.minimum(np.minimum(q[0], q[1]), q[2]).reshape(n_clusters, per, 3).min(axis=1)
+    out[:, 1, :3] = np.maximum(np.maximum(q[0], q[1]), q[2]).reshape(n_clusters, per, 3).max(axis=1)
+    p0, p1, p2 = (x.astype(np.float64) for x in q)
+    a, b, c = p1 - p0, p2 - p0, p2 - p1
+    normal = np.stack([a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1], a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
+                       a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]], axis=1)  # (p1 - p0) x (p2 - p0), setup's facing
+    length = np.sqrt(np.einsum("ij,ij->i", normal, normal))
+    longest = np.maximum(np.maximum(np.einsum("ij,ij->i", a, a), np.einsum("ij,ij->i", b, b)),
+                         np.einsum("ij,ij->i", c, c))
     with np.errstate(invalid="ignore", divide="ignore"):
         shaped = np.isfinite(length) & (length > 0) & (length >= CLUSTER_MIN_SHAPE * longest)
         unit = (normal / np.where(length > 0, length, 1.0)[:, None]).reshape(n_clusters, per, 3)
         axis = unit.sum(axis=1)
-        axis /= np.linalg.norm(axis, axis=1)[:, None]
+        axis /= np.sqrt(np.einsum("ij,ij->i", axis, axis))[:, None]
         cos_t = np.einsum("cij,cj->ci", unit, axis).min(axis=1) - 1e-5
     valid = shaped.reshape(n_clusters, per).all(axis=1) & np.isfinite(cos_t) & (cos_t > 0)
-    out = np.zeros((n_clusters, 3, 4), dtype=np.float32)
-    out[:, 0, :3], out[:, 1, :3] = box.min(axis=1), box.max(axis=1)
     out[:, 2, :3] = np.where(valid[:, None], axis, 0.0)
     out[:, 2, 3] = np.where(valid, cos_t, -1.0)
     return out

@@ -247,3 +247,23 @@ def test_cluster_bounds():
     assert bad[0, 2, 3] == -1.0 and bad[1, 2, 3] == -1.0
     sphere = shapes.uv_sphere(segments=8, rings=4)
     assert (pipeline.cluster_bounds(sphere.positions, sphere.faces, np.zeros(3), len(sphere.faces))[:, 2, 3] == -1).all()
+
+
+def test_clusters_from_random_eyes_keep_every_bit(renderer, monkeypatch):
+    """Left-out clusters against drawing every triangle at once, from eyes all around a fine
+    torus, far and close (its near plane cutting it), grazing and through its hole: the same bits
+    and counts, with clusters left out in most views."""
+    torus = shapes.torus(segments=256, rings=128)
+    rng = np.random.default_rng(11)
+    eyes = [d / np.linalg.norm(d) * r for d, r in zip(rng.normal(size=(8, 3)), rng.uniform(1.45, 5.0, 8))]
+    eyes += [np.array([0.0, 0.02, 0.9]), np.array([0.0, 1.4, 0.05])]  # through the hole; grazing its rim
+    left_out = []
+    for eye in eyes:
+        scene = make_scene("torus.obj", "bricks.png", size=(160, 128), method="blinn",
+                           camera={"eye": [float(x) for x in eye], "target": [0.0, 0.0, 0.0]})
+        ways = render_ways(renderer, monkeypatch, scene, torus)
+        (r, image, rep), (_, at_once, rep_at_once) = ways["clusters"], ways["at once"]
+        assert image.tobytes() == at_once.tobytes(), eye
+        assert (rep.drawn, rep.clipped, rep.culled) == (rep_at_once.drawn, rep_at_once.clipped, rep_at_once.culled)
+        left_out.append(int((cluster_records(r, torus, (160, 128))[:, 0] != 0).sum()))
+    assert sum(n > 0 for n in left_out) >= 6, left_out
