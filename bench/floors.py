@@ -146,6 +146,35 @@ def small_box_samples(renderer, scene, mesh, front_only=False) -> int:
     return int(np.sum(np.ceil(w[small]) * np.ceil(h[small])))
 
 
+# cull_clusters, per cluster: its box and cone in (48 B) and its record out (16 B); its cone test
+# and eight corners projected, each divided (~150 operations)
+CLUSTER = (64, 150)
+
+
+def left_out_clusters(renderer, dm, frame) -> tuple:
+    """(clusters, triangles of left-out clusters that draw_deferred_back did not set up again) of
+    the last frame (pipeline.culls_back_clusters), read off its cluster records and final keys.
+    A cluster is set up again where a key of its box is not nearer than its bound when the kernel
+    tests it; keys only fall after that (large triangles drawn later), so this counts at most the
+    triangles that were left out."""
+    if not pipeline.culls_back_clusters(frame, 1) or "clusters" not in frame.buffers:
+        return 0, 0
+    per = frame.raster_defines["CLUSTER_GROUPS"] * pipeline.TRIANGLES_PER_ITEM
+    n = -(-dm.n_faces // per)
+    records = np.empty((n, 4), np.int32)
+    vis = np.empty(frame.width * frame.height, np.uint64)
+    renderer.rt.cl.enqueue_copy(renderer.rt.queue, records, frame.buffers["clusters"], is_blocking=True)
+    renderer.rt.cl.enqueue_copy(renderer.rt.queue, vis, frame.vis, is_blocking=True)
+    high = (vis >> np.uint64(32)).astype(np.uint32).reshape(frame.height, frame.width)
+    skipped = 0
+    for c in np.nonzero(records[:, 0])[0]:
+        x, c0, r0, bound = records[c]
+        keys = high[r0:r0 + (x >> 16), c0:c0 + (x >> 8 & 0xFF)]
+        if (keys < np.int32(bound).view(np.uint32)).all():
+            skipped += min(per, dm.n_faces - c * per)
+    return n, skipped
+
+
 BUILD_NAMES = {1: "1 lane", 8: "8 lanes", "gather": "8 lanes, gathered"}
 
 
@@ -214,6 +243,7 @@ def main(argv=None):
             drawn_in_setup = frame.small_drawn_by_setup(sc.samples)
             visits = shading_visits(ids, build)
             small = small_box_samples(renderer, sc, mesh, pipeline.defers_back_faces(frame, sc.samples))
+            clusters, skipped = left_out_clusters(renderer, dm, frame)
             n_tiles = -(-sc.camera.width // 8) * -(-sc.camera.height // 8)
             for stage in stages[0]:
                 if stage in ("load", "build"):
@@ -236,11 +266,15 @@ def main(argv=None):
                     _, b, f = MODEL[key]
                     nbytes, flops = items * b, items * f
                 if key == "setup, drawing":  # the visible triangles' local edges, the small
-                    # triangles' samples (the front faces' where the back faces wait), and the clearing
+                    # triangles' samples (the front faces' where the back faces wait), and the clearing;
+                    # not the triangles of clusters left out, but the clusters' own test
                     _, b, f = MODEL["rasterize"]
                     visible = np.unique(ids[ids >= 0]).size
-                    nbytes = nbytes + visible * VISIBLE_LOCAL_EDGES + small * b + rep.width * rep.height * 8
-                    flops = flops + small * f
+                    taken = items - skipped
+                    nbytes = (taken * MODEL[key][1] + visible * VISIBLE_LOCAL_EDGES + small * b
+                              + rep.width * rep.height * 8 + clusters * CLUSTER[0])
+                    flops = taken * MODEL[key][2] + small * f + clusters * CLUSTER[1]
+                    items = taken
                     stage = "setup (draws the small triangles)"
                 mb, mflop = nbytes / 1e6, flops / 1e6
                 floor = max(nbytes / bandwidth, flops / rate) * 1e3
