@@ -119,3 +119,44 @@ def test_shared_mesh_same_bits_at_both_lane_counts(shared_dir, renderer, name):
         narrow, _ = clbump.Renderer(renderer.rt, lanes=1).render(scene, mesh=mesh)
         assert report.drawn > 0 and np.isfinite(wide).all()
         assert wide.tobytes() == narrow.tobytes(), method
+
+
+# the meshes whose clusters of back faces (pipeline.culls_back_clusters) setup leaves out in at
+# least one of the views below (the others are too coarse: their clusters' normals spread too far)
+CLUSTERS_LEFT_OUT = {"spot/spot_quadrangulated.obj", "spot/spot_triangulated.obj", "blub/blub_quadrangulated.obj",
+                     "blub/blub_triangulated.obj", "bob/bob_tri.obj", "teapot_mcguire/teapot.obj",
+                     "ico4uv/ico4uv.obj", "capsule_poles/capsule.obj", "fuze/fuze.obj"}
+
+
+@pytest.mark.parametrize("name", [n for n, e in EXPECT.items() if e[0] == "render"])
+def test_shared_mesh_same_bits_with_back_faces_left_out(shared_dir, renderer, monkeypatch, name):
+    """At two image pixels a triangle (at least 16 x 16), where setup draws the small triangles
+    (forced for the tiniest meshes), defers the back faces and leaves out clusters of them: the
+    same bits and counts as drawing every triangle at once, on every real mesh from three sides
+    (the capsule's zero-area pole triangles among them, counted culled either way)."""
+    from clbump import pipeline
+
+    monkeypatch.setattr(pipeline, "SMALL_IN_SETUP_MAX_PIXELS_PER_TRIANGLE", 10 ** 9)
+    path = os.path.join(shared_dir, "meshes", name)
+    mesh = clbump.load_mesh(path)
+    size = max(16, int(np.sqrt(2 * mesh.n_faces)))
+    c, r = mesh.bounding_sphere()
+    left_out = 0
+    for direction in ((0.3, 0.4, 1.0), (-1.0, 0.2, -0.5), (0.0, -1.0, 0.1)):
+        eye, target = frame_sphere(c, r, 40.0, size, size, direction=direction)
+        scene = scene_for(path, mesh).with_(width=size, height=size, eye=tuple(eye), target=tuple(target))
+        out = []
+        for on in (False, True):  # (on last: the checks below read the rule)
+            monkeypatch.setattr(pipeline, "DEFER_BACK_FACES", on)
+            monkeypatch.setattr(pipeline, "CULL_BACK_CLUSTERS", on)
+            r_ = clbump.Renderer(renderer.rt, reuse_visibility=False)
+            out.append((r_,) + r_.render(scene, mesh=mesh))
+        (_, at_once, rep_at_once), (rc, left, rep) = out
+        assert left.tobytes() == at_once.tobytes(), direction
+        assert (rep.drawn, rep.clipped, rep.culled) == (rep_at_once.drawn, rep_at_once.clipped, rep_at_once.culled)
+        frame = rc.frame_for(rc.device_mesh(mesh, False), size, size)
+        assert frame.small_drawn_by_setup(1) and pipeline.culls_back_clusters(frame, 1)
+        records = np.empty((-(-mesh.n_faces // pipeline.CLUSTER_TRIANGLES), 4), np.int32)
+        rc.rt.cl.enqueue_copy(rc.rt.queue, records, frame.buffers["clusters"]).wait()
+        left_out += int((records[:, 0] != 0).sum())
+    assert (left_out > 0) == (name in CLUSTERS_LEFT_OUT), left_out
