@@ -267,3 +267,24 @@ def test_clusters_from_random_eyes_keep_every_bit(renderer, monkeypatch):
         assert (rep.drawn, rep.clipped, rep.culled) == (rep_at_once.drawn, rep_at_once.clipped, rep_at_once.culled)
         left_out.append(int((cluster_records(r, torus, (160, 128))[:, 0] != 0).sum()))
     assert sum(n > 0 for n in left_out) >= 6, left_out
+
+
+def test_large_back_faces_of_a_left_out_cluster_are_binned(renderer, monkeypatch):
+    """A plane of eight triangles seen from behind, each of them large (a box of ~170 pixels),
+    the whole a single cluster inside the image: setup leaves it out, and draw_deferred_back,
+    finding the background under it, sets it up as setup would have, binning its large triangles
+    for raster_tiles. The same bits and counts as drawing every triangle at once."""
+    monkeypatch.setattr(pipeline, "SMALL_IN_SETUP_MAX_PIXELS_PER_TRIANGLE", 10 ** 9)  # setup draws the small ones
+    plane = shapes.plane(divisions=2)
+    scene = make_scene("plane.obj", "bricks.png", size=(64, 64), method="blinn",
+                       camera={"eye": [0.05, 0.1, -7.0]}, light={"type": "directional", "to_light": [0.2, 0.3, -1.0]})
+    ways = render_ways(renderer, monkeypatch, scene, plane)
+    (r, image, rep), (_, at_once, rep_at_once) = ways["clusters"], ways["at once"]
+    assert image.tobytes() == at_once.tobytes()
+    assert (rep.drawn, rep.culled, rep.clipped) == (rep_at_once.drawn, rep_at_once.culled, rep_at_once.clipped) == (8, 0, 0)
+    assert (cluster_records(r, plane, (64, 64))[:, 0] != 0).all()  # left out
+    frame = r.frame_for(r.device_mesh(plane, False), 64, 64)
+    masks = np.empty(1, np.uint8)
+    r.rt.cl.enqueue_copy(r.rt.queue, masks, frame.large_masks).wait()
+    assert masks[0] == 0xFF  # all eight large, marked by draw_deferred_back for binning
+    assert 0.1 < (at_once > scene.background).mean() < 0.5

@@ -93,6 +93,11 @@ def _scenes() -> dict:
         "back-face clusters drawn again blinn": ("plane16", "heights", {
             "render": {"method": "blinn"}, "camera": {"eye": [0.1, 0.1, -6.0]},
             "light": {"type": "directional", "to_light": [0.2, 0.3, -1.0]}}),
+        # the same with two large triangles (setup forced to draw the small ones: "lanes=large"),
+        # which draw_deferred_back bins for raster_tiles
+        "large back-face cluster drawn again blinn lanes=large": ("plane2", "heights", {
+            "render": {"method": "blinn"}, "camera": {"eye": [0.05, 0.1, -7.0]},
+            "light": {"type": "directional", "to_light": [0.2, 0.3, -1.0]}}),
     }
     for name, (mesh, h, tables) in special.items():
         scenes[name] = (mesh, h, tables, (32, 32))
