@@ -51,8 +51,9 @@ class DeviceMesh:
     faces: object
     derivatives: tuple = ()  # host float64 (P_u, P_v, degenerate) per triangle, solved once
     uvs_repeat: object = None  # the UVs less an integer shift, for repeat (see upload_mesh)
-    tri_pu: object | None = None  # (nf, 4): P_u (w unused; faces.w flags UV-degenerate triangles)
-    tri_pv: object | None = None  # (nf, 4): P_v, w = |P_u x P_v|
+    # (nf, 2, 4): P_u (w unused; faces.w flags UV-degenerate triangles), then P_v, w = |P_u x P_v|:
+    # a triangle's two in one 32-byte half of a cache line
+    tri_derivs: object | None = None
     degenerate_uv: int = 0
     vertex_order: np.ndarray | None = None  # device vertex i is mesh vertex vertex_order[i] (upload_mesh)
     extras: dict = field(default_factory=dict)  # per-method data, built on first use
@@ -141,10 +142,10 @@ def upload_mesh(rt: Runtime, mesh: Mesh, need_derivatives: bool) -> DeviceMesh:
 
 def upload_derivatives(rt: Runtime, dm: DeviceMesh) -> DeviceMesh:
     """P_u, P_v per triangle on the device (blinn's perturbation), once per mesh."""
-    if dm.tri_pu is None:
+    if dm.tri_derivs is None:
         pu, pv, degenerate = dm.derivatives
-        dm.tri_pu = rt.buffer(_f4(pu), write=False)  # (the degenerate flag is faces.w)
-        dm.tri_pv = rt.buffer(_f4(pv, np.linalg.norm(np.cross(pu, pv), axis=1)), write=False)
+        derivs = np.stack([_f4(pu), _f4(pv, np.linalg.norm(np.cross(pu, pv), axis=1))], axis=1)
+        dm.tri_derivs = rt.buffer(derivs, write=False)  # (the degenerate flag is faces.w)
     return dm
 
 
@@ -694,7 +695,7 @@ def shade_blinn(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: Fra
     wide_taps = bool(frame.shading_defines.get("PREFETCH_NEXT"))
     launch_shading(
         rt, frame, ev, "shade", "shade.cl", "shade_blinn", defines, frame.vis, frame.local_edges, dm.faces, dm.pos,
-        dm.normals, dm.uvs_for(scene), dm.tri_pu or dummy, dm.tri_pv or dummy,
+        dm.normals, dm.uvs_for(scene), dm.tri_derivs or dummy,
         tex.differences(scene.bump.wrap) if tex else dummy, np.int32(tex.width if tex else 1),
         np.int32(tex.height if tex else 1),
         np.float32(scene.bump.scale if tex else 0.0),

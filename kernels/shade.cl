@@ -41,7 +41,7 @@ ALWAYS_INLINE Lanes3 shading_normal_lanes(const RunHit *hit, __global const floa
 
 __kernel void shade_blinn(__global const ulong *vis, __global const float4 *local_edges, __global const int4 *faces,
                           __global const float4 *pos, __global const float4 *normals, __global const float2 *uvs,
-                          __global const float4 *tri_pu, __global const float4 *tri_pv, __global const float2 *hdiff,
+                          __global const float4 *tri_derivs, __global const float2 *hdiff,
                           int hw, int hh, float bump_scale, int width, int height, float ox, float oy,
                           float4 light, float albedo, float ambient, float intensity, float background,
                           float weight, __global float *out) {
@@ -51,14 +51,14 @@ __kernel void shade_blinn(__global const ulong *vis, __global const float4 *loca
     RunHit hit;
     while (run_next(&run, local_edges, faces, ox, oy, &hit)) {
 #ifdef HAS_BUMP
-        prefetch_ahead_triangles(&run, tri_pu, 1); /* (-DPREFETCH_NEXT only) */
-        prefetch_ahead_triangles(&run, tri_pv, 1);
+        prefetch_ahead_triangles(&run, tri_derivs, 2); /* (-DPREFETCH_NEXT only) */
 #endif
         Lanes3 N = shading_normal_lanes(&hit, normals, pos);
         Lanes3 n = N;
 #ifdef HAS_BUMP
         if (ANY_BUMP(hit)) { /* P_u, P_v exist where the UV area is not (near) zero */
-            Attr4 pu = TRIANGLE4(tri_pu, &hit), pv = TRIANGLE4(tri_pv, &hit);
+            AttrI at = 2 * hit.t; /* P_u, then P_v: one index for both loads, as the local edges' */
+            Attr4 pu = fetch4(tri_derivs, at), pv = fetch4(tri_derivs + 1, at);
             /* (dh/du, dh/dv) from the height-difference texture D (pipeline.HeightTexture.differences):
              * D[j][i] = ((h[j][i+1] - h[j][i-1]) W / 2, (h[j-1][i] - h[j+1][i]) H / 2). The bilinear
              * height at x + 1 and at x - 1 has the same weights on shifted texels, so the contract's

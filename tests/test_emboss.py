@@ -273,8 +273,8 @@ def test_switching_to_blinn_adds_derivatives_to_the_same_mesh(renderer):
     r = clbump.Renderer(renderer.rt)
     emboss, _ = r.render(scene)
     (dm,) = r._meshes.values()
-    assert dm.tri_pu is None and "frames" in dm.extras
+    assert dm.tri_derivs is None and "frames" in dm.extras
     blinn, _ = r.render(scene.with_(method="blinn"))
-    assert list(r._meshes.values()) == [dm] and dm.tri_pu is not None and "frames" in dm.extras
+    assert list(r._meshes.values()) == [dm] and dm.tri_derivs is not None and "frames" in dm.extras
     assert blinn.tobytes() == clbump.Renderer(renderer.rt).render(scene.with_(method="blinn"))[0].tobytes()
     assert emboss.tobytes() == r.render(scene)[0].tobytes()
