@@ -16,8 +16,9 @@ import pytest
 
 import clbump
 from clbump import pipeline, shapes
-from conftest import make_scene
-from meshes import hard_cases
+from conftest import load_hard_cases, make_scene
+
+hard_cases = load_hard_cases()
 
 
 WAYS = {"clusters": (True, True), "deferred": (True, False), "at once": (False, False)}  # (defer, clusters)
