@@ -552,8 +552,10 @@ ALWAYS_INLINE int8 deferred_lanes(int4 record) { return ((int8)(record.x) >> LAN
 #define CLUSTER_FACING 0.2f   /* cos of the widest angle a triangle makes with the view ray (0.1-0.3 as fast) */
 
 /* The eye in the mesh's centred coordinates: where the pixel projection M = (A | b) is 0,
- * -A^-1 b, by Cramer's rule; in double where the device has it (A's rows are the projection's
- * float32 rows, whose entries reach thousands: the eye to about 1e-7 of its distance). */
+ * -A^-1 b, by Cramer's rule; in double where the device has it, so that only the rows' own
+ * float32 rounding is left (A's entries reach thousands). No image depends on it (a triangle
+ * left out loses no depth test it could win), and the counts only through the facing test,
+ * whose margin (cos 0.2 of a cluster's distance) is far wider than the eye's error. */
 inline float3 eye_of(float4 m0, float4 m1, float4 m2) {
 #ifdef cl_khr_fp64
     double3 a0 = convert_double3(m0.xyz), a1 = convert_double3(m1.xyz), a2 = convert_double3(m2.xyz);
