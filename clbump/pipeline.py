@@ -445,22 +445,24 @@ def back_clusters(rt: Runtime, dm: DeviceMesh, per: int) -> tuple:
     return got
 
 
+def _back_faces_can_wait(frame: Frame, samples: int) -> bool:
+    """``DEFER_BACK_FACES``, where setup draws the small triangles (``frame.small_drawn_by_setup``)
+    and the image is at least 8 pixels wide (draw_deferred_back's key tests read rows of 8)."""
+    return DEFER_BACK_FACES and frame.small_drawn_by_setup(samples) and frame.width >= 8
+
+
 def culls_back_clusters(frame: Frame, samples: int) -> bool:
     """Whether setup leaves out whole clusters of back faces (``CULL_BACK_CLUSTERS``), for
-    draw_deferred_back: where it draws the small triangles (``frame.small_drawn_by_setup``), with
-    ``DEFER_BACK_FACES``, and the image at least 8 pixels wide (the keys' test reads rows of 8)."""
-    return (CULL_BACK_CLUSTERS and DEFER_BACK_FACES and frame.small_drawn_by_setup(samples)
-            and frame.width >= 8)
+    draw_deferred_back: wherever the back faces can wait for it."""
+    return CULL_BACK_CLUSTERS and _back_faces_can_wait(frame, samples)
 
 
 def defers_back_faces(frame: Frame, samples: int) -> bool:
     """Whether setup draws the small back faces after the front faces (draw_deferred_back):
-    where it leaves out clusters of them (:func:`culls_back_clusters`), or, with
-    ``DEFER_BACK_FACES``, where it draws the small triangles, the image at least 8 pixels wide
-    and DEFER_BACK_MIN_PIXELS_PER_TRIANGLE image pixels or more a triangle."""
-    return culls_back_clusters(frame, samples) or (
-        DEFER_BACK_FACES and frame.small_drawn_by_setup(samples) and frame.width >= 8
-        and frame.width * frame.height >= DEFER_BACK_MIN_PIXELS_PER_TRIANGLE * frame.n_faces)
+    where they can wait for it, and it leaves out clusters of them (``CULL_BACK_CLUSTERS``) or
+    the image has DEFER_BACK_MIN_PIXELS_PER_TRIANGLE pixels or more a triangle."""
+    return _back_faces_can_wait(frame, samples) and (
+        CULL_BACK_CLUSTERS or frame.width * frame.height >= DEFER_BACK_MIN_PIXELS_PER_TRIANGLE * frame.n_faces)
 
 
 def setup(rt: Runtime, dm: DeviceMesh, rows: tuple, frame: Frame, ev: Events, samples: int = 1):
@@ -486,8 +488,9 @@ def setup(rt: Runtime, dm: DeviceMesh, rows: tuple, frame: Frame, ev: Events, sa
     records = frame.get(rt, "deferred", 16 * triangle_items(dm)) if defer else frame.get(rt, "dummy", 16)
     clusters = culls_back_clusters(frame, samples)
     cluster_records = frame.get(rt, "dummy", 16)
+    # the triangles of a cluster in the frame's build of raster.cl (any build that defers has them)
+    per = frame.raster_defines.get("CLUSTER_GROUPS", 0) * TRIANGLES_PER_ITEM
     if clusters:
-        per = frame.raster_defines["CLUSTER_GROUPS"] * TRIANGLES_PER_ITEM
         bounds, n_clusters = back_clusters(rt, dm, per)
         cluster_records = frame.get(rt, "clusters", 16 * n_clusters)
         ev.launch("setup", rt.kernel("raster.cl", "cull_clusters", frame.raster_defines), -(-n_clusters // 8), bounds,
@@ -500,7 +503,6 @@ def setup(rt: Runtime, dm: DeviceMesh, rows: tuple, frame: Frame, ev: Events, sa
               records, np.int32(clusters), cluster_records)
     if defer:
         k = rt.kernel("raster.cl", "draw_deferred_back", frame.raster_defines)
-        per = frame.raster_defines["CLUSTER_GROUPS"] * TRIANGLES_PER_ITEM
         ev.launch("setup", k, -(-dm.n_faces // per), *corners, *group, *at, frame.vis, records,
                   np.int32(clusters), cluster_records)
 

@@ -514,6 +514,10 @@ ALWAYS_INLINE float8 inv_w_bound_lanes(Lanes4 dq, float8 ox, float8 oy, int8 c0,
     return bound <= FLT_MAX ? MAXF(bound, 0.0f) : (float8)(INFINITY);
 }
 
+/* The first word of a record (deferred_record, cull_clusters): the lanes it holds, and the
+ * columns and rows of the samples whose keys draw_deferred_back tests (record_keys_nearer) */
+#define RECORD_X(lanes, cols, rows) ((lanes) | (cols) << 8 | (rows) << 16)
+
 /* A group's record for draw_deferred_back: (lanes | union's columns << 8 | its rows << 16, its
  * first column, its first row, ~bits of the 1/w bound), the lanes its small back faces with
  * samples (lanes 0 where there are none, or their union is wider or taller than DEFER_MAX_SIDE).
@@ -528,7 +532,7 @@ ALWAYS_INLINE int4 deferred_record(GroupLanes g, int8 c0, int8 r0, int8 cols, in
     int ucols = u1 - u0 + 1, vrows = v1 - v0 + 1;
     if (ucols > DEFER_MAX_SIDE || vrows > DEFER_MAX_SIDE) return (int4)(0);
     float bound = lanes_maxf(back ? inv_w_bound_lanes(g.dq, g.ox, g.oy, c0, r0, cols, rows, sx, sy) : 0.0f);
-    return (int4)(lanes | ucols << 8 | vrows << 16, u0, v0, (int)~as_uint(bound));
+    return (int4)(RECORD_X(lanes, ucols, vrows), u0, v0, (int)~as_uint(bound));
 }
 
 /* The record's lanes as a lane mask (-1 where deferred) */
@@ -625,7 +629,7 @@ __kernel void cull_clusters(__global const float4 *bounds, int n_clusters, float
         bound = (1.0f / w_min) * (1.0f + 0x1p-8f);
         away &= (cols <= CLUSTER_MAX_SIDE) & (rows <= CLUSTER_MAX_SIDE) & (bound <= FLT_MAX);
     }
-    int8 x = away ? 0xff | cols << 8 | rows << 16 : 0;
+    int8 x = away ? RECORD_X(0xff, cols, rows) : 0;
     int xs[8] = TO_ARRAY(x), cs[8] = TO_ARRAY(c0), rs[8] = TO_ARRAY(r0);
     uint8 bits = ~as_uint8(bound);
     uint bs[8] = TO_ARRAY(bits);
@@ -753,6 +757,11 @@ ALWAYS_INLINE bool keys_nearer(__global ulong *vis, int width, int c0, int r0, i
 #endif
 }
 
+/* keys_nearer over a record's samples, against its bound (RECORD_X, deferred_record) */
+ALWAYS_INLINE bool record_keys_nearer(__global ulong *vis, int width, int4 record) {
+    return keys_nearer(vis, width, record.y, record.z, record.x >> 8 & 0xff, record.x >> 16, (uint)record.w);
+}
+
 /* draw_deferred_back's part for one group that setup drew, once every group's front faces are
  * drawn: where a key of its deferred back faces' union is not nearer than their bound, it computes
  * the group again (setup_lanes) and draws them, storing the local edges of those that were the
@@ -761,9 +770,7 @@ ALWAYS_INLINE void draw_deferred_group(__global const int4 *faces, __global cons
                                        float4 m2, int nf, float near, int width, int height,
                                        __global float4 *local_edges, int4 record, float sx, float sy,
                                        float inv_near, __global ulong *vis, int group) {
-    if (!(record.x & 0xff) ||
-        keys_nearer(vis, width, record.y, record.z, record.x >> 8 & 0xff, record.x >> 16, (uint)record.w))
-        return;
+    if (!(record.x & 0xff) || record_keys_nearer(vis, width, record)) return;
     int t0 = group * 8, n = nf - t0 < 8 ? nf - t0 : 8;
     GroupLanes g = setup_lanes(faces, pos, m0, m1, m2, t0, n, near, width, height, false, sx, sy, vis, local_edges);
     int8 c0, r0, cols, rows, area;
@@ -790,8 +797,7 @@ __kernel void draw_deferred_back(__global const int4 *faces, __global const floa
     int g1 = g0 + CLUSTER_GROUPS < groups ? g0 + CLUSTER_GROUPS : groups;
     int4 record = clusters ? cluster_records[cluster] : (int4)(0);
     if (record.x) {
-        if (keys_nearer(vis, width, record.y, record.z, record.x >> 8 & 0xff, record.x >> 16, (uint)record.w))
-            return;
+        if (record_keys_nearer(vis, width, record)) return;
         for (int group = g0; group < g1; ++group)
             setup_group(faces, pos, m0, m1, m2, nf, near, width, height, tiles_x, edges, local_edges,
                         depth_planes, bbox, counts, tile_counts, large_masks, 1, sx, sy, inv_near, vis, 0, 0,
