@@ -637,16 +637,23 @@ __kernel void cull_clusters(__global const float4 *bounds, int n_clusters, float
 }
 #endif
 
+/* The arguments that setup_triangles, draw_deferred_back and setup_group share, first in each:
+ * the mesh, the projection and image, and what setup writes of each group (emboss.cl's
+ * EMBOSS_ARGS the same way) */
+#define SETUP_ARGS                                                                                  \
+    __global const int4 *faces, __global const float4 *pos, float4 m0, float4 m1, float4 m2, int nf,  \
+        float near, int width, int height, int tiles_x, __global float4 *edges,                      \
+        __global float4 *local_edges, __global float4 *depth_planes, __global float4 *bbox,          \
+        volatile __global int *counts, volatile __global int *tile_counts, __global uchar *large_masks
+#define SETUP_ARG_NAMES \
+    faces, pos, m0, m1, m2, nf, near, width, height, tiles_x, edges, local_edges, depth_planes, bbox, counts, \
+        tile_counts, large_masks
+
 /* Group `group` (triangles 8 group .. 8 group + 7) as setup_triangles takes it: setup_lanes, then
  * what the frame's later kernels read of it, its counts and first binning step, and, with
  * draw_small, the drawing of its small triangles (with defer_back, the front faces only). */
-ALWAYS_INLINE void setup_group(__global const int4 *faces, __global const float4 *pos, float4 m0, float4 m1,
-                               float4 m2, int nf, float near, int width, int height, int tiles_x,
-                               __global float4 *edges, __global float4 *local_edges, __global float4 *depth_planes,
-                               __global float4 *bbox, volatile __global int *counts,
-                               volatile __global int *tile_counts, __global uchar *large_masks, int draw_small,
-                               float sx, float sy, float inv_near, __global ulong *vis, int defer_back,
-                               __global int4 *deferred, int group) {
+ALWAYS_INLINE void setup_group(SETUP_ARGS, int draw_small, float sx, float sy, float inv_near,
+                               __global ulong *vis, int defer_back, __global int4 *deferred, int group) {
     int t0 = group * 8;
     int n = nf - t0 < 8 ? nf - t0 : 8;
     GroupLanes g = setup_lanes(faces, pos, m0, m1, m2, t0, n, near, width, height, draw_small, sx, sy, vis,
@@ -708,13 +715,9 @@ ALWAYS_INLINE void setup_group(__global const int4 *faces, __global const float4
     if (read_bits) store_local_edges(local_edges, t0, read_bits, g);
 }
 
-__kernel void setup_triangles(__global const int4 *faces, __global const float4 *pos, float4 m0, float4 m1,
-                              float4 m2, int nf, float near, int width, int height, int tiles_x,
-                              __global float4 *edges, __global float4 *local_edges, __global float4 *depth_planes,
-                              __global float4 *bbox, volatile __global int *counts,
-                              volatile __global int *tile_counts, __global uchar *large_masks, int draw_small,
-                              float sx, float sy, float inv_near, __global ulong *vis, int defer_back,
-                              __global int4 *deferred, int clusters, __global const int4 *cluster_records) {
+__kernel void setup_triangles(SETUP_ARGS, int draw_small, float sx, float sy, float inv_near,
+                              __global ulong *vis, int defer_back, __global int4 *deferred, int clusters,
+                              __global const int4 *cluster_records) {
     int group = get_global_id(0);
     if (group * 8 >= nf) return;
 #ifdef SMALL_IN_SETUP
@@ -723,8 +726,7 @@ __kernel void setup_triangles(__global const int4 *faces, __global const float4 
         return;
     }
 #endif
-    setup_group(faces, pos, m0, m1, m2, nf, near, width, height, tiles_x, edges, local_edges, depth_planes, bbox,
-                counts, tile_counts, large_masks, draw_small, sx, sy, inv_near, vis, defer_back, deferred, group);
+    setup_group(SETUP_ARG_NAMES, draw_small, sx, sy, inv_near, vis, defer_back, deferred, group);
 }
 
 #ifdef SMALL_IN_SETUP
@@ -785,13 +787,8 @@ ALWAYS_INLINE void draw_deferred_group(__global const int4 *faces, __global cons
  * left out (clusters, cluster_records), where a key of its box is not nearer than the cluster
  * can be, its groups set up whole, as setup_triangles would have (large triangles binned,
  * counts counted), back faces drawn with the front faces. */
-__kernel void draw_deferred_back(__global const int4 *faces, __global const float4 *pos, float4 m0, float4 m1,
-                                 float4 m2, int nf, float near, int width, int height, int tiles_x,
-                                 __global float4 *edges, __global float4 *local_edges, __global float4 *depth_planes,
-                                 __global float4 *bbox, volatile __global int *counts,
-                                 volatile __global int *tile_counts, __global uchar *large_masks, float sx,
-                                 float sy, float inv_near, __global ulong *vis, __global const int4 *deferred,
-                                 int clusters, __global const int4 *cluster_records) {
+__kernel void draw_deferred_back(SETUP_ARGS, float sx, float sy, float inv_near, __global ulong *vis,
+                                 __global const int4 *deferred, int clusters, __global const int4 *cluster_records) {
     int cluster = get_global_id(0), g0 = cluster * CLUSTER_GROUPS, groups = (nf + 7) / 8;
     if (g0 >= groups) return;
     int g1 = g0 + CLUSTER_GROUPS < groups ? g0 + CLUSTER_GROUPS : groups;
@@ -799,9 +796,7 @@ __kernel void draw_deferred_back(__global const int4 *faces, __global const floa
     if (record.x) {
         if (record_keys_nearer(vis, width, record)) return;
         for (int group = g0; group < g1; ++group)
-            setup_group(faces, pos, m0, m1, m2, nf, near, width, height, tiles_x, edges, local_edges,
-                        depth_planes, bbox, counts, tile_counts, large_masks, 1, sx, sy, inv_near, vis, 0, 0,
-                        group);
+            setup_group(SETUP_ARG_NAMES, 1, sx, sy, inv_near, vis, 0, 0, group);
         return;
     }
     for (int group = g0; group < g1; ++group)
