@@ -712,8 +712,9 @@ ALWAYS_INLINE Lanes3 unit3_lanes(Lanes3 a) {
 
 /* Bilinear value at (u, v) of a padded texture of float (the height map, 1/|N'|) or
  * float2 (the height-difference texture, the normal map's slopes), lane by lane: the
- * weights in lanes, each tap one load per lane, then the taps' components transposed
- * into lanes. Returns every component the texel has (the rest 0). */
+ * weights in lanes, the taps loaded lane by lane (a float tap a load, a float2 row's two
+ * taps one load) or gathered, then their components transposed into lanes. Returns every
+ * component the texel has (the rest 0). */
 
 /* The taps' index in the padded texture, (y0 + TEX_PAD) * stride + x0 + TEX_PAD. With
  * -DTAP_INDEX_IN_FLOAT (the host's choice: every index of the padded texture below 2^24)
@@ -746,34 +747,11 @@ ALWAYS_INLINE Lanes4 bilinear_lanes(Lanes4 a, Lanes4 b, Lanes4 d, Lanes4 e, lane
     int stride = W + 2 * TEX_PAD;                      \
     TAP_INDEX_LANES(i, x0f, y0f, stride)
 
-#define DEFINE_SAMPLE_BILINEAR_LANES(NAME, T)                                                        \
-    ALWAYS_INLINE Lanes4 NAME(__global const T *tex, int W, int H, lanef u, lanef v) {                    \
-        TAP_POSITION_LANES(u, v, W, H)                                                               \
-        int at[RUN] = TO_ARRAY(i);                                                                   \
-        __global const T *below = tex + stride; /* the taps' second row */                          \
-        T t00[RUN], t01[RUN], t10[RUN], t11[RUN];                                                    \
-        for (int k = 0; k < RUN; ++k) {                                                              \
-            t00[k] = tex[at[k]];                                                                     \
-            t01[k] = tex[at[k] + 1];                                                                 \
-            t10[k] = below[at[k]];                                                                   \
-            t11[k] = below[at[k] + 1];                                                               \
-        }                                                                                            \
-        LERP_TAPS(T)                                                                                 \
-    }
-#if LANES == 1 /* one pixel: the lerps on the texel type at once (a float2 in one go), then split */
-#define LERP_TAPS(T)                                                                               \
-    T r[1] = {(t00[0] * (1.0f - fx) + t01[0] * fx) * (1.0f - fy) + (t10[0] * (1.0f - fx) + t11[0] * fx) * fy}; \
-    return lanes_of_##T(r);
-#else /* the taps' components into lanes, then the lerps on each */
-#define LERP_TAPS(T)                                                                                   \
-    return bilinear_lanes(lanes_of_##T(t00), lanes_of_##T(t01), lanes_of_##T(t10), lanes_of_##T(t11), fx, fy);
-#endif
-
 /* The same fetches with the taps loaded by AVX2 gathers (-DTAP_GATHER), where the host
  * finds the CPU's gathers fast (runtime.fast_gathers: Intel cores whose gathers the Gather
  * Data Sampling mitigation does not slow). Each gather loads 8 bytes for each of four
  * lanes: a float2 tap, or a float tap and its right-hand neighbour, which is the row's
- * other tap. So a row of a fetch is two gathers, instead of a load per lane and tap and
+ * other tap. So a row of a fetch is two gathers, instead of a load per lane and tap (or pair) and
  * the shuffles that move the loaded values into lanes; the even and odd floats of the
  * gathered pairs are then the taps' components, or its two taps. The same values are
  * loaded, so the bits are the same. On Zen 3 gathers are microcoded and slower than the
@@ -832,6 +810,14 @@ typedef union { gather_v8si v; int8 i; } gather_index8;
 #define GATHERED_ROW(base, i, scale) pair_lanes(GATHER_PAIRS(base, (i).lo, scale), GATHER_PAIRS(base, (i).hi, scale))
 #endif
 
+/* A row of a float2 fetch's taps, each lane's texel at row[i] and its right-hand
+ * neighbour: .x, .y the texels' components, .z, .w the neighbours'. */
+ALWAYS_INLINE Lanes4 float2_tap_pairs(__global const float2 *row, lanei i) {
+    Lanes4 t = GATHERED_ROW(row, i, 8), n = GATHERED_ROW(row + 1, i, 8);
+    Lanes4 r = {t.x, t.y, n.x, n.y};
+    return r;
+}
+
 ALWAYS_INLINE Lanes4 sample_bilinear_lanes(__global const float *tex, int W, int H, lanef u, lanef v) {
     TAP_POSITION_LANES(u, v, W, H)
     __global const float *below = tex + stride;
@@ -840,17 +826,50 @@ ALWAYS_INLINE Lanes4 sample_bilinear_lanes(__global const float *tex, int W, int
     Lanes4 d = {bottom.x, 0.0f, 0.0f, 0.0f}, e = {bottom.y, 0.0f, 0.0f, 0.0f};
     return bilinear_lanes(a, b, d, e, fx, fy);
 }
+#else
+/* The taps loaded. For float texels, one load per lane and tap, each lane's four in one
+ * loop, which stays rolled (UNROLL: unrolled, it made the 8-lane emboss 1.08-1.13x slower;
+ * loaded as pairs like the float2 taps below, emboss's pass took 1.10x its time, and with
+ * a loop per row 1.7x), then each tap's values transposed into lanes. */
+ALWAYS_INLINE Lanes4 sample_bilinear_lanes(__global const float *tex, int W, int H, lanef u, lanef v) {
+    TAP_POSITION_LANES(u, v, W, H)
+    int at[RUN] = TO_ARRAY(i);
+    __global const float *below = tex + stride; /* the taps' second row */
+    float t00[RUN], t01[RUN], t10[RUN], t11[RUN];
+    for (int k = 0; k < RUN; ++k) {
+        t00[k] = tex[at[k]];
+        t01[k] = tex[at[k] + 1];
+        t10[k] = below[at[k]];
+        t11[k] = below[at[k] + 1];
+    }
+    return bilinear_lanes(lanes_of_float(t00), lanes_of_float(t01), lanes_of_float(t10), lanes_of_float(t11), fx, fy);
+}
+
+/* For float2 texels, a lane's two taps of a row lie side by side in memory: one 16-byte
+ * load per lane and row, and one 4 x 4 transpose of the pairs (lanes_of_float4) instead of
+ * two transposes of float2s. The same values as a load per tap, so the same bits, with
+ * half the loads. The loop unrolled: rolled, the pairs went through the stack, and blinn's
+ * and normalmap's passes took 1.04-1.15x their time; unrolled, 0.94-0.95 (optimisation log). */
+#ifdef CHECKER
+#define LOAD_FLOATS4(v, p) ((v) = vload4(0, (p)))
+#else
+#define LOAD_FLOATS4(v, p) __builtin_memcpy(&(v), (p), sizeof(v))
+#endif
+ALWAYS_INLINE Lanes4 float2_tap_pairs(__global const float2 *row, lanei i) {
+    int at[RUN] = TO_ARRAY(i);
+    float4 pair[RUN];
+    UNROLL for (int k = 0; k < RUN; ++k) LOAD_FLOATS4(pair[k], (__global const float *)(row + at[k]));
+    return lanes_of_float4(pair);
+}
+#endif
 
 ALWAYS_INLINE Lanes4 sample_bilinear2_lanes(__global const float2 *tex, int W, int H, lanef u, lanef v) {
     TAP_POSITION_LANES(u, v, W, H)
-    __global const float2 *below = tex + stride;
-    return bilinear_lanes(GATHERED_ROW(tex, i, 8), GATHERED_ROW(tex + 1, i, 8), GATHERED_ROW(below, i, 8),
-                          GATHERED_ROW(below + 1, i, 8), fx, fy);
+    Lanes4 top = float2_tap_pairs(tex, i), bottom = float2_tap_pairs(tex + stride, i);
+    Lanes4 a = {top.x, top.y, 0.0f, 0.0f}, b = {top.z, top.w, 0.0f, 0.0f};
+    Lanes4 d = {bottom.x, bottom.y, 0.0f, 0.0f}, e = {bottom.z, bottom.w, 0.0f, 0.0f};
+    return bilinear_lanes(a, b, d, e, fx, fy);
 }
-#else
-DEFINE_SAMPLE_BILINEAR_LANES(sample_bilinear_lanes, float)
-DEFINE_SAMPLE_BILINEAR_LANES(sample_bilinear2_lanes, float2)
-#endif
 
 ALWAYS_INLINE lanef shade_value_lanes(lanef ndotl, float albedo, float ambient, float intensity) {
     return SHADE_VALUE(ndotl, albedo, ambient, intensity);
