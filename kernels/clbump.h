@@ -829,7 +829,7 @@ ALWAYS_INLINE Lanes4 sample_bilinear_lanes(__global const float *tex, int W, int
 #else
 /* The taps loaded. For float texels, one load per lane and tap, each lane's four in one
  * loop, which stays rolled (UNROLL: unrolled, it made the 8-lane emboss 1.08-1.13x slower;
- * loaded as pairs like the float2 taps below, emboss's pass took 1.10x its time, and with
+ * loaded as pairs like the float2 taps below, emboss's pass took 1.10-1.39x its time, and with
  * a loop per row 1.7x), then each tap's values transposed into lanes. */
 ALWAYS_INLINE Lanes4 sample_bilinear_lanes(__global const float *tex, int W, int H, lanef u, lanef v) {
     TAP_POSITION_LANES(u, v, W, H)
@@ -849,7 +849,7 @@ ALWAYS_INLINE Lanes4 sample_bilinear_lanes(__global const float *tex, int W, int
  * load per lane and row, and one 4 x 4 transpose of the pairs (lanes_of_float4) instead of
  * two transposes of float2s. The same values as a load per tap, so the same bits, with
  * half the loads. The loop unrolled: rolled, the pairs went through the stack, and blinn's
- * and normalmap's passes took 1.04-1.15x their time; unrolled, 0.94-0.95 (optimisation log). */
+ * and normalmap's passes took 1.04-1.15x their time; unrolled, 0.92-0.96 (optimisation log). */
 #ifdef CHECKER
 #define LOAD_FLOATS4(v, p) ((v) = vload4(0, (p)))
 #else
