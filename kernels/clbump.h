@@ -850,15 +850,10 @@ ALWAYS_INLINE Lanes4 sample_bilinear_lanes(__global const float *tex, int W, int
  * two transposes of float2s. The same values as a load per tap, so the same bits, with
  * half the loads. The loop unrolled: rolled, the pairs went through the stack, and blinn's
  * and normalmap's passes took 1.04-1.15x their time; unrolled, 0.92-0.96 (optimisation log). */
-#ifdef CHECKER
-#define LOAD_FLOATS4(v, p) ((v) = vload4(0, (p)))
-#else
-#define LOAD_FLOATS4(v, p) __builtin_memcpy(&(v), (p), sizeof(v))
-#endif
 ALWAYS_INLINE Lanes4 float2_tap_pairs(__global const float2 *row, lanei i) {
     int at[RUN] = TO_ARRAY(i);
     float4 pair[RUN];
-    UNROLL for (int k = 0; k < RUN; ++k) LOAD_FLOATS4(pair[k], (__global const float *)(row + at[k]));
+    UNROLL for (int k = 0; k < RUN; ++k) LOAD_UNALIGNED4(pair[k], (__global const float *)(row + at[k]));
     return lanes_of_float4(pair);
 }
 #endif
