@@ -15,7 +15,8 @@ allocator), in bytes:
 - per triangle: 8 float4 of setup data (edge functions, local edges, depth plane,
   bounding box) = 128 and its bit in the masks of large triangles (1, rounded up), plus
   P_u, P_v (32) and the face indices (16) on the device and 12 on the host, and 2 initial
-  tile-bin entries (a triangle 4 and its rows 1: 10);
+  tile-bin entries (a triangle 4 and its rows 1: 10), and for blinn its corner record (64,
+  read by the gathered shading; counted whatever the build);
 - per 8 x 8 tile: its count and offset (8) and 8 initial bin entries (40);
 - per vertex: about 100 on the device (position, normal, UV, transformed position, tangent
   frame, shifts) and 64 on the host (float64 positions, normals, UVs);
@@ -36,6 +37,7 @@ __all__ = ["estimate_render_bytes", "available_bytes", "check_memory"]
 PER_PIXEL_VISIBILITY = 8
 PER_PIXEL_IMAGE = 4
 PER_TRIANGLE = 8 * 16 + 1 + 32 + 16 + 12 + 2 * 5
+PER_TRIANGLE_BLINN = 64  # the corner record (pipeline.CORNER_RECORD_BYTES)
 PER_VERTEX = 100 + 64
 TEX_PAD = 3  # border texels on every side of a device texture (pipeline.TEX_PAD)
 PER_TILE = 8 + 8 * 5  # tile count and offset, and the bins' initial 8 entries per tile (pipeline.Frame)
@@ -64,7 +66,8 @@ def estimate_render_bytes(scene, n_vertices: int, n_faces: int, tex_shape=None) 
     if scene.samples > 1:
         per_pixel += 4  # supersampling accumulation
     tiles = -(-int(scene.camera.width) // 8) * -(-int(scene.camera.height) // 8)
-    total = (pixels * per_pixel + tiles * PER_TILE + int(n_faces) * PER_TRIANGLE
+    per_triangle = PER_TRIANGLE + (PER_TRIANGLE_BLINN if scene.method == "blinn" else 0)
+    total = (pixels * per_pixel + tiles * PER_TILE + int(n_faces) * per_triangle
              + int(n_vertices) * PER_VERTEX)
     if tex_shape is not None:
         h, w = (int(x) for x in tex_shape)

@@ -588,11 +588,17 @@ def launch_shading(rt, frame: Frame, ev: Events, stage: str, source: str, entry:
     ``wide_taps``: where taps are gathered, gather all 8 lanes' at once on a CPU with AVX-512
     (``-DTAP_GATHER_512``, clbump.h) rather than 4 at a time: faster for a pass bound by its
     taps or its memory, slower for one bound by its arithmetic (``shade_blinn``)."""
+    k = shading_kernel(rt, frame, source, entry, defines, wide_taps)
+    ev.launch_runs(stage, k, *RUN_SHAPES[frame.shading_defines["LANES"]], frame.width, frame.height, *args)
+
+
+def shading_kernel(rt, frame: Frame, source: str, entry: str, defines: dict, wide_taps: bool = True):
+    """The kernel ``entry`` of ``source`` from the build that ``launch_shading`` launches this
+    frame's image-space kernels of ``source`` from (one program for both)."""
     build = frame.shading_defines
     if build["LANES"] == 8 and rt.fast_gathers:  # texture taps by gathers, where they are fast (clbump.h)
         build = dict(build, TAP_GATHER=True, TAP_GATHER_512=wide_taps)
-    k = rt.kernel(source, entry, dict(defines, **build))
-    ev.launch_runs(stage, k, *RUN_SHAPES[build["LANES"]], frame.width, frame.height, *args)
+    return rt.kernel(source, entry, dict(defines, **build))
 
 
 # Where "gather" stops paying, in image pixels per triangle, for all three methods; it
@@ -689,15 +695,21 @@ class HeightTexture:
 def shade_blinn(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: Frame, light, offset, out, weight, ev):
     """Blinn pass: perturbed normal per pixel from the visibility buffer, lit by ``light``
     (``light_vector``)."""
-    defines = dict(common_defines(scene, tex), HAS_BUMP=tex is not None)
+    # where each lane gathers its own triangle, its corners from one record (shade.cl)
+    gathered = bool(frame.shading_defines.get("GATHER"))
+    defines = dict(common_defines(scene, tex), HAS_BUMP=tex is not None, CORNER_RECORDS=gathered)
     dummy = frame.get(rt, "dummy", 16)
     # Blinn's pass does more arithmetic per tap than the others: gathering 8 lanes' taps at once
     # slowed it (1.03-1.11) except where it waits on memory, on the meshes whose triangles'
     # data it prefetches (the 1M torus 0.89-0.94 of its time; bench/RESULTS.md, thirteenth session)
     wide_taps = bool(frame.shading_defines.get("PREFETCH_NEXT"))
+    uvs = dm.uvs_for(scene)
+    records = dummy
+    if gathered:
+        records = corner_records(rt, dm, uvs, shading_kernel(rt, frame, "shade.cl", "corner_records", defines, wide_taps))
     launch_shading(
         rt, frame, ev, "shade", "shade.cl", "shade_blinn", defines, frame.vis, frame.local_edges, dm.faces, dm.pos,
-        dm.normals, dm.uvs_for(scene), dm.tri_derivs or dummy,
+        dm.normals, uvs, records, dm.tri_derivs or dummy,
         tex.differences(scene.bump.wrap) if tex else dummy, np.int32(tex.width if tex else 1),
         np.int32(tex.height if tex else 1),
         np.float32(scene.bump.scale if tex else 0.0),
@@ -705,6 +717,22 @@ def shade_blinn(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: Fra
         light, np.float32(scene.albedo), np.float32(scene.ambient),
         np.float32(scene.light.intensity), np.float32(scene.background), np.float32(weight), out,
         wide_taps=wide_taps)
+
+
+CORNER_RECORD_BYTES = 64  # a triangle's corner record (shade.cl): its normals, UVs and bump flag
+
+
+def corner_records(rt: Runtime, dm: DeviceMesh, uvs, kernel):
+    """Build (once per UV buffer, ``DeviceMesh.uvs`` or ``uvs_repeat``) the mesh's corner
+    records for blinn's gathered shading: (nf, 4) float4, one cache line per triangle
+    (shade.cl). ``kernel``: shade.cl's ``corner_records``. Cached on the DeviceMesh."""
+    key = ("corner_records", "repeat" if uvs is dm.uvs_repeat else "plain")
+    records = dm.extras.get(key)
+    if records is None:
+        records = dm.extras[key] = rt.buffer(CORNER_RECORD_BYTES * dm.n_faces)
+        if dm.n_faces:
+            rt.launch(kernel, dm.n_faces, dm.faces, dm.normals, uvs, np.int32(dm.n_faces), records)
+    return records
 
 
 # -- tangent frames, shifts, emboss passes, normal map ---------------------------------

@@ -531,7 +531,18 @@ ALWAYS_INLINE void prefetch_ahead_triangles(const Run *run, __global const float
 #endif
 }
 
-/* The next visit of the run; false when every covered pixel is shaded. */
+#ifdef GATHER
+/* The visit's corners' vertex indices, and its bump flags, from the faces: each lane its own */
+ALWAYS_INLINE void gathered_corners(RunHit *hit, __global const int4 *faces) {
+    Lanes4 f = fetch4((__global const float4 *)faces, hit->t); /* the int4 faces' bits */
+    hit->v[0] = as_int8(f.x), hit->v[1] = as_int8(f.y), hit->v[2] = as_int8(f.z);
+    hit->bump = as_int8(f.w) == 0;
+}
+#endif
+
+/* The next visit of the run; false when every covered pixel is shaded. With -DRUN_WITHOUT_FACES
+ * (gathered only: a kernel whose per-triangle records hold what its visits need, shade.cl) the
+ * visit's corners (hit->v) and bump flags are not loaded. */
 ALWAYS_INLINE bool run_next(Run *run, __global const float4 *local_edges, __global const int4 *faces, float ox, float oy,
                      RunHit *hit) {
     if (!run->todo) return false;
@@ -541,12 +552,17 @@ ALWAYS_INLINE bool run_next(Run *run, __global const float4 *local_edges, __glob
     /* a real triangle in every lane, for safe loads: the background's lanes take the first one's */
     hit->t = as_int8(hit->lanes ? run->tri_lanes : (laneu)(tri[NEXT_BIT(run->todo)]));
     run->todo = 0;
+#ifndef RUN_WITHOUT_FACES
     prefetch_ahead_triangles(run, (__global const float4 *)faces, 1);
+#endif
     prefetch_ahead_triangles(run, local_edges, 3);
-    Lanes4 f = fetch4((__global const float4 *)faces, hit->t); /* the int4 faces' bits */
-    hit->v[0] = as_int8(f.x), hit->v[1] = as_int8(f.y), hit->v[2] = as_int8(f.z);
-    hit->bump = as_int8(f.w) == 0;
+#ifndef RUN_WITHOUT_FACES
+    gathered_corners(hit, faces);
+#endif
 #else
+#ifdef RUN_WITHOUT_FACES
+#error "RUN_WITHOUT_FACES needs GATHER"
+#endif
 #if LANES == 1 /* one pixel, covered: its triangle, once (no loop left for the compiler to keep) */
     uint t = run->tri_lanes;
     hit->lanes = 1;

@@ -22,7 +22,7 @@ import pytest
 from PIL import Image
 
 import clbump
-from clbump import memory
+from clbump import memory, pipeline
 from clbump.cli import main
 from clbump.errors import InputError
 from clbump.mesh import Mesh
@@ -380,6 +380,8 @@ def test_memory_estimate_follows_the_model():
     tri = memory.estimate_render_bytes(s, 0, 1000) - base
     vert = memory.estimate_render_bytes(s, 1000, 0) - base
     assert tri == 1000 * memory.PER_TRIANGLE and memory.PER_TRIANGLE >= 112
+    blinn_tri = memory.estimate_render_bytes(s.with_(method="blinn"), 0, 1000) - (1000 * 500 * 16 + tiles)
+    assert blinn_tri == 1000 * (memory.PER_TRIANGLE + pipeline.CORNER_RECORD_BYTES)  # and its corner records
     assert vert == 1000 * memory.PER_VERTEX and memory.PER_VERTEX >= 100
     tex = memory.estimate_render_bytes(s, 0, 0, (320, 1024)) - base
     assert tex == 326 * 1030 * 4 + 320 * 1024 * 8

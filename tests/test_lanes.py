@@ -85,6 +85,30 @@ def test_runs_with_many_triangles_give_the_same_bits(renderer):
         assert wide.tobytes() == narrow.tobytes() == gathered.tobytes(), method
 
 
+@pytest.mark.parametrize("light", [{}, {"type": "point", "position": [1.0, 2.0, 2.0]}], ids=["directional", "point"])
+def test_corners_of_records_give_the_same_bits(renderer, light):
+    """Blinn's gathered build reads each triangle's corners from its record (shade.cl, corner
+    records), the others from the vertices: the same bits where the record's bump flag is off
+    (UV-degenerate triangles) and where the corners' normals cancel, whose fallback to the
+    geometric normal then loads the face the records left out (a directional light)."""
+    torus = shapes.torus(segments=48, rings=24)
+    corners = torus.faces.reshape(-1)  # each triangle its own three vertices
+    uvs, normals = torus.uvs[corners].reshape(-1, 3, 2), torus.normals[corners].reshape(-1, 3, 3)
+    uvs[0::5, 1] = uvs[0::5, 0]  # zero UV area: no P_u, P_v
+    normals[1::5] = 0.0  # nothing to interpolate
+    mesh = clbump.Mesh(torus.positions[corners], normals.reshape(-1, 3), uvs.reshape(-1, 2),
+                       np.arange(len(corners)).reshape(-1, 3), source="<unwelded torus>")
+    scene = make_scene("torus.obj", "bricks.png", size=(64, 48), camera={"eye": [0.0, 3.0, 3.0]}, light=light)
+    images = {}
+    for lanes in (1, 8, "gather"):
+        images[lanes], report = clbump.Renderer(renderer.rt, lanes=lanes).render(scene, mesh=mesh)
+        assert report.degenerate_uv == len(uvs[0::5])
+    ids = renderer.triangle_ids(scene, mesh=mesh)
+    assert (ids % 5 == 0).sum() > 50 and (ids % 5 == 1).sum() > 50  # both kinds are seen
+    assert np.isfinite(images[1]).all() and np.ptp(images[1][ids % 5 == 1]) > 0.1
+    assert images["gather"].tobytes() == images[1].tobytes() == images[8].tobytes()
+
+
 def test_prefetching_gives_the_same_bits(renderer, monkeypatch, built_kernels):
     """The gathered build of a large mesh prefetches the next run's triangle data
     (-DPREFETCH_NEXT): here forced on a small one, whose runs' next runs hold background,
@@ -166,7 +190,8 @@ def test_taps_gathered_8_lanes_at_once_give_the_same_bits(renderer, monkeypatch,
                             lambda *a, wide_taps=True, _w=wide, **k: launch(*a, wide_taps=_w, **k))
         built_kernels.clear()
         images[wide], _ = clbump.Renderer(renderer.rt, lanes=lanes).render(scene)
-        shading = [d for _, d in built_kernels if d.get("LANES") == 8]
+        # (the passes' builds; blinn's corner records come from the build its pass has unforced)
+        shading = [d for entry, d in built_kernels if d.get("LANES") == 8 and entry != "corner_records"]
         assert shading and all(d.get("TAP_GATHER") and bool(d.get("TAP_GATHER_512")) == wide for d in shading)
     assert np.isfinite(images[True]).all() and np.ptp(images[True]) > 0.3
     assert images[True].tobytes() == images[False].tobytes()
