@@ -73,6 +73,9 @@ MODEL = {
     # shade_blinn: 4 difference taps 32 B; visit: corners 16, local edges 48, uvs 24,
     # normals 48, positions 48 (the fallback normal), P_u and P_v 32 = 216 B; ~125 operations
     "shade:blinn": ("covered pixels", 44, 216, 125),
+    # gathered, its corners from a record (shade.cl, corner records): visit: record 64, local
+    # edges 48, P_u and P_v 32 = 144 B (the face and positions only for the rare fallback normal)
+    "shade:blinn, gathered": ("covered pixels", 44, 144, 125),
     # shade_normalmap: 4 normal-map taps (two slopes each) 32 B; visit: corners 16, local
     # edges 48, uvs 24, lights 48 = 136 B; ~70 operations
     "shade:normalmap": ("covered pixels", 44, 136, 70),
@@ -250,6 +253,8 @@ def main(argv=None):
                     continue
                 ms = float(np.median([s.get(stage, 0.0) for s in stages]))
                 key = f"shade:{method}" if stage == "shade" else stage
+                if build == "gather" and f"{key}, gathered" in MODEL:  # a model of its own there
+                    key = f"{key}, gathered"
                 if stage == "setup" and drawn_in_setup:
                     key = "setup, drawing"
                 items = stage_items(stage, method, rep, covered, n_tiles, small, drawn_in_setup,
