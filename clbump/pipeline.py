@@ -12,7 +12,8 @@
     shade_*       vis -> image / accumulation (H W,) float32, in image space
 
 Every method reuses setup, bin and rasterize; only the image-space passes
-differ (``shade_blinn``; ``emboss_passes``, after the per-mesh ``tangent_frames``
+differ (``shade_blinn``, gathered after the per-mesh ``corner_records``; ``emboss_passes``,
+after the per-mesh ``tangent_frames``
 and the per-frame ``shift_coords``; ``shade_normalmap``, after the per-frame
 ``tangent_lights``). Supersampling
 (``samples = k``) runs rasterize and the passes once per sample offset and adds

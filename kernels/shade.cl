@@ -10,7 +10,7 @@
 
 /* Corner records (-DCORNER_RECORDS, the gathered build): where triangles are pixel-sized each
  * lane reads its own triangle's corners, and through the faces that is seven scattered loads
- * a lane, on as many cache lines (its face, then three vertices' normals and three UVs).
+ * a lane, on up to as many cache lines (its face, then three vertices' normals and UVs).
  * A record holds a triangle's three normals and UVs and its bump flag in one 64-byte line,
  * built once per mesh (corner_records): a lane reads it instead, and no face at all where
  * only the rare fallback to the geometric normal needs the corners' indices (a directional
@@ -18,8 +18,8 @@
  *   r0 = (N0, u2), r1 = (N1, v2), r2 = (N2, the face's UV-degenerate flag's bits),
  *   r3 = (u0, v0, u1, v1).
  * The same floats as the vertices', interpolated in the same order: the same bits. Light-only
- * frames of the 1M torus's blinn at 256 and 512 took 0.77-0.81 of their time in a prototype,
- * the 4,096-triangle meshes' at 256 0.93-0.95 (bench/RESULTS.md, optimisation log). */
+ * frames of the 1M torus's blinn took 0.60, 0.77 and 0.85 of their time at 256, 512 and 1024,
+ * the sphere's and the torus's at 256 0.92 and 0.88 (paired; bench/RESULTS.md, optimisation log). */
 #if defined(CORNER_RECORDS) && !defined(GATHER)
 #error "CORNER_RECORDS needs GATHER"
 #endif
