@@ -509,9 +509,10 @@ ALWAYS_INLINE void visit_barycentrics(const Run *run, RunHit *hit, Attr4 e0, Att
 
 /* Prefetch, for a later run in the row (PREFETCH_RUNS_AHEAD), its triangles' entries of a
  * per-triangle array of `stride` float4s each: the first float4's line, and the last's where an
- * entry can straddle two lines (48 bytes; entries of 16, 32 or 64 bytes lie in one, the buffers
- * being line-aligned; without a second prefetch of the same line, blinn's pass with its 64-byte
- * corner records took 0.88-0.90 of its time on the 1M torus at 256, 0.97-1.00 at 512). Only in the gathered build of a large mesh (-DGATHER -DPREFETCH_NEXT, which the host
+ * entry can straddle two lines (48 bytes; entries of 16, 32 or 64 bytes lie in one, PoCL's
+ * buffers being aligned to 128 bytes; without a second prefetch of the same line, blinn's pass
+ * with its 64-byte corner records took 0.88-0.90 of its time on the 1M torus at 256, 0.97-1.00 at
+ * 512). Only in the gathered build of a large mesh (-DGATHER -DPREFETCH_NEXT, which the host
  * gives from pipeline.PREFETCH_MIN_TRIANGLES); elsewhere nothing. Gathered, every lane reads
  * its own triangle's data, and on a large mesh that misses the cache: on the 1M-triangle
  * torus at 1024 x 1024 each pixel has another triangle, ~100 MB of their data in all. That
