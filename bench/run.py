@@ -214,6 +214,7 @@ class GLWorker:
         if self.pool is not None:
             self.pool.shutdown(cancel_futures=True)
             self.pool = None
+            self.pool = None
 
 
 @dataclass
@@ -321,7 +322,8 @@ def run(cfg: Config, gl: GLWorker | None, progress) -> tuple[list, list]:
     """
     rows, notes = [], []
     gl_on = gl is not None and gl.pool is not None
-    for bs in make_scenes(cfg.scenes):
+    scenes = make_scenes(cfg.scenes)
+    for k, bs in enumerate(scenes):
         # one per scene: frames reuse its device buffers, and (unless --full-frames) the
         # visibility buffer, since only the light moves between frames
         renderer = clbump.Renderer(reuse_visibility=not cfg.full_frames)
@@ -425,6 +427,12 @@ def run(cfg: Config, gl: GLWorker | None, progress) -> tuple[list, list]:
                 if r["renderer"] != "clbump" and "median_ms" in r and c is not None and "median_ms" in c:
                     r["ratio"] = r["median_ms"] / c["median_ms"]
             rows += finished
+        if gl_on and "gl" in bs.peers and not any("gl" in later.peers for later in scenes[k + 1:]):
+            # The GL peer's process has no more frames to render. Left running, it slowed the later
+            # scenes' small frames: the torus's at 256 took 0.47-0.49 ms in sweeps with it and
+            # 0.35-0.36 in one without (bench/RESULTS.md, twenty-fourth session).
+            gl.close()
+            gl_on = False
     return rows, notes
 
 

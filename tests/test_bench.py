@@ -173,6 +173,40 @@ def test_each_timed_frame_follows_an_untimed_frame_of_its_row(bench_run, monkeyp
     assert len({g[0][0][3] for g in groups}) == 3
 
 
+def test_the_gl_peer_stops_after_its_last_scene(bench_run, monkeypatch):
+    """The GL peer's process is shut down once no later scene has GL frames, before the next
+    scene's first frame (left idle, it slowed them), and GL frames were taken before that."""
+    events = []
+
+    class FakeGL:
+        pool = object()
+
+        def frame(self, scene):
+            events.append("gl frame")
+            return 1.0, np.zeros((scene.camera.height, scene.camera.width), np.uint8)
+
+        def close(self):
+            events.append("gl closed")
+
+    real = clbump.Renderer.render
+
+    def render(self, scene, *args, **kwargs):
+        events.append(f"clbump {os.path.basename(scene.mesh_path)}")
+        return real(self, scene, *args, **kwargs)
+
+    monkeypatch.setattr(clbump.Renderer, "render", render)
+    cfg = bench_run.Config(scenes=["cylinder", "plane"], resolutions=[32], frames=2, error_frames=1,
+                           numpy_resolutions=[], numpy_scenes=[], numpy_frames=0, gl_resolutions=[32], gl_frames=1,
+                           warm_ms=0.0, numpy_every_frame_to=0)
+    rows, _ = bench_run.run(cfg, FakeGL(), QuietProgress())
+    assert any(r["renderer"] == "gl" and r["scene"] == "cylinder" for r in rows)
+    assert events.count("gl closed") == 1
+    closed = events.index("gl closed")
+    assert "gl frame" in events[:closed] and "gl frame" not in events[closed:]
+    assert not any(e == "clbump plane.obj" for e in events[:closed])  # before the plane's frames
+    assert any(e == "clbump plane.obj" for e in events[closed:])
+
+
 def test_numpy_times_every_frame_up_to_its_size(bench_run):
     """Up to numpy_every_frame_to, the numpy rows have as many timed frames as clbump's;
     above it, numpy_frames."""
