@@ -214,7 +214,6 @@ class GLWorker:
         if self.pool is not None:
             self.pool.shutdown(cancel_futures=True)
             self.pool = None
-            self.pool = None
 
 
 @dataclass

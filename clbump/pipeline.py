@@ -707,7 +707,8 @@ def shade_blinn(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: Fra
     uvs = dm.uvs_for(scene)
     records = dummy
     if gathered:
-        records = corner_records(rt, dm, uvs, shading_kernel(rt, frame, "shade.cl", "corner_records", defines, wide_taps))
+        records = corner_records(rt, dm, uvs, lambda: shading_kernel(rt, frame, "shade.cl", "corner_records", defines,
+                                                                     wide_taps))
     launch_shading(
         rt, frame, ev, "shade", "shade.cl", "shade_blinn", defines, frame.vis, frame.local_edges, dm.faces, dm.pos,
         dm.normals, uvs, records, dm.tri_derivs or dummy,
@@ -723,16 +724,17 @@ def shade_blinn(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: Fra
 CORNER_RECORD_BYTES = 64  # a triangle's corner record (shade.cl): its normals, UVs and bump flag
 
 
-def corner_records(rt: Runtime, dm: DeviceMesh, uvs, kernel):
+def corner_records(rt: Runtime, dm: DeviceMesh, uvs, make_kernel):
     """Build (once per UV buffer, ``DeviceMesh.uvs`` or ``uvs_repeat``) the mesh's corner
     records for blinn's gathered shading: (nf, 4) float4, one cache line per triangle
-    (shade.cl). ``kernel``: shade.cl's ``corner_records``. Cached on the DeviceMesh."""
+    (shade.cl). ``make_kernel()`` gives shade.cl's ``corner_records``, asked for only when the
+    records are built. Cached on the DeviceMesh."""
     key = ("corner_records", "repeat" if uvs is dm.uvs_repeat else "plain")
     records = dm.extras.get(key)
     if records is None:
         records = dm.extras[key] = rt.buffer(CORNER_RECORD_BYTES * dm.n_faces)
         if dm.n_faces:
-            rt.launch(kernel, dm.n_faces, dm.faces, dm.normals, uvs, np.int32(dm.n_faces), records)
+            rt.launch(make_kernel(), dm.n_faces, dm.faces, dm.normals, uvs, np.int32(dm.n_faces), records)
     return records
 
 
