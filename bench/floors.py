@@ -38,15 +38,15 @@ __kernel void madd8(__global float8 *x, float a, float b, int n) {
 """
 
 # Per-item bytes moved and arithmetic operations, read off the kernels.
-VISIBLE_LOCAL_EDGES = 48  # bytes a triangle holding a pixel: its local edges, which shading reads
+VISIBLE_LOCAL_EDGES = 64  # bytes a triangle holding a pixel: its local edges and face, which shading reads
 MODEL = {
-    # setup_triangles, per triangle: faces 16 B + 3 corner positions 48 B in; edges,
-    # local edges (48 B each), depth plane and box (16 B each) out; 3 projections (54),
+    # setup_triangles, per triangle: faces 16 B + 3 corner positions 48 B in; edges (48 B),
+    # local edges (64 B: with the face), depth plane and box (16 B each) out; 3 projections (54),
     # near clip and box (~30), 6 cross products (54; the 3 of the coverage edges in double,
     # at half the rate: 27 more, and ~27 conversions), depth plane and the rest (~40)
-    "setup": ("triangles", 192, 234),
+    "setup": ("triangles", 208, 234),
     # ... where setup draws the small triangles (Frame.small_in_setup, one sample): the
-    # same in; out, the local edges (48 B) of the triangles that shading reads, which are at
+    # same in; out, the local edges (64 B) of the triangles that shading reads, which are at
     # least those holding a pixel at the end (counted: VISIBLE_LOCAL_EDGES; since the
     # nineteenth session setup writes no others' but those of triangles that were the nearer
     # at a sample for a while), and the edges, depth planes and boxes only for groups with a
@@ -67,17 +67,17 @@ MODEL = {
     # plus the triangle's data once per (run, triangle) visit (shading_visits: once per
     # pixel with LANES=1 or GATHER, once per distinct triangle of a 4 x 2-pixel run with LANES=8).
     # Entries: (unit, bytes per pixel, bytes per visit, operations per pixel).
-    # emboss_fused: 8 height taps 32 B; visit: corners 16, local edges 48, uvs 24,
+    # emboss_fused: 8 height taps 32 B; visit: local edges with the face 64, uvs 24,
     # shifts 48 = 136 B; ~100 operations
     "passes (fused)": ("covered pixels", 44, 136, 100),
-    # shade_blinn: 4 difference taps 32 B; visit: corners 16, local edges 48, uvs 24,
+    # shade_blinn: 4 difference taps 32 B; visit: local edges with the face 64, uvs 24,
     # normals 48, positions 48 (the fallback normal), P_u and P_v 32 = 216 B; ~125 operations
     "shade:blinn": ("covered pixels", 44, 216, 125),
     # gathered, its corners from a record (shade.cl, corner records): visit: record 64, local
-    # edges 48, P_u and P_v 32 = 144 B (the face and positions only for the rare fallback normal)
-    "shade:blinn, gathered": ("covered pixels", 44, 144, 125),
-    # shade_normalmap: 4 normal-map taps (two slopes each) 32 B; visit: corners 16, local
-    # edges 48, uvs 24, lights 48 = 136 B; ~70 operations
+    # edges with the face 64, P_u and P_v 32 = 160 B (positions only for the rare fallback normal)
+    "shade:blinn, gathered": ("covered pixels", 44, 160, 125),
+    # shade_normalmap: 4 normal-map taps (two slopes each) 32 B; visit: local edges with the
+    # face 64, uvs 24, lights 48 = 136 B; ~70 operations
     "shade:normalmap": ("covered pixels", 44, 136, 70),
     # the image, read from the device buffer and written into numpy (where it is copied: where
     # the kernels write the host's array, report.image_in_place, the frame reads back its counts only)
@@ -143,7 +143,7 @@ def small_box_samples(renderer, scene, mesh, front_only=False) -> int:
     w, h = box[:, 2] - box[:, 0] + 1, box[:, 3] - box[:, 1] + 1
     small = (box[:, 0] <= box[:, 2]) & (w * h <= SMALL)
     if front_only:  # the facing, in the third local edge's w (+1 front), which this build writes for all
-        local_edges = np.empty((dm.n_faces, 3, 4), np.float32)
+        local_edges = np.empty((dm.n_faces, pipeline.LOCAL_EDGE_FLOAT4S, 4), np.float32)
         plain.rt.cl.enqueue_copy(plain.rt.queue, local_edges, frame.local_edges, is_blocking=True)
         small &= local_edges[:, 2, 3] > 0
     return int(np.sum(np.ceil(w[small]) * np.ceil(h[small])))

@@ -12,8 +12,8 @@ allocator), in bytes:
 
 - per pixel: visibility buffer 8, image 4, accumulation buffer 4 (emboss; also the
   supersampling buffer when ``samples > 1``: 4 more), and the host copy of the image 4;
-- per triangle: 8 float4 of setup data (edge functions, local edges, depth plane,
-  bounding box) = 128 and its bit in the masks of large triangles (1, rounded up), plus
+- per triangle: 9 float4 of setup data (edge functions, local edges with the face,
+  depth plane, bounding box) = 144 and its bit in the masks of large triangles (1, rounded up), plus
   P_u, P_v (32) and the face indices (16) on the device and 12 on the host, and 2 initial
   tile-bin entries (a triangle 4 and its rows 1: 10), and for blinn its corner record (64,
   read by the gathered shading; counted whatever the build);
@@ -36,7 +36,7 @@ __all__ = ["estimate_render_bytes", "available_bytes", "check_memory"]
 
 PER_PIXEL_VISIBILITY = 8
 PER_PIXEL_IMAGE = 4
-PER_TRIANGLE = 8 * 16 + 1 + 32 + 16 + 12 + 2 * 5
+PER_TRIANGLE = 9 * 16 + 1 + 32 + 16 + 12 + 2 * 5
 PER_TRIANGLE_BLINN = 64  # the corner record (pipeline.CORNER_RECORD_BYTES)
 PER_VERTEX = 100 + 64
 TEX_PAD = 3  # border texels on every side of a device texture (pipeline.TEX_PAD)

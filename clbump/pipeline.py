@@ -3,8 +3,8 @@
 ::
 
     upload_mesh   Mesh -> DeviceMesh          once per mesh (positions relative to its centre)
-    setup         DeviceMesh, camera -> edges, local edges, depth planes (3 nf, 3 nf, nf, 4)
-                  float32, bbox (nf, 4), masks of the large triangles (nf / 8,) uint8, counts;
+    setup         DeviceMesh, camera -> edges, local edges (with the faces), depth planes
+                  (3 nf, 4 nf, nf, 4) float32, bbox (nf, 4), masks of the large triangles (nf / 8,) uint8, counts;
                   corners projected to homogeneous pixel coords (where triangles are
                   pixel-sized, it also draws the small ones into vis: Frame.small_in_setup)
     bin           masks, bbox, edges -> tile offsets, bins: large triangles by the 8x8 tiles they touch
@@ -150,6 +150,9 @@ def upload_derivatives(rt: Runtime, dm: DeviceMesh) -> DeviceMesh:
     return dm
 
 
+LOCAL_EDGE_FLOAT4S = 4  # a triangle's local edges and face, one cache line (clbump.h)
+
+
 class Frame:
     """Per-image-size working buffers, reused across frames of the same size."""
 
@@ -158,7 +161,7 @@ class Frame:
         self.width, self.height = width, height
         n = width * height
         self.edges = rt.buffer(3 * 16 * n_faces)
-        self.local_edges = rt.buffer(3 * 16 * n_faces)
+        self.local_edges = rt.buffer(16 * LOCAL_EDGE_FLOAT4S * n_faces)  # with the faces (clbump.h)
         self.depth_planes = rt.buffer(16 * n_faces)
         self.bbox = rt.buffer(16 * n_faces)
         self.counts = rt.buffer(16)  # drawn, clipped, culled; bins used
@@ -315,10 +318,10 @@ def triangle_items(dm: DeviceMesh) -> int:
 
 
 # From how many triangles setup's stores bypass the caches (-DSTREAM_STORES, raster.cl
-# STORE_LANES): its 128 B per triangle no longer fit them. Full frames, the stores against
+# STORE_LANES): its 144 B per triangle no longer fit them. Full frames, the stores against
 # streaming ones frame by frame (the eighth session; bench/RESULTS.md, optimisation log):
 # setup 1.25x as long with them on a torus of 16,384 triangles, 0.87-0.90 on tori of 65,536
-# to 1,048,576. Not where setup draws the small triangles (SMALL_IN_SETUP): it then writes 48 B
+# to 1,048,576. Not where setup draws the small triangles (SMALL_IN_SETUP): it then writes 64 B
 # a triangle, and each atomic of its drawing, a locked instruction, waits for the streaming
 # stores to drain: without them setup took 0.91 of its time on the 1M torus at 1024 (the
 # tenth session). Frames of several samples there, which write everything, lose them too:
@@ -327,7 +330,7 @@ STREAM_STORES_MIN_TRIANGLES = 65536
 
 
 # Up to how many image pixels per triangle setup draws the small triangles itself
-# (-DSMALL_IN_SETUP, raster.cl): it then writes at most 48 B a triangle instead of 128, and
+# (-DSMALL_IN_SETUP, raster.cl): it then writes at most 64 B a triangle instead of 144, and
 # rasterize_small does not run, but the visibility buffer must be cleared first and
 # raster_tiles reads what it merges with. Full frames, the two builds alternating (the
 # ninth session; bench/RESULTS.md, optimisation log), setup, binning and rasterization:
@@ -710,7 +713,7 @@ def shade_blinn(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: Fra
         records = corner_records(rt, dm, uvs, lambda: shading_kernel(rt, frame, "shade.cl", "corner_records", defines,
                                                                      wide_taps))
     launch_shading(
-        rt, frame, ev, "shade", "shade.cl", "shade_blinn", defines, frame.vis, frame.local_edges, dm.faces, dm.pos,
+        rt, frame, ev, "shade", "shade.cl", "shade_blinn", defines, frame.vis, frame.local_edges, dm.pos,
         dm.normals, uvs, records, dm.tri_derivs or dummy,
         tex.differences(scene.bump.wrap) if tex else dummy, np.int32(tex.width if tex else 1),
         np.int32(tex.height if tex else 1),
@@ -913,7 +916,7 @@ def emboss_passes(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: F
     bumped = eps > 0
     normalize = bumped and scene.normalize
     wh = (frame.width, frame.height)
-    common = (frame.vis, frame.local_edges, dm.faces, dm.uvs_for(scene), np.int32(frame.width),
+    common = (frame.vis, frame.local_edges, dm.uvs_for(scene), np.int32(frame.width),
               np.int32(frame.height), np.float32(offset[0]), np.float32(offset[1]))
     dummy = frame.get(rt, "dummy", 16)
     hmap = tex.padded(scene.bump.wrap) if bumped else dummy
@@ -967,7 +970,7 @@ def shade_normalmap(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame:
         raise RuntimeError("internal: normalmap's light at the corners needs the gathered build")
     launch_shading(rt, frame, ev, "shade", "normalmap.cl", "shade_normalmap",
                    dict(common_defines(scene, tex), LIGHT_AT_CORNERS=at_corners), frame.vis,
-                   frame.local_edges, dm.faces, dm.uvs_for(scene), frame.get(rt, "dummy", 16) if at_corners else lights,
+                   frame.local_edges, dm.uvs_for(scene), frame.get(rt, "dummy", 16) if at_corners else lights,
                    nm, np.int32(hw), np.int32(hh),
                    np.int32(frame.width), np.int32(frame.height), np.float32(offset[0]), np.float32(offset[1]),
                    np.float32(scene.albedo), np.float32(scene.ambient), np.float32(scene.light.intensity),

@@ -509,8 +509,8 @@ ALWAYS_INLINE void visit_barycentrics(const Run *run, RunHit *hit, Attr4 e0, Att
 
 /* Prefetch, for a later run in the row (PREFETCH_RUNS_AHEAD), its triangles' entries of a
  * per-triangle array of `stride` float4s each: the first float4's line, and the last's where an
- * entry can straddle two lines (48 bytes; entries of 16, 32 or 64 bytes lie in one, PoCL's
- * buffers being aligned to 128 bytes; without a second prefetch of the same line, blinn's pass
+ * entry can straddle two lines (48 bytes; entries of 16, 32 or 64 bytes, as all of them now are,
+ * lie in one, PoCL's buffers being aligned to 128 bytes; without a second prefetch of the same line, blinn's pass
  * with its 64-byte corner records took 0.88-0.90 of its time on the 1M torus at 256, 0.97-1.00 at
  * 512). Only in the gathered build of a large mesh (-DGATHER -DPREFETCH_NEXT, which the host
  * gives from pipeline.PREFETCH_MIN_TRIANGLES); elsewhere nothing. Gathered, every lane reads
@@ -534,10 +534,24 @@ ALWAYS_INLINE void prefetch_ahead_triangles(const Run *run, __global const float
 #endif
 }
 
+/* A triangle's local edges, as setup stores them (raster.cl, store_local_edges) for the
+ * triangles shading can visit: LOCAL_EDGE_FLOAT4S float4s, one cache line,
+ *   e0 = (l0, origin x), e1 = (l1, origin y), e2 = (l2, the facing),
+ *   e3 = the face (its int4's bits: the corners' vertex indices and the UV-degenerate flag).
+ * A visit reads what it needs of its triangle from that line: where triangles are pixel-sized
+ * (the gathered build) each lane's 48 bytes of edges had straddled two lines half the time,
+ * and its face had been a line of its own. Light-only frames of the 1M torus took 0.79-0.93 of
+ * their time at 256 and 512 and 0.86-0.99 at 1024 (the small meshes' 0.94-1.04: their data is
+ * in the caches); its full frames 1.00-1.04, setup writing 64 bytes a stored triangle instead
+ * of 48 (1.05-1.08 of its time; bench/RESULTS.md, optimisation log, twenty-fifth session). */
+#define LOCAL_EDGE_FLOAT4S 4
+#define LOCAL_EDGE_FACE 3 /* the face's float4 */
+
 #ifdef GATHER
-/* The visit's corners' vertex indices, and its bump flags, from the faces: each lane its own */
-ALWAYS_INLINE void gathered_corners(RunHit *hit, __global const int4 *faces) {
-    Lanes4 f = fetch4((__global const float4 *)faces, hit->t); /* the int4 faces' bits */
+/* The visit's corners' vertex indices, and its bump flags, from the faces kept with the local
+ * edges: each lane its own */
+ALWAYS_INLINE void gathered_corners(RunHit *hit, __global const float4 *local_edges) {
+    Lanes4 f = fetch4(local_edges + LOCAL_EDGE_FACE, LOCAL_EDGE_FLOAT4S * hit->t); /* the int4 face's bits */
     hit->v[0] = as_int8(f.x), hit->v[1] = as_int8(f.y), hit->v[2] = as_int8(f.z);
     hit->bump = as_int8(f.w) == 0;
 }
@@ -546,8 +560,7 @@ ALWAYS_INLINE void gathered_corners(RunHit *hit, __global const int4 *faces) {
 /* The next visit of the run; false when every covered pixel is shaded. With -DRUN_WITHOUT_FACES
  * (gathered only: a kernel whose per-triangle records hold what its visits need, shade.cl) the
  * visit's corners (hit->v) and bump flags are not loaded. */
-ALWAYS_INLINE bool run_next(Run *run, __global const float4 *local_edges, __global const int4 *faces, float ox, float oy,
-                     RunHit *hit) {
+ALWAYS_INLINE bool run_next(Run *run, __global const float4 *local_edges, float ox, float oy, RunHit *hit) {
     if (!run->todo) return false;
 #ifdef GATHER /* every covered lane at once, each loading its own triangle */
     hit->lanes = (run->todo & LANE_BITS) != 0;
@@ -555,12 +568,9 @@ ALWAYS_INLINE bool run_next(Run *run, __global const float4 *local_edges, __glob
     /* a real triangle in every lane, for safe loads: the background's lanes take the first one's */
     hit->t = as_int8(hit->lanes ? run->tri_lanes : (laneu)(tri[NEXT_BIT(run->todo)]));
     run->todo = 0;
+    prefetch_ahead_triangles(run, local_edges, LOCAL_EDGE_FLOAT4S); /* (their faces in the same line) */
 #ifndef RUN_WITHOUT_FACES
-    prefetch_ahead_triangles(run, (__global const float4 *)faces, 1);
-#endif
-    prefetch_ahead_triangles(run, local_edges, 3);
-#ifndef RUN_WITHOUT_FACES
-    gathered_corners(hit, faces);
+    gathered_corners(hit, local_edges);
 #endif
 #else
 #ifdef RUN_WITHOUT_FACES
@@ -576,12 +586,12 @@ ALWAYS_INLINE bool run_next(Run *run, __global const float4 *local_edges, __glob
     hit->lanes = (run->tri_lanes == (laneu)(t)) & ((run->todo & LANE_BITS) != 0);
     run->todo &= ~MASK_BITS(hit->lanes);
 #endif
-    int4 f = faces[t];
+    int4 f = as_int4(local_edges[LOCAL_EDGE_FLOAT4S * t + LOCAL_EDGE_FACE]);
     hit->t = t;
     hit->v[0] = f.x, hit->v[1] = f.y, hit->v[2] = f.z;
     hit->bump = f.w == 0;
 #endif
-    AttrI at = 3 * hit->t; /* the triangle's local edges */
+    AttrI at = LOCAL_EDGE_FLOAT4S * hit->t; /* the triangle's local edges */
     visit_barycentrics(run, hit, fetch4(local_edges, at), fetch4(local_edges + 1, at), fetch4(local_edges + 2, at), ox,
                        oy);
     return true;

@@ -25,9 +25,9 @@
  */
 #include "clbump.h"
 
-#define EMBOSS_ARGS                                                                              \
-    __global const ulong *vis, __global const float4 *local_edges,                               \
-        __global const int4 *faces, __global const float2 *uvs, int width, int height, float ox, float oy
+#define EMBOSS_ARGS                                                                                         \
+    __global const ulong *vis, __global const float4 *local_edges, __global const float2 *uvs, int width, int height, \
+        float ox, float oy
 
 /* A corner's shift as seen from `side`: zero where the light is below the visible side of
  * the surface at that vertex (L_z <= 0 seen from the front, >= 0 from the back). */
@@ -79,9 +79,9 @@ ALWAYS_INLINE void corner_shifts(RunHit hit, __global const float4 *shifts, Attr
  * them with -DLANES=1), each into the accumulation buffer. */
 
 /* The work-item's pixel and the triangle visible there; false outside the image or on the background. */
-ALWAYS_INLINE bool pixel_hit(__global const ulong *vis, __global const float4 *local_edges, __global const int4 *faces,
-                      int width, int height, float ox, float oy, Run *run, RunHit *hit) {
-    return run_at(vis, width, height, run) && run_next(run, local_edges, faces, ox, oy, hit);
+ALWAYS_INLINE bool pixel_hit(__global const ulong *vis, __global const float4 *local_edges, int width, int height,
+                             float ox, float oy, Run *run, RunHit *hit) {
+    return run_at(vis, width, height, run) && run_next(run, local_edges, ox, oy, hit);
 }
 
 /* Pass 1, GL_LOAD: acc = side F(s, t) / eps. */
@@ -91,7 +91,7 @@ __kernel void emboss_height(EMBOSS_ARGS, __global const float *hmap, int hw, int
     if (!run_at(vis, width, height, &run)) return;
     RunHit hit;
     lanef u, v, value = 0.0f;
-    if (run_next(&run, local_edges, faces, ox, oy, &hit) && hit.bump) {
+    if (run_next(&run, local_edges, ox, oy, &hit) && hit.bump) {
         texture_coords(hit, uvs, &u, &v);
         value = pass_height(hit, u, v, hmap, hw, hh, weight);
     }
@@ -103,7 +103,7 @@ __kernel void emboss_shifted(EMBOSS_ARGS, __global const float4 *shifts,
                              __global const float *hmap, int hw, int hh, float weight, __global float *acc) {
     Run run;
     RunHit hit;
-    if (!pixel_hit(vis, local_edges, faces, width, height, ox, oy, &run, &hit) || !hit.bump) return;
+    if (!pixel_hit(vis, local_edges, width, height, ox, oy, &run, &hit) || !hit.bump) return;
     lanef u, v;
     Attr4 shift[3];
     texture_coords(hit, uvs, &u, &v);
@@ -115,7 +115,7 @@ __kernel void emboss_shifted(EMBOSS_ARGS, __global const float4 *shifts,
 __kernel void emboss_diffuse(EMBOSS_ARGS, __global const float4 *shifts, __global float *acc) {
     Run run;
     RunHit hit;
-    if (!pixel_hit(vis, local_edges, faces, width, height, ox, oy, &run, &hit)) return;
+    if (!pixel_hit(vis, local_edges, width, height, ox, oy, &run, &hit)) return;
     Attr4 shift[3];
     corner_shifts(hit, shifts, shift);
     accum_add((volatile __global float *)acc, run.i0, pass_diffuse(hit, shift));
@@ -126,7 +126,7 @@ __kernel void emboss_normalize(EMBOSS_ARGS, __global const float *inverse_length
                                int hh, __global float *acc) {
     Run run;
     RunHit hit;
-    if (!pixel_hit(vis, local_edges, faces, width, height, ox, oy, &run, &hit) || !hit.bump) return;
+    if (!pixel_hit(vis, local_edges, width, height, ox, oy, &run, &hit) || !hit.bump) return;
     lanef u, v;
     texture_coords(hit, uvs, &u, &v);
     acc[run.i0] = acc[run.i0] * pass_normalize(u, v, inverse_length, hw, hh);
@@ -149,7 +149,7 @@ __kernel void emboss_fused(EMBOSS_ARGS, __global const float4 *shifts,
     if (!run_at(vis, width, height, &run)) return;
     lanef value = background;
     RunHit hit;
-    while (run_next(&run, local_edges, faces, ox, oy, &hit)) {
+    while (run_next(&run, local_edges, ox, oy, &hit)) {
         lanef acc = 0.0f, u = 0.0f, v = 0.0f;
         Attr4 shift[3];
 #if defined(GATHER) && defined(LIGHT_AT_CORNERS) /* shift_coords' per-vertex values, at the corners (clbump.h) */

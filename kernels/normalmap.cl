@@ -57,8 +57,7 @@ __kernel void derive_inverse_length(__global const float *hmap, int hw, int hh, 
 
 /* lights: the per-frame pass's per-vertex tangent-space light; with -DLIGHT_AT_CORNERS it is
  * computed at the visits instead, from pos, normals, tangents, bitangents and light (clbump.h). */
-__kernel void shade_normalmap(__global const ulong *vis, __global const float4 *local_edges, __global const int4 *faces,
-                              __global const float2 *uvs,
+__kernel void shade_normalmap(__global const ulong *vis, __global const float4 *local_edges, __global const float2 *uvs,
                               __global const float4 *lights, __global const float2 *normal_map, int hw, int hh,
                               int width, int height, float ox, float oy, float albedo, float ambient,
                               float intensity, float background, float weight, __global float *out,
@@ -68,7 +67,7 @@ __kernel void shade_normalmap(__global const ulong *vis, __global const float4 *
     if (!run_at(vis, width, height, &run)) return;
     lanef value = background;
     RunHit hit;
-    while (run_next(&run, local_edges, faces, ox, oy, &hit)) {
+    while (run_next(&run, local_edges, ox, oy, &hit)) {
 #if defined(GATHER) && defined(LIGHT_AT_CORNERS)
         Lanes3 L = interp3_lanes(corner_tangent_light(&hit, 0, pos, normals, tangents, bitangents, light),
                                  corner_tangent_light(&hit, 1, pos, normals, tangents, bitangents, light),

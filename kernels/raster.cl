@@ -99,7 +99,7 @@ inline int4 pixel_range(float4 box, float ox, float oy, int width, int height) {
  * writes the edges, depth planes and boxes that only rasterization reads just for groups of
  * eight with a large triangle among them; raster_tiles then keeps the nearer of its key
  * and the one there, and rasterize_small does not run. On the 1M torus that skips 80 of
- * the 128 B a triangle that setup writes. With several samples (draw_small = 0) setup writes
+ * the 144 B a triangle that setup writes. With several samples (draw_small = 0) setup writes
  * everything and each offset clears, then runs both rasterizers. */
 #define TILE 8
 #define LANE_INDEX (int8)(0, 1, 2, 3, 4, 5, 6, 7) /* lane k's k: a tile row's column, a group's triangle */
@@ -185,7 +185,7 @@ inline Lanes3 project_lanes(Lanes4 p, float4 m0, float4 m1, float4 m2) {
 
 /* setup's stores go through clbump.h's STORE_LANES; with -DSTREAM_STORES (a mesh of
  * pipeline.STREAM_STORES_MIN_TRIANGLES or more) a whole group's stores are non-temporal: setup
- * writes 128 B per triangle, 128 MB on the 1M torus, far more than the caches hold, so they
+ * writes 144 B per triangle, 144 MB on the 1M torus, far more than the caches hold, so they
  * skip the caches and the reads for ownership: setup took 0.87-0.90 of its time on tori of
  * 65,536 to 1,048,576 triangles, and 1.25x as long on one of 16,384, whose 2 MB the caches hold
  * (bench/RESULTS.md, optimisation log). Not with -DSMALL_IN_SETUP (pipeline.raster_defines):
@@ -269,16 +269,17 @@ ALWAYS_INLINE void prefetch_box_keys(Lanes4 box, float ox, float oy, int width, 
     for (int k = 0; k < 8; ++k) PREFETCH_FOR_WRITE(&vis[ak[k]]);
 }
 
-/* The cache lines of the group's local edges (8 triangles' 3 float4s: 6 lines, aligned),
- * for writing: where setup draws, it stores them after the drawing, for only some lanes, so the
- * lines are written in part and each is read for ownership first. Asked for early, those reads
- * overlap with the arithmetic: setup took 0.86-0.89 of its time on the 1M torus at 512,
- * 0.93-0.98 at 1024, 0.94-0.98 at 2048 (paired; asked for at the kernel's start instead: no
- * difference). */
+/* The cache lines of the group's local edges (8 triangles' LOCAL_EDGE_FLOAT4S float4s: 8 lines,
+ * aligned), for writing: where setup draws, it stores them after the drawing, for only some
+ * lanes, and each line is read for ownership first. Asked for early, those reads overlap with
+ * the arithmetic: setup took 0.86-0.89 of its time on the 1M torus at 512, 0.93-0.98 at 1024,
+ * 0.94-0.98 at 2048 (paired; asked for at the kernel's start instead: no difference; only the
+ * front faces' lines, once the facing is known, or none, with the stores non-temporal: no
+ * faster). */
 ALWAYS_INLINE void prefetch_local_edges(__global const float4 *local_edges, int t0) {
-    __global const float4 *group = local_edges + 3 * t0;
+    __global const float4 *group = local_edges + LOCAL_EDGE_FLOAT4S * t0;
     UNROLL
-    for (int k = 0; k < 6; ++k) PREFETCH_FOR_WRITE(group + 4 * k);
+    for (int k = 0; k < 8; ++k) PREFETCH_FOR_WRITE(group + LOCAL_EDGE_FLOAT4S * k);
 }
 
 /* Lane k's small triangle t0 + k (edges e_i, depth plane dq from origin (qox, qoy)) over
@@ -356,9 +357,10 @@ ALWAYS_INLINE Lanes3 coverage_edge_lanes(Lanes3 a, Lanes3 b) {
 /* Per triangle: edge functions, depth plane, screen bounding box, facing, counts.
  *   edges[3t + i] = sign(det) (V_j x V_k), image-wide pixel coordinates: for the
  *                   coverage test only, watertight (see the top).
- *   local_edges[3t + i] = the same functions with pixel coordinates measured from
+ *   local_edges[4t + i] = the same functions with pixel coordinates measured from
  *                   an origin o on the triangle (o.x in .w of the first, o.y of the
- *                   second; the third's .w is the facing, +1 front face, -1 back face):
+ *                   second; the third's .w is the facing, +1 front face, -1 back face),
+ *                   and the fourth the face (clbump.h, LOCAL_EDGE_FLOAT4S):
  *                   for barycentrics, depth and shading. Image-wide, E is a small
  *                   difference of terms ~ |p| |e|: for a few-pixel triangle 50 pixels
  *                   from the corner that is ~1e-3 relative error, and det of a
@@ -467,13 +469,26 @@ ALWAYS_INLINE GroupLanes setup_lanes(__global const int4 *faces, __global const 
     return g;
 }
 
-/* local_edges[3 (t0 + k) + i] for the lanes k of bits: the edges signed by the facing, the
- * origin in the first two's w, the facing in the third's (+1 front, -1 back) */
-ALWAYS_INLINE void store_local_edges(__global float4 *local_edges, int t0, int bits, GroupLanes g) {
-    STORE_LANES_WHERE(local_edges, 3, 0, t0, bits, g.s * g.l0.x, g.s * g.l0.y, g.s * g.l0.z, g.ox)
-    STORE_LANES_WHERE(local_edges, 3, 1, t0, bits, g.s * g.l1.x, g.s * g.l1.y, g.s * g.l1.z, g.oy)
+/* The local edges (clbump.h, LOCAL_EDGE_FLOAT4S) of the lanes k of bits, one line a triangle:
+ * the edges signed by the facing, the origin in the first two's w, the facing in the third's
+ * (+1 front, -1 back), and the triangle's face, which shading reads from this line instead of
+ * the faces' (loaded again here: kept in the group's registers through the drawing, setup took
+ * 1.13-1.17 of its time, against 1.04-1.08) */
+ALWAYS_INLINE void store_local_edges(__global float4 *local_edges, int t0, int bits, GroupLanes g,
+                                     __global const int4 *faces) {
+    STORE_LANES_WHERE(local_edges, LOCAL_EDGE_FLOAT4S, 0, t0, bits, g.s * g.l0.x, g.s * g.l0.y, g.s * g.l0.z, g.ox)
+    STORE_LANES_WHERE(local_edges, LOCAL_EDGE_FLOAT4S, 1, t0, bits, g.s * g.l1.x, g.s * g.l1.y, g.s * g.l1.z, g.oy)
     float8 facing = g.det < 0.0f ? 1.0f : -1.0f;
-    STORE_LANES_WHERE(local_edges, 3, 2, t0, bits, g.s * g.l2.x, g.s * g.l2.y, g.s * g.l2.z, facing)
+    STORE_LANES_WHERE(local_edges, LOCAL_EDGE_FLOAT4S, 2, t0, bits, g.s * g.l2.x, g.s * g.l2.y, g.s * g.l2.z, facing)
+    __global float4 *face_of = local_edges + LOCAL_EDGE_FACE;
+    if (bits == 0xff)
+        UNROLL for (int k = 0; k < 8; ++k)
+            STORE_WHOLE(&face_of[LOCAL_EDGE_FLOAT4S * (t0 + k)], as_float4(faces[t0 + k]));
+    else
+        for (int b = bits; b; b &= b - 1) {
+            int k = NEXT_BIT(b);
+            face_of[LOCAL_EDGE_FLOAT4S * (t0 + k)] = as_float4(faces[t0 + k]);
+        }
 }
 
 #ifdef SMALL_IN_SETUP /* (a build without it has no back faces to defer, and builds none of this) */
@@ -712,7 +727,7 @@ ALWAYS_INLINE void setup_group(SETUP_ARGS, int draw_small, float sx, float sy, f
                                                   sx, sy, inv_near, vis);
     }
 #endif
-    if (read_bits) store_local_edges(local_edges, t0, read_bits, g);
+    if (read_bits) store_local_edges(local_edges, t0, read_bits, g, faces);
 }
 
 __kernel void setup_triangles(SETUP_ARGS, int draw_small, float sx, float sy, float inv_near,
@@ -779,7 +794,7 @@ ALWAYS_INLINE void draw_deferred_group(__global const int4 *faces, __global cons
     small_box_sample_lanes(g.box, deferred_lanes(record), sx, sy, width, height, &c0, &r0, &cols, &rows, &area);
     int nearer = draw_small_lanes(g.e0, g.e1, g.e2, g.dq, g.ox, g.oy, c0, r0, cols, area, t0, width, sx, sy,
                                   inv_near, vis);
-    if (nearer) store_local_edges(local_edges, t0, nearer, g);
+    if (nearer) store_local_edges(local_edges, t0, nearer, g, faces);
 }
 
 /* One cluster's groups a work-item (CLUSTER_GROUPS), once every group's front faces are drawn:
@@ -899,7 +914,7 @@ __kernel void raster_tiles(__global const float4 *edges, __global const float4 *
     for (int j = begin; j < end; ++j) {
         uint t = bins[j], rows = bin_rows[j];
         float4 q = depth_planes[t];
-        float qx = local_edges[3 * t].w, qy = local_edges[3 * t + 1].w;
+        float qx = local_edges[LOCAL_EDGE_FLOAT4S * t].w, qy = local_edges[LOCAL_EDGE_FLOAT4S * t + 1].w;
         float8 aw = q.x * (px - qx);
         if (rows & BIN_COVERED) { /* every sample inside the edges: only the near plane to test */
             for (int r = 0; r < TILE; ++r) {
@@ -960,7 +975,8 @@ __kernel void rasterize_small(__global const float4 *edges, __global const float
     for (int k = 0; k < 8; ++k) {
         int t = t0 + k < nf ? t0 + k : t0; /* past the end: a valid triangle, with no samples */
         a[k] = edges[3 * t], b[k] = edges[3 * t + 1], c[k] = edges[3 * t + 2], q[k] = depth_planes[t];
-        qx[k] = local_edges[3 * t].w, qy[k] = local_edges[3 * t + 1].w; /* its origin */
+        /* its origin */
+        qx[k] = local_edges[LOCAL_EDGE_FLOAT4S * t].w, qy[k] = local_edges[LOCAL_EDGE_FLOAT4S * t + 1].w;
         box[k] = bbox[t];
     }
     int8 c0, r0, cols, rows, area;

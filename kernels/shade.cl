@@ -46,10 +46,11 @@ __kernel void corner_records(__global const int4 *faces, __global const float4 *
 
 /* The triangle's unit geometric normal in the visit's lanes (shading_normal_lanes'
  * fallback; never NaN). */
-inline Lanes3 geometric_normal_lanes(__global const float4 *pos, __global const int4 *faces, const RunHit *visit) {
+inline Lanes3 geometric_normal_lanes(__global const float4 *pos, __global const float4 *local_edges,
+                                     const RunHit *visit) {
 #ifdef RUN_WITHOUT_FACES /* the visit did not load its corners' indices: only this needs them */
     RunHit cornered = *visit, *hit = &cornered;
-    gathered_corners(hit, faces);
+    gathered_corners(hit, local_edges);
 #else
     const RunHit *hit = visit;
 #endif
@@ -65,8 +66,8 @@ inline Lanes3 geometric_normal_lanes(__global const float4 *pos, __global const 
 
 /* Interpolated unit shading normal N^ in the visit's lanes from its corners' normals n0-n2;
  * where they cancel, the triangle's geometric normal (computed only then). */
-ALWAYS_INLINE Lanes3 shading_normal_lanes(const RunHit *hit, Attr4 n0, Attr4 n1, Attr4 n2, __global const int4 *faces,
-                                          __global const float4 *pos) {
+ALWAYS_INLINE Lanes3 shading_normal_lanes(const RunHit *hit, Attr4 n0, Attr4 n1, Attr4 n2,
+                                          __global const float4 *local_edges, __global const float4 *pos) {
     Lanes3 n = interp3_lanes(n0, n1, n2, hit->b);
     lanef len2 = dot3_lanes(n, n);
     lanef inv = 1.0f / sqrt_lanes(len2);
@@ -74,7 +75,7 @@ ALWAYS_INLINE Lanes3 shading_normal_lanes(const RunHit *hit, Attr4 n0, Attr4 n1,
     Lanes3 r = {n.x * inv, n.y * inv, n.z * inv};
     lanei bad = (!ok) & hit->lanes;
     if (MASK_BITS(bad)) {
-        Lanes3 g = geometric_normal_lanes(pos, faces, hit);
+        Lanes3 g = geometric_normal_lanes(pos, local_edges, hit);
         r.x = ok ? r.x : g.x;
         r.y = ok ? r.y : g.y;
         r.z = ok ? r.z : g.z;
@@ -82,17 +83,16 @@ ALWAYS_INLINE Lanes3 shading_normal_lanes(const RunHit *hit, Attr4 n0, Attr4 n1,
     return r;
 }
 
-__kernel void shade_blinn(__global const ulong *vis, __global const float4 *local_edges, __global const int4 *faces,
-                          __global const float4 *pos, __global const float4 *normals, __global const float2 *uvs,
-                          __global const float4 *records, __global const float4 *tri_derivs, __global const float2 *hdiff,
-                          int hw, int hh, float bump_scale, int width, int height, float ox, float oy,
-                          float4 light, float albedo, float ambient, float intensity, float background,
-                          float weight, __global float *out) {
+__kernel void shade_blinn(__global const ulong *vis, __global const float4 *local_edges, __global const float4 *pos,
+                          __global const float4 *normals, __global const float2 *uvs, __global const float4 *records,
+                          __global const float4 *tri_derivs, __global const float2 *hdiff, int hw, int hh,
+                          float bump_scale, int width, int height, float ox, float oy, float4 light, float albedo,
+                          float ambient, float intensity, float background, float weight, __global float *out) {
     Run run; /* LANES pixels at a time (clbump.h, runs) */
     if (!run_at(vis, width, height, &run)) return;
     lanef value = background;
     RunHit hit;
-    while (run_next(&run, local_edges, faces, ox, oy, &hit)) {
+    while (run_next(&run, local_edges, ox, oy, &hit)) {
 #ifdef HAS_BUMP
         prefetch_ahead_triangles(&run, tri_derivs, 2); /* (-DPREFETCH_NEXT only) */
 #endif
@@ -102,10 +102,10 @@ __kernel void shade_blinn(__global const ulong *vis, __global const float4 *loca
         Attr4 r0 = fetch4(records, rec), r1 = fetch4(records + 1, rec), r2 = fetch4(records + 2, rec);
         Attr4 r3 = fetch4(records + 3, rec);
         hit.bump = as_int8(r2.w) == 0;
-        Lanes3 N = shading_normal_lanes(&hit, r0, r1, r2, faces, pos);
+        Lanes3 N = shading_normal_lanes(&hit, r0, r1, r2, local_edges, pos);
 #else
         Lanes3 N = shading_normal_lanes(&hit, CORNER4(normals, &hit, 0), CORNER4(normals, &hit, 1),
-                                        CORNER4(normals, &hit, 2), faces, pos);
+                                        CORNER4(normals, &hit, 2), local_edges, pos);
 #endif
         Lanes3 n = N;
 #ifdef HAS_BUMP

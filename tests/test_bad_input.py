@@ -379,7 +379,7 @@ def test_memory_estimate_follows_the_model():
     assert memory.estimate_render_bytes(s.with_(samples=4), 0, 0) == base + 1000 * 500 * 4
     tri = memory.estimate_render_bytes(s, 0, 1000) - base
     vert = memory.estimate_render_bytes(s, 1000, 0) - base
-    assert tri == 1000 * memory.PER_TRIANGLE and memory.PER_TRIANGLE >= 112
+    assert tri == 1000 * memory.PER_TRIANGLE and memory.PER_TRIANGLE >= 16 * (3 + pipeline.LOCAL_EDGE_FLOAT4S + 2)
     blinn_tri = memory.estimate_render_bytes(s.with_(method="blinn"), 0, 1000) - (1000 * 500 * 16 + tiles)
     assert blinn_tri == 1000 * (memory.PER_TRIANGLE + pipeline.CORNER_RECORD_BYTES)  # and its corner records
     assert vert == 1000 * memory.PER_VERTEX and memory.PER_VERTEX >= 100

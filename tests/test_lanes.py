@@ -336,6 +336,29 @@ def test_raster_kernels_of_a_mesh_share_one_build(renderer, monkeypatch, built_k
     assert [d for _, d in raster] == [defines] * len(raster)
 
 
+@pytest.mark.parametrize("build", ["small in setup", "plain", "streaming"])
+def test_local_edges_hold_the_face_of_every_visible_triangle(renderer, monkeypatch, build):
+    """Shading reads a visited triangle's face from the fourth float4 of its local edges
+    (clbump.h, LOCAL_EDGE_FLOAT4S), not from the faces: in each of setup's builds (drawing the
+    small triangles; storing everything; storing it non-temporally) every triangle that holds a
+    pixel has it there, bit for bit."""
+    _small_in_setup(monkeypatch, build == "small in setup")
+    if build == "streaming":
+        monkeypatch.setattr(pipeline, "STREAM_STORES_MIN_TRIANGLES", 0)
+    mesh = shapes.subdivide(shapes.torus(segments=24, rings=12), 1)
+    scene = make_scene("torus.obj", "bricks.png", size=(80, 64), method="blinn", camera={"eye": [0.0, 1.5, 3.0]})
+    ids = renderer.triangle_ids(scene, mesh=mesh)
+    dm = renderer.device_mesh(mesh, False)
+    frame = renderer.frame_for(dm, 80, 64)
+    faces = np.empty((dm.n_faces, 4), np.int32)
+    local_edges = np.empty((dm.n_faces, pipeline.LOCAL_EDGE_FLOAT4S, 4), np.float32)
+    renderer.rt.cl.enqueue_copy(renderer.rt.queue, faces, dm.faces, is_blocking=True)
+    renderer.rt.cl.enqueue_copy(renderer.rt.queue, local_edges, frame.local_edges, is_blocking=True)
+    visible = np.unique(ids[ids >= 0])
+    assert visible.size > 300
+    assert np.array_equal(local_edges[visible, 3].view(np.int32), faces[visible])
+
+
 def test_small_triangles_are_drawn_by_setup_where_pixels_per_triangle_are_few():
     n = 1000
     limit = pipeline.SMALL_IN_SETUP_MAX_PIXELS_PER_TRIANGLE
