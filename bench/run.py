@@ -322,13 +322,6 @@ def run(cfg: Config, gl: GLWorker | None, progress) -> tuple[list, list]:
     rows, notes = [], []
     gl_on = gl is not None and gl.pool is not None
     scenes = make_scenes(cfg.scenes)
-    if gl_on:
-        # The scenes with GL frames are measured last (their rows are still reported in the
-        # configured order): the GL peer's work slowed the small frames of the scenes measured after
-        # it even once its process had exited. The torus's at 256 took 0.46-0.51 ms after the
-        # cylinder's rows with GL frames, 0.34-0.37 after them without (bench/RESULTS.md,
-        # twenty-fifth session).
-        scenes.sort(key=lambda bs: "gl" in bs.peers)
     for k, bs in enumerate(scenes):
         # one per scene: frames reuse its device buffers, and (unless --full-frames) the
         # visibility buffer, since only the light moves between frames
@@ -439,7 +432,6 @@ def run(cfg: Config, gl: GLWorker | None, progress) -> tuple[list, list]:
             # 0.35-0.36 in one without (bench/RESULTS.md, twenty-fourth session).
             gl.close()
             gl_on = False
-    rows.sort(key=lambda r: cfg.scenes.index(r["scene"]))  # (stable: each scene's rows in their order)
     return rows, notes
 
 

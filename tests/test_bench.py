@@ -173,10 +173,9 @@ def test_each_timed_frame_follows_an_untimed_frame_of_its_row(bench_run, monkeyp
     assert len({g[0][0][3] for g in groups}) == 3
 
 
-def test_the_gl_scenes_are_measured_last_and_the_gl_peer_stops_after_them(bench_run, monkeypatch):
-    """The scenes with GL frames are measured after the others (the GL peer's work slowed the
-    small frames measured after it), their rows still reported in the configured order, and the
-    GL peer's process is shut down once, after its last frame."""
+def test_the_gl_peer_stops_after_its_last_scene(bench_run, monkeypatch):
+    """The GL peer's process is shut down once no later scene has GL frames, before the next
+    scene's first frame (left idle, it slowed them), and GL frames were taken before that."""
     events = []
 
     class FakeGL:
@@ -201,11 +200,11 @@ def test_the_gl_scenes_are_measured_last_and_the_gl_peer_stops_after_them(bench_
                            warm_ms=0.0, numpy_every_frame_to=0)
     rows, _ = bench_run.run(cfg, FakeGL(), QuietProgress())
     assert any(r["renderer"] == "gl" and r["scene"] == "cylinder" for r in rows)
-    scenes = [r["scene"] for r in rows]
-    assert scenes == sorted(scenes, key=cfg.scenes.index) and set(scenes) == {"cylinder", "plane"}
-    first_gl, last_plane = events.index("gl frame"), len(events) - 1 - events[::-1].index("clbump plane.obj")
-    assert last_plane < events.index("clbump cylinder.obj") < first_gl  # the plane first, then the cylinder
-    assert events.count("gl closed") == 1 and events[-1] == "gl closed"
+    assert events.count("gl closed") == 1
+    closed = events.index("gl closed")
+    assert "gl frame" in events[:closed] and "gl frame" not in events[closed:]
+    assert not any(e == "clbump plane.obj" for e in events[:closed])  # before the plane's frames
+    assert any(e == "clbump plane.obj" for e in events[closed:])
 
 
 def test_numpy_times_every_frame_up_to_its_size(bench_run):
