@@ -427,9 +427,10 @@ def run(cfg: Config, gl: GLWorker | None, progress) -> tuple[list, list]:
                     r["ratio"] = r["median_ms"] / c["median_ms"]
             rows += finished
         if gl_on and "gl" in bs.peers and not any("gl" in later.peers for later in scenes[k + 1:]):
-            # The GL peer's process has no more frames to render. Left running, it slowed the later
-            # scenes' small frames: the torus's at 256 took 0.47-0.49 ms in sweeps with it and
-            # 0.35-0.36 in one without (bench/RESULTS.md, twenty-fourth session).
+            # The GL peer's process has no more frames to render: shut down, it holds no memory or
+            # threads through the later scenes. (The torus's frames at 256 had taken 0.47-0.49 ms in
+            # sweeps with it and 0.35-0.36 in one without, but shut down here they still took
+            # 0.45-0.53: bench/RESULTS.md, twenty-fourth and twenty-fifth sessions.)
             gl.close()
             gl_on = False
     return rows, notes
