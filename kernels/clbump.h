@@ -418,7 +418,8 @@ ALWAYS_INLINE void float4_of_lanes(float8 x, float8 y, float8 z, float8 w, float
 
 /* out[stride (t0 + k) + offset] = (X, Y, Z, W) of lane k, for the lanes k of `bits` (raster.cl's
  * setup: the local edges that a frame reads); STORE_LANES for k < n (setup's other arrays,
- * tangent.cl's per-vertex kernels). A whole group's loop has a constant count (2-5 % of setup,
+ * tangent.cl's per-vertex kernels); STORE_WHERE the same of a float4 `value` written in k (the
+ * faces kept with the local edges). A whole group's loop has a constant count (2-5 % of setup,
  * A/B, against one loop for both), unrolled (UNROLL: left rolled, its values went through the
  * stack; 0.93 of setup's time on the 1M torus); its stores are non-temporal with -DSTREAM_STORES
  * (raster.cl). */
@@ -427,17 +428,21 @@ ALWAYS_INLINE void float4_of_lanes(float8 x, float8 y, float8 z, float8 w, float
 #else
 #define STORE_WHOLE(p, v) (*(p) = (v))
 #endif
-#define STORE_LANES_WHERE(out, stride, offset, t0, bits, X, Y, Z, W)                 \
-    {                                                                                \
-        float4 texels[8];                                                            \
-        float4_of_lanes((X), (Y), (Z), (W), texels);                                 \
-        if ((bits) == 0xff)                                                          \
-            UNROLL for (int k = 0; k < 8; ++k) STORE_WHOLE(&(out)[(stride) * ((t0) + k) + (offset)], texels[k]); \
-        else                                                                         \
-            for (int b_ = (bits); b_; b_ &= b_ - 1) {                                \
-                int k = NEXT_BIT(b_);                                                \
-                (out)[(stride) * ((t0) + k) + (offset)] = texels[k];                 \
-            }                                                                        \
+#define STORE_WHERE(out, stride, offset, t0, bits, value)                                         \
+    {                                                                                             \
+        if ((bits) == 0xff)                                                                       \
+            UNROLL for (int k = 0; k < 8; ++k) STORE_WHOLE(&(out)[(stride) * ((t0) + k) + (offset)], (value)); \
+        else                                                                                      \
+            for (int b_ = (bits); b_; b_ &= b_ - 1) {                                             \
+                int k = NEXT_BIT(b_);                                                             \
+                (out)[(stride) * ((t0) + k) + (offset)] = (value);                                \
+            }                                                                                     \
+    }
+#define STORE_LANES_WHERE(out, stride, offset, t0, bits, X, Y, Z, W) \
+    {                                                                \
+        float4 texels[8];                                            \
+        float4_of_lanes((X), (Y), (Z), (W), texels);                 \
+        STORE_WHERE(out, stride, offset, t0, bits, texels[k])        \
     }
 #define STORE_LANES(out, stride, offset, t0, n, X, Y, Z, W) \
     STORE_LANES_WHERE(out, stride, offset, t0, (1 << (n)) - 1, X, Y, Z, W)
@@ -508,29 +513,25 @@ ALWAYS_INLINE void visit_barycentrics(const Run *run, RunHit *hit, Attr4 e0, Att
 }
 
 /* Prefetch, for a later run in the row (PREFETCH_RUNS_AHEAD), its triangles' entries of a
- * per-triangle array of `stride` float4s each: the first float4's line, and the last's where an
- * entry can straddle two lines (48 bytes; entries of 16, 32 or 64 bytes, as all of them now are,
- * lie in one, PoCL's buffers being aligned to 128 bytes; without a second prefetch of the same line, blinn's pass
- * with its 64-byte corner records took 0.88-0.90 of its time on the 1M torus at 256, 0.97-1.00 at
- * 512). Only in the gathered build of a large mesh (-DGATHER -DPREFETCH_NEXT, which the host
- * gives from pipeline.PREFETCH_MIN_TRIANGLES); elsewhere nothing. Gathered, every lane reads
- * its own triangle's data, and on a large mesh that misses the cache: on the 1M-triangle
- * torus at 1024 x 1024 each pixel has another triangle, ~100 MB of their data in all. That
- * run is a later work-item of the group (PoCL runs a group's items in order along x), which
- * starts some hundreds of nanoseconds later, time for the lines to arrive. There the
- * faces' and local edges' prefetch for the next run took the gathered shading to 0.71-0.80 of
- * its time, blinn's P_u, P_v besides to 0.71; prefetching the vertices' data (in first-use order,
- * pipeline.first_use_order) gained nothing. On a 4,096-triangle mesh, whose data is in the
- * cache anyway, the prefetches made blinn up to 1.15x slower (bench/RESULTS.md,
- * optimisation log). */
+ * per-triangle array of `stride` float4s each (1, 2 or 4: 16, 32 or 64 bytes), each one line,
+ * PoCL's buffers being aligned to 128 bytes. (While the local edges were 48 bytes, which can
+ * straddle two lines, their last float4's line was prefetched too; without a second prefetch of
+ * a line already asked for, blinn's pass with its corner records took 0.88-0.90 of its time on
+ * the 1M torus at 256, 0.97-1.00 at 512.) Only in the gathered build of a large mesh (-DGATHER
+ * -DPREFETCH_NEXT, which the host gives from pipeline.PREFETCH_MIN_TRIANGLES); elsewhere nothing.
+ * Gathered, every lane reads its own triangle's data, and on a large mesh that misses the cache:
+ * on the 1M-triangle torus at 1024 x 1024 each pixel has another triangle, ~100 MB of their data
+ * in all. That run is a later work-item of the group (PoCL runs a group's items in order along x),
+ * which starts some hundreds of nanoseconds later, time for the lines to arrive. There the faces'
+ * and local edges' prefetch for the next run took the gathered shading to 0.71-0.80 of its time,
+ * blinn's P_u, P_v besides to 0.71; prefetching the vertices' data (in first-use order,
+ * pipeline.first_use_order) gained nothing. On a 4,096-triangle mesh, whose data is in the cache
+ * anyway, the prefetches made blinn up to 1.15x slower (bench/RESULTS.md, optimisation log). */
 ALWAYS_INLINE void prefetch_ahead_triangles(const Run *run, __global const float4 *a, int stride) {
 #if defined(GATHER) && defined(PREFETCH_NEXT)
     if (!run->has_ahead) return;
     uint t[RUN] = TO_ARRAY(run->ahead_tri);
-    for (int k = 0; k < RUN; ++k) {
-        PREFETCH(a + stride * t[k]);
-        if (64 % (16 * stride)) PREFETCH(a + stride * t[k] + stride - 1);
-    }
+    for (int k = 0; k < RUN; ++k) PREFETCH(a + stride * t[k]);
 #endif
 }
 

@@ -480,15 +480,7 @@ ALWAYS_INLINE void store_local_edges(__global float4 *local_edges, int t0, int b
     STORE_LANES_WHERE(local_edges, LOCAL_EDGE_FLOAT4S, 1, t0, bits, g.s * g.l1.x, g.s * g.l1.y, g.s * g.l1.z, g.oy)
     float8 facing = g.det < 0.0f ? 1.0f : -1.0f;
     STORE_LANES_WHERE(local_edges, LOCAL_EDGE_FLOAT4S, 2, t0, bits, g.s * g.l2.x, g.s * g.l2.y, g.s * g.l2.z, facing)
-    __global float4 *face_of = local_edges + LOCAL_EDGE_FACE;
-    if (bits == 0xff)
-        UNROLL for (int k = 0; k < 8; ++k)
-            STORE_WHOLE(&face_of[LOCAL_EDGE_FLOAT4S * (t0 + k)], as_float4(faces[t0 + k]));
-    else
-        for (int b = bits; b; b &= b - 1) {
-            int k = NEXT_BIT(b);
-            face_of[LOCAL_EDGE_FLOAT4S * (t0 + k)] = as_float4(faces[t0 + k]);
-        }
+    STORE_WHERE(local_edges, LOCAL_EDGE_FLOAT4S, LOCAL_EDGE_FACE, t0, bits, as_float4(faces[t0 + k]))
 }
 
 #ifdef SMALL_IN_SETUP /* (a build without it has no back faces to defer, and builds none of this) */

@@ -175,7 +175,7 @@ def test_each_timed_frame_follows_an_untimed_frame_of_its_row(bench_run, monkeyp
 
 def test_the_gl_peer_stops_after_its_last_scene(bench_run, monkeypatch):
     """The GL peer's process is shut down once no later scene has GL frames, before the next
-    scene's first frame (left idle, it slowed them), and GL frames were taken before that."""
+    scene's first frame, and GL frames were taken before that."""
     events = []
 
     class FakeGL:
