@@ -22,6 +22,10 @@ clbump rows they are compared with) and reported as their time / clbump's:
   spawned process of its own (Mesa's and PoCL's LLVMs abort when loaded together).
   Skipped, saying why, without PyOpenGL (``pip install .[peers]``) or libOSMesa.
 
+``--pin-malloc`` fixes glibc malloc's thresholds first (``pin_malloc``): with glibc's defaults the
+numpy baseline's frames at 256 and 512 took 1.3-1.5x as long in some processes as in others, by
+what the process had allocated before. The run's record says which state its frames had.
+
 Output: the machine and a Markdown table on stdout, ``results.json``, ``results.csv``
 and ``time_vs_error.png`` in ``--out`` (default ``bench/out/``), a progress bar on stderr.
 """
@@ -173,6 +177,41 @@ def machine_info() -> dict:
         "python": platform.python_version(), "numpy": np.__version__, "pyopencl": pyopencl.VERSION_TEXT,
         "scikit-image": skimage.__version__, "loadavg_start": list(os.getloadavg()),
     }
+
+
+# glibc's mallopt parameters (malloc.h)
+M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
+PINNED_MMAP_THRESHOLD = 32 << 20  # glibc's largest dynamic threshold on 64-bit (DEFAULT_MMAP_THRESHOLD_MAX)
+
+
+def pin_malloc() -> str:
+    """Fix glibc malloc's thresholds for this process (--pin-malloc): blocks under 32 MB come
+    from its heap, which it trims only past 64 MB free.
+
+    By default glibc moves its mmap threshold up to the largest block freed so far, and trims
+    its heap past twice that: how many of numpy's temporaries come as fresh pages (zeroed by the
+    OS, then given back) depends on what the process allocated before. The numpy baseline's
+    frames took 17.2-20.2 ms (the torus's emboss at 256) in processes that had freed no larger
+    block, 12.8-13.3 ms where it had, or with these thresholds; at 512 68.7-114.7 against
+    44.2-72.5 (bench/RESULTS.md, twenty-sixth session). Returns what it did, for the run's record."""
+    import ctypes
+    import ctypes.util
+
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c"))
+        mallopt = libc.mallopt
+    except (OSError, AttributeError, TypeError):
+        return "not pinned (no glibc mallopt here)"
+    if not (mallopt(M_MMAP_THRESHOLD, PINNED_MMAP_THRESHOLD) and mallopt(M_TRIM_THRESHOLD, 2 * PINNED_MMAP_THRESHOLD)):
+        return "not pinned (mallopt refused)"
+    return f"pinned: mmap threshold {PINNED_MMAP_THRESHOLD >> 20} MB, trim threshold {PINNED_MMAP_THRESHOLD >> 19} MB"
+
+
+def malloc_state(pinned: str | None) -> str:
+    """The allocator settings the run's frames had, for its record."""
+    tunables = os.environ.get("GLIBC_TUNABLES")
+    return pinned or (f"GLIBC_TUNABLES={tunables}" if tunables else
+                      "glibc's defaults (dynamic mmap and trim thresholds: see pin_malloc)")
 
 
 # -- measuring ---------------------------------------------------------------------------
@@ -679,6 +718,9 @@ def parse_args(argv):
     p.add_argument("--full-frames", action="store_true",
                    help="rasterize every frame (as if the camera moved too); by default a frame whose camera is "
                         "the last one's shades the visibility buffer it has, as an animation of the light can")
+    p.add_argument("--pin-malloc", action="store_true",
+                   help="fix glibc malloc's mmap and trim thresholds for the run (see pin_malloc), so that the "
+                        "numpy baseline's temporaries do not come as fresh pages in some processes and not others")
     p.add_argument("--warm-ms", type=float, help="untimed frames of a row before each timed frame, for at least "
                                                   "this long (default %g ms)" % Config.warm_ms)
     return p.parse_args(argv)
@@ -713,7 +755,9 @@ def main(argv=None) -> int:
     os.makedirs(args.out, exist_ok=True)
 
     t_start = time.perf_counter()
+    pinned = pin_malloc() if args.pin_malloc else None
     machine = machine_info()
+    machine["malloc"] = malloc_state(pinned)
     code = code_info()
     skipped = []
     gl = None
@@ -752,6 +796,7 @@ def main(argv=None) -> int:
           + (f", uncommitted changes (diff sha256 {code['uncommitted_diff_sha256']}, saved as uncommitted.diff): "
              f"{'; '.join(dirty)}" if dirty else (", no uncommitted changes in clbump/ or "
                                                                           "kernels/" if dirty is not None else "")))
+    print(f"- malloc: {machine['malloc']}")
     print(f"- load average at start: {' '.join(f'{x:.2f}' for x in machine['loadavg_start'])}")
     print(f"- command: {' '.join(['python', 'bench/run.py'] + list(argv if argv is not None else sys.argv[1:]))}")
     print(f"- frames: 1 warm-up + {cfg.frames} timed, light turning about the view axis, each timed frame right "

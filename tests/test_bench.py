@@ -255,6 +255,50 @@ def test_the_warm_time_is_an_option(bench_run):
     assert cfg.warm_ms == 30.0 and cfg.scenes == ["sphere"] and cfg.numpy_scenes == ["sphere"]
 
 
+# A 16 MB block, then whether malloc mapped it on its own (mallinfo2's hblks: blocks mmapped)
+# or took it from its heap; with --pin-malloc first where the argument says so
+_MALLOC_PROBE = """
+import ctypes, ctypes.util, sys
+sys.path.insert(0, sys.argv[1])
+import run
+class Info(ctypes.Structure):
+    _fields_ = [(name, ctypes.c_size_t) for name in
+                ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks", "fsmblks", "uordblks", "fordblks",
+                 "keepcost")]
+libc = ctypes.CDLL(ctypes.util.find_library("c"))
+if not hasattr(libc, "mallinfo2"):
+    print("no mallinfo2"); sys.exit(0)
+libc.mallinfo2.restype = Info
+libc.malloc.restype = ctypes.c_void_p
+state = run.pin_malloc() if sys.argv[2] == "pin" else run.malloc_state(None)
+before = libc.mallinfo2().hblks
+block = libc.malloc(16 << 20)
+print(state, "|", "mmapped" if libc.mallinfo2().hblks > before else "heap")
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's malloc: Linux only")
+def test_pin_malloc_keeps_large_blocks_in_the_heap():
+    # without it, glibc maps a 16 MB block of its own (its threshold starts at 128 KB and rises
+    # only to blocks freed before); pinned, the block comes from the heap, as the numpy
+    # baseline's temporaries of up to 32 MB then do
+    out = {}
+    for mode in ("default", "pin"):
+        proc = subprocess.run([sys.executable, "-c", _MALLOC_PROBE, BENCH, mode], capture_output=True, text=True,
+                              timeout=120)
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        out[mode] = proc.stdout.strip().splitlines()[-1]
+    if "no mallinfo2" in out["default"]:
+        pytest.skip("no glibc 2.33+ mallinfo2 to read the allocator's state")
+    assert out["default"].startswith("glibc's defaults") and out["default"].endswith("| mmapped"), out
+    assert out["pin"].startswith("pinned: mmap threshold 32 MB, trim threshold 64 MB") and out["pin"].endswith(
+        "| heap"), out
+
+
+def test_pin_malloc_is_an_option(bench_run):
+    assert not bench_run.parse_args([]).pin_malloc and bench_run.parse_args(["--pin-malloc"]).pin_malloc
+
+
 def test_frames_rotate_within_each_group(bench_run):
     assert bench_run._rotated([1, 2, 3], 0) == [1, 2, 3]
     assert bench_run._rotated([1, 2, 3], 4) == [2, 3, 1]
