@@ -191,9 +191,9 @@ def pin_malloc() -> str:
     By default glibc moves its mmap threshold up to the largest block freed so far, and trims
     its heap past twice that: how many of numpy's temporaries come as fresh pages (zeroed by the
     OS, then given back) depends on what the process allocated before. The numpy baseline's
-    frames took 17.2-20.2 ms (the torus's emboss at 256) in processes that had freed no larger
-    block, 12.8-13.3 ms where it had, or with these thresholds; at 512 68.7-114.7 against
-    44.2-72.5 (bench/RESULTS.md, twenty-sixth session). Returns what it did, for the run's record."""
+    frames of the torus at 256 took 16.4-20.2 ms in 9 processes with glibc's defaults, 12.6-13.4
+    ms in 6 with these thresholds; the small meshes' at 512 64.9-137.0 against 44.2-91.0
+    (bench/RESULTS.md, twenty-sixth session). Returns what it did, for the run's record."""
     import ctypes
     import ctypes.util
 
