@@ -85,6 +85,120 @@ def images_in_host_memory(platform: str, cpu: bool, unified: bool, env: str | No
     return cpu and unified and is_pocl(platform)
 
 
+X86_64_LEVELS = (  # the psABI's micro-architecture levels, newest first, as /proc/cpuinfo names their features
+    ("x86-64-v4", {"avx512f", "avx512bw", "avx512cd", "avx512dq", "avx512vl"}),
+    ("x86-64-v3", {"avx", "avx2", "bmi1", "bmi2", "f16c", "fma", "abm", "movbe", "xsave"}),
+    ("x86-64-v2", {"cx16", "lahf_lm", "popcnt", "sse4_1", "sse4_2", "ssse3"}),
+)
+
+
+def x86_64_level(flags: set[str]) -> str:
+    """The newest x86-64 micro-architecture level (``x86-64-v4``, ``-v3``, ``-v2``, else
+    ``x86-64``) whose features are all in ``flags`` (/proc/cpuinfo's names): a target CPU
+    that every LLVM since 12 knows, and whose code runs on this CPU."""
+    best, have = "x86-64", set()
+    for name, features in reversed(X86_64_LEVELS):  # each level includes the ones below it
+        have |= features
+        if not have <= flags:
+            break
+        best = name
+    return best
+
+
+def cpu_flags(cpuinfo: str | None) -> set[str]:
+    """The first processor's feature flags in the text of /proc/cpuinfo (empty if none)."""
+    for line in (cpuinfo or "").splitlines():
+        key, _, value = line.partition(":")
+        if key.strip() == "flags":
+            return set(value.split())
+    return set()
+
+
+_TARGET_CPUS: dict[int, str] = {}  # PoCL device record's address -> the name set there
+
+# How much of PoCL's device record is searched: 3.0-rc2's is one heap block of 1,032 bytes
+# (malloc_usable_size), its llvm_cpu word 80; words past it belong to other blocks, some of
+# which hold a copy of that pointer, so a search past the record finds two.
+POCL_DEVICE_WORDS = 128
+
+
+def _readable_ranges() -> list[tuple[int, int]]:
+    ranges = []
+    with open("/proc/self/maps") as f:
+        for line in f:
+            span, perms = line.split()[:2]
+            if perms.startswith("r"):
+                lo, hi = span.split("-")
+                ranges.append((int(lo, 16), int(hi, 16)))
+    return ranges
+
+
+def find_c_string_field(record: int, n_words: int, value: bytes, readable) -> int | None:
+    """The address of the one pointer among the ``n_words`` 8-byte words at ``record`` that
+    points to the NUL-terminated string ``value``, or None if none or several do.
+    ``readable(address, n)`` says whether ``n`` bytes there may be read (a pointer is
+    followed only where they may)."""
+    import ctypes
+
+    if not readable(record, 8 * n_words):
+        return None
+    words = (ctypes.c_uint64 * n_words).from_address(record)
+    want = value + b"\0"
+    hits = [i for i in range(n_words)
+            if words[i] and readable(words[i], len(want)) and ctypes.string_at(words[i], len(want)) == want]
+    return record + 8 * hits[0] if len(hits) == 1 else None
+
+
+def name_pocl_target_cpu(device, cpuinfo: str | None, env: str | None) -> str | None:
+    """Give pip's PoCL a target CPU that its compiler knows, where it has none.
+
+    PoCL 3.0-rc2 (``pocl-binary-distribution`` 3.0, the newest on PyPI; LLVM 14) takes the
+    device's CPU name from LLVM, whose 14 knows AMD's families up to 25 (Zen 3 and 4 as
+    ``znver3``): on a newer one (Zen 5, family 26) it answers "generic", which PoCL hands
+    clang as ``-target-cpu``, and clang, which has no x86 CPU of that name, refuses every
+    build ("unknown target CPU 'generic'"). PoCL 3.1 and later read ``POCL_LLVM_CPU_NAME``
+    and fall back by themselves; 3.0-rc2 has neither, and it checks its build options, so
+    no ``-target-cpu`` can be passed. So here, on x86-64 only, where the device's record
+    holds a pointer to "generic" (one such field in its first ``POCL_DEVICE_WORDS`` words),
+    that pointer is set to ``env`` (the variable ``POCL_LLVM_CPU_NAME``, as later PoCLs read
+    it) or else to the newest x86-64 level whose features ``cpuinfo`` lists
+    (``x86_64_level``). PoCL keeps the name for the device's life and may free it: it is
+    copied by the C library's ``strdup``. Returns the name set, or None where the device's
+    CPU has a name already (every other PoCL, every other CPU) or none was found; a device
+    named so once keeps its name for the process (``_TARGET_CPUS``)."""
+    import bisect
+    import ctypes
+    import platform
+
+    if device.int_ptr in _TARGET_CPUS:
+        return _TARGET_CPUS[device.int_ptr]
+    if platform.machine() not in ("x86_64", "AMD64") or not sys.platform.startswith("linux"):
+        return None
+    try:
+        ranges = _readable_ranges()
+    except OSError:
+        return None
+
+    starts = [lo for lo, _ in ranges]  # the kernel lists mappings in address order
+
+    def readable(address, n):
+        i = bisect.bisect_right(starts, address) - 1
+        return i >= 0 and address + n <= ranges[i][1]
+
+    field = find_c_string_field(device.int_ptr, POCL_DEVICE_WORDS, b"generic", readable)
+    if field is None:
+        return None
+    name = env or x86_64_level(cpu_flags(cpuinfo))
+    libc = ctypes.CDLL(None)
+    libc.strdup.restype, libc.strdup.argtypes = ctypes.c_void_p, [ctypes.c_char_p]
+    copy = libc.strdup(name.encode())
+    if not copy:
+        return None
+    ctypes.c_void_p.from_address(field).value = copy
+    _TARGET_CPUS[device.int_ptr] = name
+    return name
+
+
 class Runtime:
     """Context, profiling queue and the program cache.
 
@@ -96,6 +210,9 @@ class Runtime:
     device : pyopencl.Device
     build_seconds : float
         Total time spent building programs in this process.
+    target_cpu : str or None
+        The CPU the kernels are compiled for where clbump had to name it for PoCL
+        (``name_pocl_target_cpu``), else None (PoCL's own choice).
     pocl_affinity_asked : bool
         PoCL was asked to pin its worker threads, one per core (``pocl_worker_affinity``).
     fast_gathers : bool
@@ -121,6 +238,10 @@ class Runtime:
             else:
                 self.ctx = cl.Context([_pick_device(cl)])
         self.device = self.ctx.devices[0]
+        self.target_cpu = None
+        if is_pocl(self.device.platform.name):
+            self.target_cpu = name_pocl_target_cpu(self.device, _read_text("/proc/cpuinfo"),
+                                                   os.environ.get("POCL_LLVM_CPU_NAME"))
         self.queue = cl.CommandQueue(self.ctx, properties=cl.command_queue_properties.PROFILING_ENABLE)
         self._programs: dict[tuple[str, tuple[str, ...]], object] = {}
         self._kernels: dict[tuple, object] = {}  # by (source, entry, defines' items)
@@ -142,7 +263,8 @@ class Runtime:
         if self._description is None:
             d = self.device
             self._description = (f"{d.platform.name} {d.platform.version.strip()} / {d.name.strip()} "
-                                 f"({d.max_compute_units} compute units)")
+                                 f"({d.max_compute_units} compute units"
+                                 + (f"; kernels for {self.target_cpu})" if self.target_cpu else ")"))
         return self._description
 
     def program(self, name: str, defines: dict | None = None):
@@ -150,6 +272,10 @@ class Runtime:
         opts = tuple(sorted(f"-D{k}" if v is True else f"-D{k}={v}" for k, v in (defines or {}).items() if v is not False))
         if self.checker:
             opts = opts + ("-DCHECKER",)
+        if self.target_cpu is not None:
+            # PoCL's cache keys a build on the device's CPU as it started ("generic"): the name
+            # set since goes in the options, so that another name cannot reuse its binaries
+            opts = opts + (f"-DCLBUMP_TARGET_CPU={self.target_cpu}",)
         key = (name, opts)
         prog = self._programs.get(key)
         if prog is None:

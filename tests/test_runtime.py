@@ -134,3 +134,174 @@ def test_a_runtime_builds_the_kernels_of_its_kernel_dir(tmp_path):
     assert np.all(bundled[background] == scene.background)
     assert np.all(copied[background] == 0.5)
     assert np.array_equal(copied[~background], bundled[~background])
+
+
+# -- a target CPU for PoCL where its LLVM has no name for the host's ----------------------
+
+V2 = {"cx16", "lahf_lm", "popcnt", "sse4_1", "sse4_2", "ssse3"}
+V3 = V2 | {"avx", "avx2", "bmi1", "bmi2", "f16c", "fma", "abm", "movbe", "xsave"}
+V4 = V3 | {"avx512f", "avx512bw", "avx512cd", "avx512dq", "avx512vl"}
+
+
+@pytest.mark.parametrize("flags, level", [
+    (V4 | {"sse2", "avx512vbmi"}, "x86-64-v4"),
+    (V4 - {"avx512vl"}, "x86-64-v3"),            # AVX-512 without VL is not level 4
+    (V3, "x86-64-v3"),
+    (V3 - {"movbe"}, "x86-64-v2"),
+    ({"avx512f", "avx512bw", "avx512cd", "avx512dq", "avx512vl"}, "x86-64"),  # levels are cumulative
+    (V2 - {"popcnt"}, "x86-64"),
+    (set(), "x86-64"),
+])
+def test_x86_64_level_is_the_newest_whose_features_the_cpu_lists(flags, level):
+    assert runtime.x86_64_level(flags) == level
+
+
+def test_cpu_flags_are_read_from_cpuinfo():
+    text = "processor\t: 0\nvendor_id\t: AuthenticAMD\nflags\t\t: fpu sse2 avx2\n\nprocessor\t: 1\nflags\t: fpu\n"
+    assert runtime.cpu_flags(text) == {"fpu", "sse2", "avx2"}
+    assert runtime.cpu_flags("processor\t: 0\n") == set()
+    assert runtime.cpu_flags(None) == set()
+
+
+def _record(*strings):
+    """A fake device record: 16 words, word i pointing to strings[i] (None: a null word), and
+    the buffers that keep the strings alive."""
+    import ctypes
+
+    words = (ctypes.c_uint64 * 16)()
+    keep = []
+    for i, s in enumerate(strings):
+        if s is not None:
+            buf = ctypes.create_string_buffer(s)
+            keep.append(buf)
+            words[i] = ctypes.addressof(buf)
+    return words, keep
+
+
+def _everything_readable(address, n):
+    return True
+
+
+def test_the_one_field_pointing_to_the_string_is_found():
+    import ctypes
+
+    words, keep = _record(b"x86_64-unknown-linux-gnu", None, b"generics", b"generic", b"avx512")
+    base = ctypes.addressof(words)
+    assert runtime.find_c_string_field(base, 16, b"generic", _everything_readable) == base + 8 * 3
+    assert runtime.find_c_string_field(base, 3, b"generic", _everything_readable) is None  # not within 3 words
+
+
+def test_no_field_is_taken_where_two_point_to_the_string_or_none_does():
+    import ctypes
+
+    words, keep = _record(b"generic", None, b"generic")
+    assert runtime.find_c_string_field(ctypes.addressof(words), 16, b"generic", _everything_readable) is None
+    words, keep = _record(b"znver3", b"")
+    assert runtime.find_c_string_field(ctypes.addressof(words), 16, b"generic", _everything_readable) is None
+
+
+def test_words_that_are_not_readable_pointers_are_not_followed():
+    """A word that is no pointer into readable memory is never dereferenced (that would crash
+    the process): the search asks ``readable`` first, and skips it."""
+    import ctypes
+
+    words, keep = _record(None, b"generic")
+    words[0] = 0xDEAD0000  # unmapped: reading it would be a segmentation fault
+    good = ctypes.addressof(keep[0])
+    asked = []
+
+    def readable(address, n):
+        asked.append(address)
+        return address != 0xDEAD0000
+
+    assert runtime.find_c_string_field(ctypes.addressof(words), 16, b"generic", readable) == ctypes.addressof(words) + 8
+    assert 0xDEAD0000 in asked and good in asked
+    assert runtime.find_c_string_field(ctypes.addressof(words), 16, b"generic", lambda a, n: False) is None
+
+
+linux_x86_64 = pytest.mark.skipif(
+    not sys.platform.startswith("linux") or os.uname().machine != "x86_64",
+    reason="the target CPU is named only on Linux x86-64 (the platform of pip's PoCL 3.0-rc2 builds)")
+
+
+@pytest.fixture
+def fresh_names(monkeypatch):
+    """The process's record of devices named so far, empty (a fake record's address may be one
+    that an earlier test's had)."""
+    monkeypatch.setattr(runtime, "_TARGET_CPUS", {})
+
+
+class _FakeDevice:
+    def __init__(self, words):
+        import ctypes
+
+        self.int_ptr = ctypes.addressof(words)
+
+
+@linux_x86_64
+def test_a_generic_cpu_name_is_replaced_by_the_cpus_level_or_the_users_name(fresh_names):
+    import ctypes
+
+    cpuinfo = "flags\t: " + " ".join(sorted(V3)) + "\n"
+    words, keep = _record(b"x86_64-unknown-linux-gnu", b"generic", b"avx2")
+    assert runtime.name_pocl_target_cpu(_FakeDevice(words), cpuinfo, None) == "x86-64-v3"
+    assert ctypes.string_at(words[1]) == b"x86-64-v3"
+    assert ctypes.string_at(words[0]) == b"x86_64-unknown-linux-gnu" and ctypes.string_at(words[2]) == b"avx2"
+    again = runtime.name_pocl_target_cpu(_FakeDevice(words), cpuinfo, "x86-64-v2")
+    assert again == "x86-64-v3" and ctypes.string_at(words[1]) == b"x86-64-v3"  # named once a process
+    words, keep = _record(b"generic")
+    assert runtime.name_pocl_target_cpu(_FakeDevice(words), cpuinfo, "znver3") == "znver3"
+    assert ctypes.string_at(words[0]) == b"znver3"
+
+
+@linux_x86_64
+def test_a_cpu_with_a_name_is_left_alone(fresh_names):
+    words, keep = _record(b"x86_64-unknown-linux-gnu", b"znver3")
+    before = list(words)
+    assert runtime.name_pocl_target_cpu(_FakeDevice(words), "flags\t: avx2\n", "x86-64-v2") is None
+    assert list(words) == before
+
+
+TARGET_CHILD = """
+import json
+import numpy as np
+from clbump.runtime import get_runtime
+from clbump.render import Renderer
+import conftest
+rt = get_runtime()
+img, rep = Renderer(rt).render(conftest.make_scene("sphere.obj", size=(48, 48)))
+print(json.dumps({"target": rt.target_cpu, "describe": rt.describe(), "image": img.tolist()}))
+"""
+
+
+def _child(env_extra):
+    env = {k: v for k, v in os.environ.items() if k != "POCL_LLVM_CPU_NAME"}
+    env.update(env_extra)
+    env["PYTHONPATH"] = os.pathsep.join([os.path.dirname(__file__)] + [p for p in [env.get("PYTHONPATH")] if p])
+    out = subprocess.run([sys.executable, "-c", TARGET_CHILD], env=env, capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+@linux_x86_64
+def test_pocl_builds_on_a_cpu_its_llvm_cannot_name():
+    """On a CPU that pip's PoCL's LLVM 14 calls "generic" (AMD Zen 5, family 26), every build
+    failed ("unknown target CPU 'generic'"). In a fresh process the runtime names the CPU by its
+    level and renders; where that is x86-64-v4, POCL_LLVM_CPU_NAME=x86-64-v3 picks the level
+    below, whose kernels render the same scene (to float32 rounding: the two may contract
+    different products into FMAs). (A level below PoCL's kernel library, chosen by the CPU's
+    features, builds programs without their kernels.)"""
+    if os.environ.get("PYOPENCL_CTX"):
+        pytest.skip("PYOPENCL_CTX picks the device")
+    first = _child({})
+    if first["target"] is None:
+        pytest.skip(f"PoCL names this CPU itself, or the device is not PoCL's: {first['describe']}")
+    flags = runtime.cpu_flags(runtime._read_text("/proc/cpuinfo"))
+    assert first["target"] == runtime.x86_64_level(flags)
+    assert f"kernels for {first['target']}" in first["describe"]
+    a = np.array(first["image"])
+    assert np.isfinite(a).all() and a.std() > 0.01
+    if first["target"] == "x86-64-v4":
+        other = _child({"POCL_LLVM_CPU_NAME": "x86-64-v3"})
+        assert other["target"] == "x86-64-v3"
+        assert np.abs(a - np.array(other["image"])).max() < 1e-4
