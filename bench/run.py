@@ -153,16 +153,32 @@ def code_info() -> dict:
     return info
 
 
+def cpu_model(cpuinfo: str) -> str | None:
+    """The first processor's model name, with its family and model numbers (a virtual machine's
+    "AMD EPYC" was Zen 3, family 25, on some days and Zen 5, family 26, on others), from the
+    text of /proc/cpuinfo; None if it names none."""
+    fields = {}
+    for line in cpuinfo.splitlines():
+        key, sep, value = line.partition(":")
+        if not sep:
+            if fields:
+                break  # the first processor's block has ended
+            continue
+        fields.setdefault(key.strip(), value.strip())
+    name = fields.get("model name")
+    if name is None:
+        return None
+    numbers = [f"{k} {fields[k]}" for k in ("cpu family", "model") if k in fields]
+    return f"{name} ({', '.join(numbers)})" if numbers else name
+
+
 def machine_info() -> dict:
-    model = "unknown"
     try:
         with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    model = line.split(":", 1)[1].strip()
-                    break
+            model = cpu_model(f.read())
     except OSError:
-        model = platform.processor() or "unknown"
+        model = None
+    model = model or platform.processor() or "unknown"
     import pyopencl
     import skimage
 

@@ -299,6 +299,16 @@ def test_pin_malloc_is_an_option(bench_run):
     assert not bench_run.parse_args([]).pin_malloc and bench_run.parse_args(["--pin-malloc"]).pin_malloc
 
 
+def test_the_machine_record_tells_cpu_families_apart(bench_run):
+    """Two machines that both call themselves "AMD EPYC" (Zen 3 and Zen 5) are told apart by
+    the first processor's family and model; a cpuinfo without them keeps the name."""
+    zen5 = ("processor\t: 0\nvendor_id\t: AuthenticAMD\ncpu family\t: 26\nmodel\t\t: 2\n"
+            "model name\t: AMD EPYC\n\nprocessor\t: 1\ncpu family\t: 99\nmodel\t\t: 9\nmodel name\t: other\n")
+    assert bench_run.cpu_model(zen5) == "AMD EPYC (cpu family 26, model 2)"
+    assert bench_run.cpu_model("processor\t: 0\nmodel name\t: Some CPU\n") == "Some CPU"
+    assert bench_run.cpu_model("processor\t: 0\nflags\t: fpu\n") is None
+
+
 def test_frames_rotate_within_each_group(bench_run):
     assert bench_run._rotated([1, 2, 3], 0) == [1, 2, 3]
     assert bench_run._rotated([1, 2, 3], 4) == [2, 3, 1]
