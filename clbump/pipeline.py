@@ -585,22 +585,26 @@ RUN_SHAPES = {1: (1, 1), 8: (4, 2)}
 
 
 def launch_shading(rt, frame: Frame, ev: Events, stage: str, source: str, entry: str, defines: dict, *args,
-                   wide_taps: bool = True):
+                   wide_taps: bool = True, gather_taps: bool | None = None):
     """Record, as ``stage`` of ``ev``, the image-space kernel ``entry`` of ``source``, built for
     this frame's shading build (``Frame.shading_defines``), over the image's runs.
 
-    ``wide_taps``: where taps are gathered, gather all 8 lanes' at once on a CPU with AVX-512
-    (``-DTAP_GATHER_512``, clbump.h) rather than 4 at a time: faster for a pass bound by its
-    taps or its memory, slower for one bound by its arithmetic (``shade_blinn``)."""
-    k = shading_kernel(rt, frame, source, entry, defines, wide_taps)
+    ``gather_taps``: load the texture taps by gathers (``-DTAP_GATHER``, clbump.h); None, where
+    they are fast for every pass (``runtime.fast_gathers``). ``wide_taps``: where taps are
+    gathered, gather all 8 lanes' at once on a CPU with AVX-512 (``-DTAP_GATHER_512``) rather
+    than 4 at a time: faster for a pass bound by its taps or its memory, slower for one bound
+    by its arithmetic (``shade_blinn``)."""
+    k = shading_kernel(rt, frame, source, entry, defines, wide_taps, gather_taps)
     ev.launch_runs(stage, k, *RUN_SHAPES[frame.shading_defines["LANES"]], frame.width, frame.height, *args)
 
 
-def shading_kernel(rt, frame: Frame, source: str, entry: str, defines: dict, wide_taps: bool = True):
+def shading_kernel(rt, frame: Frame, source: str, entry: str, defines: dict, wide_taps: bool = True,
+                   gather_taps: bool | None = None):
     """The kernel ``entry`` of ``source`` from the build that ``launch_shading`` launches this
     frame's image-space kernels of ``source`` from (one program for both)."""
     build = frame.shading_defines
-    if build["LANES"] == 8 and rt.fast_gathers:  # texture taps by gathers, where they are fast (clbump.h)
+    gathered = rt.fast_gathers if gather_taps is None else gather_taps
+    if build["LANES"] == 8 and gathered:  # texture taps by gathers, where they are fast (clbump.h)
         build = dict(build, TAP_GATHER=True, TAP_GATHER_512=wide_taps)
     return rt.kernel(source, entry, dict(defines, **build))
 
@@ -927,13 +931,17 @@ def emboss_passes(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: F
                np.float32(scene.background), np.float32(weight), out)
     passes = (EMBOSS_PASSES[:2] if bumped else []) + [EMBOSS_PASSES[2]] + ([EMBOSS_PASSES[3]] if normalize else [])
     if fused:
+        # its taps are single floats: gathered where every pass's are, and in the runs of one
+        # triangle where only single floats gather fast (runtime.float_tap_gathers)
+        gather_taps = rt.fast_gathers or (rt.float_tap_gathers and frame.shading_build == 8)
         at_corners = shifts is None  # (light_at_corners: the gathered build only, emboss.cl)
         if at_corners and frame.shading_build != "gather":
             raise RuntimeError("internal: emboss's shifts at the corners need the gathered build")
         launch_shading(rt, frame, ev, "passes (fused)", "emboss.cl", "emboss_fused",
                        dict(defines, BUMP=bumped, NORMALIZE=normalize, LIGHT_AT_CORNERS=at_corners), *common,
                        dummy if at_corners else shifts, hmap, inverse_length, hw, hh, w, *shading,
-                       *vertex_frame_args(rt, dm), tangent_frames(rt, dm).lengths, light, np.float32(eps))
+                       *vertex_frame_args(rt, dm), tangent_frames(rt, dm).lengths, light, np.float32(eps),
+                       gather_taps=gather_taps)
         return [p + " (fused)" for p in passes] + ["return (fused)"]
     acc = frame.get(rt, "accum", 4 * n)
     one = dict(defines, LANES=1)  # the separate passes: one pixel per work-item (emboss.cl)

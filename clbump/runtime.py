@@ -64,6 +64,23 @@ def fast_gathers(cpu: bool, vendor: str, gds_status: str | None, env: str | None
     return gds_status.startswith(("Not affected", "Vulnerable"))
 
 
+def float_tap_gathers(cpu: bool, vendor: str, cpuinfo: str | None, env: str | None = None) -> bool:
+    """Whether emboss's passes, whose taps are single floats (the heights), load them by
+    gathers in the runs of one triangle (the 8-lane build) even where the other passes' taps
+    are not gathered (``fast_gathers``): on AMD's CPUs of family 26 (Zen 5) and later. There,
+    gathered, emboss's frames took 0.84-0.89 of their device time at 512 and 1024 on the
+    cylinder, the sphere, the torus and the plane, and 0.86-0.90 at 256 on the cylinder and
+    the plane; blinn's and normalmap's, whose taps are pairs of floats loaded a pair at a
+    time, 1.15-1.25; and in the build where each lane shades its own triangle, emboss's too
+    lost (the sphere at 256, 1.07) or tied (bench/RESULTS.md, optimisation log,
+    twenty-seventh session). On Zen 3 (family 25) gathers lost for every method. ``env``,
+    the variable ``CLBUMP_TAP_GATHERS``, overrides: "1" or "0" (as for every pass)."""
+    if env in ("0", "1"):
+        return env == "1"
+    family = cpuinfo_field(cpuinfo, "cpu family")
+    return cpu and "amd" in vendor.lower() and family is not None and family.isdigit() and int(family) >= 26
+
+
 def is_pocl(platform: str) -> bool:
     """Whether an OpenCL platform of this name is PoCL."""
     return "portable computing language" in platform.lower()
@@ -105,13 +122,19 @@ def x86_64_level(flags: set[str]) -> str:
     return best
 
 
+def cpuinfo_field(cpuinfo: str | None, name: str) -> str | None:
+    """The first processor's field ``name`` ("flags", "cpu family", ...) in the text of
+    /proc/cpuinfo, or None."""
+    for line in (cpuinfo or "").splitlines():
+        key, sep, value = line.partition(":")
+        if sep and key.strip() == name:
+            return value.strip()
+    return None
+
+
 def cpu_flags(cpuinfo: str | None) -> set[str]:
     """The first processor's feature flags in the text of /proc/cpuinfo (empty if none)."""
-    for line in (cpuinfo or "").splitlines():
-        key, _, value = line.partition(":")
-        if key.strip() == "flags":
-            return set(value.split())
-    return set()
+    return set((cpuinfo_field(cpuinfo, "flags") or "").split())
 
 
 _TARGET_CPUS: dict[int, str] = {}  # PoCL device record's address -> the name set there
@@ -217,6 +240,9 @@ class Runtime:
         PoCL was asked to pin its worker threads, one per core (``pocl_worker_affinity``).
     fast_gathers : bool
         The shading kernels load texture taps by gathers (``fast_gathers``).
+    float_tap_gathers : bool
+        Emboss's passes load their taps, single floats, by gathers in the 8-lane build
+        (``float_tap_gathers``).
     host_images : bool
         The shading kernels write images into the host arrays (``images_in_host_memory``).
 
@@ -238,10 +264,10 @@ class Runtime:
             else:
                 self.ctx = cl.Context([_pick_device(cl)])
         self.device = self.ctx.devices[0]
+        cpuinfo = _read_text("/proc/cpuinfo")
         self.target_cpu = None
         if is_pocl(self.device.platform.name):
-            self.target_cpu = name_pocl_target_cpu(self.device, _read_text("/proc/cpuinfo"),
-                                                   os.environ.get("POCL_LLVM_CPU_NAME"))
+            self.target_cpu = name_pocl_target_cpu(self.device, cpuinfo, os.environ.get("POCL_LLVM_CPU_NAME"))
         self.queue = cl.CommandQueue(self.ctx, properties=cl.command_queue_properties.PROFILING_ENABLE)
         self._programs: dict[tuple[str, tuple[str, ...]], object] = {}
         self._kernels: dict[tuple, object] = {}  # by (source, entry, defines' items)
@@ -251,6 +277,9 @@ class Runtime:
         self.fast_gathers = fast_gathers(
             self.device.type == cl.device_type.CPU and not self.checker, self.device.vendor,
             _read_text(GDS_STATUS), os.environ.get("CLBUMP_TAP_GATHERS"))
+        self.float_tap_gathers = float_tap_gathers(
+            self.device.type == cl.device_type.CPU and not self.checker, self.device.vendor, cpuinfo,
+            os.environ.get("CLBUMP_TAP_GATHERS"))
         self.host_images = images_in_host_memory(
             self.device.platform.name, self.device.type == cl.device_type.CPU and not self.checker,
             bool(self.device.host_unified_memory), os.environ.get("CLBUMP_HOST_IMAGES"))

@@ -165,6 +165,7 @@ def test_taps_loaded_by_gathers_give_the_same_bits(renderer, monkeypatch, built_
     images = {}
     for gathers in (True, False):
         monkeypatch.setattr(renderer.rt, "fast_gathers", gathers)
+        monkeypatch.setattr(renderer.rt, "float_tap_gathers", gathers)
         built_kernels.clear()
         images[gathers], _ = clbump.Renderer(renderer.rt, lanes=lanes).render(scene)
         shading = [d for _, d in built_kernels if d.get("LANES") == 8]
@@ -183,6 +184,7 @@ def test_taps_gathered_8_lanes_at_once_give_the_same_bits(renderer, monkeypatch,
     compiler has no AVX-512 both builds take the 4-lane gathers.)"""
     scene = fetch_scene(method, mesh, texture, size, tables)
     monkeypatch.setattr(renderer.rt, "fast_gathers", True)
+    monkeypatch.setattr(renderer.rt, "float_tap_gathers", True)
     launch = pipeline.launch_shading
     images = {}
     for wide in (True, False):
@@ -201,6 +203,7 @@ def test_blinn_gathers_8_lanes_at_once_only_where_it_prefetches(renderer, monkey
     """Emboss's and normalmap's passes gather 8 lanes' taps at once; blinn's, bound by its
     arithmetic, only in the prefetching build of a large mesh, which waits on memory."""
     monkeypatch.setattr(renderer.rt, "fast_gathers", True)
+    monkeypatch.setattr(renderer.rt, "float_tap_gathers", True)
     mesh = shapes.torus(segments=48, rings=24)
     wide = {}
     for least in (10 ** 9, 1):
@@ -224,6 +227,42 @@ def test_gathers_are_asked_for_only_where_they_are_fast():
     assert not fast(True, "AuthenticAMD", "Not affected")  # Zen microcodes its gathers
     assert not fast(False, "Intel(R) Corporation", "Not affected")  # not the CPU device
     assert fast(True, "AuthenticAMD", None, env="1") and not fast(True, "GenuineIntel", "Not affected", env="0")
+
+
+def test_emboss_gathers_its_float_taps_on_more_cpus():
+    """Emboss's taps are single floats: gathered on AMD's family 26 (Zen 5) and later, not on
+    Zen 3 (family 25) or where the family is not known; the variable overrides either way."""
+    rule = runtime.float_tap_gathers
+    zen = "processor\t: 0\nvendor_id\t: AuthenticAMD\ncpu family\t: {}\nmodel\t\t: 2\n"
+    assert rule(True, "AuthenticAMD", zen.format(26))
+    assert rule(True, "AuthenticAMD", zen.format(27))
+    assert not rule(True, "AuthenticAMD", zen.format(25))
+    assert not rule(True, "AuthenticAMD", None)  # no word of the family: keep the loads
+    assert not rule(False, "AuthenticAMD", zen.format(26))  # not the CPU device
+    assert not rule(True, "GenuineIntel", zen.format(26))
+    assert not rule(True, "AuthenticAMD", zen.format(26), env="0")
+    assert rule(True, "GenuineIntel", None, env="1")
+
+
+@pytest.mark.parametrize("lanes", [8, "gather"])
+def test_only_emboss_gathers_where_only_float_taps_are_fast(renderer, monkeypatch, built_kernels, lanes):
+    """With gathers fast for single floats only (Zen 5), emboss's pass is built with them in the
+    8-lane build and without in the build where each lane shades its own triangle, blinn's and
+    normalmap's passes without in both; emboss's image is the same bits as loaded."""
+    images = {}
+    for float_gathers in (True, False):
+        monkeypatch.setattr(renderer.rt, "fast_gathers", False)
+        monkeypatch.setattr(renderer.rt, "float_tap_gathers", float_gathers)
+        for method in ("blinn", "emboss", "normalmap"):
+            built_kernels.clear()
+            img, _ = clbump.Renderer(renderer.rt, lanes=lanes).render(
+                fetch_scene(method, "sphere.obj", "bricks.png", (64, 64), {}))
+            passes = [d for entry, d in built_kernels if d.get("LANES") == 8 and entry != "corner_records"]
+            gathered = float_gathers and method == "emboss" and lanes == 8
+            assert passes and all(bool(d.get("TAP_GATHER")) == gathered for d in passes)
+            if method == "emboss":
+                images[float_gathers] = img
+    assert np.ptp(images[True]) > 0.3 and images[True].tobytes() == images[False].tobytes()
 
 
 def test_the_texel_index_is_in_float_only_where_float32_holds_every_index():
