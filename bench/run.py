@@ -53,6 +53,7 @@ if HERE not in sys.path:
 import clbump  # noqa: E402
 from clbump import shapes  # noqa: E402
 from clbump.compare import compare_images  # noqa: E402
+from clbump.runtime import cpuinfo_field  # noqa: E402
 
 import numpy_baseline  # noqa: E402
 
@@ -157,18 +158,10 @@ def cpu_model(cpuinfo: str) -> str | None:
     """The first processor's model name, with its family and model numbers (a virtual machine's
     "AMD EPYC" was Zen 3, family 25, on some days and Zen 5, family 26, on others), from the
     text of /proc/cpuinfo; None if it names none."""
-    fields = {}
-    for line in cpuinfo.splitlines():
-        key, sep, value = line.partition(":")
-        if not sep:
-            if fields:
-                break  # the first processor's block has ended
-            continue
-        fields.setdefault(key.strip(), value.strip())
-    name = fields.get("model name")
+    name = cpuinfo_field(cpuinfo, "model name")
     if name is None:
         return None
-    numbers = [f"{k} {fields[k]}" for k in ("cpu family", "model") if k in fields]
+    numbers = [f"{k} {v}" for k in ("cpu family", "model") if (v := cpuinfo_field(cpuinfo, k)) is not None]
     return f"{name} ({', '.join(numbers)})" if numbers else name
 
 
@@ -198,6 +191,7 @@ def machine_info() -> dict:
 # glibc's mallopt parameters (malloc.h)
 M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
 PINNED_MMAP_THRESHOLD = 32 << 20  # glibc's largest dynamic threshold on 64-bit (DEFAULT_MMAP_THRESHOLD_MAX)
+PINNED_TRIM_THRESHOLD = 2 * PINNED_MMAP_THRESHOLD  # as glibc's dynamic rule sets it beside that threshold
 
 
 def pin_malloc() -> str:
@@ -218,9 +212,9 @@ def pin_malloc() -> str:
         mallopt = libc.mallopt
     except (OSError, AttributeError, TypeError):
         return "not pinned (no glibc mallopt here)"
-    if not (mallopt(M_MMAP_THRESHOLD, PINNED_MMAP_THRESHOLD) and mallopt(M_TRIM_THRESHOLD, 2 * PINNED_MMAP_THRESHOLD)):
+    if not (mallopt(M_MMAP_THRESHOLD, PINNED_MMAP_THRESHOLD) and mallopt(M_TRIM_THRESHOLD, PINNED_TRIM_THRESHOLD)):
         return "not pinned (mallopt refused)"
-    return f"pinned: mmap threshold {PINNED_MMAP_THRESHOLD >> 20} MB, trim threshold {PINNED_MMAP_THRESHOLD >> 19} MB"
+    return f"pinned: mmap threshold {PINNED_MMAP_THRESHOLD >> 20} MB, trim threshold {PINNED_TRIM_THRESHOLD >> 20} MB"
 
 
 def malloc_state(pinned: str | None) -> str:

@@ -123,11 +123,18 @@ def x86_64_level(flags: set[str]) -> str:
 
 
 def cpuinfo_field(cpuinfo: str | None, name: str) -> str | None:
-    """The first processor's field ``name`` ("flags", "cpu family", ...) in the text of
-    /proc/cpuinfo, or None."""
+    """The first processor's field ``name`` ("flags", "cpu family", "model name", ...) in the
+    text of /proc/cpuinfo, or None where its block (up to the first blank line after a field)
+    has none."""
+    seen_field = False
     for line in (cpuinfo or "").splitlines():
         key, sep, value = line.partition(":")
-        if sep and key.strip() == name:
+        if not sep:
+            if seen_field:
+                break  # the first processor's block has ended
+            continue
+        seen_field = True
+        if key.strip() == name:
             return value.strip()
     return None
 
@@ -274,15 +281,13 @@ class Runtime:
         self.build_seconds = 0.0
         self.checker = "oclgrind" in self.device.platform.name.lower()
         self.has_fp64 = bool(self.device.double_fp_config)
-        self.fast_gathers = fast_gathers(
-            self.device.type == cl.device_type.CPU and not self.checker, self.device.vendor,
-            _read_text(GDS_STATUS), os.environ.get("CLBUMP_TAP_GATHERS"))
-        self.float_tap_gathers = float_tap_gathers(
-            self.device.type == cl.device_type.CPU and not self.checker, self.device.vendor, cpuinfo,
-            os.environ.get("CLBUMP_TAP_GATHERS"))
-        self.host_images = images_in_host_memory(
-            self.device.platform.name, self.device.type == cl.device_type.CPU and not self.checker,
-            bool(self.device.host_unified_memory), os.environ.get("CLBUMP_HOST_IMAGES"))
+        cpu = self.device.type == cl.device_type.CPU and not self.checker  # (the checker: Oclgrind's device)
+        self.fast_gathers = fast_gathers(cpu, self.device.vendor, _read_text(GDS_STATUS),
+                                         os.environ.get("CLBUMP_TAP_GATHERS"))
+        self.float_tap_gathers = float_tap_gathers(cpu, self.device.vendor, cpuinfo,
+                                                   os.environ.get("CLBUMP_TAP_GATHERS"))
+        self.host_images = images_in_host_memory(self.device.platform.name, cpu, bool(self.device.host_unified_memory),
+                                                 os.environ.get("CLBUMP_HOST_IMAGES"))
         # buffers made from host memory must start on the device's base address alignment
         self.base_align = max(int(self.device.mem_base_addr_align) // 8, 16)
         self._description = None

@@ -305,3 +305,12 @@ def test_pocl_builds_on_a_cpu_its_llvm_cannot_name():
         other = _child({"POCL_LLVM_CPU_NAME": "x86-64-v3"})
         assert other["target"] == "x86-64-v3"
         assert np.abs(a - np.array(other["image"])).max() < 1e-4
+
+
+def test_cpuinfo_fields_are_the_first_processors():
+    """A field is read from the first processor's block only: where that block has none, a
+    later processor's is not taken for it."""
+    text = "\nprocessor\t: 0\ncpu family\t: 25\n\nprocessor\t: 1\ncpu family\t: 26\nmodel name\t: other\n"
+    assert runtime.cpuinfo_field(text, "cpu family") == "25"
+    assert runtime.cpuinfo_field(text, "model name") is None
+    assert runtime.cpuinfo_field(None, "flags") is None
