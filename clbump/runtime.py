@@ -39,6 +39,15 @@ def kernel_source(name: str, base=None) -> str:
 
 GDS_STATUS = "/sys/devices/system/cpu/vulnerabilities/gather_data_sampling"
 
+# PoCL puts Clang's opencl-c.h, 18,500 lines of the OpenCL C library's declarations, in front of
+# every program, and parsing it was about 40 % of the default scene's build time. _OPENCL_H_ is
+# its include guard: defined, the header is skipped, and clbump.h declares the library functions
+# the kernels call instead (DECLARED_BUILTINS); every kernel compiles to the same machine code
+# (tests/test_warmup.py). Runtime.declares_builtins decides where.
+DECLARED_BUILTINS_OPTIONS = ("-D_OPENCL_H_", "-DDECLARED_BUILTINS")
+DECLARED_BUILTINS_PROBE = "\n__kernel void declared_builtins_probe(__global int *x) { x[get_global_id(0)] = 0; }\n"
+ENV_DECLARED_BUILTINS = "CLBUMP_DECLARED_BUILTINS"  # "0": opencl-c.h, as PoCL has it
+
 
 def _read_text(path: str) -> str | None:
     try:
@@ -240,6 +249,8 @@ class Runtime:
     device : pyopencl.Device
     build_seconds : float
         Total time spent building programs in this process.
+    cpu : bool
+        The device is a CPU (and not the checker, Oclgrind's device).
     target_cpu : str or None
         The CPU the kernels are compiled for where clbump had to name it for PoCL
         (``name_pocl_target_cpu``), else None (PoCL's own choice).
@@ -281,7 +292,8 @@ class Runtime:
         self.build_seconds = 0.0
         self.checker = "oclgrind" in self.device.platform.name.lower()
         self.has_fp64 = bool(self.device.double_fp_config)
-        cpu = self.device.type == cl.device_type.CPU and not self.checker  # (the checker: Oclgrind's device)
+        self.cpu = cpu = self.device.type == cl.device_type.CPU and not self.checker
+        self._declares_builtins = None  # (declares_builtins)
         self.fast_gathers = fast_gathers(cpu, self.device.vendor, _read_text(GDS_STATUS),
                                          os.environ.get("CLBUMP_TAP_GATHERS"))
         self.float_tap_gathers = float_tap_gathers(cpu, self.device.vendor, cpuinfo,
@@ -306,6 +318,8 @@ class Runtime:
         opts = tuple(sorted(f"-D{k}" if v is True else f"-D{k}={v}" for k, v in (defines or {}).items() if v is not False))
         if self.checker:
             opts = opts + ("-DCHECKER",)
+        elif self.declares_builtins():
+            opts = opts + DECLARED_BUILTINS_OPTIONS
         if self.target_cpu is not None:
             # PoCL's cache keys a build on the device's CPU as it started ("generic"): the name
             # set since goes in the options, so that another name cannot reuse its binaries
@@ -326,6 +340,27 @@ class Runtime:
             self.build_seconds += time.perf_counter() - t0
             self._programs[key] = prog
         return prog
+
+    def declares_builtins(self) -> bool:
+        """Whether programs are built with the OpenCL C library's declarations from clbump.h
+        instead of Clang's opencl-c.h (``DECLARED_BUILTINS_OPTIONS``): on PoCL's CPU device, not
+        with ``CLBUMP_DECLARED_BUILTINS=0``, and where a probe builds, once per runtime: a
+        program of the header alone that calls a library function. It fails where the header
+        (another revision's, ``kernel_dir``) declares nothing or PoCL does not put opencl-c.h's
+        base header in front of a program; the programs then build as PoCL has them."""
+        if self._declares_builtins is None:
+            self._declares_builtins = False
+            if self.cpu and is_pocl(self.device.platform.name) and os.environ.get(ENV_DECLARED_BUILTINS) != "0":
+                base = data_dir("kernels") if self.kernel_dir is None else self.kernel_dir
+                probe = (base / "clbump.h").read_text() + DECLARED_BUILTINS_PROBE
+                t0 = time.perf_counter()
+                try:
+                    self.cl.Program(self.ctx, probe).build(options=list(DECLARED_BUILTINS_OPTIONS) + ["-cl-std=CL1.2"])
+                    self._declares_builtins = True
+                except self.cl.Error:
+                    pass
+                self.build_seconds += time.perf_counter() - t0
+        return self._declares_builtins
 
     def kernel(self, name: str, entry: str, defines: dict | None = None):
         """A ``cl.Kernel`` object, one per (program, entry, defines as given), kept for reuse.

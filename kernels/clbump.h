@@ -13,6 +13,72 @@
 #pragma OPENCL EXTENSION cl_khr_int64_base_atomics : enable
 #pragma OPENCL EXTENSION cl_khr_int64_extended_atomics : enable
 
+/* ---- the OpenCL C library's declarations (PoCL's CPU device) -------------------------
+ * PoCL puts Clang's opencl-c.h in front of every program: 18,500 lines of declarations, whose
+ * parsing was most of a small program's build (an empty kernel: 0.27-0.33 s, 0.02-0.03 s
+ * without it; the default scene's three builds: 1.8-2.2 s, 1.1-1.3 without; bench/RESULTS.md).
+ * Runtime.program skips it there with -D_OPENCL_H_ (its include guard) and -DDECLARED_BUILTINS.
+ * PoCL still includes its base header (the types, as_type, FLT_MAX and the like), and the few
+ * library functions the kernels call are declared here as opencl-c.h declares them,
+ * overloadable and const where it has them const: the same mangled names in PoCL's library,
+ * the same IR, and each kernel the same machine code (tests/test_warmup.py). Each name has
+ * every overload that opencl-c.h gives it but half's, so that a call resolves as it would
+ * there; a function not declared here does not build (an implicit declaration) rather than
+ * convert its arguments silently. The checker keeps opencl-c.h. */
+#ifdef DECLARED_BUILTINS
+#define OVLD __attribute__((overloadable))
+#define CNFN __attribute__((const))
+#define WIDTHS(F, T) F(T) F(T##2) F(T##3) F(T##4) F(T##8) F(T##16)
+#define INTEGER_TYPES(F) F(char) F(uchar) F(short) F(ushort) F(int) F(uint) F(long) F(ulong)
+#define ELEMENT_TYPES(F) INTEGER_TYPES(F) F(float) F(double)
+
+size_t OVLD CNFN get_global_id(uint dimindx);
+
+#define DECLARE_SQRT_FLOOR(T) T OVLD CNFN sqrt(T); T OVLD CNFN floor(T);
+WIDTHS(DECLARE_SQRT_FLOOR, float)
+WIDTHS(DECLARE_SQRT_FLOOR, double)
+/* isfinite: int for a scalar, a vector of the element's width for a vector */
+#define DECLARE_ISFINITE(R, T) R OVLD CNFN isfinite(T);
+#define VECTOR_PAIRS(F, R, T) F(R##2, T##2) F(R##3, T##3) F(R##4, T##4) F(R##8, T##8) F(R##16, T##16)
+DECLARE_ISFINITE(int, float) VECTOR_PAIRS(DECLARE_ISFINITE, int, float)
+DECLARE_ISFINITE(int, double) VECTOR_PAIRS(DECLARE_ISFINITE, long, double)
+
+#define DECLARE_DOT_FLOAT(T) float OVLD CNFN dot(T, T);
+#define DECLARE_DOT_DOUBLE(T) double OVLD CNFN dot(T, T);
+WIDTHS(DECLARE_DOT_FLOAT, float) /* (8 and 16 lanes: PoCL's additions to opencl-c.h) */
+WIDTHS(DECLARE_DOT_DOUBLE, double)
+float3 OVLD CNFN cross(float3, float3);
+float4 OVLD CNFN cross(float4, float4);
+double3 OVLD CNFN cross(double3, double3);
+double4 OVLD CNFN cross(double4, double4);
+
+#define DECLARE_POPCOUNT(T) T OVLD CNFN popcount(T);
+#define DECLARE_POPCOUNTS(T) WIDTHS(DECLARE_POPCOUNT, T)
+INTEGER_TYPES(DECLARE_POPCOUNTS)
+
+#define DECLARE_CONVERTS(T) long OVLD CNFN convert_long_rte(T); \
+    float3 OVLD CNFN convert_float3(T##3); double3 OVLD CNFN convert_double3(T##3);
+ELEMENT_TYPES(DECLARE_CONVERTS)
+
+/* the atomics, on global and local memory (CL 1.2: no generic address space); atom_add for
+ * 64-bit counts (cl_khr_int64_base_atomics) */
+#define DECLARE_ATOMICS(T, SPACE) T OVLD atomic_add(volatile SPACE T *p, T val); \
+    T OVLD atomic_inc(volatile SPACE T *p); T OVLD atomic_or(volatile SPACE T *p, T val); \
+    T OVLD atomic_cmpxchg(volatile SPACE T *p, T cmp, T val);
+#define DECLARE_ATOM_ADD(T, SPACE) T OVLD atom_add(volatile SPACE T *p, T val);
+DECLARE_ATOMICS(int, __global) DECLARE_ATOMICS(uint, __global)
+DECLARE_ATOMICS(int, __local) DECLARE_ATOMICS(uint, __local)
+DECLARE_ATOM_ADD(int, __global) DECLARE_ATOM_ADD(uint, __global) DECLARE_ATOM_ADD(long, __global)
+DECLARE_ATOM_ADD(ulong, __global) DECLARE_ATOM_ADD(int, __local) DECLARE_ATOM_ADD(uint, __local)
+DECLARE_ATOM_ADD(long, __local) DECLARE_ATOM_ADD(ulong, __local)
+#undef OVLD
+#undef CNFN
+#undef WIDTHS
+#undef VECTOR_PAIRS
+#undef INTEGER_TYPES
+#undef ELEMENT_TYPES
+#endif
+
 #ifdef CHECKER
 #define SQRT(x) sqrt(x)
 #define FLOOR(x) floor(x)

@@ -10,6 +10,7 @@ checked under Oclgrind (tests/test_oclgrind.py, "<compiling launches>").
 
 from __future__ import annotations
 
+import json
 import os
 import pickle
 import re
@@ -274,3 +275,69 @@ def test_a_closed_helper_stops_before_compiling(tmp_path):
     assert _run_helper(tmp_path, SCENES["default"][0], close_first=True) == 0
     assert _work_group_functions(tmp_path) == set()
     assert not np.any([name.endswith(".so") for _, _, files in os.walk(tmp_path) for name in files])
+
+
+# The subprocess of test_declared_builtins_compile_to_the_same_machine_code: each program variant
+# that the scenes build, and the extra ones, built with clbump.h's declarations of the library
+# and with opencl-c.h, each of its kernels compiled (launched on zeros); prints, per variant and
+# setting, each compiled kernel file's digest, by its path under the program's folder in PoCL's
+# cache (a new folder for each build).
+_BOTH_DECLARATIONS = r"""
+import hashlib, json, os, pickle, sys
+from clbump import runtime, warmup
+scenes, extra = pickle.load(sys.stdin.buffer)
+cache = os.environ["POCL_CACHE_DIR"]
+def folders():
+    return {os.path.join(a, b) for a in os.listdir(cache) if os.path.isdir(os.path.join(cache, a))
+            for b in os.listdir(os.path.join(cache, a))}
+out = {}
+for setting in ("1", "0"):
+    os.environ[runtime.ENV_DECLARED_BUILTINS] = setting
+    rt = runtime.Runtime()
+    declared = rt.declares_builtins()
+    variants = dict.fromkeys([*((la.source, la.defines) for scene, fused in scenes
+                                for la in warmup.kernel_launches(rt, scene, fused)), *extra])
+    for source, defines in variants:
+        before = folders()
+        program = rt.program(source, dict(defines))
+        (folder,) = folders() - before
+        launches = [warmup.Launch(source, entry, defines, (1,), (1,)) for entry in program.kernel_names.split(";")]
+        warmup.compile_launches(rt, launches)
+        digests = {}
+        for root, _, files in os.walk(os.path.join(cache, folder)):
+            for name in files:
+                if name.endswith(".so"):
+                    with open(os.path.join(root, name), "rb") as f:
+                        digests[os.path.relpath(os.path.join(root, name), cache + "/" + folder)] = hashlib.sha256(f.read()).hexdigest()
+        out.setdefault(json.dumps([source, defines]), {})[setting] = (declared, sorted(digests.items()))
+print(json.dumps(out))
+"""
+
+
+def test_declared_builtins_compile_to_the_same_machine_code(tmp_path):
+    """On PoCL's CPU device the programs are built with clbump.h's declarations of the OpenCL C
+    library instead of Clang's opencl-c.h (runtime.DECLARED_BUILTINS_OPTIONS): every kernel of
+    every program variant that the scenes above and the default scene build compiles to the same
+    bytes either way, so they call the same library functions with the same conversions; also
+    tangent.cl in float (devices without double) and raster.cl's streaming stores (large meshes).
+    From caches of their own, in a process of its own."""
+    rt = get_runtime()
+    if not rt.declares_builtins():
+        if rt.cpu and "portable computing language" in rt.device.platform.name.lower():
+            raise AssertionError("clbump.h's declarations of the OpenCL C library do not build on PoCL's CPU device")
+        pytest.skip(f"the programs keep opencl-c.h on {rt.describe()}")
+    scenes = [*SCENES.values(), (clbump.load_scene(clbump.default_scene_path()), True)]
+    extra = [("tangent.cl", ()), ("raster.cl", (("STREAM_STORES", True), ("SMALL_IN_SETUP", False)))]
+    proc = subprocess.run([sys.executable, "-c", _BOTH_DECLARATIONS], input=pickle.dumps((scenes, extra)),
+                          env=_env(tmp_path, False), capture_output=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr.decode()
+    variants = json.loads(proc.stdout)
+    sources = {json.loads(variant)[0] for variant in variants}
+    assert len(variants) >= 17 and sources >= {"tangent.cl", "raster.cl", "emboss.cl", "shade.cl", "normalmap.cl", "accum.cl"}
+    for variant, settings in variants.items():
+        (declared, files), (kept, files_kept) = settings["1"], settings["0"]
+        assert declared and not kept
+        if not files_kept:
+            pytest.skip("PoCL's kernel cache is not laid out as this test reads it (kcache/../<kernel>/<local>-goffs0..)")
+        assert [name for name, _ in files] == [name for name, _ in files_kept], variant
+        assert files == files_kept, variant
