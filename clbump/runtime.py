@@ -344,15 +344,18 @@ class Runtime:
     def declares_builtins(self) -> bool:
         """Whether programs are built with the OpenCL C library's declarations from clbump.h
         instead of Clang's opencl-c.h (``DECLARED_BUILTINS_OPTIONS``): on PoCL's CPU device, not
-        with ``CLBUMP_DECLARED_BUILTINS=0``, and where a probe builds, once per runtime: a
-        program of the header alone that calls a library function. It fails where the header
-        (another revision's, ``kernel_dir``) declares nothing or PoCL does not put opencl-c.h's
-        base header in front of a program; the programs then build as PoCL has them."""
+        with ``CLBUMP_DECLARED_BUILTINS=0``, where the header has the declarations (another
+        revision's, ``kernel_dir``, may not), and where a probe builds, once per runtime: a
+        program of the header alone that calls a library function. It fails where PoCL does not
+        put opencl-c.h's base header in front of a program (another PoCL); the programs then
+        build as PoCL has them."""
         if self._declares_builtins is None:
             self._declares_builtins = False
-            if self.cpu and is_pocl(self.device.platform.name) and os.environ.get(ENV_DECLARED_BUILTINS) != "0":
-                base = data_dir("kernels") if self.kernel_dir is None else self.kernel_dir
-                probe = (base / "clbump.h").read_text() + DECLARED_BUILTINS_PROBE
+            base = data_dir("kernels") if self.kernel_dir is None else self.kernel_dir
+            header = (base / "clbump.h").read_text()
+            if (self.cpu and is_pocl(self.device.platform.name) and os.environ.get(ENV_DECLARED_BUILTINS) != "0"
+                    and "#ifdef DECLARED_BUILTINS" in header):
+                probe = header + DECLARED_BUILTINS_PROBE
                 t0 = time.perf_counter()
                 try:
                     self.cl.Program(self.ctx, probe).build(options=list(DECLARED_BUILTINS_OPTIONS) + ["-cl-std=CL1.2"])

@@ -136,6 +136,65 @@ def test_a_runtime_builds_the_kernels_of_its_kernel_dir(tmp_path):
     assert np.array_equal(copied[~background], bundled[~background])
 
 
+def _pocl_cpu(rt) -> bool:
+    return rt.cpu and runtime.is_pocl(rt.device.platform.name)
+
+
+def _kernels_copy(tmp_path, header_edit):
+    import shutil
+
+    from clbump.resources import data_dir
+
+    kernels = tmp_path / "kernels"
+    shutil.copytree(str(data_dir("kernels")), kernels)
+    header = (kernels / "clbump.h").read_text()
+    (kernels / "clbump.h").write_text(header_edit(header))
+    return kernels
+
+
+def test_programs_declare_the_builtins_on_pocls_cpu_unless_asked_not_to(monkeypatch):
+    """The bundled header's declarations build on PoCL's CPU device, and its programs are built
+    with them (opencl-c.h skipped); CLBUMP_DECLARED_BUILTINS=0 keeps opencl-c.h."""
+    rt = runtime.Runtime()
+    if not _pocl_cpu(rt):
+        pytest.skip(f"the declarations are for PoCL's CPU device, not {rt.describe()}")
+    assert rt.declares_builtins()
+    declared = set(runtime.DECLARED_BUILTINS_OPTIONS)
+    rt.program("accum.cl")
+    assert [declared <= set(opts) for name, opts in rt._programs] == [True]
+    monkeypatch.setenv(runtime.ENV_DECLARED_BUILTINS, "0")
+    kept = runtime.Runtime()
+    assert not kept.declares_builtins()
+    kept.program("accum.cl")
+    assert [declared & set(opts) for name, opts in kept._programs] == [set()]
+
+
+@pytest.mark.parametrize("edit", ["no declarations", "declarations that do not build"])
+def test_programs_keep_opencl_c_h_where_the_declarations_are_missing_or_fail(tmp_path, edit):
+    """Another revision's header, without the declarations, is not probed; declarations that do not
+    build (as with a PoCL that puts less in front of a program) fail the probe. Either way the
+    programs build, with opencl-c.h, and render the bundled kernels' image."""
+    from clbump.render import Renderer
+    from conftest import make_scene
+
+    rt = runtime.Runtime()
+    if not _pocl_cpu(rt):
+        pytest.skip(f"the declarations are for PoCL's CPU device, not {rt.describe()}")
+    if edit == "no declarations":
+        kernels = _kernels_copy(tmp_path, lambda h: h.replace("#ifdef DECLARED_BUILTINS", "#ifdef NO_SUCH_DEFINE"))
+    else:
+        kernels = _kernels_copy(tmp_path, lambda h: h.replace("size_t OVLD CNFN get_global_id(uint dimindx);",
+                                                              "size_t OVLD CNFN get_global_id(no_such_type dimindx);"))
+    other = runtime.Runtime(kernel_dir=kernels)
+    seconds = other.build_seconds
+    assert not other.declares_builtins()
+    assert (other.build_seconds > seconds) == (edit != "no declarations")  # the probe built, or was not tried
+    scene = make_scene("sphere.obj", size=(40, 32))
+    image, _ = Renderer(other).render(scene)
+    assert other._programs and not any(set(runtime.DECLARED_BUILTINS_OPTIONS) & set(opts) for _, opts in other._programs)
+    assert np.array_equal(image, Renderer(rt).render(scene)[0])
+
+
 # -- a target CPU for PoCL where its LLVM has no name for the host's ----------------------
 
 V2 = {"cx16", "lahf_lm", "popcnt", "sse4_1", "sse4_2", "ssse3"}
