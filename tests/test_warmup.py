@@ -25,7 +25,7 @@ import pytest
 import clbump
 from clbump import cli, warmup
 from clbump.render import Renderer
-from clbump.runtime import Runtime, get_runtime
+from clbump.runtime import Runtime, get_runtime, is_pocl
 
 from conftest import launches_of, make_scene
 
@@ -308,7 +308,8 @@ for setting in ("1", "0"):
             for name in files:
                 if name.endswith(".so"):
                     with open(os.path.join(root, name), "rb") as f:
-                        digests[os.path.relpath(os.path.join(root, name), cache + "/" + folder)] = hashlib.sha256(f.read()).hexdigest()
+                        path = os.path.relpath(os.path.join(root, name), os.path.join(cache, folder))
+                        digests[path] = hashlib.sha256(f.read()).hexdigest()
         out.setdefault(json.dumps([source, defines]), {})[setting] = (declared, sorted(digests.items()))
 print(json.dumps(out))
 """
@@ -323,7 +324,7 @@ def test_declared_builtins_compile_to_the_same_machine_code(tmp_path):
     From caches of their own, in a process of its own."""
     rt = get_runtime()
     if not rt.declares_builtins():
-        if rt.cpu and "portable computing language" in rt.device.platform.name.lower():
+        if rt.cpu and is_pocl(rt.device.platform.name):
             raise AssertionError("clbump.h's declarations of the OpenCL C library do not build on PoCL's CPU device")
         pytest.skip(f"the programs keep opencl-c.h on {rt.describe()}")
     scenes = [*SCENES.values(), (clbump.load_scene(clbump.default_scene_path()), True)]
