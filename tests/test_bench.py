@@ -444,20 +444,29 @@ def test_ab_runs_a_revisions_whole_package_beside_the_tree():
 
 def test_cold_runs_each_side_in_caches_of_its_own(tmp_path):
     """bench/cold.py: one run of a small default scene, cold and warm, with and without the
-    helper, each from empty caches; the same image every time, and the user's caches (here the
-    test's own XDG_CACHE_HOME) left alone."""
+    helper, and each of those again with an environment variable (--against), each from empty
+    caches; the same image every time, and the user's caches (here the test's own
+    XDG_CACHE_HOME) left alone."""
     home_cache = tmp_path / "user-cache"
     env = dict(os.environ, XDG_CACHE_HOME=str(home_cache), POCL_CACHE_DIR=str(home_cache / "pocl"))
     out = tmp_path / "cold.json"
-    proc = subprocess.run([sys.executable, os.path.join(BENCH, "cold.py"), "--runs", "1", "--out", str(out), "--",
-                           "--size", "48x32"], capture_output=True, text=True, timeout=600, env=env)
+    proc = subprocess.run([sys.executable, os.path.join(BENCH, "cold.py"), "--runs", "1", "--out", str(out),
+                           "--against", "CLBUMP_DECLARED_BUILTINS=0", "--", "--size", "48x32"],
+                          capture_output=True, text=True, timeout=600, env=env)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
     with open(out) as f:
         result = json.load(f)
     (run,) = result["runs"]
-    for key in ("alone_cold_s", "alone_warm_s", "helper_cold_s", "helper_warm_s"):
-        assert 0 < run[key] < 600, key
+    for side in ("alone", "helper", "alone_against", "helper_against"):
+        for key in (side + "_cold_s", side + "_warm_s"):
+            assert 0 < run[key] < 600, key
     assert run["paired"] == pytest.approx(run["helper_cold_s"] / run["alone_cold_s"])
+    for side in ("alone", "helper"):
+        assert run[side + "_against_paired"] == pytest.approx(run[side + "_against_cold_s"] / run[side + "_cold_s"])
+    assert result["against"] == "CLBUMP_DECLARED_BUILTINS=0" and "with CLBUMP_DECLARED_BUILTINS=0, alone: cold" in proc.stdout
+    bad = subprocess.run([sys.executable, os.path.join(BENCH, "cold.py"), "--against", "CLBUMP_DECLARED_BUILTINS"],
+                         capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "give NAME=VALUE" in bad.stderr
     assert result["summary"]["images_identical"] and result["render_args"] == ["--size", "48x32"]
     # every render used caches of its own (the benchmark's own process starts PoCL, which makes
     # its cache folder, but compiles nothing)
