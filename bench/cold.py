@@ -1,7 +1,8 @@
 """Cold and warm start of ``clbump render`` as a whole process, with and without the helper
 that compiles the scene's kernels on the second core (``clbump/warmup.py``).
 
-    python bench/cold.py [--runs 5] [--python PATH] [--against NAME=VALUE] [--out cold.json] [-- RENDER ARGS...]
+    python bench/cold.py [--runs 5] [--python PATH] [--against NAME=VALUE | --base-python PATH]
+                         [--out cold.json] [-- RENDER ARGS...]
 
 Each run renders once with ``CLBUMP_COMPILE_AHEAD=0`` (no helper) and once with the helper,
 which first alternating, each from empty kernel caches of its own (``XDG_CACHE_HOME`` and
@@ -14,7 +15,9 @@ the time without it in the same run. Every image must be the same bytes.
 ``--against NAME=VALUE`` also renders each side with that variable in the environment, in the
 same run, the four sides in an order that alternates run by run; "paired" then also gives, for
 each side, the median of its time with the variable over its time without (a setting A/B'd
-from one install: ``--against CLBUMP_DECLARED_BUILTINS=0``).
+from one install: ``--against CLBUMP_DECLARED_BUILTINS=0``). ``--base-python PATH`` does the same
+with another install's interpreter in place of the variable (a revision A/B'd against a clean
+clone of the one before it, each ``pip install .``-ed in a venv of its own).
 
 ``--python`` runs another interpreter's clbump (a fresh ``pip install .`` in its own venv);
 the processes run in an empty folder, so they import the installed package, not this tree.
@@ -82,37 +85,46 @@ def main(argv=None) -> int:
     ap.add_argument("--python", default=sys.executable, help="interpreter whose clbump to run")
     ap.add_argument("--against", metavar="NAME=VALUE",
                     help="also render each side with this environment variable, paired run by run")
+    ap.add_argument("--base-python", metavar="PATH",
+                    help="also render each side with this interpreter's clbump, paired run by run")
     ap.add_argument("--out", help="write the results as JSON here")
     ap.add_argument("render_args", nargs="*", help="after --: arguments of clbump render (default: none, the "
                                                    "bundled default scene)")
     a = ap.parse_args(argv)
-    sides = [("helper", True, {}), ("alone", False, {})]
+    if a.against and a.base_python:
+        ap.error("give --against or --base-python, not both")
+    sides = [("helper", True, a.python, {}), ("alone", False, a.python, {})]
+    # the other sides' label, and what their times are paired against
+    against, paired_with = ((f"with {a.against}", "without it") if a.against else
+                            (f"the base ({a.base_python})", "this install") if a.base_python else (None, None))
     if a.against:
         name, eq, value = a.against.partition("=")
         if not name or not eq:
             ap.error(f"--against {a.against!r}: give NAME=VALUE")
-        sides += [("helper_against", True, {name: value}), ("alone_against", False, {name: value})]
+        sides += [("helper_against", True, a.python, {name: value}), ("alone_against", False, a.python, {name: value})]
+    elif a.base_python:
+        sides += [("helper_against", True, a.base_python, {}), ("alone_against", False, a.base_python, {})]
     results = {"machine": machine_info(), "code": code_info(), "python": a.python, "render_args": a.render_args,
-               "against": a.against, "runs": []}
+               "against": a.against, "base_python": a.base_python, "runs": []}
     images = set()
     work = tempfile.mkdtemp(prefix="clbump-cold-")
     try:
         for i in range(a.runs):
             row = {}
-            for name, helper, extra_env in (sides if i % 2 == 0 else sides[::-1]):
+            for name, helper, python, extra_env in (sides if i % 2 == 0 else sides[::-1]):
                 cache = tempfile.mkdtemp(prefix="cache-", dir=work)
-                row[name + "_cold_s"], png = render_once(a.python, a.render_args, cache, work, helper, extra_env)
+                row[name + "_cold_s"], png = render_once(python, a.render_args, cache, work, helper, extra_env)
                 images.add(png)
-                row[name + "_warm_s"], png = render_once(a.python, a.render_args, cache, work, helper, extra_env)
+                row[name + "_warm_s"], png = render_once(python, a.render_args, cache, work, helper, extra_env)
                 images.add(png)
                 shutil.rmtree(cache, ignore_errors=True)
             row["paired"] = row["helper_cold_s"] / row["alone_cold_s"]
             line = (f"run {i + 1}: cold {row['alone_cold_s']:.2f} s alone, {row['helper_cold_s']:.2f} s with the "
                     f"helper ({row['paired']:.3f}); warm {row['alone_warm_s']:.2f} / {row['helper_warm_s']:.2f} s")
-            if a.against:
+            if against:
                 for side in ("helper", "alone"):
                     row[f"{side}_against_paired"] = row[f"{side}_against_cold_s"] / row[f"{side}_cold_s"]
-                line += (f"; with {a.against}: cold {row['alone_against_cold_s']:.2f} s alone "
+                line += (f"; {against}: cold {row['alone_against_cold_s']:.2f} s alone "
                          f"({row['alone_against_paired']:.3f}), {row['helper_against_cold_s']:.2f} s with the helper "
                          f"({row['helper_against_paired']:.3f})")
             results["runs"].append(row)
@@ -135,12 +147,12 @@ def main(argv=None) -> int:
           f"({summary['helper_cold_range_s'][0]:.2f}-{summary['helper_cold_range_s'][1]:.2f}); paired "
           f"{summary['paired']:.3f} ({summary['paired_range'][0]:.3f}-{summary['paired_range'][1]:.3f}); warm "
           f"{summary['alone_warm_s']:.2f} s alone, {summary['helper_warm_s']:.2f} s with the helper")
-    if a.against:
+    if against:
         for side, what in (("alone", "alone"), ("helper", "with the helper")):
             lo, hi = summary[f"{side}_against_cold_range_s"]
             plo, phi = summary[f"{side}_against_paired_range"]
-            print(f"with {a.against}, {what}: cold {summary[f'{side}_against_cold_s']:.2f} s ({lo:.2f}-{hi:.2f}), "
-                  f"paired against without it {summary[f'{side}_against_paired']:.3f} ({plo:.3f}-{phi:.3f}); "
+            print(f"{against}, {what}: cold {summary[f'{side}_against_cold_s']:.2f} s ({lo:.2f}-{hi:.2f}), "
+                  f"paired against {paired_with} {summary[f'{side}_against_paired']:.3f} ({plo:.3f}-{phi:.3f}); "
                   f"warm {summary[f'{side}_against_warm_s']:.2f} s")
     print("images: " + ("all the same bytes" if summary["images_identical"] else f"{len(images)} different"))
     if a.out:

@@ -442,17 +442,18 @@ def test_ab_runs_a_revisions_whole_package_beside_the_tree():
     assert bad.returncode == 2 and "--base-python needs --base" in bad.stderr
 
 
-def test_cold_runs_each_side_in_caches_of_its_own(tmp_path):
+@pytest.mark.parametrize("other", ["against", "base-python"])
+def test_cold_runs_each_side_in_caches_of_its_own(tmp_path, other):
     """bench/cold.py: one run of a small default scene, cold and warm, with and without the
-    helper, and each of those again with an environment variable (--against), each from empty
-    caches; the same image every time, and the user's caches (here the test's own
-    XDG_CACHE_HOME) left alone."""
+    helper, and each of those again with an environment variable (--against) or with another
+    interpreter's clbump (--base-python, here this one's), each from empty caches; the same image
+    every time, and the user's caches (here the test's own XDG_CACHE_HOME) left alone."""
     home_cache = tmp_path / "user-cache"
     env = dict(os.environ, XDG_CACHE_HOME=str(home_cache), POCL_CACHE_DIR=str(home_cache / "pocl"))
     out = tmp_path / "cold.json"
+    flag = (["--against", "CLBUMP_DECLARED_BUILTINS=0"] if other == "against" else ["--base-python", sys.executable])
     proc = subprocess.run([sys.executable, os.path.join(BENCH, "cold.py"), "--runs", "1", "--out", str(out),
-                           "--against", "CLBUMP_DECLARED_BUILTINS=0", "--", "--size", "48x32"],
-                          capture_output=True, text=True, timeout=600, env=env)
+                           *flag, "--", "--size", "48x32"], capture_output=True, text=True, timeout=600, env=env)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
     with open(out) as f:
         result = json.load(f)
@@ -463,10 +464,19 @@ def test_cold_runs_each_side_in_caches_of_its_own(tmp_path):
     assert run["paired"] == pytest.approx(run["helper_cold_s"] / run["alone_cold_s"])
     for side in ("alone", "helper"):
         assert run[side + "_against_paired"] == pytest.approx(run[side + "_against_cold_s"] / run[side + "_cold_s"])
-    assert result["against"] == "CLBUMP_DECLARED_BUILTINS=0" and "with CLBUMP_DECLARED_BUILTINS=0, alone: cold" in proc.stdout
-    bad = subprocess.run([sys.executable, os.path.join(BENCH, "cold.py"), "--against", "CLBUMP_DECLARED_BUILTINS"],
-                         capture_output=True, text=True, timeout=60)
-    assert bad.returncode == 2 and "give NAME=VALUE" in bad.stderr
+    if other == "against":
+        assert result["against"] == "CLBUMP_DECLARED_BUILTINS=0" and result["base_python"] is None
+        assert "with CLBUMP_DECLARED_BUILTINS=0, alone: cold" in proc.stdout
+        bad = subprocess.run([sys.executable, os.path.join(BENCH, "cold.py"), "--against", "CLBUMP_DECLARED_BUILTINS"],
+                             capture_output=True, text=True, timeout=60)
+        assert bad.returncode == 2 and "give NAME=VALUE" in bad.stderr
+    else:
+        assert result["base_python"] == sys.executable and result["against"] is None
+        assert f"the base ({sys.executable}), with the helper: cold" in proc.stdout
+        assert "paired against this install" in proc.stdout
+        bad = subprocess.run([sys.executable, os.path.join(BENCH, "cold.py"), "--against", "X=1",
+                              "--base-python", sys.executable], capture_output=True, text=True, timeout=60)
+        assert bad.returncode == 2 and "not both" in bad.stderr
     assert result["summary"]["images_identical"] and result["render_args"] == ["--size", "48x32"]
     # every render used caches of its own (the benchmark's own process starts PoCL, which makes
     # its cache folder, but compiles nothing)
