@@ -45,7 +45,6 @@ GDS_STATUS = "/sys/devices/system/cpu/vulnerabilities/gather_data_sampling"
 # the kernels call instead (DECLARED_BUILTINS); every kernel compiles to the same machine code
 # (tests/test_warmup.py). Runtime.declares_builtins decides where.
 DECLARED_BUILTINS_OPTIONS = ("-D_OPENCL_H_", "-DDECLARED_BUILTINS")
-DECLARED_BUILTINS_PROBE = "\n__kernel void declared_builtins_probe(__global int *x) { x[get_global_id(0)] = 0; }\n"
 ENV_DECLARED_BUILTINS = "CLBUMP_DECLARED_BUILTINS"  # "0": opencl-c.h, as PoCL has it
 
 
@@ -318,51 +317,54 @@ class Runtime:
         opts = tuple(sorted(f"-D{k}" if v is True else f"-D{k}={v}" for k, v in (defines or {}).items() if v is not False))
         if self.checker:
             opts = opts + ("-DCHECKER",)
-        elif self.declares_builtins():
-            opts = opts + DECLARED_BUILTINS_OPTIONS
         if self.target_cpu is not None:
             # PoCL's cache keys a build on the device's CPU as it started ("generic"): the name
             # set since goes in the options, so that another name cannot reuse its binaries
             opts = opts + (f"-DCLBUMP_TARGET_CPU={self.target_cpu}",)
-        key = (name, opts)
+        declared = self.declares_builtins()
+        key = (name, opts + DECLARED_BUILTINS_OPTIONS if declared else opts)
         prog = self._programs.get(key)
         if prog is None:
             t0 = time.perf_counter()
-            # arg info: the kernels' scalar parameter types, for scalar_arg_dtypes (kernel()).
-            # The checker builds unoptimised: Oclgrind's own LLVM canonicalises the lanes'
-            # masks (n - sext(cmp) into n + zext(cmp)), and Oclgrind then extends a true
-            # lane of a vector compare to 255, not 1. Optimised, setup culled every triangle
-            # there, so the checker saw no pixel drawn; unoptimised, its images have PoCL's
-            # bits (tests/test_oclgrind.py).
-            unoptimised = ["-cl-opt-disable"] if self.checker else []
-            prog = self.cl.Program(self.ctx, kernel_source(name, self.kernel_dir)).build(
-                options=list(opts) + ["-cl-std=CL1.2", "-cl-kernel-arg-info"] + unoptimised)
+            source = kernel_source(name, self.kernel_dir)
+            try:
+                prog = self._build(source, key[1])
+            except self.cl.Error:
+                if not declared:
+                    raise
+                # the declarations do not build here (a PoCL that puts less in front of a
+                # program): this and every later program keep opencl-c.h
+                self._declares_builtins = False
+                key = (name, opts)
+                prog = self._programs.get(key) or self._build(source, opts)
             self.build_seconds += time.perf_counter() - t0
             self._programs[key] = prog
         return prog
+
+    def _build(self, source: str, opts: tuple):
+        # arg info: the kernels' scalar parameter types, for scalar_arg_dtypes (kernel()).
+        # The checker builds unoptimised: Oclgrind's own LLVM canonicalises the lanes'
+        # masks (n - sext(cmp) into n + zext(cmp)), and Oclgrind then extends a true
+        # lane of a vector compare to 255, not 1. Optimised, setup culled every triangle
+        # there, so the checker saw no pixel drawn; unoptimised, its images have PoCL's
+        # bits (tests/test_oclgrind.py).
+        unoptimised = ["-cl-opt-disable"] if self.checker else []
+        return self.cl.Program(self.ctx, source).build(
+            options=list(opts) + ["-cl-std=CL1.2", "-cl-kernel-arg-info"] + unoptimised)
 
     def declares_builtins(self) -> bool:
         """Whether programs are built with the OpenCL C library's declarations from clbump.h
         instead of Clang's opencl-c.h (``DECLARED_BUILTINS_OPTIONS``): on PoCL's CPU device, not
         with ``CLBUMP_DECLARED_BUILTINS=0``, where the header has the declarations (another
-        revision's, ``kernel_dir``, may not), and where a probe builds, once per runtime: a
-        program of the header alone that calls a library function. It fails where PoCL does not
-        put opencl-c.h's base header in front of a program (another PoCL); the programs then
-        build as PoCL has them."""
+        revision's, ``kernel_dir``, may not), and until a build with them fails. That happens
+        where PoCL does not put opencl-c.h's base header in front of a program (another PoCL):
+        ``program`` then builds that program again as PoCL has it, and every later one. (No
+        probe build decides it first: in a cold process that was another 0.05-0.1 s.)"""
         if self._declares_builtins is None:
-            self._declares_builtins = False
             base = data_dir("kernels") if self.kernel_dir is None else self.kernel_dir
-            header = (base / "clbump.h").read_text()
-            if (self.cpu and is_pocl(self.device.platform.name) and os.environ.get(ENV_DECLARED_BUILTINS) != "0"
-                    and "#ifdef DECLARED_BUILTINS" in header):
-                probe = header + DECLARED_BUILTINS_PROBE
-                t0 = time.perf_counter()
-                try:
-                    self.cl.Program(self.ctx, probe).build(options=list(DECLARED_BUILTINS_OPTIONS) + ["-cl-std=CL1.2"])
-                    self._declares_builtins = True
-                except self.cl.Error:
-                    pass
-                self.build_seconds += time.perf_counter() - t0
+            self._declares_builtins = (self.cpu and is_pocl(self.device.platform.name)
+                                       and os.environ.get(ENV_DECLARED_BUILTINS) != "0"
+                                       and "#ifdef DECLARED_BUILTINS" in (base / "clbump.h").read_text())
         return self._declares_builtins
 
     def kernel(self, name: str, entry: str, defines: dict | None = None):

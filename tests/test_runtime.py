@@ -171,9 +171,10 @@ def test_programs_declare_the_builtins_on_pocls_cpu_unless_asked_not_to(monkeypa
 
 @pytest.mark.parametrize("edit", ["no declarations", "declarations that do not build"])
 def test_programs_keep_opencl_c_h_where_the_declarations_are_missing_or_fail(tmp_path, edit):
-    """Another revision's header, without the declarations, is not probed; declarations that do not
-    build (as with a PoCL that puts less in front of a program) fail the probe. Either way the
-    programs build, with opencl-c.h, and render the bundled kernels' image."""
+    """Another revision's header, without the declarations, is never built with them;
+    declarations that do not build (as with a PoCL that puts less in front of a program) fail
+    the first build, which is built again with opencl-c.h, and so is every later program. Either
+    way the programs build and render the bundled kernels' image."""
     from clbump.render import Renderer
     from conftest import make_scene
 
@@ -186,12 +187,12 @@ def test_programs_keep_opencl_c_h_where_the_declarations_are_missing_or_fail(tmp
         kernels = _kernels_copy(tmp_path, lambda h: h.replace("size_t OVLD CNFN get_global_id(uint dimindx);",
                                                               "size_t OVLD CNFN get_global_id(no_such_type dimindx);"))
     other = runtime.Runtime(kernel_dir=kernels)
-    seconds = other.build_seconds
-    assert not other.declares_builtins()
-    assert (other.build_seconds > seconds) == (edit != "no declarations")  # the probe built, or was not tried
+    assert other.declares_builtins() == (edit != "no declarations")  # nothing built yet
     scene = make_scene("sphere.obj", size=(40, 32))
     image, _ = Renderer(other).render(scene)
-    assert other._programs and not any(set(runtime.DECLARED_BUILTINS_OPTIONS) & set(opts) for _, opts in other._programs)
+    assert not other.declares_builtins()
+    assert len(other._programs) >= 2  # raster.cl and shade.cl
+    assert not any(set(runtime.DECLARED_BUILTINS_OPTIONS) & set(opts) for _, opts in other._programs)
     assert np.array_equal(image, Renderer(rt).render(scene)[0])
 
 

@@ -294,12 +294,12 @@ out = {}
 for setting in ("1", "0"):
     os.environ[runtime.ENV_DECLARED_BUILTINS] = setting
     rt = runtime.Runtime()
-    declared = rt.declares_builtins()
     variants = dict.fromkeys([*((la.source, la.defines) for scene, fused in scenes
                                 for la in warmup.kernel_launches(rt, scene, fused)), *extra])
     for source, defines in variants:
         before = folders()
         program = rt.program(source, dict(defines))
+        declared = rt.declares_builtins()  # (it built with the declarations)
         (folder,) = folders() - before
         launches = [warmup.Launch(source, entry, defines, (1,), (1,)) for entry in program.kernel_names.split(";")]
         warmup.compile_launches(rt, launches)
