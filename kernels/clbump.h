@@ -118,10 +118,16 @@ DECLARE_ATOM_ADD(long, __local) DECLARE_ATOM_ADD(ulong, __local)
  * with it unrolled, inlining took the gathered shading to 0.82-0.95 of its time. Not in the
  * checker build: Oclgrind cannot run the noalias intrinsics forced inlining leaves. */
 #ifdef CHECKER
-#define ALWAYS_INLINE inline
+#define ALWAYS_INLINE static inline
 #else
-#define ALWAYS_INLINE inline __attribute__((always_inline))
+#define ALWAYS_INLINE static inline __attribute__((always_inline))
 #endif
+/* Every function but the kernels is static, ALWAYS_INLINE's included: PoCL builds with
+ * -Dinline= (inline defined away), so an inline function is an external definition, which
+ * clang emits and optimises in every program that includes it, called or not. Static, only
+ * those a program calls are emitted, and none is left once inlined: the default scene's three
+ * builds took 0.43 s against 0.64, and every kernel compiled to the same bytes (bench/RESULTS.md,
+ * thirtieth session; tests/test_runtime.py). One exception: shade.cl's geometric_normal_lanes. */
 
 /* A hint to fetch the cache line at p (read, keep in all levels), or to fetch it for writing
  * (prefetchw: owned, so a store there need not wait to read it); none for the checker. */
@@ -146,9 +152,9 @@ DECLARE_ATOM_ADD(long, __local) DECLARE_ATOM_ADD(ulong, __local)
 
 #define NO_TRIANGLE 0xffffffffffffffffUL /* empty visibility-buffer key */
 
-inline float dot3(float3 a, float3 b) { return a.x * b.x + a.y * b.y + a.z * b.z; }
+static inline float dot3(float3 a, float3 b) { return a.x * b.x + a.y * b.y + a.z * b.z; }
 
-inline float3 cross3(float3 a, float3 b) {
+static inline float3 cross3(float3 a, float3 b) {
     return (float3)(a.y * b.z - a.z * b.y, a.z * b.x - a.x * b.z, a.x * b.y - a.y * b.x);
 }
 
@@ -158,7 +164,7 @@ inline float3 cross3(float3 a, float3 b) {
  * (no cl_ext_float_atomics). The old value is read with an atomic too, so a
  * checker sees no race. Each pass adds into a pixel once, passes run in
  * order, so the sum's order, and every bit of it, is fixed. */
-inline void accum_add(volatile __global float *acc, int i, float v) {
+static inline void accum_add(volatile __global float *acc, int i, float v) {
     volatile __global int *p = (volatile __global int *)(acc + i);
     int old = atomic_or(p, 0);
     for (;;) {
@@ -175,12 +181,12 @@ inline void accum_add(volatile __global float *acc, int i, float v) {
  * kept PoCL from vectorising). texel() takes unpadded indices in [-3, W + 3). */
 #define TEX_PAD 3
 
-inline float texel(__global const float *h, int W, int x, int y) {
+static inline float texel(__global const float *h, int W, int x, int y) {
     return h[(y + TEX_PAD) * (W + 2 * TEX_PAD) + x + TEX_PAD];
 }
 
 /* Texel index with the scene's wrap mode (-DWRAP_CLAMP, else repeat); not in hot code. */
-inline int wrap_texel(int i, int n) {
+static inline int wrap_texel(int i, int n) {
 #ifdef WRAP_CLAMP
     return i < 0 ? 0 : (i >= n ? n - 1 : i);
 #else
@@ -202,7 +208,7 @@ inline int wrap_texel(int i, int n) {
  * races and the sum's order is the same (and so its bits). Its two locked instructions a
  * pixel and offset had made the passes of 4 x 4 samples on the 1M torus 4x as long as
  * one sample's each (bench/RESULTS.md, optimisation log). */
-inline void put_pixel(__global float *out, int i, float value, float weight) {
+static inline void put_pixel(__global float *out, int i, float value, float weight) {
 #ifdef OUT_ACCUM
     out[i] += value * weight;
 #else
@@ -295,7 +301,7 @@ typedef uint laneu;
 #endif
 #ifdef CHECKER
 #define NEXT_BIT(bits) next_bit_loop(bits)
-inline int next_bit_loop(int bits) {
+static inline int next_bit_loop(int bits) {
     int k = 0;
     while (!(bits & (1 << k))) ++k;
     return k;
@@ -343,7 +349,7 @@ typedef struct {
 #define PREFETCH_RUNS_AHEAD 2
 
 /* The index of the run's pixel k */
-inline int run_pixel(const Run *run, int k) { return run->i0 + (k / RUN_COLS) * run->width + k % RUN_COLS; }
+static inline int run_pixel(const Run *run, int k) { return run->i0 + (k / RUN_COLS) * run->width + k % RUN_COLS; }
 
 #if LANES == 8
 /* A whole run's keys, its two rows of four: each pixel's triangle (the key's low half), and

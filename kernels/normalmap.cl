@@ -24,7 +24,7 @@
  * texel (wrap(px - TEX_PAD), wrap(py - TEX_PAD)), so the maps wrap or clamp like h. An
  * empty texture has no texels (the helper's launches on zeros, clbump/warmup.py: its
  * padding's would wrap by a zero width). */
-inline bool tangent_normal_at(int i, __global const float *hmap, int hw, int hh, float bump_scale, float mean_pu,
+static inline bool tangent_normal_at(int i, __global const float *hmap, int hw, int hh, float bump_scale, float mean_pu,
                               float mean_pv, float3 *N) {
     int stride = hw + 2 * TEX_PAD;
     if (hw < 1 || hh < 1 || i >= stride * (hh + 2 * TEX_PAD)) return false;

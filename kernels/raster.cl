@@ -24,12 +24,12 @@
 /* Top-left rule: a sample exactly on an edge belongs to the triangle for which
  * the edge's coefficients (a, b) satisfy a > 0, or a == 0 and b > 0. The
  * neighbour across the edge has (-a, -b), so exactly one of them takes it. */
-inline bool top_left(float4 e) { return e.x > 0.0f || (e.x == 0.0f && e.y > 0.0f); }
+static inline bool top_left(float4 e) { return e.x > 0.0f || (e.x == 0.0f && e.y > 0.0f); }
 
 /* The same, lane by lane, for edges that differ per lane (a mask: -1 where true). raster_tiles
  * keeps the scalar form for its one triangle per loop: with this one on broadcast edges it
  * was 10-14 % slower (A/B, paired). */
-inline int8 top_left_lanes(float8 ex, float8 ey) { return (ex > 0.0f) | ((ex == 0.0f) & (ey > 0.0f)); }
+static inline int8 top_left_lanes(float8 ex, float8 ey) { return (ex > 0.0f) | ((ex == 0.0f) & (ey > 0.0f)); }
 
 /* Which of 8 samples are inside a triangle and in front of the near plane, from the
  * edge values E_i and 1/w there (tl_i: the edges' top-left masks): every E_i > 0, or
@@ -42,7 +42,7 @@ inline int8 top_left_lanes(float8 ex, float8 ey) { return (ex > 0.0f) | ((ex == 
  * float bits order like the floats, and inverted they make the nearest surface the
  * smallest key (no division per sample); equal depths go to the lower triangle index,
  * whatever order work runs in. NO_TRIANGLE is the key of no surface. */
-inline int8 inside_lanes(float8 E0, float8 E1, float8 E2, float8 inv_w, int8 tl0, int8 tl1, int8 tl2,
+static inline int8 inside_lanes(float8 E0, float8 E1, float8 E2, float8 inv_w, int8 tl0, int8 tl1, int8 tl2,
                          float inv_near) {
     return ((tl0 & (E0 >= 0.0f)) | (E0 > 0.0f)) & ((tl1 & (E1 >= 0.0f)) | (E1 > 0.0f)) &
            ((tl2 & (E2 >= 0.0f)) | (E2 > 0.0f)) & (inv_w > 0.0f) & (inv_w <= inv_near);
@@ -74,7 +74,7 @@ inline int8 inside_lanes(float8 E0, float8 E1, float8 E2, float8 inv_w, int8 tl0
     c0 = c0 < 0 ? 0 : c0, r0 = r0 < 0 ? 0 : r0, c1 = c1 > (width) - 1 ? (width) - 1 : c1;                       \
     r1 = r1 > (height) - 1 ? (height) - 1 : r1;
 #define TO_INT(x) ((int)(x))
-inline int4 pixel_range(float4 box, float ox, float oy, int width, int height) {
+static inline int4 pixel_range(float4 box, float ox, float oy, int width, int height) {
     PIXEL_RANGE(int, TO_INT, FLOOR, box, ox, oy, width, height, c0, r0, c1, r1)
     return (int4)(c0, r0, c1, r1);
 }
@@ -114,11 +114,11 @@ inline int4 pixel_range(float4 box, float ox, float oy, int width, int height) {
 
 /* whether a box (xmin, ymin, xmax, ymax) is small; of lanes' boxes too (Lanes4) */
 #define BOX_IS_SMALL(box) (((box).z - (box).x + 1.0f) * ((box).w - (box).y + 1.0f) <= (float)SMALL)
-inline bool is_small(float4 box) { return BOX_IS_SMALL(box); }
+static inline bool is_small(float4 box) { return BOX_IS_SMALL(box); }
 
 /* pixel_range for any sample offset in [0, 1): samples sit anywhere in [c, c + 1), so one
  * pixel of slack below (binning, which runs once for every offset of a frame) */
-inline int4 any_offset_range(float4 box, int width, int height) {
+static inline int4 any_offset_range(float4 box, int width, int height) {
     int4 p = pixel_range(box, 0.0f, 0.0f, width, height);
     p.x = p.x > 0 ? p.x - 1 : 0;
     p.y = p.y > 0 ? p.y - 1 : 0;
@@ -126,7 +126,7 @@ inline int4 any_offset_range(float4 box, int width, int height) {
 }
 
 /* Tiles (tx0, ty0, tx1, ty1) a large triangle's samples may fall in; empty for small or culled ones. */
-inline int4 tile_range(float4 box, int width, int height) {
+static inline int4 tile_range(float4 box, int width, int height) {
     if (!(box.x <= box.z) || is_small(box)) return (int4)(0, 0, -1, -1);
     return any_offset_range(box, width, height) / TILE;
 }
@@ -176,7 +176,7 @@ ALWAYS_INLINE int binned_tiles(float4 e0, float4 e1, float4 e2, int4 tr, int tx,
  * length, a small fraction of a pixel at any scene scale. Setup projects each
  * triangle's corners itself: a shared vertex gets the same bits in every triangle
  * (the same operations on the same inputs), which the fill rule relies on. */
-inline Lanes3 project_lanes(Lanes4 p, float4 m0, float4 m1, float4 m2) {
+static inline Lanes3 project_lanes(Lanes4 p, float4 m0, float4 m1, float4 m2) {
     Lanes3 r = {m0.x * p.x + m0.y * p.y + m0.z * p.z + m0.w, m1.x * p.x + m1.y * p.y + m1.z * p.z + m1.w,
                 m2.x * p.x + m2.y * p.y + m2.z * p.z + m2.w};
     return r;
@@ -567,7 +567,7 @@ ALWAYS_INLINE int8 deferred_lanes(int4 record) { return ((int8)(record.x) >> LAN
  * float32 rounding is left (A's entries reach thousands). No image depends on it (a triangle
  * left out loses no depth test it could win), and the counts only through the facing test,
  * whose margin (cos 0.2 of a cluster's distance) is far wider than the eye's error. */
-inline float3 eye_of(float4 m0, float4 m1, float4 m2) {
+static inline float3 eye_of(float4 m0, float4 m1, float4 m2) {
 #ifdef cl_khr_fp64
     double3 a0 = convert_double3(m0.xyz), a1 = convert_double3(m1.xyz), a2 = convert_double3(m2.xyz);
     double3 c0 = cross(a1, a2), c1 = cross(a2, a0), c2 = cross(a0, a1);

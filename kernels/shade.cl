@@ -45,7 +45,9 @@ __kernel void corner_records(__global const int4 *faces, __global const float4 *
 }
 
 /* The triangle's unit geometric normal in the visit's lanes (shading_normal_lanes'
- * fallback; never NaN). */
+ * fallback; never NaN). The one function not static (clbump.h, ALWAYS_INLINE): external, the
+ * gathered build (-DGATHER) keeps it a call, out of the shading loop; static, LLVM inlined it
+ * at each of the loop's three calls, and that build's code changed. */
 inline Lanes3 geometric_normal_lanes(__global const float4 *pos, __global const float4 *local_edges,
                                      const RunHit *visit) {
 #ifdef RUN_WITHOUT_FACES /* the visit did not load its corners' indices: only this needs them */

@@ -62,7 +62,7 @@ __kernel void triangle_tangents(__global const int4 *faces, __global const REAL 
 
 /* A right-handed orthonormal T, B for a unit N alone (Duff et al. 2017): the frame
  * of a vertex whose triangles gave no usable tangent. Valid, never NaN. */
-inline void frame_from_normal(float3 n, float3 *T, float3 *B) {
+static inline void frame_from_normal(float3 n, float3 *T, float3 *B) {
     float sgn = n.z >= 0.0f ? 1.0f : -1.0f;
     float a = -1.0f / (sgn + n.z);
     float b = n.x * n.y * a;

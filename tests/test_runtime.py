@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 
@@ -195,6 +196,30 @@ def test_programs_keep_opencl_c_h_where_the_declarations_are_missing_or_fail(tmp
     assert not any(set(runtime.DECLARED_BUILTINS_OPTIONS) & set(opts) for _, opts in other._programs)
     assert np.array_equal(image, Renderer(rt).render(scene)[0])
 
+
+
+# A function definition's first line, at the start of a line, that is neither static nor a
+# kernel (ALWAYS_INLINE is static inline: clbump.h)
+_NOT_STATIC = re.compile(r"^(?!static\b|__kernel\b|ALWAYS_INLINE\b|typedef\b)[A-Za-z_][\w \t*]*?\b(\w+)\s*\((?!.*;\s*$)")
+
+
+def test_kernel_functions_are_static_but_one():
+    """Every function in kernels/ but the kernels is static: PoCL builds with -Dinline=, so an
+    inline function is an external definition that each program including it compiles, called or
+    not (the default scene's builds took 0.43 s static, 0.64 s external, to the same machine code).
+    The one exception, kept external so that its build's code stays as measured, is shade.cl's
+    geometric_normal_lanes (its comment says why)."""
+    from clbump.resources import data_dir
+
+    kernels = data_dir("kernels")
+    header = (kernels / "clbump.h").read_text()
+    defines = re.findall(r"^#define ALWAYS_INLINE (.*)$", header, re.M)
+    assert len(defines) == 2 and all(d.startswith("static inline") for d in defines), defines
+    external = [(path.name, m.group(1)) for path in sorted(kernels.iterdir()) if path.suffix in (".cl", ".h")
+                for m in map(_NOT_STATIC.match, path.read_text().splitlines()) if m]
+    assert external == [("shade.cl", "geometric_normal_lanes")]
+    assert _NOT_STATIC.match("inline float dot3(float3 a, float3 b) { return 0.0f; }")
+    assert _NOT_STATIC.match("float8 lanes_min(int8 v) {") and not _NOT_STATIC.match("float8 lanes_min(int8 v);")
 
 # -- a target CPU for PoCL where its LLVM has no name for the host's ----------------------
 
