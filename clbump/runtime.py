@@ -336,7 +336,9 @@ class Runtime:
                 # program): this and every later program keep opencl-c.h
                 self._declares_builtins = False
                 key = (name, opts)
-                prog = self._programs.get(key) or self._build(source, opts)
+                prog = self._programs.get(key)
+                if prog is None:
+                    prog = self._build(source, opts)
             self.build_seconds += time.perf_counter() - t0
             self._programs[key] = prog
         return prog
@@ -359,7 +361,8 @@ class Runtime:
         revision's, ``kernel_dir``, may not), and until a build with them fails. That happens
         where PoCL does not put opencl-c.h's base header in front of a program (another PoCL):
         ``program`` then builds that program again as PoCL has it, and every later one. (No
-        probe build decides it first: in a cold process that was another 0.05-0.1 s.)"""
+        probe build decides it first: that was a small program's build, about 0.1 s in a cold
+        process.)"""
         if self._declares_builtins is None:
             base = data_dir("kernels") if self.kernel_dir is None else self.kernel_dir
             self._declares_builtins = (self.cpu and is_pocl(self.device.platform.name)

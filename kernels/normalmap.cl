@@ -25,7 +25,7 @@
  * empty texture has no texels (the helper's launches on zeros, clbump/warmup.py: its
  * padding's would wrap by a zero width). */
 static inline bool tangent_normal_at(int i, __global const float *hmap, int hw, int hh, float bump_scale, float mean_pu,
-                              float mean_pv, float3 *N) {
+                                     float mean_pv, float3 *N) {
     int stride = hw + 2 * TEX_PAD;
     if (hw < 1 || hh < 1 || i >= stride * (hh + 2 * TEX_PAD)) return false;
     int x = wrap_texel(i % stride - TEX_PAD, hw), y = wrap_texel(i / stride - TEX_PAD, hh);

@@ -43,7 +43,7 @@ static inline int8 top_left_lanes(float8 ex, float8 ey) { return (ex > 0.0f) | (
  * smallest key (no division per sample); equal depths go to the lower triangle index,
  * whatever order work runs in. NO_TRIANGLE is the key of no surface. */
 static inline int8 inside_lanes(float8 E0, float8 E1, float8 E2, float8 inv_w, int8 tl0, int8 tl1, int8 tl2,
-                         float inv_near) {
+                                float inv_near) {
     return ((tl0 & (E0 >= 0.0f)) | (E0 > 0.0f)) & ((tl1 & (E1 >= 0.0f)) | (E1 > 0.0f)) &
            ((tl2 & (E2 >= 0.0f)) | (E2 > 0.0f)) & (inv_w > 0.0f) & (inv_w <= inv_near);
 }
