@@ -1,5 +1,5 @@
-"""``python -m clbump``: the same as the ``clbump`` command (:func:`clbump.cli.main`)."""
+"""``python -m clbump``: the same as the ``clbump`` command (:func:`clbump.cli.run`)."""
 
-from .cli import main
+from .cli import run
 
-raise SystemExit(main())
+run()

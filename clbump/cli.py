@@ -396,7 +396,7 @@ def main(argv=None) -> int:
     -------
     int
         The exit code (0, 1 or 2, see the module docstring); the console
-        script and ``python -m clbump`` pass it to :func:`sys.exit`.
+        script and ``python -m clbump`` exit with it (:func:`run`).
     """
     parser = build_parser()
     try:
@@ -420,5 +420,25 @@ def main(argv=None) -> int:
         return 130  # the shell's convention for SIGINT
 
 
+def run() -> None:
+    """The ``clbump`` console script and ``python -m clbump``: :func:`main`, then the process
+    ends at once with its exit code (``os._exit``), once its output is flushed.
+
+    The interpreter's own teardown after a render (freeing every module, PoCL's context and
+    threads) took 0.06-0.08 s, an eighth of a warm ``clbump render``, and does nothing the
+    command needs: by then every output file is written, flushed and moved into place
+    (``images.write_atomically``), and a helper has been told to stop (it stops when its pipe
+    closes, with this process). An exception that escapes :func:`main` (a bug) is raised as
+    usual, with its traceback.
+    """
+    code = main()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed pipe or stream: nothing more can reach it
+            pass
+    os._exit(code)
+
+
 if __name__ == "__main__":  # pragma: no cover
-    raise SystemExit(main())
+    run()

@@ -304,6 +304,22 @@ def test_python_dash_m_error_exit_code(tmp_path):
     assert not (tmp_path / "out.png").exists()
 
 
+def test_python_dash_m_render_flushes_its_output_before_it_exits(tmp_path):
+    """``python -m clbump`` ends with os._exit once main() returns (cli.run): stdout, a pipe
+    here and so block-buffered, still holds every line, and the image is whole; the same
+    image as main() in this process renders."""
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"}  # (which would flush every line)
+    proc = subprocess.run([sys.executable, "-m", "clbump", "render", "--size", "48x32", "-o", "out.png"],
+                          cwd=tmp_path, capture_output=True, text=True, timeout=600,
+                          env=dict(env, CLBUMP_COMPILE_AHEAD="0"))
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stdout.splitlines()
+    assert lines[0].startswith("rendering scene") and lines[-1] == "wrote out.png", lines
+    assert main(["render", "--size", "48x32", "-o", str(tmp_path / "here.png")]) == 0
+    image = load_image(tmp_path / "out.png")
+    assert image.shape == (32, 48) and np.array_equal(image, load_image(tmp_path / "here.png"))
+
+
 def test_python_dash_m_bad_option(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "clbump", "render", CYLINDER, "--size", "0x5"],
                           cwd=tmp_path, capture_output=True, text=True, timeout=120)
