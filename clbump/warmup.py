@@ -279,4 +279,7 @@ if __name__ == "__main__":
     except Exception as exc:  # a helper that fails leaves the render to compile on its own
         _log(f"failed: {type(exc).__name__}: {exc}")
         code = 1
-    raise SystemExit(code)
+    # no interpreter teardown (0.1-0.2 s after compiling, freeing PoCL's LLVM state), which
+    # would take a core from the render's last kernels: every cache file is written and in
+    # place once its compile returns (cli.run does the same)
+    os._exit(code)
