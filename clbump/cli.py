@@ -424,9 +424,9 @@ def run() -> None:
     """The ``clbump`` console script and ``python -m clbump``: :func:`main`, then the process
     ends at once with its exit code (``os._exit``), once its output is flushed.
 
-    The interpreter's own teardown after a render (freeing every module, PoCL's context and
-    threads) took 0.06-0.08 s, an eighth of a warm ``clbump render``, and does nothing the
-    command needs: by then every output file is written, flushed and moved into place
+    The interpreter's own teardown after a render (freeing every module, PoCL's context,
+    threads and LLVM state) took 0.07-0.09 s after a warm ``clbump render``, an eighth of it,
+    and 0.11-0.18 s after a cold one, and does nothing the command needs: by then every output file is written, flushed and moved into place
     (``images.write_atomically``), and a helper has been told to stop (it stops when its pipe
     closes, with this process). An exception that escapes :func:`main` (a bug) is raised as
     usual, with its traceback.
