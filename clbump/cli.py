@@ -426,10 +426,10 @@ def run() -> None:
 
     The interpreter's own teardown after a render (freeing every module, PoCL's context,
     threads and LLVM state) took 0.07-0.09 s after a warm ``clbump render``, an eighth of it,
-    and 0.11-0.18 s after a cold one, and does nothing the command needs: by then every output file is written, flushed and moved into place
-    (``images.write_atomically``), and a helper has been told to stop (it stops when its pipe
-    closes, with this process). An exception that escapes :func:`main` (a bug) is raised as
-    usual, with its traceback.
+    and 0.11-0.18 s after a cold one, and does nothing the command needs: by then every output
+    file is written, flushed and moved into place (``images.write_atomically``), and a helper
+    has been told to stop (it stops when its pipe closes, with this process). An exception
+    that escapes :func:`main` (a bug) is raised as usual, with its traceback.
     """
     code = main()
     for stream in (sys.stdout, sys.stderr):
