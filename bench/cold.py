@@ -94,16 +94,17 @@ def main(argv=None) -> int:
     if a.against and a.base_python:
         ap.error("give --against or --base-python, not both")
     sides = [("helper", True, a.python, {}), ("alone", False, a.python, {})]
-    # the other sides' label, and what their times are paired against
-    against, paired_with = ((f"with {a.against}", "without it") if a.against else
-                            (f"the base ({a.base_python})", "this install") if a.base_python else (None, None))
+    # the other sides' (interpreter, environment), their label, and what they are paired against
+    against = paired_with = None
     if a.against:
         name, eq, value = a.against.partition("=")
         if not name or not eq:
             ap.error(f"--against {a.against!r}: give NAME=VALUE")
-        sides += [("helper_against", True, a.python, {name: value}), ("alone_against", False, a.python, {name: value})]
+        other, against, paired_with = (a.python, {name: value}), f"with {a.against}", "without it"
     elif a.base_python:
-        sides += [("helper_against", True, a.base_python, {}), ("alone_against", False, a.base_python, {})]
+        other, against, paired_with = (a.base_python, {}), f"the base ({a.base_python})", "this install"
+    if against:
+        sides += [("helper_against", True, *other), ("alone_against", False, *other)]
     results = {"machine": machine_info(), "code": code_info(), "python": a.python, "render_args": a.render_args,
                "against": a.against, "base_python": a.base_python, "runs": []}
     images = set()

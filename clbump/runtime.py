@@ -250,6 +250,9 @@ class Runtime:
         Total time spent building programs in this process.
     cpu : bool
         The device is a CPU (and not the checker, Oclgrind's device).
+    pocl_cpu : bool
+        The device is PoCL's CPU device (where clbump.h's library declarations and the
+        compiling helper apply).
     target_cpu : str or None
         The CPU the kernels are compiled for where clbump had to name it for PoCL
         (``name_pocl_target_cpu``), else None (PoCL's own choice).
@@ -292,6 +295,7 @@ class Runtime:
         self.checker = "oclgrind" in self.device.platform.name.lower()
         self.has_fp64 = bool(self.device.double_fp_config)
         self.cpu = cpu = self.device.type == cl.device_type.CPU and not self.checker
+        self.pocl_cpu = cpu and is_pocl(self.device.platform.name)
         self._declares_builtins = None  # (declares_builtins)
         self.fast_gathers = fast_gathers(cpu, self.device.vendor, _read_text(GDS_STATUS),
                                          os.environ.get("CLBUMP_TAP_GATHERS"))
@@ -334,11 +338,10 @@ class Runtime:
                     raise
                 # the declarations do not build here (a PoCL that puts less in front of a
                 # program): this and every later program keep opencl-c.h
+                # (none was built without them before: the setting only ever turns off here)
                 self._declares_builtins = False
                 key = (name, opts)
-                prog = self._programs.get(key)
-                if prog is None:
-                    prog = self._build(source, opts)
+                prog = self._build(source, opts)
             self.build_seconds += time.perf_counter() - t0
             self._programs[key] = prog
         return prog
@@ -365,8 +368,7 @@ class Runtime:
         process.)"""
         if self._declares_builtins is None:
             base = data_dir("kernels") if self.kernel_dir is None else self.kernel_dir
-            self._declares_builtins = (self.cpu and is_pocl(self.device.platform.name)
-                                       and os.environ.get(ENV_DECLARED_BUILTINS) != "0"
+            self._declares_builtins = (self.pocl_cpu and os.environ.get(ENV_DECLARED_BUILTINS) != "0"
                                        and "#ifdef DECLARED_BUILTINS" in (base / "clbump.h").read_text())
         return self._declares_builtins
 

@@ -39,7 +39,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .runtime import Runtime, get_runtime, is_pocl, scalar_arg_dtypes
+from .runtime import Runtime, get_runtime, scalar_arg_dtypes
 
 ENV_SWITCH = "CLBUMP_COMPILE_AHEAD"  # "0": no helper
 ENV_LOG = "CLBUMP_WARMUP_LOG"  # a file the helper appends to: each kernel it compiled, or why it stopped
@@ -250,7 +250,7 @@ def main() -> int:
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # (the terminal sends it to both processes)
     rt = get_runtime()
-    if rt.device.type != rt.cl.device_type.CPU or not is_pocl(rt.device.platform.name):
+    if not rt.pocl_cpu:
         return 0
     head = _read_exactly(0, 8)
     if head is None:

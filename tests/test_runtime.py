@@ -137,10 +137,6 @@ def test_a_runtime_builds_the_kernels_of_its_kernel_dir(tmp_path):
     assert np.array_equal(copied[~background], bundled[~background])
 
 
-def _pocl_cpu(rt) -> bool:
-    return rt.cpu and runtime.is_pocl(rt.device.platform.name)
-
-
 def _kernels_copy(tmp_path, header_edit):
     import shutil
 
@@ -157,7 +153,7 @@ def test_programs_declare_the_builtins_on_pocls_cpu_unless_asked_not_to(monkeypa
     """The bundled header's declarations build on PoCL's CPU device, and its programs are built
     with them (opencl-c.h skipped); CLBUMP_DECLARED_BUILTINS=0 keeps opencl-c.h."""
     rt = runtime.Runtime()
-    if not _pocl_cpu(rt):
+    if not rt.pocl_cpu:
         pytest.skip(f"the declarations are for PoCL's CPU device, not {rt.describe()}")
     assert rt.declares_builtins()
     declared = set(runtime.DECLARED_BUILTINS_OPTIONS)
@@ -180,7 +176,7 @@ def test_programs_keep_opencl_c_h_where_the_declarations_are_missing_or_fail(tmp
     from conftest import make_scene
 
     rt = runtime.Runtime()
-    if not _pocl_cpu(rt):
+    if not rt.pocl_cpu:
         pytest.skip(f"the declarations are for PoCL's CPU device, not {rt.describe()}")
     if edit == "no declarations":
         kernels = _kernels_copy(tmp_path, lambda h: h.replace("#ifdef DECLARED_BUILTINS", "#ifdef NO_SUCH_DEFINE"))
@@ -195,7 +191,6 @@ def test_programs_keep_opencl_c_h_where_the_declarations_are_missing_or_fail(tmp
     assert len(other._programs) >= 2  # raster.cl and shade.cl
     assert not any(set(runtime.DECLARED_BUILTINS_OPTIONS) & set(opts) for _, opts in other._programs)
     assert np.array_equal(image, Renderer(rt).render(scene)[0])
-
 
 
 # A function definition's first line, at the start of a line, that is neither static nor a

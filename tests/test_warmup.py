@@ -25,7 +25,7 @@ import pytest
 import clbump
 from clbump import cli, warmup
 from clbump.render import Renderer
-from clbump.runtime import Runtime, get_runtime, is_pocl
+from clbump.runtime import Runtime, get_runtime
 
 from conftest import launches_of, make_scene
 
@@ -324,8 +324,9 @@ def test_declared_builtins_compile_to_the_same_machine_code(tmp_path):
     From caches of their own, in a process of its own."""
     rt = get_runtime()
     if not rt.declares_builtins():
-        if rt.cpu and is_pocl(rt.device.platform.name):
-            raise AssertionError("clbump.h's declarations of the OpenCL C library do not build on PoCL's CPU device")
+        if rt.pocl_cpu:
+            raise AssertionError("clbump.h's declarations of the OpenCL C library are off on PoCL's CPU device "
+                                 "(CLBUMP_DECLARED_BUILTINS=0, or a header without them)")
         pytest.skip(f"the programs keep opencl-c.h on {rt.describe()}")
     scenes = [*SCENES.values(), (clbump.load_scene(clbump.default_scene_path()), True)]
     extra = [("tangent.cl", ()), ("raster.cl", (("STREAM_STORES", True), ("SMALL_IN_SETUP", False)))]
