@@ -136,6 +136,17 @@ class Renderer:
         chooses per frame (``pipeline.shading_build``: 8 where triangles cover more than
         48 image pixels each, 16 where the taps are gathered, "gather" where they are
         smaller). The image is the same bits either way.
+
+    Notes
+    -----
+    A scene's mesh and height-map files are uploaded once per version of the file: its
+    modification time, size and inode (``_file_stamp``), so a file rewritten or replaced
+    between renders is read again. A file this renderer has seen is not looked at before the
+    frame's commands are enqueued but while they run: if it changed, the frame is drawn again
+    from the new file before ``render`` returns. Either way the image is that of the files as
+    they were during the call; the two ``stat`` calls before the first enqueue had cost a
+    light-only frame at 256 x 256 18-29 us of its 0.42-0.49 ms, after it 0-10 us
+    (bench/RESULTS.md, thirty-first session).
     """
 
     def __init__(self, runtime: Runtime | None = None, fused: bool = True, reuse_visibility: bool = True,
@@ -151,10 +162,37 @@ class Renderer:
         self._array_textures: list = []  # (heights, texture) of height arrays, the newest last
         self._images = ImagePool(align=self.rt.base_align)
         self._host_images_checked = False  # the first frame written into its array is checked (render)
+        self._stamps: dict[str, tuple | None] = {}  # file path -> its _file_stamp when last looked at
+
+    # -- files ----------------------------------------------------------------
+    def _stamp(self, path: str, assumed: list | None) -> tuple | None:
+        """``path``'s version to key its upload by. With a list ``assumed``, the one last seen,
+        if any, and ``path`` appended to the list, to be looked at again once the frame is
+        enqueued (``_changed``); else read now."""
+        if assumed is not None and path in self._stamps:
+            assumed.append(path)
+            return self._stamps[path]
+        if len(self._stamps) >= 64:
+            self._stamps.clear()
+        stamp = self._stamps[path] = _file_stamp(path)
+        return stamp
+
+    def _changed(self, assumed: list) -> bool:
+        """Whether any of the files in ``assumed`` is not the version a frame was recorded with
+        (each one's stamp read again, and kept)."""
+        changed = False
+        for path in assumed:
+            stamp = _file_stamp(path)
+            if stamp != self._stamps.get(path):
+                self._stamps[path] = stamp
+                changed = True
+        return changed
 
     # -- inputs -------------------------------------------------------------
-    def mesh_for(self, scene: Scene, need_derivatives: bool) -> P.DeviceMesh:
-        key = (scene.mesh_path, _mtime(scene.mesh_path), scene.transform)
+    def mesh_for(self, scene: Scene, need_derivatives: bool, assumed: list | None = None) -> P.DeviceMesh:
+        """The device mesh of ``scene.mesh_path`` (and transform), uploaded once per version of
+        the file (``assumed``: see ``_stamp``)."""
+        key = (scene.mesh_path, self._stamp(scene.mesh_path, assumed), scene.transform)
         dm = self._meshes.get(key)
         if dm is None:
             mesh = load_mesh(scene.mesh_path)
@@ -182,8 +220,10 @@ class Renderer:
         while len(self._meshes) >= keep:
             self._meshes.pop(next(iter(self._meshes)))
 
-    def texture_for(self, path: str) -> P.HeightTexture:
-        key = (path, _mtime(path))
+    def texture_for(self, path: str, assumed: list | None = None) -> P.HeightTexture:
+        """The device texture of the height-map file ``path``, uploaded once per version of the
+        file (``assumed``: see ``_stamp``)."""
+        key = (path, self._stamp(path, assumed))
         tex = self._textures.get(key)
         if tex is None:
             tex = self._textures[key] = P.HeightTexture(self.rt, load_height_map(path))
@@ -222,9 +262,14 @@ class Renderer:
     # -- the render ---------------------------------------------------------
     def render(self, scene: Scene, mesh: Mesh | None = None, height_map: np.ndarray | None = None):
         """Render a scene; see :func:`clbump.render`."""
+        return self._render(scene, mesh, height_map, [])
+
+    def _render(self, scene: Scene, mesh: Mesh | None, height_map: np.ndarray | None, assumed: list | None):
+        """``render``; ``assumed``, a list, takes the files seen before to be as they were, and
+        looks at them once the frame is enqueued (``_stamp``); None looks at them first."""
         host = {}
         t0 = time.perf_counter()
-        dm, tex = self._inputs(scene, mesh, height_map)
+        dm, tex = self._inputs(scene, mesh, height_map, assumed)
         host["load"] = (time.perf_counter() - t0) * 1e3
 
         build0 = self.rt.build_seconds
@@ -249,9 +294,15 @@ class Renderer:
                 ev.copy("readback", counts, frame.counts)
             if not direct:
                 ev.copy("readback", image, image_buf)
-            ev.submit().wait()  # the frame's commands, enqueued together, and every one done
+            last = ev.submit()  # the frame's commands, enqueued together
+            changed = bool(assumed) and self._changed(assumed)  # while they run
+            assumed = None
+            last.wait()  # and every one done
             if target is not None and not kept:
                 target.release()
+            if changed:  # a file is not the one the frame was drawn from: draw it again, from the file as it is
+                del image  # (its memory free for the frame drawn again)
+                return self._render(scene, mesh, height_map, None)
             if counts[3] <= frame.bin_capacity:
                 break
             # more (triangle, tile) pairs than bins: grow them and draw the frame again
@@ -278,17 +329,17 @@ class Renderer:
         )
         return image, report
 
-    def _inputs(self, scene: Scene, mesh: Mesh | None, height_map: np.ndarray | None):
+    def _inputs(self, scene: Scene, mesh: Mesh | None, height_map: np.ndarray | None, assumed: list | None = None):
         """The scene's device mesh and height texture (None without a bump), uploaded once and
-        checked: (DeviceMesh, HeightTexture or None)."""
+        checked: (DeviceMesh, HeightTexture or None). ``assumed``: see ``_stamp``."""
         # P_u, P_v per triangle: only blinn's perturbation needs them on the device
         bumped = (scene.bump is not None or height_map is not None) and scene.method == "blinn"
-        dm = self.device_mesh(mesh, bumped) if mesh is not None else self.mesh_for(scene, bumped)
+        dm = self.device_mesh(mesh, bumped) if mesh is not None else self.mesh_for(scene, bumped, assumed)
         tex = None
         if height_map is not None:
             tex = self.texture_from_array(height_map)
         elif scene.bump is not None:
-            tex = self.texture_for(scene.bump.path)
+            tex = self.texture_for(scene.bump.path, assumed)
         if tex is not None and scene.bump is None:
             raise ValueError("a height_map needs scene.bump (its scale and wrap)")
         if (scene.camera.width, scene.camera.height) not in dm.extras.get("frame_buffers", {}):
@@ -523,11 +574,15 @@ class _Lease:
         self.__array_interface__ = memory.__array_interface__
 
 
-def _mtime(path: str):
+def _file_stamp(path: str) -> tuple | None:
+    """A version of the file at ``path``: (modification time in ns, size, inode), None where it
+    cannot be stat-ed (the load then says why). The size and inode also tell a file rewritten
+    within one tick of the file system's clock, or replaced by a rename."""
     try:
-        return os.stat(path).st_mtime_ns
+        st = os.stat(path)
     except OSError:
         return None
+    return st.st_mtime_ns, st.st_size, st.st_ino
 
 
 _default_renderer: Renderer | None = None
