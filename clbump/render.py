@@ -158,7 +158,7 @@ class Renderer:
         self.lanes = lanes
         self.reuse_visibility = reuse_visibility
         self._meshes: dict = {}
-        self._textures: dict = {}        # of height-map files, by path and modification time
+        self._textures: dict = {}        # of height-map files, by path and version (_file_stamp)
         self._array_textures: list = []  # (heights, texture) of height arrays, the newest last
         self._images = ImagePool(align=self.rt.base_align)
         self._host_images_checked = False  # the first frame written into its array is checked (render)
@@ -198,6 +198,7 @@ class Renderer:
             mesh = load_mesh(scene.mesh_path)
             if scene.transform is not None:
                 mesh = mesh.transformed(np.array(scene.transform))
+            _forget_other_versions(self._meshes, key)
             self._bound_cache()
             dm = self._meshes[key] = P.upload_mesh(self.rt, mesh, need_derivatives)
         elif need_derivatives:
@@ -215,10 +216,12 @@ class Renderer:
             P.upload_derivatives(self.rt, dm)
         return dm
 
-    def _bound_cache(self, keep: int = 8):
-        """Forget the oldest meshes (and their device buffers) beyond ``keep``."""
-        while len(self._meshes) >= keep:
-            self._meshes.pop(next(iter(self._meshes)))
+    def _bound_cache(self, keep: int = 8, cache: dict | None = None):
+        """Forget the oldest meshes (and their device buffers), or entries of ``cache``, so that
+        one more leaves ``keep``."""
+        cache = self._meshes if cache is None else cache
+        while len(cache) >= keep:
+            cache.pop(next(iter(cache)))
 
     def texture_for(self, path: str, assumed: list | None = None) -> P.HeightTexture:
         """The device texture of the height-map file ``path``, uploaded once per version of the
@@ -226,7 +229,10 @@ class Renderer:
         key = (path, self._stamp(path, assumed))
         tex = self._textures.get(key)
         if tex is None:
-            tex = self._textures[key] = P.HeightTexture(self.rt, load_height_map(path))
+            heights = load_height_map(path)
+            _forget_other_versions(self._textures, key)
+            self._bound_cache(cache=self._textures)
+            tex = self._textures[key] = P.HeightTexture(self.rt, heights)
         return tex
 
     def texture_from_array(self, h) -> P.HeightTexture:
@@ -572,6 +578,14 @@ class _Lease:
     def __init__(self, memory: np.ndarray):
         self.memory = memory
         self.__array_interface__ = memory.__array_interface__
+
+
+def _forget_other_versions(cache: dict, key: tuple) -> None:
+    """Drop the uploads of other versions of ``key``'s file from ``cache`` (whose keys begin
+    with the path and its version): a file rewritten while a renderer runs is not kept on the
+    device once per version."""
+    for old in [k for k in cache if k[0] == key[0] and k[1] != key[1]]:
+        del cache[old]
 
 
 def _file_stamp(path: str) -> tuple | None:

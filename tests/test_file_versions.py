@@ -116,3 +116,21 @@ def test_files_seen_before_are_looked_at_once_the_frame_is_enqueued(renderer, mo
     assert calls[0][0] == "enqueue"
     assert sorted(p for what, p in calls if what == "stat") == sorted([scene.mesh_path, scene.bump.path])
     assert image.tobytes() == fresh(renderer, lit(scene, 2)).tobytes()
+
+
+def test_an_old_version_of_a_file_is_not_kept_on_the_device(renderer, tmp_path):
+    """A file rewritten again and again while a renderer runs (an editing loop) leaves one upload
+    of it, not one per version; the same file under another transform is another upload, kept."""
+    bump, path = str(tmp_path / "heights.png"), str(tmp_path / "mesh.obj")
+    shutil.copy(mesh_file("torus.obj"), path)
+    scene = make_scene(path, bump, size=(24, 24), method="emboss")
+    moved = scene.with_(transform=((1, 0, 0, 0.1), (0, 1, 0, 0), (0, 0, 1, 0), (0, 0, 0, 1)))
+    r = clbump.Renderer(renderer.rt)
+    for i, source in enumerate(["bricks.png", "dimples.png", "bricks.png", "dimples.png"]):
+        shutil.copy(mesh_file(source), bump)
+        shutil.copy(mesh_file("sphere.obj" if i % 2 else "torus.obj"), path)
+        r.render(lit(scene, i))
+        r.render(lit(moved, i))
+        assert len(r._textures) == 1 and [k[0] for k in r._textures] == [bump]
+        assert len(r._meshes) == 2 and {k[0] for k in r._meshes} == {path}
+        assert r.render(lit(scene, i))[0].tobytes() == fresh(renderer, lit(scene, i)).tobytes()
