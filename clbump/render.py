@@ -145,7 +145,7 @@ class Renderer:
     frame's commands are enqueued but while they run: if it changed, the frame is drawn again
     from the new file before ``render`` returns. Either way the image is that of the files as
     they were during the call; the two ``stat`` calls before the first enqueue had cost a
-    light-only frame at 256 x 256 18-29 us of its 0.42-0.49 ms, after it 0-10 us
+    light-only frame at 256 x 256 18-29 us of its 0.44-0.49 ms, after it 0-11 us
     (bench/RESULTS.md, thirty-first session).
     """
 
