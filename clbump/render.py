@@ -157,49 +157,24 @@ class Renderer:
         self.fused = fused  # emboss: all passes in one kernel (same bits as separate passes)
         self.lanes = lanes
         self.reuse_visibility = reuse_visibility
-        self._meshes: dict = {}
-        self._textures: dict = {}        # of height-map files, by path and version (_file_stamp)
+        self._meshes: dict = {}          # by (path, version, transform) (_upload_key), or ("<array>", id)
+        self._textures: dict = {}        # of height-map files, by (path, version)
         self._array_textures: list = []  # (heights, texture) of height arrays, the newest last
         self._images = ImagePool(align=self.rt.base_align)
         self._host_images_checked = False  # the first frame written into its array is checked (render)
-        self._stamps: dict[str, tuple | None] = {}  # file path -> its _file_stamp when last looked at
-
-    # -- files ----------------------------------------------------------------
-    def _stamp(self, path: str, assumed: list | None) -> tuple | None:
-        """``path``'s version to key its upload by. With a list ``assumed``, the one last seen,
-        if any, and ``path`` appended to the list, to be looked at again once the frame is
-        enqueued (``_changed``); else read now."""
-        if assumed is not None and path in self._stamps:
-            assumed.append(path)
-            return self._stamps[path]
-        if len(self._stamps) >= 64:
-            self._stamps.clear()
-        stamp = self._stamps[path] = _file_stamp(path)
-        return stamp
-
-    def _changed(self, assumed: list) -> bool:
-        """Whether any of the files in ``assumed`` is not the version a frame was recorded with
-        (each one's stamp read again, and kept)."""
-        changed = False
-        for path in assumed:
-            stamp = _file_stamp(path)
-            if stamp != self._stamps.get(path):
-                self._stamps[path] = stamp
-                changed = True
-        return changed
 
     # -- inputs -------------------------------------------------------------
     def mesh_for(self, scene: Scene, need_derivatives: bool, assumed: list | None = None) -> P.DeviceMesh:
         """The device mesh of ``scene.mesh_path`` (and transform), uploaded once per version of
-        the file (``assumed``: see ``_stamp``)."""
-        key = (scene.mesh_path, self._stamp(scene.mesh_path, assumed), scene.transform)
+        the file (``assumed``: see ``_upload_key``)."""
+        key = _upload_key(self._meshes, scene.mesh_path, (scene.transform,), assumed)
         dm = self._meshes.get(key)
         if dm is None:
             mesh = load_mesh(scene.mesh_path)
             if scene.transform is not None:
                 mesh = mesh.transformed(np.array(scene.transform))
             _forget_other_versions(self._meshes, key)
-            self._bound_cache()
+            _bound(self._meshes)
             dm = self._meshes[key] = P.upload_mesh(self.rt, mesh, need_derivatives)
         elif need_derivatives:
             P.upload_derivatives(self.rt, dm)  # on the mesh already there: its frames and buffers stay
@@ -210,28 +185,21 @@ class Renderer:
         key = ("<array>", id(mesh))
         dm = self._meshes.get(key)
         if dm is None or dm.mesh is not mesh:
-            self._bound_cache()
+            _bound(self._meshes)
             dm = self._meshes[key] = P.upload_mesh(self.rt, mesh, need_derivatives)
         elif need_derivatives:
             P.upload_derivatives(self.rt, dm)
         return dm
 
-    def _bound_cache(self, keep: int = 8, cache: dict | None = None):
-        """Forget the oldest meshes (and their device buffers), or entries of ``cache``, so that
-        one more leaves ``keep``."""
-        cache = self._meshes if cache is None else cache
-        while len(cache) >= keep:
-            cache.pop(next(iter(cache)))
-
     def texture_for(self, path: str, assumed: list | None = None) -> P.HeightTexture:
         """The device texture of the height-map file ``path``, uploaded once per version of the
-        file (``assumed``: see ``_stamp``)."""
-        key = (path, self._stamp(path, assumed))
+        file (``assumed``: see ``_upload_key``)."""
+        key = _upload_key(self._textures, path, (), assumed)
         tex = self._textures.get(key)
         if tex is None:
             heights = load_height_map(path)
             _forget_other_versions(self._textures, key)
-            self._bound_cache(cache=self._textures)
+            _bound(self._textures)
             tex = self._textures[key] = P.HeightTexture(self.rt, heights)
         return tex
 
@@ -271,8 +239,8 @@ class Renderer:
         return self._render(scene, mesh, height_map, [])
 
     def _render(self, scene: Scene, mesh: Mesh | None, height_map: np.ndarray | None, assumed: list | None):
-        """``render``; ``assumed``, a list, takes the files seen before to be as they were, and
-        looks at them once the frame is enqueued (``_stamp``); None looks at them first."""
+        """``render``; ``assumed``, a list, takes the files uploaded before to be as they were,
+        and looks at them once the frame is enqueued (``_upload_key``); None looks at them first."""
         host = {}
         t0 = time.perf_counter()
         dm, tex = self._inputs(scene, mesh, height_map, assumed)
@@ -301,7 +269,7 @@ class Renderer:
             if not direct:
                 ev.copy("readback", image, image_buf)
             last = ev.submit()  # the frame's commands, enqueued together
-            changed = bool(assumed) and self._changed(assumed)  # while they run
+            changed = bool(assumed) and _changed(assumed)  # while they run
             assumed = None
             last.wait()  # and every one done
             if target is not None and not kept:
@@ -337,7 +305,7 @@ class Renderer:
 
     def _inputs(self, scene: Scene, mesh: Mesh | None, height_map: np.ndarray | None, assumed: list | None = None):
         """The scene's device mesh and height texture (None without a bump), uploaded once and
-        checked: (DeviceMesh, HeightTexture or None). ``assumed``: see ``_stamp``."""
+        checked: (DeviceMesh, HeightTexture or None). ``assumed``: see ``_upload_key``."""
         # P_u, P_v per triangle: only blinn's perturbation needs them on the device
         bumped = (scene.bump is not None or height_map is not None) and scene.method == "blinn"
         dm = self.device_mesh(mesh, bumped) if mesh is not None else self.mesh_for(scene, bumped, assumed)
@@ -578,6 +546,32 @@ class _Lease:
     def __init__(self, memory: np.ndarray):
         self.memory = memory
         self.__array_interface__ = memory.__array_interface__
+
+
+def _upload_key(cache: dict, path: str, rest: tuple, assumed: list | None) -> tuple:
+    """The key ``(path, version, *rest)`` of the file ``path``'s upload in ``cache``. A cache
+    holds one version of a file (``_forget_other_versions``), the one its renderer saw last:
+    with a list ``assumed`` and an upload of ``path`` there, that version, and ``(path,
+    version)`` appended to the list, to be looked at once the frame is enqueued (``_changed``);
+    else the file's version now (``_file_stamp``)."""
+    if assumed is not None:
+        for key in cache:
+            if key[0] == path and key[2:] == rest:
+                assumed.append((path, key[1]))
+                return key
+    return (path, _file_stamp(path), *rest)
+
+
+def _changed(assumed: list) -> bool:
+    """Whether a file taken to be a version (``_upload_key``) is another one now."""
+    return any(_file_stamp(path) != version for path, version in assumed)
+
+
+def _bound(cache: dict, keep: int = 8) -> None:
+    """Forget a cache's oldest uploads (and their device buffers), so that one more leaves
+    ``keep``."""
+    while len(cache) >= keep:
+        cache.pop(next(iter(cache)))
 
 
 def _forget_other_versions(cache: dict, key: tuple) -> None:

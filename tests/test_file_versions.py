@@ -1,4 +1,4 @@
-"""A scene's files changed between renders of one Renderer (Renderer._stamp, _changed).
+"""A scene's files changed between renders of one Renderer (render._upload_key, _changed).
 
 A renderer uploads a mesh or height-map file once per version of it (modification time, size,
 inode). A file it has seen is looked at again only once the frame's commands are enqueued, and
@@ -8,6 +8,7 @@ the files as they are during the call, the same bits a renderer that never saw t
 
 from __future__ import annotations
 
+import importlib
 import os
 import shutil
 
@@ -18,7 +19,7 @@ import clbump
 from clbump.errors import InputError
 from conftest import make_scene, mesh_file
 
-RENDER = __import__("clbump.render", fromlist=["_file_stamp"])
+RENDER = importlib.import_module("clbump.render")  # the module (clbump.render is the function)
 
 
 def fresh(renderer, scene):
