@@ -498,7 +498,7 @@ class ImagePool:
     def __init__(self, min_bytes: int = 0, per_shape: int = 2, shapes: int = 2, align: int = 128):
         self.min_bytes, self.per_shape, self.shapes, self.align = min_bytes, per_shape, shapes, align
         # by shape, the most recent shape last: [memory, weak reference to its lease, its device
-        # buffer or None]
+        # buffer or None, its __array_interface__]
         self._kept: dict[tuple[int, int], list] = {}
 
     def take(self, height: int, width: int) -> np.ndarray:
@@ -513,7 +513,8 @@ class ImagePool:
         for entry in kept:
             if entry[1]() is None:
                 return self._lend(entry)
-        entry = [aligned_empty(shape, self.align), None, None]
+        memory = aligned_empty(shape, self.align)
+        entry = [memory, None, None, memory.__array_interface__]
         if len(kept) < self.per_shape:
             kept.append(entry)
         return self._lend(entry)
@@ -532,7 +533,7 @@ class ImagePool:
 
     @staticmethod
     def _lend(entry) -> np.ndarray:
-        lease = _Lease(entry[0])
+        lease = _Lease(entry[0], entry[3])
         entry[1] = weakref.ref(lease)
         return np.asarray(lease)
 
@@ -543,9 +544,9 @@ class _Lease:
 
     __slots__ = ("memory", "__array_interface__", "__weakref__")
 
-    def __init__(self, memory: np.ndarray):
+    def __init__(self, memory: np.ndarray, interface: dict):
         self.memory = memory
-        self.__array_interface__ = memory.__array_interface__
+        self.__array_interface__ = interface  # memory's, kept with it: numpy builds a new dict (~3 us) each time it is asked
 
 
 def _upload_key(cache: dict, path: str, rest: tuple, assumed: list | None) -> tuple:
