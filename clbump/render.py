@@ -271,6 +271,8 @@ class Renderer:
             last = ev.submit()  # the frame's commands, enqueued together
             changed = bool(assumed) and _changed(assumed)  # while they run
             assumed = None
+            # while they run too, where its counts are known (the visibility's): the report
+            report = self._report(scene, dm, frame, ev, host, passes, frameless, counts, reused, direct) if reused else None
             last.wait()  # and every one done
             if target is not None and not kept:
                 target.release()
@@ -288,20 +290,29 @@ class Renderer:
             self._host_images_checked = True
         if scene.samples == 1:  # the buffer holds this camera's pixel centres: a light-only frame reuses it
             frame.visibility_of, frame.visibility_counts = scene.camera, counts
+        if report is None:  # the counts were read back with the image
+            report = self._report(scene, dm, frame, ev, host, passes, frameless, counts, reused, direct)
         wall_ms = (time.perf_counter() - t_frame) * 1e3
         build = (self.rt.build_seconds - build0) * 1e3
         if build > 0:
-            host["build"] = build
-        report = RenderReport(
+            host["build"] = build  # (the report's host_ms: its stage_ms are read on first use)
+        report.wall_ms = wall_ms - build
+        return image, report
+
+    def _report(self, scene, dm, frame, ev, host, passes, frameless, counts, reused, direct) -> RenderReport:
+        """The frame's RenderReport, but for its wall time. Made while a light-only frame's
+        kernels run (its counts are those the visibility was drawn with), not after them: the
+        report took 3-6 us of the Python after a 256 x 256 frame's wait (bench/RESULTS.md,
+        thirty-second session)."""
+        drawn = dm.n_faces - int(counts[1]) - int(counts[2])
+        return RenderReport(
             method=scene.method, passes=passes, events=ev, host_ms=host, triangles=dm.n_faces,
-            drawn=dm.n_faces - int(counts[1]) - int(counts[2]), clipped=int(counts[1]), culled=int(counts[2]),
+            drawn=drawn, clipped=int(counts[1]), culled=int(counts[2]),
             degenerate_uv=dm.degenerate_uv, frameless_vertices=frameless,
             width=frame.width, height=frame.height, samples=scene.samples, device=self.rt.describe(),
-            wall_ms=wall_ms - build, tile_pairs=int(counts[3]), reused_visibility=reused,
-            image_in_place=direct,
+            tile_pairs=int(counts[3]), reused_visibility=reused, image_in_place=direct,
             notes=list(dm.mesh.notes),
         )
-        return image, report
 
     def _inputs(self, scene: Scene, mesh: Mesh | None, height_map: np.ndarray | None, assumed: list | None = None):
         """The scene's device mesh and height texture (None without a bump), uploaded once and
