@@ -151,3 +151,32 @@ def test_light_only_frames_after_the_camera_moved_replay(renderer, monkeypatch):
     assert rep.reused_visibility
     assert image.tobytes() == expected.tobytes()
     assert np.abs(image - before).max() > 0.05  # the moved view, not the view before
+
+
+@pytest.mark.parametrize("method", ["blinn", "emboss", "normalmap"])
+def test_replays_of_renderers_sharing_kernels_keep_their_own_arguments(renderer, method):
+    """Renderers on one runtime share its kernels, whose arguments stay set between enqueues:
+    frames of two renderers' plans, interleaved with a full frame of a third, must each give
+    the bits of a frame chosen anew, with their own buffers, light and image (a replay that set
+    only the arguments it changes, trusting the kernel's others to be its own, fails here)."""
+    scenes = [make_scene("torus.obj", "bricks.png", size=(48, 40), method=method, camera={"eye": [0.0, 3.0, 3.0]}),
+              make_scene("torus.obj", "bricks.png", size=(48, 40), method=method, camera={"eye": [0.0, -3.0, 3.0]})]
+    lit = [[s.with_(to_light=L) for L in LIGHTS] for s in scenes]
+    expected = [[fresh(renderer, s) for s in row] for row in lit]
+    a, b, other = (clbump.Renderer(renderer.rt) for _ in range(3))
+    a.render(scenes[0]), b.render(scenes[1])  # their visibility buffers
+    for i in range(len(LIGHTS)):
+        for r, row, want in ((a, lit[0], expected[0]), (b, lit[1], expected[1])):
+            image, rep = r.render(row[i])
+            assert rep.reused_visibility
+            assert image.tobytes() == want[i].tobytes(), (method, i, r is a)
+        if i == 1:  # the same kernels enqueued by a frame that is not a replay
+            other.render(scenes[1].with_(to_light=LIGHTS[3], eye=(0.5, -3.0, 3.0)))
+    # and within one renderer, frames of a plan replayed again after the other's
+    c = clbump.Renderer(renderer.rt)
+    for i in range(len(LIGHTS)):
+        for k in (0, 1):
+            c.render(scenes[k])  # a full frame, then light-only frames of that camera
+            for j in (i, (i + 1) % len(LIGHTS)):
+                image, rep = c.render(lit[k][j])
+                assert image.tobytes() == expected[k][j].tobytes(), (method, i, k, j)
