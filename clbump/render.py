@@ -272,7 +272,9 @@ class Renderer:
             changed = bool(assumed) and _changed(assumed)  # while they run
             assumed = None
             # while they run too, where its counts are known (the visibility's): the report
-            report = self._report(scene, dm, frame, ev, host, passes, frameless, counts, reused, direct) if reused else None
+            report = None
+            if reused:
+                report = self._report(scene, dm, frame, ev, host, passes, frameless, counts, reused, direct)
             last.wait()  # and every one done
             if target is not None and not kept:
                 target.release()
@@ -304,10 +306,9 @@ class Renderer:
         kernels run (its counts are those the visibility was drawn with), not after them: the
         report took 3-6 us of the Python after a 256 x 256 frame's wait (bench/RESULTS.md,
         thirty-second session)."""
-        drawn = dm.n_faces - int(counts[1]) - int(counts[2])
         return RenderReport(
             method=scene.method, passes=passes, events=ev, host_ms=host, triangles=dm.n_faces,
-            drawn=drawn, clipped=int(counts[1]), culled=int(counts[2]),
+            drawn=dm.n_faces - int(counts[1]) - int(counts[2]), clipped=int(counts[1]), culled=int(counts[2]),
             degenerate_uv=dm.degenerate_uv, frameless_vertices=frameless,
             width=frame.width, height=frame.height, samples=scene.samples, device=self.rt.describe(),
             tile_pairs=int(counts[3]), reused_visibility=reused, image_in_place=direct,
@@ -557,7 +558,8 @@ class _Lease:
 
     def __init__(self, memory: np.ndarray, interface: dict):
         self.memory = memory
-        self.__array_interface__ = interface  # memory's, kept with it: numpy builds a new dict (~3 us) each time it is asked
+        # memory's, kept with it: numpy builds a new dict (~3 us) each time it is asked
+        self.__array_interface__ = interface
 
 
 def _upload_key(cache: dict, path: str, rest: tuple, assumed: list | None) -> tuple:

@@ -164,7 +164,8 @@ def test_replays_of_renderers_sharing_kernels_keep_their_own_arguments(renderer,
     lit = [[s.with_(to_light=L) for L in LIGHTS] for s in scenes]
     expected = [[fresh(renderer, s) for s in row] for row in lit]
     a, b, other = (clbump.Renderer(renderer.rt) for _ in range(3))
-    a.render(scenes[0]), b.render(scenes[1])  # their visibility buffers
+    a.render(scenes[0])  # their visibility buffers
+    b.render(scenes[1])
     for i in range(len(LIGHTS)):
         for r, row, want in ((a, lit[0], expected[0]), (b, lit[1], expected[1])):
             image, rep = r.render(row[i])
