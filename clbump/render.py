@@ -173,8 +173,7 @@ class Renderer:
             mesh = load_mesh(scene.mesh_path)
             if scene.transform is not None:
                 mesh = mesh.transformed(np.array(scene.transform))
-            _forget_other_versions(self._meshes, key)
-            _bound(self._meshes)
+            _make_room(self._meshes, key)
             dm = self._meshes[key] = P.upload_mesh(self.rt, mesh, need_derivatives)
         elif need_derivatives:
             P.upload_derivatives(self.rt, dm)  # on the mesh already there: its frames and buffers stay
@@ -198,8 +197,7 @@ class Renderer:
         tex = self._textures.get(key)
         if tex is None:
             heights = load_height_map(path)
-            _forget_other_versions(self._textures, key)
-            _bound(self._textures)
+            _make_room(self._textures, key)
             tex = self._textures[key] = P.HeightTexture(self.rt, heights)
         return tex
 
@@ -564,7 +562,7 @@ class _Lease:
 
 def _upload_key(cache: dict, path: str, rest: tuple, assumed: list | None) -> tuple:
     """The key ``(path, version, *rest)`` of the file ``path``'s upload in ``cache``. A cache
-    holds one version of a file (``_forget_other_versions``), the one its renderer saw last:
+    holds one version of a file (``_make_room``), the one its renderer saw last:
     with a list ``assumed`` and an upload of ``path`` there, that version, and ``(path,
     version)`` appended to the list, to be looked at once the frame is enqueued (``_changed``);
     else the file's version now (``_file_stamp``)."""
@@ -588,12 +586,14 @@ def _bound(cache: dict, keep: int = 8) -> None:
         cache.pop(next(iter(cache)))
 
 
-def _forget_other_versions(cache: dict, key: tuple) -> None:
-    """Drop the uploads of other versions of ``key``'s file from ``cache`` (whose keys begin
-    with the path and its version): a file rewritten while a renderer runs is not kept on the
-    device once per version."""
+def _make_room(cache: dict, key: tuple) -> None:
+    """Before a file's upload under ``key`` (``(path, version, ...)``) is made: drop the uploads
+    of the file's other versions (a file rewritten while a renderer runs is not kept on the
+    device once per version), then the cache's oldest (``_bound``), so that their device memory
+    is free first."""
     for old in [k for k in cache if k[0] == key[0] and k[1] != key[1]]:
         del cache[old]
+    _bound(cache)
 
 
 def _file_stamp(path: str) -> tuple | None:

@@ -52,6 +52,13 @@ def shared_dir() -> str:
     return SHARED
 
 
+def fresh(renderer, scene):
+    """The image of a renderer that has drawn nothing before (so has seen no file and keeps no
+    plan), on ``renderer``'s runtime."""
+    image, _ = Renderer(renderer.rt).render(scene)
+    return image
+
+
 def make_scene(mesh_name="cylinder.obj", bump_map="bricks.png", size=(64, 64), method="blinn", **tables):
     """A Scene from the contract's tables; mesh and bump name files in meshes/ (or absolute)."""
     data = {"mesh": {"path": mesh_file(mesh_name)}, "camera": {"width": size[0], "height": size[1]},

@@ -17,15 +17,9 @@ import pytest
 
 import clbump
 from clbump.errors import InputError
-from conftest import make_scene, mesh_file
+from conftest import fresh, make_scene, mesh_file
 
 RENDER = importlib.import_module("clbump.render")  # the module (clbump.render is the function)
-
-
-def fresh(renderer, scene):
-    """The image of a renderer that has drawn nothing before (so has seen no file)."""
-    image, _ = clbump.Renderer(renderer.rt).render(scene)
-    return image
 
 
 def lit(scene, i):

@@ -12,15 +12,9 @@ import pytest
 
 import clbump
 from clbump import pipeline
-from conftest import make_scene
+from conftest import fresh, make_scene
 
 LIGHTS = [(1.0, 1.0, 1.0), (-0.5, 0.2, 1.0), (0.3, -0.8, 0.6), (0.0, 0.0, 1.0)]
-
-
-def fresh(renderer, scene):
-    """The image of a renderer that has drawn nothing before (so no plan)."""
-    image, _ = clbump.Renderer(renderer.rt).render(scene)
-    return image
 
 
 @pytest.mark.parametrize("method, tables", [
