@@ -507,9 +507,7 @@ class ImagePool:
 
     def __init__(self, min_bytes: int = 0, per_shape: int = 2, shapes: int = 2, align: int = 128):
         self.min_bytes, self.per_shape, self.shapes, self.align = min_bytes, per_shape, shapes, align
-        # by shape, the most recent shape last: [memory, weak reference to its lease, its device
-        # buffer or None, its __array_interface__]
-        self._kept: dict[tuple[int, int], list] = {}
+        self._kept: dict[tuple[int, int], list[_Kept]] = {}  # by shape, the most recent shape last
 
     def take(self, height: int, width: int) -> np.ndarray:
         """A (height, width) float32 array that nothing else uses (its values undefined)."""
@@ -521,13 +519,12 @@ class ImagePool:
         while len(self._kept) > self.shapes:  # the oldest shape's memory goes with its last image
             self._kept.pop(next(iter(self._kept)))
         for entry in kept:
-            if entry[1]() is None:
-                return self._lend(entry)
-        memory = aligned_empty(shape, self.align)
-        entry = [memory, None, None, memory.__array_interface__]
+            if entry.lease() is None:
+                return entry.lend()
+        entry = _Kept(aligned_empty(shape, self.align))
         if len(kept) < self.per_shape:
             kept.append(entry)
-        return self._lend(entry)
+        return entry.lend()
 
     def device_buffer(self, image: np.ndarray, make) -> tuple:
         """(buffer, kept): the device buffer around ``image``'s memory, ``make(array)``. For
@@ -535,16 +532,28 @@ class ImagePool:
         the caller's to release."""
         memory = image.base.memory if isinstance(image.base, _Lease) else None
         for entry in self._kept.get(image.shape, ()):
-            if entry[0] is memory:
-                if entry[2] is None:
-                    entry[2] = make(memory)
-                return entry[2], True
+            if entry.memory is memory:
+                if entry.buffer is None:
+                    entry.buffer = make(memory)
+                return entry.buffer, True
         return make(image), False
 
-    @staticmethod
-    def _lend(entry) -> np.ndarray:
-        lease = _Lease(entry[0], entry[3])
-        entry[1] = weakref.ref(lease)
+
+class _Kept:
+    """An ImagePool's memory for one image at a time: the array, a weak reference to the
+    ``_Lease`` of the image made from it last (None before the first), the device buffer
+    around it (None until a frame asks for one) and its ``__array_interface__``, kept: numpy
+    builds a new dict (~3 us) each time it is asked."""
+
+    __slots__ = ("memory", "lease", "buffer", "interface")
+
+    def __init__(self, memory: np.ndarray):
+        self.memory, self.lease, self.buffer, self.interface = memory, None, None, memory.__array_interface__
+
+    def lend(self) -> np.ndarray:
+        """A new image of this memory (whose lease this entry now follows)."""
+        lease = _Lease(self.memory, self.interface)
+        self.lease = weakref.ref(lease)
         return np.asarray(lease)
 
 
@@ -556,8 +565,7 @@ class _Lease:
 
     def __init__(self, memory: np.ndarray, interface: dict):
         self.memory = memory
-        # memory's, kept with it: numpy builds a new dict (~3 us) each time it is asked
-        self.__array_interface__ = interface
+        self.__array_interface__ = interface  # memory's (_Kept.interface)
 
 
 def _upload_key(cache: dict, path: str, rest: tuple, assumed: list | None) -> tuple:

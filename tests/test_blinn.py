@@ -324,7 +324,7 @@ def test_returned_images_never_change_and_their_memory_is_reused_once_let_go(ren
     fourth, _ = r.render(scene.with_(to_light=lights[3]))
     # the first image's array, let go, is reused (the pool's own array: malloc alone might
     # also hand back the freed address)
-    assert fourth.ctypes.data == address and any(fourth.base.memory is entry[0] for entry in r._images._kept[40, 48])
+    assert fourth.ctypes.data == address and any(fourth.base.memory is entry.memory for entry in r._images._kept[40, 48])
     assert fourth.tobytes() == expected[3].tobytes()
     assert view.tobytes() == expected[1][5:, 3:].tobytes() and third.tobytes() == expected[2].tobytes()
     # images under min_bytes are separate arrays
