@@ -173,10 +173,6 @@ _BINARY_BYTES = bytes(c for c in range(32) if c not in (9, 10, 11, 12, 13, 26))
 _NOT_BINARY = bytes(c for c in range(256) if c not in _BINARY_BYTES)
 
 
-def _line_of(data: bytes, offset: int) -> int:
-    return data.count(b"\n", 0, offset) + 1
-
-
 def _fields_slow(tokens: list[bytes]) -> np.ndarray:
     """(n, 3) int64 of (v, vt, vn) per face corner, 0 where absent; -2**62 where unreadable."""
     out = np.zeros((len(tokens), 3), dtype=np.int64)
@@ -426,7 +422,7 @@ def load_mesh(path: str) -> Mesh:
             raise InputError(path, f"its faces make {expected} triangles but only {got} could be read")
     if not parts or sum(len(p[3]) for p in parts) == 0:
         raise InputError(path, "holds no triangles (no 'f' lines that make a mesh)")
-    for v, uv, n, f in parts:
+    for v, uv, n, _ in parts:
         if v.ndim != 2 or v.shape[1] != 3:
             if simple is None and obj is not None:
                 obj.check_numbers("v", 3, "x y z")  # names the line

@@ -677,10 +677,9 @@ ALWAYS_INLINE bool run_next(Run *run, __global const float4 *local_edges, float 
 #define ANY_BUMP(hit) ((hit).bump)
 #endif
 
-/* corner c's (0, 1, 2) attribute from a per-vertex array; the triangle's from a per-triangle one */
+/* corner c's (0, 1, 2) attribute from a per-vertex array */
 #define CORNER4(a, hit, c) fetch4((a), (hit)->v[c])
 #define CORNER2(a, hit, c) fetch2((a), (hit)->v[c])
-#define TRIANGLE4(a, hit) fetch4((a), (hit)->t)
 
 /* Three-component vectors in lanes: what one pixel does on float3. */
 typedef struct {

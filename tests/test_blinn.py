@@ -282,7 +282,7 @@ def test_a_frame_that_reuses_visibility_reads_back_only_the_image(renderer, monk
     image = [] if host_images else [40 * 32 * 4]
     _, first = r.render(scene)
     assert copies[-1 - len(image):] == [16] + image  # the counts, then the image unless written in place
-    for i, scene_i in enumerate([scene.with_(to_light=(-1.0, 0.5, 0.2)), scene.with_(to_light=(0.3, 1.0, 0.4))]):
+    for scene_i in [scene.with_(to_light=(-1.0, 0.5, 0.2)), scene.with_(to_light=(0.3, 1.0, 0.4))]:
         n = len(copies)
         _, rep = r.render(scene_i)
         assert rep.reused_visibility and copies[n:] == image
