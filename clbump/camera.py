@@ -66,8 +66,9 @@ def intrinsics(fov_y: float, width: int, height: int) -> np.ndarray:
     return np.array([[fp, 0.0, width / 2.0], [0.0, -fp, height / 2.0], [0.0, 0.0, 1.0]])
 
 
-def pixel_projection(camera, origin=(0.0, 0.0, 0.0)) -> np.ndarray:
-    """(3, 4) float64 matrix taking points relative to ``origin`` to V.
+def pixel_projection(camera, origin=(0.0, 0.0, 0.0), unit: float = 1.0) -> np.ndarray:
+    """(3, 4) float64 matrix taking points relative to ``origin``, in units of ``unit``, to
+    V / ``unit`` (the same pixel coordinates: V is homogeneous).
 
     Parameters
     ----------
@@ -75,12 +76,14 @@ def pixel_projection(camera, origin=(0.0, 0.0, 0.0)) -> np.ndarray:
     origin : (3,) array_like
         Where local coordinates are measured from (the mesh centre): the kernels
         get positions relative to it, so far-off meshes keep float32 precision.
+    unit : float
+        Their unit of length in world units (the mesh's, ``pipeline.length_unit``).
     """
     R = view_basis(camera.eye, camera.target, camera.up)
     K = intrinsics(camera.fov_y, camera.width, camera.height)
     M = np.empty((3, 4))
     M[:, :3] = KR = K @ R
-    M[:, 3] = KR @ (np.asarray(origin, dtype=np.float64) - np.asarray(camera.eye, dtype=np.float64))
+    M[:, 3] = KR @ (np.asarray(origin, dtype=np.float64) - np.asarray(camera.eye, dtype=np.float64)) / unit
     return M
 
 

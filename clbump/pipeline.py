@@ -2,7 +2,7 @@
 
 ::
 
-    upload_mesh   Mesh -> DeviceMesh          once per mesh (positions relative to its centre)
+    upload_mesh   Mesh -> DeviceMesh          once per mesh (positions relative to its centre, in its unit)
     setup         DeviceMesh, camera -> edges, local edges (with the faces), depth planes
                   (3 nf, 4 nf, nf, 4) float32, bbox (nf, 4), masks of the large triangles (nf / 8,) uint8, counts;
                   corners projected to homogeneous pixel coords (where triangles are
@@ -41,7 +41,8 @@ from .runtime import Runtime, event_ms
 @dataclass
 class DeviceMesh:
     """A mesh in device memory. Positions are relative to ``centre`` (float32
-    keeps its precision for meshes far from the origin)."""
+    keeps its precision for meshes far from the origin) and measured in ``unit``, a power
+    of two near ``radius`` (``length_unit``): every length the kernels see is in that unit."""
 
     mesh: Mesh
     centre: np.ndarray
@@ -58,6 +59,7 @@ class DeviceMesh:
     degenerate_uv: int = 0
     vertex_order: np.ndarray | None = None  # device vertex i is mesh vertex vertex_order[i] (upload_mesh)
     extras: dict = field(default_factory=dict)  # per-method data, built on first use
+    unit: float = 1.0  # the device's unit of length, in world units (length_unit)
 
     @property
     def n_vertices(self):
@@ -70,6 +72,28 @@ class DeviceMesh:
     @property
     def n_faces(self):
         return self.mesh.n_faces
+
+
+def length_unit(radius: float) -> float:
+    """The unit of length the kernels measure a mesh in: the power of two 2^e with
+    ``radius`` / 2^e in [0.5, 1) (1 where ``radius`` is 0 or not finite).
+
+    A frame's float32 arithmetic raises lengths to the third power (setup's edge functions
+    and determinant are products of three homogeneous coordinates, blinn's |N'|^2 is of
+    degree four): in world units a mesh 1e12 across overflowed float32 and one 1e-15 across
+    underflowed it, and their triangles were culled or shaded black. In this unit the
+    device's positions lie within 1 of the centre whatever the mesh's size. Dividing by a
+    power of two is exact, so each float of the frame is the world-unit one times a power of
+    two, and where that did not overflow or underflow, the image is the same bits."""
+    if not (radius > 0 and math.isfinite(radius)):
+        return 1.0
+    return math.ldexp(1.0, math.frexp(radius)[1])
+
+
+def device_positions(positions: np.ndarray, centre: np.ndarray, unit: float, dtype=np.float32) -> np.ndarray:
+    """Positions as the kernels read them: relative to ``centre``, in ``unit`` (``length_unit``),
+    ``dtype``. (V, 3) -> (V, 3)."""
+    return ((positions - centre) / unit).astype(dtype)
 
 
 def _f4(a3: np.ndarray, w=0.0) -> np.ndarray:
@@ -110,6 +134,7 @@ def upload_mesh(rt: Runtime, mesh: Mesh, need_derivatives: bool) -> DeviceMesh:
     and per-vertex sums are order-independent (tangent.cl). Triangles keep their order
     and indices."""
     centre, radius = mesh.bounding_sphere()
+    unit = length_unit(radius)
     order = first_use_order(mesh.faces, mesh.n_vertices)
     rank = np.empty_like(order)
     rank[order] = np.arange(len(order))  # mesh vertex -> device vertex
@@ -119,12 +144,13 @@ def upload_mesh(rt: Runtime, mesh: Mesh, need_derivatives: bool) -> DeviceMesh:
     faces4[:, 3] = degenerate  # the UV-degenerate flag, read with the corners (Hit.f.w)
     dm = DeviceMesh(
         mesh, centre, radius,
-        pos=rt.buffer(_f4(mesh.positions[order] - centre), write=False),
+        pos=rt.buffer(_f4(device_positions(mesh.positions[order], centre, unit, np.float64)), write=False),
         normals=rt.buffer(_f4(mesh.normals[order]), write=False),
         uvs=rt.buffer(mesh.uvs[order].astype(np.float32), write=False),
         faces=rt.buffer(faces4, write=False),
         derivatives=(pu, pv, degenerate),
         vertex_order=order,
+        unit=unit,
     )
     dm.degenerate_uv = int(degenerate.sum())
     # Repeat does not see an integer shift of the UVs, so for it they go up less the integer
@@ -142,9 +168,10 @@ def upload_mesh(rt: Runtime, mesh: Mesh, need_derivatives: bool) -> DeviceMesh:
 
 
 def upload_derivatives(rt: Runtime, dm: DeviceMesh) -> DeviceMesh:
-    """P_u, P_v per triangle on the device (blinn's perturbation), once per mesh."""
+    """P_u, P_v per triangle on the device (blinn's perturbation), once per mesh, in its unit."""
     if dm.tri_derivs is None:
         pu, pv, degenerate = dm.derivatives
+        pu, pv = pu / dm.unit, pv / dm.unit
         derivs = np.stack([_f4(pu), _f4(pv, np.linalg.norm(np.cross(pu, pv), axis=1))], axis=1)
         dm.tri_derivs = rt.buffer(derivs, write=False)  # (the degenerate flag is faces.w)
     return dm
@@ -306,7 +333,8 @@ class Plan:
 
 
 def near_plane(dm: DeviceMesh) -> float:
-    return float(NEAR_FRACTION * max(dm.radius, 1e-30))
+    """The near plane's view depth, in the mesh's unit."""
+    return float(NEAR_FRACTION * max(dm.radius, 1e-30) / dm.unit)
 
 
 TRIANGLES_PER_ITEM = 8  # setup_triangles and rasterize_small: a triangle per float8 lane (raster.cl)
@@ -364,11 +392,11 @@ def clear_visibility(rt: Runtime, frame: Frame, ev: Events, stage: str):
 
 
 def projection(camera, dm: DeviceMesh) -> tuple:
-    """The camera's pixel projection of the mesh's centred positions (camera.pixel_projection)
-    as setup takes it: its three rows, each a (4,) float32 array. They are the only arguments of
+    """The camera's pixel projection of the mesh's centred positions in its unit
+    (camera.pixel_projection) as setup takes it: its three rows, each a (4,) float32 array. They are the only arguments of
     a frame's commands that depend on where the camera is (Renderer._run_frame binds them anew
     in a recorded frame, by identity)."""
-    M = pixel_projection(camera, dm.centre).astype(np.float32)
+    M = pixel_projection(camera, dm.centre, dm.unit).astype(np.float32)
     return M[0], M[1], M[2]
 
 
@@ -400,12 +428,12 @@ CLUSTER_TRIANGLES = 32  # raster.cl's CLUSTER_GROUPS groups of eight
 CLUSTER_MIN_SHAPE = 0.01
 
 
-def cluster_bounds(positions: np.ndarray, faces: np.ndarray, centre, per: int) -> np.ndarray:
+def cluster_bounds(positions: np.ndarray, faces: np.ndarray, centre, per: int, unit: float = 1.0) -> np.ndarray:
     """The clusters of raster.cl's cull_clusters: (n_clusters, 3, 4) float32.
 
     Cluster c is triangles ``per`` c .. ``per`` (c + 1) - 1 (``faces``, (n, 3) indices into
     ``positions``, (V, 3)). Its rows: the low and the high corner of the box of its corners,
-    as setup reads them (float32, relative to ``centre``: the box is exact); the cone of its
+    as setup reads them (float32, relative to ``centre``, in ``unit``: the box is exact); the cone of its
     unit normals, its axis a and the cosine of its half-angle (the smallest n.a, less a margin
     for float32), or (0, 0, 0, -1) where it has a sliver or a degenerate triangle
     (``CLUSTER_MIN_SHAPE``) or its normals span a half-space or more."""
@@ -414,7 +442,7 @@ def cluster_bounds(positions: np.ndarray, faces: np.ndarray, centre, per: int) -
     pad = n_clusters * per - n_faces  # the last cluster's missing triangles: its last one again
     if pad:
         faces = np.concatenate([faces, np.repeat(faces[-1:], pad, axis=0)])
-    p32 = (positions - centre).astype(np.float32)  # setup's corners
+    p32 = device_positions(positions, centre, unit)  # setup's corners
     q = [p32[faces[:, i]] for i in range(3)]  # (n, 3) each
     out = np.zeros((n_clusters, 3, 4), dtype=np.float32)
     out[:, 0, :3] = np.minimum(np.minimum(q[0], q[1]), q[2]).reshape(n_clusters, per, 3).min(axis=1)
@@ -444,7 +472,7 @@ def back_clusters(rt: Runtime, dm: DeviceMesh, per: int) -> tuple:
     key = ("back_clusters", per)
     got = dm.extras.get(key)
     if got is None:
-        bounds = cluster_bounds(dm.mesh.positions, dm.mesh.faces, dm.centre, per)
+        bounds = cluster_bounds(dm.mesh.positions, dm.mesh.faces, dm.centre, per, dm.unit)
         got = dm.extras[key] = (rt.buffer(bounds, write=False), len(bounds))
     return got
 
@@ -545,11 +573,11 @@ def rasterize(rt: Runtime, dm: DeviceMesh, frame: Frame, offset, ev: Events, sam
 
 def light_vector(scene, dm: DeviceMesh) -> np.ndarray:
     """float4 for the kernels: unit direction to the light, or its position relative
-    to the mesh centre (w = 1 for a point light)."""
+    to the mesh centre in the mesh's unit (w = 1 for a point light)."""
     L = scene.light  # in Python floats (float64): numpy's per-call cost is most of this on small arrays
     if L.type == "point":
-        c = dm.centre
-        return np.array([L.position[i] - float(c[i]) for i in range(3)] + [1.0], dtype=np.float32)
+        c, unit = dm.centre, dm.unit
+        return np.array([(L.position[i] - float(c[i])) / unit for i in range(3)] + [1.0], dtype=np.float32)
     x, y, z = L.to_light
     x, y, z = float(x), float(y), float(z)  # (not a generator: 1.1 us of this function's 2.4)
     n = math.sqrt(x * x + y * y + z * z)
@@ -722,7 +750,7 @@ def shade_blinn(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: Fra
         dm.normals, uvs, records, dm.tri_derivs or dummy,
         tex.differences(scene.bump.wrap) if tex else dummy, np.int32(tex.width if tex else 1),
         np.int32(tex.height if tex else 1),
-        np.float32(scene.bump.scale if tex else 0.0),
+        np.float32(scene.bump.scale / dm.unit if tex else 0.0),  # F in the unit of P_u, P_v
         np.int32(frame.width), np.int32(frame.height), np.float32(offset[0]), np.float32(offset[1]),
         light, np.float32(scene.albedo), np.float32(scene.ambient),
         np.float32(scene.light.intensity), np.float32(scene.background), np.float32(weight), out,
@@ -754,7 +782,7 @@ class TangentFrames:
 
     tangents: object    # (nv, 4) float32: T, w = handedness sign
     bitangents: object  # (nv, 4) float32: B = sign (N x T)
-    lengths: object     # (nv, 2) float32: mean |P_u|, |P_v| of the vertex's triangles
+    lengths: object     # (nv, 2) float32: mean |P_u|, |P_v| of the vertex's triangles, in the mesh's unit
     frameless: int      # vertices given a frame from their normal alone
 
 
@@ -775,13 +803,14 @@ def tangent_frames(rt: Runtime, dm: DeviceMesh) -> TangentFrames:
     m = dm.mesh
     pu, pv, _ = dm.derivatives
     longest = float(max(np.linalg.norm(pu, axis=1).max(initial=0), np.linalg.norm(pv, axis=1).max(initial=0)))
+    longest /= dm.unit  # as the kernel finds them, from the device's positions
     len_scale = np.float32(FIXED_ONE / longest) if longest > 0 else np.float32(1.0)
     nv = dm.n_vertices
     acc = rt.buffer(np.zeros(9 * nv, dtype=np.int64))
     counts = rt.buffer(np.zeros(1, dtype=np.int32))
     frames = TangentFrames(rt.buffer(16 * nv), rt.buffer(16 * nv), rt.buffer(8 * nv), 0)
     real = np.float64 if rt.has_fp64 else np.float32
-    pos = rt.buffer((m.positions[dm.vertex_order] - dm.centre).astype(real), write=False)  # for this kernel only
+    pos = rt.buffer(device_positions(m.positions[dm.vertex_order], dm.centre, dm.unit, real), write=False)  # for this kernel only
     uvs = rt.buffer(m.uvs[dm.vertex_order].astype(real), write=False)
     rt.launch(rt.kernel("tangent.cl", "triangle_tangents", tangent_defines(rt)),
               dm.n_faces, dm.faces, pos, uvs, np.int32(dm.n_faces), len_scale, acc)
@@ -796,7 +825,7 @@ def tangent_frames(rt: Runtime, dm: DeviceMesh) -> TangentFrames:
 
 def read_frames(rt: Runtime, dm: DeviceMesh):
     """The mesh's tangent frames (T, sign, B, lengths) as numpy arrays in the mesh's vertex
-    order, for tests: (nv, 3), (nv,), (nv, 3), (nv, 2) float32."""
+    order, for tests: (nv, 3), (nv,), (nv, 3), (nv, 2) float32, the lengths in world units."""
     frames = tangent_frames(rt, dm)
     nv = dm.n_vertices
     T = np.empty((nv, 4), np.float32)
@@ -807,7 +836,7 @@ def read_frames(rt: Runtime, dm: DeviceMesh):
     back = np.empty_like(dm.vertex_order)
     back[dm.vertex_order] = np.arange(nv)  # mesh vertex -> device vertex
     T, B, L = T[back], B[back], L[back]
-    return T[:, :3], T[:, 3], B[:, :3], L
+    return T[:, :3], T[:, 3], B[:, :3], L * np.float32(dm.unit)
 
 
 def cached_mean_texel(dm: DeviceMesh, tex: HeightTexture) -> float:
@@ -866,7 +895,7 @@ def shift_coords(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: Fr
     shifts = frame.get(rt, "shifts", 16 * dm.n_vertices)
     k = rt.kernel("tangent.cl", "shift_coords", tangent_defines(rt))
     ev.launch("shift", k, vertex_groups(dm), dm.pos, dm.normals, frames.tangents, frames.bitangents, frames.lengths,
-              np.int32(dm.n_vertices), light, np.float32(emboss_shift_length(scene, dm, tex)), shifts)
+              np.int32(dm.n_vertices), light, np.float32(emboss_shift_length(scene, dm, tex) / dm.unit), shifts)
     return shifts
 
 
@@ -893,8 +922,9 @@ def derived_map(rt, scene, dm: DeviceMesh, tex: HeightTexture, kind: str):
         n_padded = (tex.width + 2 * TEX_PAD) * (tex.height + 2 * TEX_PAD)
         buf = rt.buffer({"normal_map": 8, "inverse_length": 4}[kind] * n_padded)
         k = rt.kernel("normalmap.cl", "derive_" + kind, {"WRAP_CLAMP": scene.bump.wrap == "clamp"})
+        unit = dm.unit  # (their ratios are the slopes: any unit, as long as it is one)
         rt.launch(k, n_padded, tex.padded(scene.bump.wrap), np.int32(tex.width), np.int32(tex.height),
-                  np.float32(scene.bump.scale), np.float32(mpu), np.float32(mpv), buf)
+                  np.float32(scene.bump.scale / unit), np.float32(mpu / unit), np.float32(mpv / unit), buf)
         tex._padded[key] = buf
     return buf
 
@@ -941,7 +971,7 @@ def emboss_passes(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: F
         launch_shading(rt, frame, ev, "passes (fused)", "emboss.cl", "emboss_fused",
                        dict(defines, BUMP=bumped, NORMALIZE=normalize, LIGHT_AT_CORNERS=at_corners), *common,
                        dummy if at_corners else shifts, hmap, inverse_length, hw, hh, w, *shading,
-                       *vertex_frame_args(rt, dm), tangent_frames(rt, dm).lengths, light, np.float32(eps),
+                       *vertex_frame_args(rt, dm), tangent_frames(rt, dm).lengths, light, np.float32(eps / dm.unit),
                        gather_taps=gather_taps)
         return [p + " (fused)" for p in passes] + ["return (fused)"]
     acc = frame.get(rt, "accum", 4 * n)

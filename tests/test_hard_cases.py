@@ -10,13 +10,14 @@ triangles and frameless vertices exactly. The awkward meshes come from
 
 from __future__ import annotations
 
+import dataclasses
 
 import numpy as np
 import pytest
 from PIL import Image
 
 import clbump
-from clbump import reference, shapes
+from clbump import pipeline, reference, shapes
 from clbump.compare import compare_images
 from clbump.scene import Bump
 from conftest import compare_with_reference, load_hard_cases, make_scene, mesh_file
@@ -318,20 +319,28 @@ def scaled(s=1.0, offset=0.0):
     return [s, 0, 0, offset, 0, s, 0, offset, 0, 0, s, offset, 0, 0, 0, 1]
 
 
-@pytest.mark.parametrize("case", ["scale 1e-6", "scale 1e6", "offset 1e5"])
+def scaled_scene(method, s=1.0, off=0.0, light_type="point"):
+    """The cylinder scene with its mesh scaled by ``s`` and moved by ``off`` (its transform),
+    and the camera, the point light and the bump scale with it."""
+    eye, light = np.array([0.5, 0.8, 4.0]), np.array([2.0, 3.0, 3.0])
+    where = {"type": "point", "position": (light * s + off).tolist()} if light_type == "point" else \
+        {"type": "directional", "to_light": light.tolist()}
+    return make_scene("cylinder.obj", "bricks.png", size=(64, 64), method=method,
+                      mesh={"transform": scaled(s, off)}, bump={"scale": 0.02 * s},
+                      camera={"eye": (eye * s + off).tolist(), "target": [off] * 3}, light=where)
+
+
+@pytest.mark.parametrize("case", ["scale 1e-6", "scale 1e6", "offset 1e5", "scale 1e-15", "scale 1e12",
+                                  "scale 1e30"])
 @pytest.mark.parametrize("method", METHODS)
 def test_scale_and_offset_extremes(renderer, method, case):
-    """The same scene scaled by 1e-6 or 1e6 (mesh transform, camera, point light and bump scale
-    together), or moved 1e5 away from the origin (camera and light with it), renders the same
-    picture within 1e-3."""
-    s, off = {"scale 1e-6": (1e-6, 0.0), "scale 1e6": (1e6, 0.0), "offset 1e5": (1.0, 1e5)}[case]
-    eye, light = np.array([0.5, 0.8, 4.0]), np.array([2.0, 3.0, 3.0])
-    base = make_scene("cylinder.obj", "bricks.png", size=(64, 64), method=method, camera={"eye": eye.tolist()},
-                      light={"type": "point", "position": light.tolist()})
-    moved = make_scene("cylinder.obj", "bricks.png", size=(64, 64), method=method,
-                       mesh={"transform": scaled(s, off)}, bump={"scale": 0.02 * s},
-                       camera={"eye": (eye * s + off).tolist(), "target": [off] * 3},
-                       light={"type": "point", "position": (light * s + off).tolist()})
+    """The same scene scaled by 1e-15 to 1e30 (mesh transform, camera, point light and bump
+    scale together), or moved 1e5 away from the origin (camera and light with it), renders the
+    same picture within 1e-3. (In world units float32 had overflowed from about 1e11 and
+    underflowed below about 1e-14: every triangle culled, or drawn black.)"""
+    s, off = {"scale 1e-6": (1e-6, 0.0), "scale 1e6": (1e6, 0.0), "offset 1e5": (1.0, 1e5),
+              "scale 1e-15": (1e-15, 0.0), "scale 1e12": (1e12, 0.0), "scale 1e30": (1e30, 0.0)}[case]
+    base, moved = scaled_scene(method), scaled_scene(method, s, off)
     a, ra = renderer.render(base)
     b, rb = renderer.render(moved)
     check_image(b, moved)
@@ -341,6 +350,44 @@ def test_scale_and_offset_extremes(renderer, method, case):
     assert float(((ia >= 0) | (ib >= 0))[ia != ib].sum()) <= COVERAGE * ((ia >= 0) | (ib >= 0)).sum()
     assert np.abs(a - b)[same].max() <= TOL
     assert (ra.drawn, ra.clipped, ra.culled, ra.degenerate_uv) == (rb.drawn, rb.clipped, rb.culled, rb.degenerate_uv)
+
+
+@pytest.mark.parametrize("k", [-100, -40, 40, 100])
+@pytest.mark.parametrize("light_type", ["point", "directional"])
+@pytest.mark.parametrize("method", METHODS)
+def test_a_scene_scaled_by_a_power_of_two_is_the_same_bits(renderer, method, light_type, k):
+    """Scaling a scene by 2^k (mesh, camera, point light and bump scale together) changes no bit
+    of its image nor any count, in a full frame and in a frame that moves only the light: the
+    kernels measure lengths in the mesh's own unit (pipeline.length_unit), in which both scenes'
+    device data are the same floats. At 2^40 (a mesh 1e12 across) and 2^-40 world units had
+    overflowed or underflowed float32."""
+    base, moved = scaled_scene(method, light_type=light_type), scaled_scene(method, 2.0 ** k, light_type=light_type)
+    r = clbump.Renderer(renderer.rt)
+    for scene in (base, moved):
+        again = scene.with_(light=dataclasses.replace(
+            scene.light, position=tuple(0.5 * np.array(scene.light.position)),
+            to_light=(-0.3, 1.0, 0.6)))  # a second frame on the first one's visibility
+        frames = [r.render(scene), r.render(again)]
+        assert frames[1][1].reused_visibility
+        if scene is base:
+            first = frames
+            continue
+        for (a, ra), (b, rb) in zip(first, frames):
+            check_image(b, scene)
+            assert np.array_equal(a.view(np.uint32), b.view(np.uint32))
+            assert (ra.drawn, ra.clipped, ra.culled, ra.degenerate_uv, ra.frameless_vertices) == \
+                (rb.drawn, rb.clipped, rb.culled, rb.degenerate_uv, rb.frameless_vertices)
+    assert first[0][1].drawn > 0 and (first[0][0] > 0).sum() > 1000
+
+
+def test_length_unit():
+    """A power of two 2^e with radius / 2^e in [0.5, 1); 1 for a mesh of one point or a radius
+    that is not finite."""
+    for radius in (1.0, 0.75, 3.0, 1e-300, 1e12, 2.0 ** -40, 6.5e4):
+        unit = pipeline.length_unit(radius)
+        assert unit == 2.0 ** round(np.log2(unit)) and 0.5 <= radius / unit < 1.0, radius
+    assert pipeline.length_unit(0.0) == 1.0 and pipeline.length_unit(float("inf")) == 1.0
+    assert pipeline.length_unit(float("nan")) == 1.0
 
 
 # ---------------------------------------------------------------- camera
