@@ -19,6 +19,8 @@ import math
 
 import numpy as np
 
+from .geometry import power_of_two_scale
+
 #: near-plane distance as a fraction of the mesh's bounding-sphere radius. The
 #: contract allows up to 1 %; depth is compared as float32 1/w (the same relative
 #: precision at every distance), so a small near plane costs no depth precision,
@@ -41,7 +43,12 @@ def _normalise(v: np.ndarray) -> np.ndarray:
     """v /= |v| in place, (3,) float64, |v| as ``np.linalg.norm`` computes it (the square root
     of ``v.dot(v)``, so the same bits) without its dispatch: a full frame's Python runs
     with the caches full of the last frame's data, where each numpy call takes several times
-    as long as in a loop."""
+    as long as in a loop. Where its squares would overflow or underflow, v is first divided by
+    a power of two near its largest component (exact: the same direction)."""
+    a, b, c = v.tolist()
+    m = max(abs(a), abs(b), abs(c))
+    if not 1e-140 < m < 1e140:
+        v /= power_of_two_scale(m)
     v /= math.sqrt(v.dot(v))
     return v
 
@@ -100,7 +107,7 @@ def frame_sphere(centre, radius: float, fov_y: float, width: int, height: int, d
     half_v = math.radians(fov_y) / 2.0
     half_h = math.atan(math.tan(half_v) * width / height)
     half = min(half_v, half_h)
-    dist = max(radius, 1e-30) / math.sin(half) * 1.05
+    dist = (radius if radius > 0 else 1.0) / math.sin(half) * 1.05
     d = np.asarray(direction, dtype=np.float64)
     d = d / np.linalg.norm(d)
     c = np.asarray(centre, dtype=np.float64)

@@ -6,10 +6,47 @@ reference use these, so the two agree on which triangles are UV-degenerate.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 #: A triangle whose 2x2 UV edge matrix has |det| <= this has no P_u, P_v (SCENE.md).
 UV_DET_EPS = 1e-12
+
+
+def power_of_two_scale(x: float) -> float:
+    """2^e with ``x`` / 2^e in [0.5, 1) for a finite ``x`` > 0, else 1.
+
+    Dividing by it is exact, so a length, or a vector's components, divided by it are the
+    same numbers times a power of two, near 1 instead of anywhere in float64's or float32's
+    range: what overflows or underflows there as its square or cube does not."""
+    if not (x > 0 and math.isfinite(x)):
+        return 1.0
+    return math.ldexp(1.0, math.frexp(x)[1])
+
+
+def norm3(v) -> float:
+    """|v| of a 3-vector, float64: ``np.linalg.norm``'s bits where its squares neither overflow
+    nor underflow, and computed on v scaled by ``power_of_two_scale`` where they would."""
+    v = np.asarray(v, dtype=np.float64)
+    m = float(np.abs(v).max())
+    if 1e-140 < m < 1e140:
+        return float(np.linalg.norm(v))
+    s = power_of_two_scale(m)
+    return s * float(np.linalg.norm(v / s))
+
+
+def normalize_rows(v: np.ndarray) -> np.ndarray:
+    """Rows of ``v``, (n, 3) float64, scaled to unit length; a zero row stays zero. Each row is
+    divided by a power of two near its largest component first (``power_of_two_scale``), which
+    changes no bit of the result but keeps its squares from overflowing or underflowing."""
+    v = np.asarray(v, dtype=np.float64)
+    m = np.abs(v).max(axis=1, initial=0.0)
+    ok = (m > 0) & np.isfinite(m)
+    scale = np.where(ok, np.ldexp(1.0, np.frexp(np.where(ok, m, 1.0))[1]), 1.0)
+    w = v / scale[:, None]
+    length = np.linalg.norm(w, axis=1, keepdims=True)
+    return np.where(length > 0, w / np.where(length > 0, length, 1.0), 0.0)
 
 
 def triangle_derivatives(positions: np.ndarray, uvs: np.ndarray, faces: np.ndarray):
@@ -42,26 +79,29 @@ def triangle_derivatives(positions: np.ndarray, uvs: np.ndarray, faces: np.ndarr
     return pu, pv, degenerate
 
 
-def _regular_triangles(mesh, derivatives=None):
+def _regular_triangles(mesh, derivatives=None, positions=None):
     """P_u, P_v and 3D area per triangle, the area zeroed on UV-degenerate triangles
-    (``derivatives``: triangle_derivatives' result when the caller has it already)."""
-    pu, pv, degenerate = derivatives or triangle_derivatives(mesh.positions, mesh.uvs, mesh.faces)
-    p = mesh.positions[mesh.faces]
+    (``derivatives``: triangle_derivatives' result when the caller has it already; ``positions``:
+    the mesh's positions in another origin and unit, where the caller measures in those)."""
+    positions = mesh.positions if positions is None else positions
+    pu, pv, degenerate = derivatives or triangle_derivatives(positions, mesh.uvs, mesh.faces)
+    p = positions[mesh.faces]
     area = 0.5 * np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1)
     return pu, pv, np.where(degenerate, 0.0, area)
 
 
-def mean_texel(mesh, width: int, height: int, derivatives=None) -> float:
-    """The mesh's mean texel size in world units (SCENE.md, "Emboss", step 2): the
-    area-weighted mean over triangles of sqrt(|P_u| / W * |P_v| / H)."""
-    pu, pv, area = _regular_triangles(mesh, derivatives)
+def mean_texel(mesh, width: int, height: int, derivatives=None, positions=None) -> float:
+    """The mesh's mean texel size in world units, or in the unit of ``positions`` (SCENE.md,
+    "Emboss", step 2): the area-weighted mean over triangles of sqrt(|P_u| / W * |P_v| / H)."""
+    pu, pv, area = _regular_triangles(mesh, derivatives, positions)
     texel = np.sqrt(np.linalg.norm(pu, axis=1) / width * np.linalg.norm(pv, axis=1) / height)
     return float((area * texel).sum() / area.sum()) if area.sum() > 0 else 0.0
 
 
-def mean_derivative_lengths(mesh, derivatives=None) -> tuple[float, float]:
-    """Area-weighted mean |P_u| and |P_v| over the UV-regular triangles."""
-    pu, pv, area = _regular_triangles(mesh, derivatives)
+def mean_derivative_lengths(mesh, derivatives=None, positions=None) -> tuple[float, float]:
+    """Area-weighted mean |P_u| and |P_v| over the UV-regular triangles (in world units, or in
+    the unit of ``positions``)."""
+    pu, pv, area = _regular_triangles(mesh, derivatives, positions)
     if area.sum() <= 0:
         return 1.0, 1.0
     return (float((area * np.linalg.norm(pu, axis=1)).sum() / area.sum()),

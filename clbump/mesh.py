@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import InputError
+from .geometry import norm3, normalize_rows, power_of_two_scale
 from .objfast import read_simple_obj
 
 
@@ -94,23 +95,18 @@ class Mesh:
         """
         lo = self.positions.min(axis=0)
         hi = self.positions.max(axis=0)
-        return (lo + hi) * 0.5, float(np.linalg.norm(hi - lo) * 0.5)
+        return (lo + hi) * 0.5, norm3(hi - lo) * 0.5
 
     def transformed(self, matrix: np.ndarray) -> "Mesh":
         """The mesh under a 4x4 model matrix (normals by the inverse transpose)."""
         m = np.asarray(matrix, dtype=np.float64).reshape(4, 4)
         p = self.positions @ m[:3, :3].T + m[:3, 3]
         n = self.normals @ np.linalg.inv(m[:3, :3])
-        n = _normalize_rows(n)
+        n = normalize_rows(n)
         faces = self.faces
         if np.linalg.det(m[:3, :3]) < 0:  # a mirroring matrix flips the winding
             faces = faces[:, [0, 2, 1]]
         return Mesh(p, n, self.uvs.copy(), faces, self.bump_path, self.source, list(self.notes))
-
-
-def _normalize_rows(v: np.ndarray) -> np.ndarray:
-    length = np.linalg.norm(v, axis=1, keepdims=True)
-    return np.where(length > 0, v / np.where(length > 0, length, 1.0), 0.0)
 
 
 def vertex_normals(positions: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -131,12 +127,15 @@ def vertex_normals(positions: np.ndarray, faces: np.ndarray) -> np.ndarray:
     # Weld by exact position so that seam-split vertices share one normal.
     _, weld = np.unique(positions, axis=0, return_inverse=True)
     weld = weld.reshape(-1)
+    far = float(np.abs(positions).max(initial=0.0))
+    if not 1e-60 < far < 1e60:  # the cross products' squares out of float64's range: scaled exactly
+        positions = positions / power_of_two_scale(far)
     p0, p1, p2 = (positions[faces[:, i]] for i in range(3))
     face_n = np.cross(p1 - p0, p2 - p0)  # |cross| = 2 * area: area weighting for free
     acc = np.zeros((weld.max() + 1 if len(weld) else 0, 3))
     for i in range(3):
         np.add.at(acc, weld[faces[:, i]], face_n)
-    return _normalize_rows(acc[weld])
+    return normalize_rows(acc[weld])
 
 
 _MTL_BUMP = re.compile(r"^\s*(bump|map_bump)\s+(.*)$", re.IGNORECASE)
@@ -477,5 +476,5 @@ def load_mesh(path: str) -> Mesh:
         N = np.concatenate(normals)
     if not np.all(np.isfinite(N)):
         raise InputError(path, "vertex normals contain NaN or Inf")
-    N = _normalize_rows(N)
+    N = normalize_rows(N)
     return Mesh(P, N, UV, F.astype(np.int32), _mtl_bump_path(path), path, notes)

@@ -33,7 +33,7 @@ import math
 import numpy as np
 
 from .camera import NEAR_FRACTION, pixel_projection
-from .geometry import mean_derivative_lengths, mean_texel, triangle_derivatives
+from .geometry import mean_derivative_lengths, mean_texel, power_of_two_scale, triangle_derivatives
 from .mesh import Mesh
 from .runtime import Runtime, event_ms
 
@@ -51,7 +51,7 @@ class DeviceMesh:
     normals: object
     uvs: object
     faces: object
-    derivatives: tuple = ()  # host float64 (P_u, P_v, degenerate) per triangle, solved once
+    derivatives: tuple = ()  # host float64 (P_u, P_v, degenerate) per triangle, in ``unit``, solved once
     uvs_repeat: object = None  # the UVs less an integer shift, for repeat (see upload_mesh)
     # (nf, 2, 4): P_u (w unused; faces.w flags UV-degenerate triangles), then P_v, w = |P_u x P_v|:
     # a triangle's two in one 32-byte half of a cache line
@@ -65,6 +65,11 @@ class DeviceMesh:
     def n_vertices(self):
         return self.mesh.n_vertices
 
+    def local_positions(self) -> np.ndarray:
+        """The mesh's positions relative to ``centre``, in ``unit``: (V, 3) float64, the mesh's
+        vertex order. What the host computes of the mesh for the kernels, it computes from these."""
+        return device_positions(self.mesh.positions, self.centre, self.unit, np.float64)
+
     def uvs_for(self, scene):
         """The UV buffer for the scene's wrap mode."""
         return self.uvs_repeat if scene.bump is not None and scene.bump.wrap == "repeat" else self.uvs
@@ -76,7 +81,8 @@ class DeviceMesh:
 
 def length_unit(radius: float) -> float:
     """The unit of length the kernels measure a mesh in: the power of two 2^e with
-    ``radius`` / 2^e in [0.5, 1) (1 where ``radius`` is 0 or not finite).
+    ``radius`` / 2^e in [0.5, 1) (1 where ``radius`` is 0 or not finite;
+    ``geometry.power_of_two_scale``).
 
     A frame's float32 arithmetic raises lengths to the third power (setup's edge functions
     and determinant are products of three homogeneous coordinates, blinn's |N'|^2 is of
@@ -85,9 +91,7 @@ def length_unit(radius: float) -> float:
     device's positions lie within 1 of the centre whatever the mesh's size. Dividing by a
     power of two is exact, so each float of the frame is the world-unit one times a power of
     two, and where that did not overflow or underflow, the image is the same bits."""
-    if not (radius > 0 and math.isfinite(radius)):
-        return 1.0
-    return math.ldexp(1.0, math.frexp(radius)[1])
+    return power_of_two_scale(radius)
 
 
 def device_positions(positions: np.ndarray, centre: np.ndarray, unit: float, dtype=np.float32) -> np.ndarray:
@@ -138,13 +142,14 @@ def upload_mesh(rt: Runtime, mesh: Mesh, need_derivatives: bool) -> DeviceMesh:
     order = first_use_order(mesh.faces, mesh.n_vertices)
     rank = np.empty_like(order)
     rank[order] = np.arange(len(order))  # mesh vertex -> device vertex
-    pu, pv, degenerate = triangle_derivatives(mesh.positions, mesh.uvs, mesh.faces)
+    local = device_positions(mesh.positions, centre, unit, np.float64)
+    pu, pv, degenerate = triangle_derivatives(local, mesh.uvs, mesh.faces)
     faces4 = np.zeros((mesh.n_faces, 4), dtype=np.int32)
     faces4[:, :3] = rank[mesh.faces]
     faces4[:, 3] = degenerate  # the UV-degenerate flag, read with the corners (Hit.f.w)
     dm = DeviceMesh(
         mesh, centre, radius,
-        pos=rt.buffer(_f4(device_positions(mesh.positions[order], centre, unit, np.float64)), write=False),
+        pos=rt.buffer(_f4(local[order]), write=False),
         normals=rt.buffer(_f4(mesh.normals[order]), write=False),
         uvs=rt.buffer(mesh.uvs[order].astype(np.float32), write=False),
         faces=rt.buffer(faces4, write=False),
@@ -171,7 +176,6 @@ def upload_derivatives(rt: Runtime, dm: DeviceMesh) -> DeviceMesh:
     """P_u, P_v per triangle on the device (blinn's perturbation), once per mesh, in its unit."""
     if dm.tri_derivs is None:
         pu, pv, degenerate = dm.derivatives
-        pu, pv = pu / dm.unit, pv / dm.unit
         derivs = np.stack([_f4(pu), _f4(pv, np.linalg.norm(np.cross(pu, pv), axis=1))], axis=1)
         dm.tri_derivs = rt.buffer(derivs, write=False)  # (the degenerate flag is faces.w)
     return dm
@@ -334,7 +338,7 @@ class Plan:
 
 def near_plane(dm: DeviceMesh) -> float:
     """The near plane's view depth, in the mesh's unit."""
-    return float(NEAR_FRACTION * max(dm.radius, 1e-30) / dm.unit)
+    return float(NEAR_FRACTION * (dm.radius / dm.unit if dm.radius > 0 else 1.0))  # (a mesh of one point: any)
 
 
 TRIANGLES_PER_ITEM = 8  # setup_triangles and rasterize_small: a triangle per float8 lane (raster.cl)
@@ -571,16 +575,32 @@ def rasterize(rt: Runtime, dm: DeviceMesh, frame: Frame, offset, ev: Events, sam
               np.int32(dm.n_faces), *size, ox, oy, inv_near, frame.vis)
 
 
+# How far a point light may be from the mesh centre on the device, in the mesh's unit: the
+# kernels square its distance from a surface point in float32 (whose squares end at 2^128). From
+# farther, its direction from any point of the mesh (within 1 of the centre) is the direction
+# from the centre to float32's precision and far beyond, so it is moved to this distance.
+POINT_LIGHT_FARTHEST = 2.0 ** 40
+
+
 def light_vector(scene, dm: DeviceMesh) -> np.ndarray:
     """float4 for the kernels: unit direction to the light, or its position relative
     to the mesh centre in the mesh's unit (w = 1 for a point light)."""
     L = scene.light  # in Python floats (float64): numpy's per-call cost is most of this on small arrays
     if L.type == "point":
-        c, unit = dm.centre, dm.unit
-        return np.array([(L.position[i] - float(c[i])) / unit for i in range(3)] + [1.0], dtype=np.float32)
+        (px, py, pz), (cx, cy, cz), unit = L.position, dm.centre.tolist(), dm.unit
+        x, y, z = (px - cx) / unit, (py - cy) / unit, (pz - cz) / unit
+        far = max(abs(x), abs(y), abs(z))
+        if far > POINT_LIGHT_FARTHEST:  # moved nearer along its direction (exactly, by a power of two)
+            s = power_of_two_scale(far / POINT_LIGHT_FARTHEST)
+            x, y, z = x / s, y / s, z / s
+        return np.array((x, y, z, 1.0), dtype=np.float32)
     x, y, z = L.to_light
     x, y, z = float(x), float(y), float(z)  # (not a generator: 1.1 us of this function's 2.4)
     n = math.sqrt(x * x + y * y + z * z)
+    if not 1e-140 < n < 1e140:  # its squares beyond float64's range: the same direction, scaled
+        s = power_of_two_scale(max(abs(x), abs(y), abs(z)))
+        x, y, z = x / s, y / s, z / s
+        n = math.sqrt(x * x + y * y + z * z)
     return np.array((x / n, y / n, z / n, 0.0), dtype=np.float32)
 
 
@@ -803,14 +823,13 @@ def tangent_frames(rt: Runtime, dm: DeviceMesh) -> TangentFrames:
     m = dm.mesh
     pu, pv, _ = dm.derivatives
     longest = float(max(np.linalg.norm(pu, axis=1).max(initial=0), np.linalg.norm(pv, axis=1).max(initial=0)))
-    longest /= dm.unit  # as the kernel finds them, from the device's positions
     len_scale = np.float32(FIXED_ONE / longest) if longest > 0 else np.float32(1.0)
     nv = dm.n_vertices
     acc = rt.buffer(np.zeros(9 * nv, dtype=np.int64))
     counts = rt.buffer(np.zeros(1, dtype=np.int32))
     frames = TangentFrames(rt.buffer(16 * nv), rt.buffer(16 * nv), rt.buffer(8 * nv), 0)
     real = np.float64 if rt.has_fp64 else np.float32
-    pos = rt.buffer(device_positions(m.positions[dm.vertex_order], dm.centre, dm.unit, real), write=False)  # for this kernel only
+    pos = rt.buffer(dm.local_positions()[dm.vertex_order].astype(real), write=False)  # for this kernel only
     uvs = rt.buffer(m.uvs[dm.vertex_order].astype(real), write=False)
     rt.launch(rt.kernel("tangent.cl", "triangle_tangents", tangent_defines(rt)),
               dm.n_faces, dm.faces, pos, uvs, np.int32(dm.n_faces), len_scale, acc)
@@ -842,13 +861,13 @@ def read_frames(rt: Runtime, dm: DeviceMesh):
 def cached_mean_texel(dm: DeviceMesh, tex: HeightTexture) -> float:
     key = ("texel", tex.width, tex.height)
     if key not in dm.extras:
-        dm.extras[key] = mean_texel(dm.mesh, tex.width, tex.height, dm.derivatives)
+        dm.extras[key] = mean_texel(dm.mesh, tex.width, tex.height, dm.derivatives, dm.local_positions())
     return dm.extras[key]
 
 
 def emboss_shift_length(scene, dm: DeviceMesh, tex: HeightTexture | None) -> float:
-    """eps, the texture-coordinate shift of emboss (``shift`` mean texels, SCENE.md); 0 without
-    a bump (no height map, or scale 0): then only the Gouraud pass runs."""
+    """eps, the texture-coordinate shift of emboss (``shift`` mean texels, SCENE.md), in the
+    mesh's unit; 0 without a bump (no height map, or scale 0): then only the Gouraud pass runs."""
     if tex is None or scene.bump.scale == 0.0:
         return 0.0
     return scene.shift * cached_mean_texel(dm, tex)
@@ -895,7 +914,7 @@ def shift_coords(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: Fr
     shifts = frame.get(rt, "shifts", 16 * dm.n_vertices)
     k = rt.kernel("tangent.cl", "shift_coords", tangent_defines(rt))
     ev.launch("shift", k, vertex_groups(dm), dm.pos, dm.normals, frames.tangents, frames.bitangents, frames.lengths,
-              np.int32(dm.n_vertices), light, np.float32(emboss_shift_length(scene, dm, tex) / dm.unit), shifts)
+              np.int32(dm.n_vertices), light, np.float32(emboss_shift_length(scene, dm, tex)), shifts)
     return shifts
 
 
@@ -913,7 +932,7 @@ def derived_map(rt, scene, dm: DeviceMesh, tex: HeightTexture, kind: str):
     """A texture derived from the height map once per (height map, mesh, scale, wrap),
     padded like it (normalmap.cl): ``"normal_map"``, the normal map's slopes
     (N'.x, N'.y), (H W, 2) float32; or ``"inverse_length"``, 1/|N'|, (H W,) float32."""
-    mpu, mpv = dm.extras.get("mean_lengths") or mean_derivative_lengths(dm.mesh, dm.derivatives)
+    mpu, mpv = dm.extras.get("mean_lengths") or mean_derivative_lengths(dm.mesh, dm.derivatives, dm.local_positions())
     dm.extras["mean_lengths"] = (mpu, mpv)
     # kept with the texture (it dies with it), keyed by every value it depends on
     key = (kind, mpu, mpv, scene.bump.scale, scene.bump.wrap)
@@ -922,9 +941,8 @@ def derived_map(rt, scene, dm: DeviceMesh, tex: HeightTexture, kind: str):
         n_padded = (tex.width + 2 * TEX_PAD) * (tex.height + 2 * TEX_PAD)
         buf = rt.buffer({"normal_map": 8, "inverse_length": 4}[kind] * n_padded)
         k = rt.kernel("normalmap.cl", "derive_" + kind, {"WRAP_CLAMP": scene.bump.wrap == "clamp"})
-        unit = dm.unit  # (their ratios are the slopes: any unit, as long as it is one)
         rt.launch(k, n_padded, tex.padded(scene.bump.wrap), np.int32(tex.width), np.int32(tex.height),
-                  np.float32(scene.bump.scale / unit), np.float32(mpu / unit), np.float32(mpv / unit), buf)
+                  np.float32(scene.bump.scale / dm.unit), np.float32(mpu), np.float32(mpv), buf)  # (all in the unit)
         tex._padded[key] = buf
     return buf
 
@@ -957,7 +975,7 @@ def emboss_passes(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: F
     hmap = tex.padded(scene.bump.wrap) if bumped else dummy
     hw, hh = np.int32(tex.width if bumped else 1), np.int32(tex.height if bumped else 1)
     inverse_length = derived_map(rt, scene, dm, tex, "inverse_length") if normalize else dummy
-    w = np.float32(scene.bump.scale / eps if bumped else 0.0)
+    w = np.float32(scene.bump.scale / dm.unit / eps if bumped else 0.0)  # F / eps, both in the unit
     shading = (np.float32(scene.albedo), np.float32(scene.ambient), np.float32(scene.light.intensity),
                np.float32(scene.background), np.float32(weight), out)
     passes = (EMBOSS_PASSES[:2] if bumped else []) + [EMBOSS_PASSES[2]] + ([EMBOSS_PASSES[3]] if normalize else [])
@@ -971,7 +989,7 @@ def emboss_passes(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: F
         launch_shading(rt, frame, ev, "passes (fused)", "emboss.cl", "emboss_fused",
                        dict(defines, BUMP=bumped, NORMALIZE=normalize, LIGHT_AT_CORNERS=at_corners), *common,
                        dummy if at_corners else shifts, hmap, inverse_length, hw, hh, w, *shading,
-                       *vertex_frame_args(rt, dm), tangent_frames(rt, dm).lengths, light, np.float32(eps / dm.unit),
+                       *vertex_frame_args(rt, dm), tangent_frames(rt, dm).lengths, light, np.float32(eps),
                        gather_taps=gather_taps)
         return [p + " (fused)" for p in passes] + ["return (fused)"]
     acc = frame.get(rt, "accum", 4 * n)

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from .errors import InputError
+from .geometry import norm3
 
 METHODS = ("blinn", "emboss", "normalmap")
 MAX_SIDE = 16384  # pixels; larger images are refused (memory, and int32 pixel indices)
@@ -187,16 +188,16 @@ def scene_from_dict(data: dict, path: str = "<scene>", base_dir: str | None = No
     view = target - eye
     # relative to the coordinates' size: a scene scaled by 1e-9 is still a scene
     size = max(np.abs(eye).max(), np.abs(target).max())
-    if np.linalg.norm(view) == 0 or np.linalg.norm(view) <= 1e-12 * size:
+    if norm3(view) == 0 or norm3(view) <= 1e-12 * size:
         raise InputError(path, "camera.eye equals camera.target: no view direction")
-    if np.linalg.norm(up) == 0 or np.linalg.norm(np.cross(view / np.linalg.norm(view), up / np.linalg.norm(up))) < 1e-9:
+    if norm3(up) == 0 or norm3(np.cross(view / norm3(view), up / norm3(up))) < 1e-9:
         raise InputError(path, "camera.up is zero or parallel to the view direction")
 
     ltype = get("light", "type")
     if ltype not in ("directional", "point"):
         raise InputError(path, f"light.type must be \"directional\" or \"point\", got {ltype!r}")
     to_light = get("light", "to_light")
-    if ltype == "directional" and np.linalg.norm(to_light) == 0:
+    if ltype == "directional" and not any(to_light):
         raise InputError(path, "light.to_light is the zero vector: no light direction")
     intensity = get("light", "intensity")
     if intensity < 0:

@@ -380,6 +380,68 @@ def test_a_scene_scaled_by_a_power_of_two_is_the_same_bits(renderer, method, lig
     assert first[0][1].drawn > 0 and (first[0][0] > 0).sum() > 1000
 
 
+@pytest.mark.parametrize("method", METHODS)
+def test_a_mesh_file_at_any_float64_scale_renders_its_picture(tmp_path, method):
+    """A mesh file whose coordinates are 1e-300 to 1e300 (no normals: the loader computes them),
+    rendered as the command renders a mesh (framed, the bump scale 1 % of its radius), is the
+    picture of the same mesh at scale 1: the same triangles, values within 1e-3 (their
+    coordinates are the decimal ones times s, rounded: at 1e5 too the values move by 4e-5). (Its squares
+    leave float64's range from 1e154: the bounding radius, the vertex normals and the view
+    basis divide by a power of two first.)"""
+    grid = shapes.plane(divisions=6)
+    bumps = clbump.load_height_map(mesh_file("bricks.png"))
+
+    def picture(s):
+        path = tmp_path / f"m{s:g}.obj"
+        lines = [f"v {x * s!r} {y * s!r} {(0.2 * x * y) * s!r}" for x, y, _ in grid.positions.tolist()]
+        lines += [f"vt {u!r} {v!r}" for u, v in grid.uvs.tolist()]
+        lines += ["f " + " ".join(f"{i + 1}/{i + 1}" for i in f) for f in grid.faces]
+        path.write_text("\n".join(lines) + "\n")
+        mesh = clbump.load_mesh(str(path))
+        assert np.all(np.isfinite(mesh.normals)) and np.allclose(np.linalg.norm(mesh.normals, axis=1), 1.0)
+        centre, radius = mesh.bounding_sphere()
+        eye, target = clbump.camera.frame_sphere(centre, radius, 40.0, 48, 48, direction=(0.3, -0.4, 1.0))
+        scene = clbump.scene_from_dict({
+            "mesh": {"path": str(path)}, "bump": {"path": mesh_file("bricks.png"), "scale": 0.01 * radius},
+            "camera": {"eye": list(eye), "target": list(target), "width": 48, "height": 48},
+            "light": {"to_light": [0.4, 0.5, 1.0]}, "render": {"method": method}}, path=str(path), base_dir="/")
+        r = clbump.Renderer()
+        img, report = r.render(scene, mesh=mesh, height_map=bumps)
+        check_image(img, scene)
+        return img, report, r.triangle_ids(scene, mesh=mesh)
+
+    a, ra, ia = picture(1.0)
+    assert (ia >= 0).sum() > 500
+    for s in (1e-300, 1e-150, 1e150, 1e300):
+        b, rb, ib = picture(s)
+        assert np.array_equal(ia, ib), s
+        assert np.abs(a - b).max() <= TOL, s
+        assert (ra.drawn, ra.culled, ra.frameless_vertices) == (rb.drawn, rb.culled, rb.frameless_vertices)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_light_vectors_at_any_float64_size(renderer, method):
+    """A direction toward the light is one whatever its length (1e-200 is not the zero vector;
+    1e200's squares overflowed, and the light went out); a point light 1e20 or 1e200 away lights
+    the mesh as a directional light from there (the kernels square its distance in float32:
+    it is moved nearer along its direction)."""
+    base = make_scene("sphere.obj", "bricks.png", size=(48, 48), method=method, light={"to_light": [0.3, 0.5, 0.8]})
+    a, _ = renderer.render(base)
+    for to_light in ([3e199, 5e199, 8e199], [3e-201, 5e-201, 8e-201]):
+        b, _ = renderer.render(base.with_(light=dataclasses.replace(base.light, to_light=tuple(to_light))))
+        assert np.abs(a - b).max() <= 1e-6, to_light
+    one_axis = make_scene("sphere.obj", "bricks.png", size=(48, 48), method=method, light={"to_light": [1e-200, 0, 0]})
+    c, _ = renderer.render(one_axis)
+    d, _ = renderer.render(one_axis.with_(light=dataclasses.replace(one_axis.light, to_light=(1.0, 0.0, 0.0))))
+    assert np.array_equal(c, d)
+    for far in (1e20, 1e200):
+        point = base.with_(light=dataclasses.replace(base.light, type="point",
+                                                     position=(0.3 * far, 0.5 * far, 0.8 * far)))
+        e, _ = renderer.render(point)
+        check_image(e, point)
+        assert np.abs(a - e).max() <= 1e-4, far
+
+
 def test_length_unit():
     """A power of two 2^e with radius / 2^e in [0.5, 1); 1 for a mesh of one point or a radius
     that is not finite."""
