@@ -94,6 +94,16 @@ def length_unit(radius: float) -> float:
     return power_of_two_scale(radius)
 
 
+# The largest bump scale, in multiples of the mesh's bounding radius, that a render takes.
+# Blinn's N' is of the order scale * (W / 2) * |P_u| in the mesh's unit, and |N'|^2 must stay
+# within float32's range (3.4e38) for a texture up to 16384 texels wide and |P_u| up to 1e6; a
+# height a million times the mesh's size is no bump, and the picture of its slopes is the same
+# from a scale a thousand times smaller (the three methods' images agree from 1e3 to 1e15 on
+# the bench's sphere). Larger ones are refused, not drawn wrong (float32 had drawn blinn's and
+# normalmap's bumps black from 1e17 times the radius, emboss's whole image from 1e38).
+MAX_BUMP_SCALE_RADII = 2.0 ** 20
+
+
 def device_positions(positions: np.ndarray, centre: np.ndarray, unit: float, dtype=np.float32) -> np.ndarray:
     """Positions as the kernels read them: relative to ``centre``, in ``unit`` (``length_unit``),
     ``dtype``. (V, 3) -> (V, 3)."""

@@ -329,6 +329,9 @@ class Renderer:
         if (scene.camera.width, scene.camera.height) not in dm.extras.get("frame_buffers", {}):
             # before this size's buffers are allocated; a frame that reuses them needs no more
             check_memory(scene, dm.n_vertices, dm.n_faces, None if tex is None else (tex.height, tex.width))
+        if tex is not None and abs(scene.bump.scale) > P.MAX_BUMP_SCALE_RADII * dm.radius > 0:
+            raise InputError(scene.source, f"bump scale {scene.bump.scale:g} is more than 2^20 (about 1e6) times the "
+                                           f"mesh's bounding radius {dm.radius:.6g}: too large to render in float32")
         if tex is not None and dm.n_faces and dm.degenerate_uv == dm.n_faces and scene.bump.scale != 0:
             raise InputError(dm.mesh.source, f"all {dm.n_faces} triangles have zero UV area; "
                                              "bump mapping needs a UV parameterization")

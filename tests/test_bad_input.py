@@ -181,6 +181,8 @@ MESH_CASES = {
     "not an index": _mesh_case("badidx.obj", TRIANGLE + "f 1/1 2/2 3/3\nf a b c\n", "line 8",
                                "'a' is not a valid index"),
     "all UVs on one point, with a bump map": _all_uv_degenerate,
+    "bump scale a million times the mesh": lambda t: ([CYLINDER, "--bump", BRICKS, "--scale", "1e9"],
+                                                      (CYLINDER, "bump scale 1e+09", "bounding radius")),
     "scene names a missing mesh": _scene_missing_mesh,
     "scene names a mesh without UVs": _scene_bad_mesh,
 }
@@ -226,6 +228,8 @@ SCENE_CASES = {
     "unknown method": _scene_case('[render]\nmethod = "phong"\n', "render.method", "phong"),
     "samples 0": _scene_case("[render]\nsamples = 0\n", "render.samples"),
     "shift 0": _scene_case("[render]\nshift = 0.0\n", "render.shift must be > 0"),
+    "bump scale a million times the mesh": _scene_case(f'[mesh]\npath = "{CYLINDER}"\n[bump]\npath = "{BRICKS}"\n'
+                                                       'scale = -3e7\n', "bump scale -3e+07", "float32"),
     "unknown wrap": _scene_case(f'[bump]\npath = "{BRICKS}"\nwrap = "mirror"\n', "bump.wrap"),
     "singular transform": _scene_case(f'[mesh]\npath = "{CYLINDER}"\ntransform = [1,0,0,0, 0,0,0,0, 0,0,1,0, '
                                       '0,0,0,1]\n', "mesh.transform", "invertible"),
