@@ -97,10 +97,11 @@ def length_unit(radius: float) -> float:
 # The largest bump scale, in multiples of the mesh's bounding radius, that a render takes.
 # Blinn's N' is of the order scale * (W / 2) * |P_u| in the mesh's unit, and |N'|^2 must stay
 # within float32's range (3.4e38) for a texture up to 16384 texels wide and |P_u| up to 1e6; a
-# height a million times the mesh's size is no bump, and the picture of its slopes is the same
-# from a scale a thousand times smaller (the three methods' images agree from 1e3 to 1e15 on
-# the bench's sphere). Larger ones are refused, not drawn wrong (float32 had drawn blinn's and
-# normalmap's bumps black from 1e17 times the radius, emboss's whole image from 1e38).
+# height a million times the mesh's size is no bump, and a thousand times smaller its picture is
+# already that of its slopes alone (the sphere of meshes/, radius 1.7, at 128 x 128: scales 1e3
+# and 1e6 give emboss the same bits, blinn and normalmap 10-11 of 16,384 pixels more than 1/255
+# apart). Larger ones are refused, not drawn wrong (float32 had drawn blinn's and normalmap's
+# bumps black from about 1e17 times the radius, emboss's whole image from 1e38).
 MAX_BUMP_SCALE_RADII = 2.0 ** 20
 
 
