@@ -100,8 +100,9 @@ def length_unit(radius: float) -> float:
 # height a million times the mesh's size is no bump, and a thousand times smaller its picture is
 # already that of its slopes alone (the sphere of meshes/, radius 1.7, at 128 x 128: scales 1e3
 # and 1e6 give emboss the same bits, blinn and normalmap 10-11 of 16,384 pixels more than 1/255
-# apart). Larger ones are refused, not drawn wrong (float32 had drawn blinn's and normalmap's
-# bumps black from about 1e17 times the radius, emboss's whole image from 1e38).
+# apart). Larger ones are refused, not drawn wrong (float32 had drawn most of blinn's and
+# normalmap's bumps black at a scale of 1e20 on that sphere, where 1e15 was right, and emboss's
+# whole image black at 1e38).
 MAX_BUMP_SCALE_RADII = 2.0 ** 20
 
 
