@@ -22,8 +22,9 @@ import numpy as np
 from .geometry import power_of_two_scale
 
 #: near-plane distance as a fraction of the mesh's bounding-sphere radius. The
-#: contract allows up to 1 %; depth is compared as float32 1/w (the same relative
-#: precision at every distance), so a small near plane costs no depth precision,
+#: contract allows up to 1 %; depth is compared as float32 u = d / w - 1, which near the
+#: eye has 1/w's relative precision at every distance (raster.cl, at the top), so a small
+#: near plane costs no depth precision,
 #: and at 1e-5 a camera close to a huge mesh (1 unit from a plane 1e4 across)
 #: still sees it. Below that the near clip's projected points (x/near) would
 #: approach float32's range for scenes far from the eye.

@@ -8,7 +8,7 @@
                   corners projected to homogeneous pixel coords (where triangles are
                   pixel-sized, it also draws the small ones into vis: Frame.small_in_setup)
     bin           masks, bbox, edges -> tile offsets, bins: large triangles by the 8x8 tiles they touch
-    rasterize     edges, bins -> vis          (H W,) uint64 keys: ~(1/w bits) << 32 | triangle
+    rasterize     edges, bins -> vis          (H W,) uint64 keys: depth_key(u) << 32 | triangle (raster.cl)
     shade_*       vis -> image / accumulation (H W,) float32, in image space
 
 Every method reuses setup, bin and rasterize; only the image-space passes
@@ -27,6 +27,7 @@ The stages record their commands in the frame's ``Events``, which enqueues them 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import math
 
@@ -407,13 +408,29 @@ def clear_visibility(rt: Runtime, frame: Frame, ev: Events, stage: str):
               np.int32(n))
 
 
-def projection(camera, dm: DeviceMesh) -> tuple:
+class Projection(NamedTuple):
+    """The camera's pixel projection as a frame's kernels take it: its three rows, each a (4,)
+    float32 array, and ``u_near``, where the near plane lies in raster.cl's depth u = d / w - 1
+    (d = max(m2.w, 1), the mesh centre's view depth or 1: raster.cl, DEPTH_REF), float32. They are
+    the only arguments of a frame's commands that depend on where the camera is
+    (Renderer._run_frame binds them anew in a recorded frame, by identity)."""
+
+    m0: np.ndarray
+    m1: np.ndarray
+    m2: np.ndarray
+    u_near: np.float32
+
+    @property
+    def rows(self) -> tuple:
+        return self.m0, self.m1, self.m2
+
+
+def projection(camera, dm: DeviceMesh) -> Projection:
     """The camera's pixel projection of the mesh's centred positions in its unit
-    (camera.pixel_projection) as setup takes it: its three rows, each a (4,) float32 array. They are the only arguments of
-    a frame's commands that depend on where the camera is (Renderer._run_frame binds them anew
-    in a recorded frame, by identity)."""
+    (camera.pixel_projection) as setup and rasterization take it."""
     M = pixel_projection(camera, dm.centre, dm.unit).astype(np.float32)
-    return M[0], M[1], M[2]
+    d = max(float(M[2, 3]), 1.0)  # raster.cl's DEPTH_REF, of the same float
+    return Projection(M[0], M[1], M[2], np.float32(d / near_plane(dm) - 1.0))
 
 
 # Whether setup, where it draws the small triangles, draws their back faces after the front
@@ -513,8 +530,8 @@ def defers_back_faces(frame: Frame, samples: int) -> bool:
         CULL_BACK_CLUSTERS or frame.width * frame.height >= DEFER_BACK_MIN_PIXELS_PER_TRIANGLE * frame.n_faces)
 
 
-def setup(rt: Runtime, dm: DeviceMesh, rows: tuple, frame: Frame, ev: Events, samples: int = 1):
-    """Stages 1-2: corners to homogeneous pixel coordinates (``rows``, :func:`projection`), then
+def setup(rt: Runtime, dm: DeviceMesh, proj: Projection, frame: Frame, ev: Events, samples: int = 1):
+    """Stages 1-2: corners to homogeneous pixel coordinates (``proj``, :func:`projection`), then
     per triangle edge functions, depth plane, bounding box, facing, drawn/clipped/culled
     counts, and the first binning step (marking the large triangles, counting the tiles each
     may touch). Where ``frame.small_drawn_by_setup(samples)``, it also draws the small
@@ -529,8 +546,9 @@ def setup(rt: Runtime, dm: DeviceMesh, rows: tuple, frame: Frame, ev: Events, sa
     defer = defers_back_faces(frame, samples)
     (sx, sy), = sample_offsets(1)
     size = (np.int32(frame.width), np.int32(frame.height))
+    rows = proj.rows
     corners = (dm.faces, dm.pos, *rows, np.int32(dm.n_faces), np.float32(near), *size)
-    at = (np.float32(sx), np.float32(sy), np.float32(1.0 / near))
+    at = (np.float32(sx), np.float32(sy), proj.u_near)
     # a record a group of triangles (raster.cl deferred_record), and one a cluster; without
     # defer (and culling) the kernels read none
     records = frame.get(rt, "deferred", 16 * triangle_items(dm)) if defer else frame.get(rt, "dummy", 16)
@@ -567,11 +585,11 @@ def bin_triangles(rt: Runtime, dm: DeviceMesh, frame: Frame, ev: Events):
               frame.tile_offsets, frame.tile_counts, np.int32(frame.bin_capacity), frame.bins, frame.bin_rows)
 
 
-def rasterize(rt: Runtime, dm: DeviceMesh, frame: Frame, offset, ev: Events, samples: int = 1):
+def rasterize(rt: Runtime, dm: DeviceMesh, frame: Frame, proj: Projection, offset, ev: Events, samples: int = 1):
     """Stage 3b: visibility buffer for samples at (c + dx, r + dy), one of the ``samples``
-    x ``samples`` offsets: large triangles tile by tile, then small ones one by one, unless
-    setup drew them (``frame.small_drawn_by_setup(samples)``)."""
-    ox, oy, inv_near = np.float32(offset[0]), np.float32(offset[1]), np.float32(1.0 / near_plane(dm))
+    x ``samples`` offsets, seen through ``proj`` (the one setup took): large triangles tile by
+    tile, then small ones one by one, unless setup drew them (``frame.small_drawn_by_setup(samples)``)."""
+    ox, oy, u_near = np.float32(offset[0]), np.float32(offset[1]), proj.u_near
     size = (np.int32(frame.width), np.int32(frame.height))
     small_drawn = frame.small_drawn_by_setup(samples)
     if frame.small_in_setup and not small_drawn:
@@ -579,12 +597,12 @@ def rasterize(rt: Runtime, dm: DeviceMesh, frame: Frame, offset, ev: Events, sam
     tiles = rt.kernel("raster.cl", "raster_tiles", frame.raster_defines)
     ev.launch("rasterize", tiles, frame.n_tiles, frame.edges, frame.local_edges, frame.depth_planes,
               frame.tile_offsets, frame.bins, frame.bin_rows, np.int32(frame.bin_capacity), *size,
-              np.int32(frame.tiles_x), np.int32(frame.n_tiles), ox, oy, inv_near, frame.vis)
+              np.int32(frame.tiles_x), np.int32(frame.n_tiles), ox, oy, u_near, frame.vis)
     if small_drawn:
         return
     small = rt.kernel("raster.cl", "rasterize_small", frame.raster_defines)
     ev.launch("rasterize", small, triangle_items(dm), frame.edges, frame.local_edges, frame.depth_planes, frame.bbox,
-              np.int32(dm.n_faces), *size, ox, oy, inv_near, frame.vis)
+              np.int32(dm.n_faces), *size, ox, oy, u_near, frame.vis)
 
 
 # How far a point light may be from the mesh centre on the device, in the mesh's unit: the

@@ -359,9 +359,10 @@ class Renderer:
         ev = P.Events(self.rt)
         counts = np.empty(4, dtype=np.int32)
         while True:
-            P.setup(self.rt, dm, P.projection(scene.camera, dm), frame, ev)
+            proj = P.projection(scene.camera, dm)
+            P.setup(self.rt, dm, proj, frame, ev)
             P.bin_triangles(self.rt, dm, frame, ev)
-            P.rasterize(self.rt, dm, frame, P.sample_offsets(1)[0], ev)
+            P.rasterize(self.rt, dm, frame, proj, P.sample_offsets(1)[0], ev)
             ev.copy("readback", counts, frame.counts)
             ev.submit().wait()
             if counts[3] <= frame.bin_capacity:
@@ -401,15 +402,15 @@ class Renderer:
         # out; the AMD EPYC).
         bound = {"light": light, "out": out}
         if not reuse:
-            rows = P.projection(scene.camera, dm)
-            bound.update(m0=rows[0], m1=rows[1], m2=rows[2])
+            proj = P.projection(scene.camera, dm)
+            bound.update(m0=proj.m0, m1=proj.m1, m2=proj.m2, u_near=proj.u_near)
         key = self._plan_key(scene, target is None, frame.bin_capacity)
         kept = frame.light_plan if reuse else frame.full_plan
         if kept is not None and kept.key == key and kept.mesh is dm and kept.texture is tex:
             ev.replay(kept.plan, bound)
             return out, list(kept.passes), kept.frameless, reuse
         if not reuse:
-            P.setup(rt, dm, rows, frame, ev, k)
+            P.setup(rt, dm, proj, frame, ev, k)
             P.bin_triangles(rt, dm, frame, ev)
         if k > 1:
             ev.launch("accum", rt.kernel("accum.cl", "accum_clear"), n, out, np.int32(n))
@@ -425,7 +426,7 @@ class Renderer:
             vertex_light = P.tangent_lights(rt, scene, dm, frame, light, ev)
         for offset in P.sample_offsets(k):
             if not reuse:
-                P.rasterize(rt, dm, frame, offset, ev, k)
+                P.rasterize(rt, dm, frame, proj, offset, ev, k)
             if scene.method == "blinn":
                 P.shade_blinn(rt, scene, dm, tex, frame, light, offset, out, 1.0 / (k * k), ev)
                 passes = ["blinn"]

@@ -9,7 +9,16 @@
  * the hit's depth is w_p = |det| / sum E_i, and E_i / sum E_i are the
  * perspective-correct barycentrics. No vertex is ever divided by its w, so
  * triangles that cross the eye plane are never wrapped; the near plane is the
- * per-sample test w_p >= near (as 1/w_p <= 1/near), which is exact clipping.
+ * per-sample test w_p >= near, which is exact clipping.
+ *
+ * Depth is compared as u = d / w - 1, d = max(the mesh centre's view depth, 1) in the mesh's
+ * unit (DEPTH_REF): u is affine on the screen like 1/w (u = d (1/w) - 1), and interpolates
+ * as u = -(sum dw_i E_i) / det from the corners' depth offsets dw_i = w_i - d, which float32
+ * holds to its full precision however far the eye is: 1/w itself, near 1 / d with the mesh's
+ * depths within 1 of d, kept only about 1e-7 d of depth, and a camera 1e6 radii away (a
+ * telephoto view) had shown 31 of the sphere's 1,281 pixels through the wrong surface. Near
+ * the eye (w << d), u is d / w to float's precision, as 1/w was. A sample is in front of the
+ * eye and past the near plane where -1 < u <= u_near = d / near - 1 (pipeline.projection).
  *
  * Fill rule: a triangle and its neighbour compute the shared edge's function
  * from the same two vertices in opposite order: the cross product's components
@@ -32,21 +41,38 @@ static inline bool top_left(float4 e) { return e.x > 0.0f || (e.x == 0.0f && e.y
 static inline int8 top_left_lanes(float8 ex, float8 ey) { return (ex > 0.0f) | ((ex == 0.0f) & (ey > 0.0f)); }
 
 /* Which of 8 samples are inside a triangle and in front of the near plane, from the
- * edge values E_i and 1/w there (tl_i: the edges' top-left masks): every E_i > 0, or
- * E_i == 0 on a top-left edge, and 0 < 1/w <= 1/near.
+ * edge values E_i and the depth u there (tl_i: the edges' top-left masks): every E_i > 0, or
+ * E_i == 0 on a top-left edge, and -1 < u <= u_near.
  * Both rasterizers evaluate E_i = (e_i.x px + e_i.y py) + e_i.z and
- * 1/w = (q.x (px - o.x) + q.y (py - o.y)) + q.z at each sample directly, in this order
+ * u = (q.x (px - o.x) + q.y (py - o.y)) + q.z at each sample directly, in this order
  * (never stepped: stepping would round differently in the two triangles of an edge
  * and break the fill rule), so the two give the same bits.
- * The visibility key of an inside sample is (~bits of 1/w) << 32 | t: 1/w > 0, so its
- * float bits order like the floats, and inverted they make the nearest surface the
- * smallest key (no division per sample); equal depths go to the lower triangle index,
- * whatever order work runs in. NO_TRIANGLE is the key of no surface. */
-static inline int8 inside_lanes(float8 E0, float8 E1, float8 E2, float8 inv_w, int8 tl0, int8 tl1, int8 tl2,
-                                float inv_near) {
+ * The visibility key of an inside sample is depth_key(u) << 32 | t, which makes the nearest
+ * surface the smallest key (no division per sample); equal depths go to the lower triangle
+ * index, whatever order work runs in. NO_TRIANGLE is the key of no surface. */
+static inline int8 inside_lanes(float8 E0, float8 E1, float8 E2, float8 u, int8 tl0, int8 tl1, int8 tl2,
+                                float u_near) {
     return ((tl0 & (E0 >= 0.0f)) | (E0 > 0.0f)) & ((tl1 & (E1 >= 0.0f)) | (E1 > 0.0f)) &
-           ((tl2 & (E2 >= 0.0f)) | (E2 > 0.0f)) & (inv_w > 0.0f) & (inv_w <= inv_near);
+           ((tl2 & (E2 >= 0.0f)) | (E2 > 0.0f)) & (u > -1.0f) & (u <= u_near);
 }
+
+/* A key's high half for depth u: smaller for a larger u (a nearer surface). A float's bits
+ * order like its value where it is >= 0, and reversed where it is < 0: u >= 0 becomes its bits
+ * inverted, below 2^31, and u < 0 its bits as they are, 2^31 and up. No u gives 0xffffffff
+ * (a NaN), NO_TRIANGLE's half. */
+static inline uint8 depth_key_lanes(float8 u) {
+    int8 b = as_int8(u);
+    return as_uint8(b ^ (~(b >> 31) & 0x7fffffff));
+}
+static inline uint depth_key(float u) {
+    int b = as_int(u);
+    return as_uint(b ^ (~(b >> 31) & 0x7fffffff));
+}
+
+/* d, the view depth that depth offsets are measured from (the top): the mesh centre's, m2.w
+ * (the centre is the origin of the mesh's positions), or 1 where that is less (the eye within
+ * the mesh's unit of its centre, or past it): u = d / w - 1 is then decreasing in w > 0. */
+#define DEPTH_REF(m2) MAXF((m2).w, 1.0f)
 
 /* The coverage test's own rounding lets it take samples just outside the triangle's box
  * (the box of its projected corners): E_i is evaluated in float at samples up to
@@ -289,7 +315,7 @@ ALWAYS_INLINE void prefetch_local_edges(__global const float4 *local_edges, int 
  * can hold a sample at the end. */
 ALWAYS_INLINE int draw_small_lanes(Lanes4 e0, Lanes4 e1, Lanes4 e2, Lanes4 dq, float8 qox, float8 qoy,
                                     int8 c0, int8 r0, int8 w, int8 samples, int t0,
-                                    int width, float ox, float oy, float inv_near, __global ulong *vis) {
+                                    int width, float ox, float oy, float u_near, __global ulong *vis) {
     int n = lanes_max(samples); /* the largest box */
     int8 tl0 = top_left_lanes(e0.x, e0.y), tl1 = top_left_lanes(e1.x, e1.y), tl2 = top_left_lanes(e2.x, e2.y);
     int8 dx = 0, dy = 0; /* each lane's sample in its box */
@@ -299,10 +325,10 @@ ALWAYS_INLINE int draw_small_lanes(Lanes4 e0, Lanes4 e1, Lanes4 e2, Lanes4 dq, f
         float8 px = TO_FLOAT8(col) + ox, py = TO_FLOAT8(row) + oy;
         float8 E0 = (e0.x * px + e0.y * py) + e0.z, E1 = (e1.x * px + e1.y * py) + e1.z,
                E2 = (e2.x * px + e2.y * py) + e2.z;
-        float8 inv_w = (dq.x * (px - qox) + dq.y * (py - qoy)) + dq.z;
-        int bits = MASK_BITS(((int8)(s) < samples) & inside_lanes(E0, E1, E2, inv_w, tl0, tl1, tl2, inv_near));
+        float8 u = (dq.x * (px - qox) + dq.y * (py - qoy)) + dq.z;
+        int bits = MASK_BITS(((int8)(s) < samples) & inside_lanes(E0, E1, E2, u, tl0, tl1, tl2, u_near));
         if (bits) {
-            uint8 d = ~as_uint8(inv_w);
+            uint8 d = depth_key_lanes(u);
             int8 at = row * width + col;
             uint dk[8] = TO_ARRAY(d);
             int ak[8] = TO_ARRAY(at);
@@ -366,7 +392,7 @@ ALWAYS_INLINE Lanes3 coverage_edge_lanes(Lanes3 a, Lanes3 b) {
  *                   from the corner that is ~1e-3 relative error, and det of a
  *                   sub-pixel triangle loses all its digits (depth order of a fold
  *                   flips). From o the terms are the size of the triangle: ~1e-6.
- *   depth_planes[t] = q with 1/w = q . (px - o.x, py - o.y, 1) (sum E / |det|).
+ *   depth_planes[t] = q with u = q . (px - o.x, py - o.y, 1) (-sum dw_i E_i / det: the top).
  *   bbox[t] = (xmin, ymin, xmax, ymax) in pixels, clamped to the image; xmin > xmax
  *             marks a culled triangle.
  *   counts[1..2] += clipped (crosses the near plane, partly drawn), culled (zero
@@ -386,7 +412,7 @@ typedef struct {
     Lanes4 box;        /* pixel box of the part in front of the near plane, clamped to the image;
                         * (1, 1, 0, 0) where culled */
     Lanes4 e0, e1, e2; /* the coverage edges, signed by the facing */
-    Lanes4 dq;         /* the depth plane, from the local origin */
+    Lanes4 dq;         /* the depth plane (of u), from the local origin */
     Lanes3 l0, l1, l2; /* the local edges, before the facing's sign */
     float8 ox, oy;     /* the local origin */
     float8 det, s;     /* det(V), and the facing's sign: -1 or 1 */
@@ -408,8 +434,13 @@ ALWAYS_INLINE GroupLanes setup_lanes(__global const int4 *faces, __global const 
         int4 f = faces[k < n ? t0 + k : t0];
         c0[k] = pos[f.x], c1[k] = pos[f.y], c2[k] = pos[f.z];
     }
-    Lanes3 v[3] = {project_lanes(lanes_of_float4(c0), m0, m1, m2), project_lanes(lanes_of_float4(c1), m0, m1, m2),
-                   project_lanes(lanes_of_float4(c2), m0, m1, m2)};
+    Lanes4 p[3] = {lanes_of_float4(c0), lanes_of_float4(c1), lanes_of_float4(c2)};
+    Lanes3 v[3] = {project_lanes(p[0], m0, m1, m2), project_lanes(p[1], m0, m1, m2), project_lanes(p[2], m0, m1, m2)};
+    /* the corners' depth offsets w_i - d, from their positions (not from w_i: its rounding at
+     * the eye's distance is what they leave out) */
+    float off = m2.w - DEPTH_REF(m2);
+    float8 dw[3];
+    for (int a = 0; a < 3; ++a) dw[a] = (m2.x * p[a].x + m2.y * p[a].y + m2.z * p[a].z) + off;
 
     /* Bounding box of the part with w >= near: clip the polygon against the
      * near plane (Sutherland-Hodgman, at most 4 points), then project. */
@@ -461,9 +492,10 @@ ALWAYS_INLINE GroupLanes setup_lanes(__global const int4 *faces, __global const 
            g2 = coverage_edge_lanes(v[0], v[1]);
     Lanes4 e0 = {s * g0.x, s * g0.y, s * g0.z, 0.0f}, e1 = {s * g1.x, s * g1.y, s * g1.z, 0.0f},
            e2 = {s * g2.x, s * g2.y, s * g2.z, 0.0f}; /* the coverage edges */
-    float8 k_depth = s * (1.0f / (s * det));
-    Lanes4 dq = {((l0.x + l1.x) + l2.x) * k_depth, ((l0.y + l1.y) + l2.y) * k_depth, ((l0.z + l1.z) + l2.z) * k_depth,
-                 0.0f};
+    float8 k_depth = -s * (1.0f / (s * det)); /* u = -(sum dw_i E_i) / det */
+    Lanes4 dq = {((dw[0] * l0.x + dw[1] * l1.x) + dw[2] * l2.x) * k_depth,
+                 ((dw[0] * l0.y + dw[1] * l1.y) + dw[2] * l2.y) * k_depth,
+                 ((dw[0] * l0.z + dw[1] * l1.z) + dw[2] * l2.z) * k_depth, 0.0f};
     g.box = box, g.e0 = e0, g.e1 = e1, g.e2 = e2, g.dq = dq, g.l0 = l0, g.l1 = l1, g.l2 = l2;
     g.ox = ox, g.oy = oy, g.det = det, g.s = s, g.culled = culled, g.n_in = n_in;
     return g;
@@ -490,7 +522,7 @@ ALWAYS_INLINE void store_local_edges(__global float4 *local_edges, int t0, int b
  * own, and its loop over its box changes nothing. On the 1M torus at 1024 the back faces'
  * drawing was a fifth of setup's time (optimisation log, twentieth session). So setup draws
  * its small front faces and records, for each group, the small back faces with samples,
- * the union of their sample ranges, and a bound on the 1/w they can give any sample there;
+ * the union of their sample ranges, and a bound on the depth u they can give any sample there;
  * draw_deferred_back, run after setup, computes the group again and draws them only where a
  * key of that union is not nearer than the bound. That is exact for any mesh, closed or not:
  * a back face it leaves out would have lost the atomic min at every sample it covers (its key
@@ -499,18 +531,18 @@ ALWAYS_INLINE void store_local_edges(__global float4 *local_edges, int t0, int b
 #define DEFER_MAX_SIDE 16 /* columns and rows of a group's union at most (keys_nearer); past them
                           * (a group of scattered triangles) setup draws its back faces at once */
 
-/* An upper bound on the 1/w that the drawing computes for each lane's triangle at any sample
+/* An upper bound on the depth u that the drawing computes for each lane's triangle at any sample
  * of its range (columns c0 .. c0 + cols - 1, rows r0 .. r0 + rows - 1, sample offset (sx, sy)).
- * 1/w = (dq.x (px - ox) + dq.y (py - oy)) + dq.z is linear in the sample, so its largest exact
+ * u = (dq.x (px - ox) + dq.y (py - oy)) + dq.z is linear in the sample, so its largest exact
  * value on the range is at a corner. In float, an evaluation (the differences, the products and
  * the two sums each rounded) is within 4 S 2^-24 of exact, S = |dq.x (px - ox)| + |dq.y (py - oy)|
  * + |dq.z|; and `most`, the sum of each axis's larger term in the drawing's order, is at least the
- * computed value at every corner (rounding is monotonic). So every sample's computed 1/w is at
+ * computed value at every corner (rounding is monotonic). So every sample's computed u is at
  * most `most` + 8 S 2^-24, with S its largest on the range. The margin taken is 32 S 2^-24 (2e-6
  * of S): a closed mesh's front and back surfaces come that close only at its silhouette, where
  * the back face is drawn anyway. Not finite (a degenerate plane): infinity, which no key is
- * nearer than. */
-ALWAYS_INLINE float8 inv_w_bound_lanes(Lanes4 dq, float8 ox, float8 oy, int8 c0, int8 r0, int8 cols, int8 rows,
+ * nearer than. No drawn sample has u <= -1 (inside_lanes), so the bound is at least that. */
+ALWAYS_INLINE float8 depth_bound_lanes(Lanes4 dq, float8 ox, float8 oy, int8 c0, int8 r0, int8 cols, int8 rows,
                                        float sx, float sy) {
     float8 xa = (TO_FLOAT8(c0) + sx) - ox, xb = (TO_FLOAT8(c0 + cols - 1) + sx) - ox;
     float8 ya = (TO_FLOAT8(r0) + sy) - oy, yb = (TO_FLOAT8(r0 + rows - 1) + sy) - oy;
@@ -518,7 +550,7 @@ ALWAYS_INLINE float8 inv_w_bound_lanes(Lanes4 dq, float8 ox, float8 oy, int8 c0,
     float8 most = (MAXF(ax, bx) + MAXF(ay, by)) + dq.z;
     float8 size = (MAXF(MAXF(ax, -ax), MAXF(bx, -bx)) + MAXF(MAXF(ay, -ay), MAXF(by, -by))) + MAXF(dq.z, -dq.z);
     float8 bound = most + size * 0x1p-19f;
-    return bound <= FLT_MAX ? MAXF(bound, 0.0f) : (float8)(INFINITY);
+    return bound <= FLT_MAX ? MAXF(bound, -1.0f) : (float8)(INFINITY);
 }
 
 /* The first word of a record (deferred_record, cull_clusters): the lanes it holds, and the
@@ -526,7 +558,7 @@ ALWAYS_INLINE float8 inv_w_bound_lanes(Lanes4 dq, float8 ox, float8 oy, int8 c0,
 #define RECORD_X(lanes, cols, rows) ((lanes) | (cols) << 8 | (rows) << 16)
 
 /* A group's record for draw_deferred_back: (lanes | union's columns << 8 | its rows << 16, its
- * first column, its first row, ~bits of the 1/w bound), the lanes its small back faces with
+ * first column, its first row, the depth key of the u bound), the lanes its small back faces with
  * samples (lanes 0 where there are none, or their union is wider or taller than DEFER_MAX_SIDE).
  * A key is nearer than every such sample's where its high half is below the record's w. */
 ALWAYS_INLINE int4 deferred_record(GroupLanes g, int8 c0, int8 r0, int8 cols, int8 rows, int8 area, float sx,
@@ -538,8 +570,8 @@ ALWAYS_INLINE int4 deferred_record(GroupLanes g, int8 c0, int8 r0, int8 cols, in
     int u1 = lanes_max(back ? c0 + cols - 1 : -1), v1 = lanes_max(back ? r0 + rows - 1 : -1);
     int ucols = u1 - u0 + 1, vrows = v1 - v0 + 1;
     if (ucols > DEFER_MAX_SIDE || vrows > DEFER_MAX_SIDE) return (int4)(0);
-    float bound = lanes_maxf(back ? inv_w_bound_lanes(g.dq, g.ox, g.oy, c0, r0, cols, rows, sx, sy) : 0.0f);
-    return (int4)(RECORD_X(lanes, ucols, vrows), u0, v0, (int)~as_uint(bound));
+    float bound = lanes_maxf(back ? depth_bound_lanes(g.dq, g.ox, g.oy, c0, r0, cols, rows, sx, sy) : -1.0f);
+    return (int4)(RECORD_X(lanes, ucols, vrows), u0, v0, (int)depth_key(bound));
 }
 
 /* The record's lanes as a lane mask (-1 where deferred) */
@@ -553,7 +585,7 @@ ALWAYS_INLINE int8 deferred_lanes(int4 record) { return ((int8)(record.x) >> LAN
  * and the cone of its normals (pipeline.back_clusters, once per mesh). Where the cone shows
  * that every triangle of it faces away by a margin, and its box lies in front of the near plane
  * and inside the image, setup leaves the whole cluster out, and draw_deferred_back tests the
- * keys of the box's samples against the nearest 1/w the box can give and, only where one is not
+ * keys of the box's samples against the nearest depth u the box can give and, only where one is not
  * nearer, sets the cluster up whole. Exact, as the deferred back faces are: a triangle left out
  * would have lost every depth test it took. The conditions also make setup count none of a
  * cluster's triangles as clipped or culled (every corner in front of the near plane, every box
@@ -582,7 +614,7 @@ static inline float3 eye_of(float4 m0, float4 m1, float4 m2) {
 
 /* Eight clusters a work-item, one per float8 lane as in setup: their records for
  * setup_triangles and draw_deferred_back, in deferred_record's layout (all eight lanes | sample
- * columns << 8 | rows << 16, first column, first row, ~bits of the 1/w bound), or 0 where setup
+ * columns << 8 | rows << 16, first column, first row, the depth key of the u bound), or 0 where setup
  * takes a cluster's groups as usual (one cluster a work-item, scalar, took 1 ms on the 1M torus).
  * bounds[3 c .. 3 c + 2]: the box's low and high corners, and the cone (unit axis a, cos of its
  * half-angle; -1 where the cluster may never be left out). */
@@ -629,16 +661,16 @@ __kernel void cull_clusters(__global const float4 *bounds, int n_clusters, float
         c0 = MAXF(TO_INT8(FLOOR8(x0 - sx)), 0), r0 = MAXF(TO_INT8(FLOOR8(y0 - sy)), 0);
         int8 c1 = MINF(TO_INT8(FLOOR8(x1 - sx)) + 1, width - 1), r1 = MINF(TO_INT8(FLOOR8(y1 - sy)) + 1, height - 1);
         cols = c1 - c0 + 1, rows = r1 - r0 + 1;
-        /* The nearest 1/w of the box, 1 / w_min (w is linear, so least at a corner), with a
-         * margin of 2^-8 for the drawing's rounding: its depth planes come from the corners in
-         * float, and are evaluated at samples inside their triangles, or outside by the
-         * coverage test's rounding (~1e-6 pixels), where the facing bounds their slope. */
-        bound = (1.0f / w_min) * (1.0f + 0x1p-8f);
+        /* The nearest u of the box, d / w_min - 1 (w is linear, so least at a corner), with a
+         * margin of 2^-8 of d / w_min for the drawing's rounding: its depth planes come from the
+         * corners in float, and are evaluated at samples inside their triangles, or outside by
+         * the coverage test's rounding (~1e-6 pixels), where the facing bounds their slope. */
+        bound = (DEPTH_REF(m2) / w_min) * (1.0f + 0x1p-8f) - 1.0f;
         away &= (cols <= CLUSTER_MAX_SIDE) & (rows <= CLUSTER_MAX_SIDE) & (bound <= FLT_MAX);
     }
     int8 x = away ? RECORD_X(0xff, cols, rows) : 0;
     int xs[8] = TO_ARRAY(x), cs[8] = TO_ARRAY(c0), rs[8] = TO_ARRAY(r0);
-    uint8 bits = ~as_uint8(bound);
+    uint8 bits = depth_key_lanes(bound);
     uint bs[8] = TO_ARRAY(bits);
     for (int k = 0; k < n; ++k) records[first + k] = (int4)(xs[k], cs[k], rs[k], (int)bs[k]);
 }
@@ -659,7 +691,7 @@ __kernel void cull_clusters(__global const float4 *bounds, int n_clusters, float
 /* Group `group` (triangles 8 group .. 8 group + 7) as setup_triangles takes it: setup_lanes, then
  * what the frame's later kernels read of it, its counts and first binning step, and, with
  * draw_small, the drawing of its small triangles (with defer_back, the front faces only). */
-ALWAYS_INLINE void setup_group(SETUP_ARGS, int draw_small, float sx, float sy, float inv_near,
+ALWAYS_INLINE void setup_group(SETUP_ARGS, int draw_small, float sx, float sy, float u_near,
                                __global ulong *vis, int defer_back, __global int4 *deferred, int group) {
     int t0 = group * 8;
     int n = nf - t0 < 8 ? nf - t0 : 8;
@@ -716,13 +748,13 @@ ALWAYS_INLINE void setup_group(SETUP_ARGS, int draw_small, float sx, float sy, f
          * sample; the rest no kernel of the frame reads, and most small triangles of a fine
          * mesh are among them: they cover no sample, or were behind a nearer one */
         read_bits = large_bits | draw_small_lanes(g.e0, g.e1, g.e2, g.dq, g.ox, g.oy, c0, r0, cols, area, t0, width,
-                                                  sx, sy, inv_near, vis);
+                                                  sx, sy, u_near, vis);
     }
 #endif
     if (read_bits) store_local_edges(local_edges, t0, read_bits, g, faces);
 }
 
-__kernel void setup_triangles(SETUP_ARGS, int draw_small, float sx, float sy, float inv_near,
+__kernel void setup_triangles(SETUP_ARGS, int draw_small, float sx, float sy, float u_near,
                               __global ulong *vis, int defer_back, __global int4 *deferred, int clusters,
                               __global const int4 *cluster_records) {
     int group = get_global_id(0);
@@ -733,12 +765,12 @@ __kernel void setup_triangles(SETUP_ARGS, int draw_small, float sx, float sy, fl
         return;
     }
 #endif
-    setup_group(SETUP_ARG_NAMES, draw_small, sx, sy, inv_near, vis, defer_back, deferred, group);
+    setup_group(SETUP_ARG_NAMES, draw_small, sx, sy, u_near, vis, defer_back, deferred, group);
 }
 
 #ifdef SMALL_IN_SETUP
 /* Whether every key of columns c0 .. c0 + cols - 1, rows r0 .. r0 + rows - 1 (the image at
- * least 8 wide) has its high half (~bits of 1/w) below bound: a surface there nearer than what
+ * least 8 wide) has its high half (depth_key) below bound: a surface there nearer than what
  * the bound's triangles can give. Other groups' draws may be lowering these keys meanwhile, which
  * keeps it true: a key found below the bound stays below. A row's keys in loads of 8 (key by key,
  * with a branch each, draw_deferred_back took 1.7x as long on the 1M torus at 1024); in the
@@ -778,14 +810,14 @@ ALWAYS_INLINE bool record_keys_nearer(__global ulong *vis, int width, int4 recor
 ALWAYS_INLINE void draw_deferred_group(__global const int4 *faces, __global const float4 *pos, float4 m0, float4 m1,
                                        float4 m2, int nf, float near, int width, int height,
                                        __global float4 *local_edges, int4 record, float sx, float sy,
-                                       float inv_near, __global ulong *vis, int group) {
+                                       float u_near, __global ulong *vis, int group) {
     if (!(record.x & 0xff) || record_keys_nearer(vis, width, record)) return;
     int t0 = group * 8, n = nf - t0 < 8 ? nf - t0 : 8;
     GroupLanes g = setup_lanes(faces, pos, m0, m1, m2, t0, n, near, width, height, false, sx, sy, vis, local_edges);
     int8 c0, r0, cols, rows, area;
     small_box_sample_lanes(g.box, deferred_lanes(record), sx, sy, width, height, &c0, &r0, &cols, &rows, &area);
     int nearer = draw_small_lanes(g.e0, g.e1, g.e2, g.dq, g.ox, g.oy, c0, r0, cols, area, t0, width, sx, sy,
-                                  inv_near, vis);
+                                  u_near, vis);
     if (nearer) store_local_edges(local_edges, t0, nearer, g, faces);
 }
 
@@ -794,7 +826,7 @@ ALWAYS_INLINE void draw_deferred_group(__global const int4 *faces, __global cons
  * left out (clusters, cluster_records), where a key of its box is not nearer than the cluster
  * can be, its groups set up whole, as setup_triangles would have (large triangles binned,
  * counts counted), back faces drawn with the front faces. */
-__kernel void draw_deferred_back(SETUP_ARGS, float sx, float sy, float inv_near, __global ulong *vis,
+__kernel void draw_deferred_back(SETUP_ARGS, float sx, float sy, float u_near, __global ulong *vis,
                                  __global const int4 *deferred, int clusters, __global const int4 *cluster_records) {
     int cluster = get_global_id(0), g0 = cluster * CLUSTER_GROUPS, groups = (nf + 7) / 8;
     if (g0 >= groups) return;
@@ -803,12 +835,12 @@ __kernel void draw_deferred_back(SETUP_ARGS, float sx, float sy, float inv_near,
     if (record.x) {
         if (record_keys_nearer(vis, width, record)) return;
         for (int group = g0; group < g1; ++group)
-            setup_group(SETUP_ARG_NAMES, 1, sx, sy, inv_near, vis, 0, 0, group);
+            setup_group(SETUP_ARG_NAMES, 1, sx, sy, u_near, vis, 0, 0, group);
         return;
     }
     for (int group = g0; group < g1; ++group)
         draw_deferred_group(faces, pos, m0, m1, m2, nf, near, width, height, local_edges, deferred[group], sx, sy,
-                            inv_near, vis, group);
+                            u_near, vis, group);
 }
 #endif
 
@@ -871,11 +903,11 @@ __kernel void bin_fill(__global const float4 *bbox, __global const float4 *edges
     }
 }
 
-/* Row r's nearest keys so far, (depth[r], tri[r]), updated with triangle t's at the row's inv_w where `in`:
+/* Row r's nearest keys so far, (depth[r], tri[r]), updated with triangle t's at the row's u where `in`:
  * nearer, or as near and of a lower index */
 #define KEEP_NEARER(in)                                                                        \
     {                                                                                          \
-        uint8 d = ~as_uint8(inv_w);                                                            \
+        uint8 d = depth_key_lanes(u);                                                          \
         int8 nearer = (in) & ((d < depth[r]) | ((d == depth[r]) & ((uint8)(t) < tri[r])));     \
         depth[r] = nearer ? d : depth[r];                                                      \
         tri[r] = nearer ? (uint8)(t) : tri[r];                                                 \
@@ -883,14 +915,14 @@ __kernel void bin_fill(__global const float4 *bbox, __global const float4 *edges
 
 /* One work-item per tile, the tile's rows in float8 lanes (PoCL does not vectorise
  * across work-items here either): per binned triangle and row, the same edge values,
- * 1/w and tests as inside_lanes says, lane by lane (the terms that do not change along a row
+ * u and tests as inside_lanes says, lane by lane (the terms that do not change along a row
  * computed once per triangle; the sums in the same order, so the same bits). The
- * nearest key per sample is kept as its two halves, (~bits(1/w), triangle), compared
+ * nearest key per sample is kept as its two halves, (depth_key(u), triangle), compared
  * lexicographically like the 64-bit key. */
 __kernel void raster_tiles(__global const float4 *edges, __global const float4 *local_edges,
                            __global const float4 *depth_planes, __global const int *tile_offsets,
                            __global const uint *bins, __global const uchar *bin_rows, int capacity, int width,
-                           int height, int tiles_x, int n_tiles, float ox, float oy, float inv_near,
+                           int height, int tiles_x, int n_tiles, float ox, float oy, float u_near,
                            __global ulong *vis) {
     int tile = get_global_id(0);
     if (tile >= n_tiles) return;
@@ -911,8 +943,8 @@ __kernel void raster_tiles(__global const float4 *edges, __global const float4 *
         if (rows & BIN_COVERED) { /* every sample inside the edges: only the near plane to test */
             for (int r = 0; r < TILE; ++r) {
                 float py = (float)(y0 + r) + oy;
-                float8 inv_w = (aw + q.y * (py - qy)) + q.z;
-                KEEP_NEARER((inv_w > 0.0f) & (inv_w <= inv_near));
+                float8 u = (aw + q.y * (py - qy)) + q.z;
+                KEEP_NEARER((u > -1.0f) & (u <= u_near));
             }
             continue;
         }
@@ -922,8 +954,8 @@ __kernel void raster_tiles(__global const float4 *edges, __global const float4 *
         for (int r = BIN_ROW0(rows), r1 = BIN_ROW1(rows); r <= r1; ++r) {
             float py = (float)(y0 + r) + oy;
             float8 E0 = (a0 + e0.y * py) + e0.z, E1 = (a1 + e1.y * py) + e1.z, E2 = (a2 + e2.y * py) + e2.z;
-            float8 inv_w = (aw + q.y * (py - qy)) + q.z;
-            KEEP_NEARER(inside_lanes(E0, E1, E2, inv_w, tl0, tl1, tl2, inv_near));
+            float8 u = (aw + q.y * (py - qy)) + q.z;
+            KEEP_NEARER(inside_lanes(E0, E1, E2, u, tl0, tl1, tl2, u_near));
         }
     }
     /* The keys into vis a row at a time: a tile row inside the image as one 64-byte store (at
@@ -958,7 +990,7 @@ __kernel void raster_tiles(__global const float4 *edges, __global const float4 *
  * triangle's 2-3 pixel-wide box would fill few lanes of a row). */
 __kernel void rasterize_small(__global const float4 *edges, __global const float4 *local_edges,
                               __global const float4 *depth_planes, __global const float4 *bbox, int nf, int width,
-                              int height, float ox, float oy, float inv_near, __global ulong *vis) {
+                              int height, float ox, float oy, float u_near, __global ulong *vis) {
     int t0 = get_global_id(0) * 8;
     if (t0 >= nf) return;
     float4 a[8], b[8], c[8], q[8], box[8];
@@ -975,7 +1007,7 @@ __kernel void rasterize_small(__global const float4 *edges, __global const float
     small_box_sample_lanes(lanes_of_float4(box), LANE_INDEX < nf - t0, ox, oy, width, height, &c0,
                            &r0, &cols, &rows, &area);
     draw_small_lanes(lanes_of_float4(a), lanes_of_float4(b), lanes_of_float4(c), lanes_of_float4(q),
-                     FROM_ARRAY(float8, qx, ), FROM_ARRAY(float8, qy, ), c0, r0, cols, area, t0, width, ox, oy, inv_near,
+                     FROM_ARRAY(float8, qx, ), FROM_ARRAY(float8, qy, ), c0, r0, cols, area, t0, width, ox, oy, u_near,
                      vis);
 }
 

@@ -58,7 +58,7 @@ def cluster_records(r, mesh, size):
 
 
 def final_keys_high(r, mesh, size):
-    """The high halves of the last frame's keys (~bits of 1/w), as (height, width) uint32."""
+    """The high halves of the last frame's keys (raster.cl's depth_key), as (height, width) uint32."""
     vis = np.empty(size[0] * size[1], np.uint64)
     frame = r.frame_for(r.device_mesh(mesh, False), *size)
     r.rt.cl.enqueue_copy(r.rt.queue, vis, frame.vis).wait()

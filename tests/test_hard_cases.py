@@ -454,6 +454,31 @@ def test_length_unit():
 
 # ---------------------------------------------------------------- camera
 
+@pytest.mark.parametrize("far", [1e5, 1e6, 1e8])
+@pytest.mark.parametrize("method", METHODS)
+def test_a_telephoto_view_keeps_the_depth_order(renderer, method, far):
+    """The sphere seen from ``far`` times as far, through a field of view ``far`` times narrower:
+    the pixels show the triangles the float64 reference finds (but for edges between two, on
+    0.5 % of them at most), and blinn's picture is the reference's within 0.05 everywhere. The
+    mesh's depths then lie within 1e-8 of the eye's distance from it: raster.cl compares depth as
+    u = d / w - 1, from each corner's depth offset; as float32 1/w, blinn's image had been 0.13
+    off at one pixel at 1e5, and 31 of 1,281 pixels had shown the far side at 1e6, 778 at 1e8."""
+    base = make_scene("sphere.obj", "bricks.png", size=(64, 64), method=method)
+    eye = np.array(base.camera.eye)
+    scene = base.with_(camera=dataclasses.replace(base.camera, eye=tuple(eye * far), fov_y=40.0 / far))
+    img, report = renderer.render(scene)
+    check_image(img, scene)
+    ids = renderer.triangle_ids(scene)
+    mesh, h = clbump.load_mesh(scene.mesh_path), clbump.load_height_map(scene.bump.path)
+    ref, tri, _ = reference.render_blinn(scene, mesh, h, return_hits=True)
+    centre = tri[len(tri) // 2]
+    covered = (ids >= 0) | (centre >= 0)
+    assert covered.sum() > 1000
+    assert (covered & (ids != centre)).sum() <= COVERAGE * covered.sum()
+    if method == "blinn":
+        assert np.abs(img - ref).max() <= 0.05
+
+
 @pytest.mark.parametrize("method", METHODS)
 def test_triangles_crossing_the_near_plane_and_behind_the_eye(renderer, method, dimples):
     """A floor that runs under and behind the eye: triangles crossing the near plane are drawn
