@@ -395,7 +395,7 @@ class Renderer:
         light = P.light_vector(scene, dm)
         # A frame whose scene is the last frame's of its kind (light-only, or full) but for the
         # light's direction or position and, in a full frame, the camera's pose would record
-        # that frame's commands but for the light vector, the image and setup's projection rows:
+        # that frame's commands but for the light vector, the image and the projection (P.Projection):
         # it records those again with these bound in (Frame.light_plan, Frame.full_plan), and
         # the kernels and their arguments are not chosen anew. The Python of a 256 x 256 frame
         # of the sphere's emboss took 40 us so, 90 us before (light-only, its enqueues stubbed
@@ -448,9 +448,9 @@ class Renderer:
 
     def _plan_key(self, scene, image_copied: bool, bin_capacity: int) -> tuple:
         """What a frame's commands depend on, but for the light vector, the image they write
-        into and (a full frame) setup's projection rows: every field of the scene but the light's
+        into and (a full frame) the projection (P.Projection): every field of the scene but the light's
         direction and position and the camera (whose size is the Frame's own, which keeps the
-        plans, and whose pose reaches only the projection rows), how this renderer runs its
+        plans, and whose pose reaches only the projection), how this renderer runs its
         passes, and the bins' capacity (Frame.grow_bins makes new bins)."""
         return (_SCENE_BUT_LIGHT_AND_CAMERA(scene), _LIGHT_BUT_WHERE(scene.light), self.fused, self.lanes,
                 image_copied, bin_capacity)
@@ -469,7 +469,7 @@ class FramePlan(NamedTuple):
     key: tuple
     mesh: P.DeviceMesh
     texture: P.HeightTexture | None
-    plan: P.Plan  # the commands, "light", "out" (and setup's rows "m0"-"m2") in its slots
+    plan: P.Plan  # the commands, "light", "out" (and setup's rows "m0"-"m2" and "u_near") in its slots
     passes: list
     frameless: int | None
 
