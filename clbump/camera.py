@@ -19,7 +19,7 @@ import math
 
 import numpy as np
 
-from .geometry import power_of_two_scale
+from .geometry import SQUARES_SAFE, power_of_two_scale
 
 #: near-plane distance as a fraction of the mesh's bounding-sphere radius. The
 #: contract allows up to 1 %; depth is compared as float32 u = d / w - 1, which near the
@@ -48,7 +48,7 @@ def _normalise(v: np.ndarray) -> np.ndarray:
     a power of two near its largest component (exact: the same direction)."""
     a, b, c = v.tolist()
     m = max(abs(a), abs(b), abs(c))
-    if not 1e-140 < m < 1e140:
+    if not 1.0 / SQUARES_SAFE < m < SQUARES_SAFE:
         v /= power_of_two_scale(m)
     v /= math.sqrt(v.dot(v))
     return v

@@ -14,6 +14,12 @@ import numpy as np
 UV_DET_EPS = 1e-12
 
 
+#: Magnitudes within (1 / SQUARES_SAFE, SQUARES_SAFE) have squares, and sums of three squares,
+#: well inside float64's normal range: the hot paths that normalise a 3-vector (the view basis,
+#: the light's direction) scale it first (``power_of_two_scale``) only outside it.
+SQUARES_SAFE = 1e140
+
+
 def power_of_two_scale(x: float) -> float:
     """2^e with ``x`` / 2^e in [0.5, 1) for a finite ``x`` > 0, else 1.
 
@@ -26,13 +32,11 @@ def power_of_two_scale(x: float) -> float:
 
 
 def norm3(v) -> float:
-    """|v| of a 3-vector, float64: ``np.linalg.norm``'s bits where its squares neither overflow
-    nor underflow, and computed on v scaled by ``power_of_two_scale`` where they would."""
+    """|v| of a 3-vector, float64, computed on v divided by a power of two near its largest
+    component (``power_of_two_scale``): ``np.linalg.norm``'s bits wherever its squares neither
+    overflow nor underflow, and the norm where they would."""
     v = np.asarray(v, dtype=np.float64)
-    m = float(np.abs(v).max())
-    if 1e-140 < m < 1e140:
-        return float(np.linalg.norm(v))
-    s = power_of_two_scale(m)
+    s = power_of_two_scale(float(np.abs(v).max()))
     return s * float(np.linalg.norm(v / s))
 
 

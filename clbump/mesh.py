@@ -127,9 +127,9 @@ def vertex_normals(positions: np.ndarray, faces: np.ndarray) -> np.ndarray:
     # Weld by exact position so that seam-split vertices share one normal.
     _, weld = np.unique(positions, axis=0, return_inverse=True)
     weld = weld.reshape(-1)
-    far = float(np.abs(positions).max(initial=0.0))
-    if not 1e-60 < far < 1e60:  # the cross products' squares out of float64's range: scaled exactly
-        positions = positions / power_of_two_scale(far)
+    # divided by a power of two near the largest coordinate: exact (the same normals), and the
+    # cross products and their squares stay in float64's range at any scale
+    positions = positions / power_of_two_scale(float(np.abs(positions).max(initial=0.0)))
     p0, p1, p2 = (positions[faces[:, i]] for i in range(3))
     face_n = np.cross(p1 - p0, p2 - p0)  # |cross| = 2 * area: area weighting for free
     acc = np.zeros((weld.max() + 1 if len(weld) else 0, 3))

@@ -34,7 +34,7 @@ import math
 import numpy as np
 
 from .camera import NEAR_FRACTION, pixel_projection
-from .geometry import mean_derivative_lengths, mean_texel, power_of_two_scale, triangle_derivatives
+from .geometry import SQUARES_SAFE, mean_derivative_lengths, mean_texel, power_of_two_scale, triangle_derivatives
 from .mesh import Mesh
 from .runtime import Runtime, event_ms
 
@@ -627,7 +627,7 @@ def light_vector(scene, dm: DeviceMesh) -> np.ndarray:
     x, y, z = L.to_light
     x, y, z = float(x), float(y), float(z)  # (not a generator: 1.1 us of this function's 2.4)
     n = math.sqrt(x * x + y * y + z * z)
-    if not 1e-140 < n < 1e140:  # its squares beyond float64's range: the same direction, scaled
+    if not 1.0 / SQUARES_SAFE < n < SQUARES_SAFE:  # its squares beyond float64's range: the same direction, scaled
         s = power_of_two_scale(max(abs(x), abs(y), abs(z)))
         x, y, z = x / s, y / s, z / s
         n = math.sqrt(x * x + y * y + z * z)

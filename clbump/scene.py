@@ -188,9 +188,10 @@ def scene_from_dict(data: dict, path: str = "<scene>", base_dir: str | None = No
     view = target - eye
     # relative to the coordinates' size: a scene scaled by 1e-9 is still a scene
     size = max(np.abs(eye).max(), np.abs(target).max())
-    if norm3(view) == 0 or norm3(view) <= 1e-12 * size:
+    view_length, up_length = norm3(view), norm3(up)
+    if view_length == 0 or view_length <= 1e-12 * size:
         raise InputError(path, "camera.eye equals camera.target: no view direction")
-    if norm3(up) == 0 or norm3(np.cross(view / norm3(view), up / norm3(up))) < 1e-9:
+    if up_length == 0 or norm3(np.cross(view / view_length, up / up_length)) < 1e-9:
         raise InputError(path, "camera.up is zero or parallel to the view direction")
 
     ltype = get("light", "type")
