@@ -410,14 +410,16 @@ def clear_visibility(rt: Runtime, frame: Frame, ev: Events, stage: str):
 
 class Projection(NamedTuple):
     """The camera's pixel projection as a frame's kernels take it: its three rows, each a (4,)
-    float32 array, and ``u_near``, where the near plane lies in raster.cl's depth u = d / w - 1
-    (d = max(m2.w, 1), the mesh centre's view depth or 1: raster.cl, DEPTH_REF), float32. They are
-    the only arguments of a frame's commands that depend on where the camera is
-    (Renderer._run_frame binds them anew in a recorded frame, by identity)."""
+    float32 array; ``depth_ref``, the d of raster.cl's depth u = d / w - 1 (the mesh centre's
+    view depth m2.w, or 1 mesh unit where that is less: the eye within a unit of the centre, or
+    past it); and ``u_near``, where the near plane lies in u, float32 each. They are the only
+    arguments of a frame's commands that depend on where the camera is (Renderer._run_frame binds
+    them anew in a recorded frame, by identity)."""
 
     m0: np.ndarray
     m1: np.ndarray
     m2: np.ndarray
+    depth_ref: np.float32
     u_near: np.float32
 
     @property
@@ -429,8 +431,8 @@ def projection(camera, dm: DeviceMesh) -> Projection:
     """The camera's pixel projection of the mesh's centred positions in its unit
     (camera.pixel_projection) as setup and rasterization take it."""
     M = pixel_projection(camera, dm.centre, dm.unit).astype(np.float32)
-    d = max(float(M[2, 3]), 1.0)  # raster.cl's DEPTH_REF, of the same float
-    return Projection(M[0], M[1], M[2], np.float32(d / near_plane(dm) - 1.0))
+    d = max(float(M[2, 3]), 1.0)  # (of m2.w's float: where it is d, setup's offset w - d is 0 at the centre)
+    return Projection(M[0], M[1], M[2], np.float32(d), np.float32(d / near_plane(dm) - 1.0))
 
 
 # Whether setup, where it draws the small triangles, draws their back faces after the front
@@ -547,7 +549,7 @@ def setup(rt: Runtime, dm: DeviceMesh, proj: Projection, frame: Frame, ev: Event
     (sx, sy), = sample_offsets(1)
     size = (np.int32(frame.width), np.int32(frame.height))
     rows = proj.rows
-    corners = (dm.faces, dm.pos, *rows, np.int32(dm.n_faces), np.float32(near), *size)
+    corners = (dm.faces, dm.pos, *rows, np.int32(dm.n_faces), np.float32(near), proj.depth_ref, *size)
     at = (np.float32(sx), np.float32(sy), proj.u_near)
     # a record a group of triangles (raster.cl deferred_record), and one a cluster; without
     # defer (and culling) the kernels read none
@@ -560,7 +562,7 @@ def setup(rt: Runtime, dm: DeviceMesh, proj: Projection, frame: Frame, ev: Event
         bounds, n_clusters = back_clusters(rt, dm, per)
         cluster_records = frame.get(rt, "clusters", 16 * n_clusters)
         ev.launch("setup", rt.kernel("raster.cl", "cull_clusters", frame.raster_defines), -(-n_clusters // 8), bounds,
-                  np.int32(n_clusters), *rows, np.float32(near), *size, np.float32(sx), np.float32(sy),
+                  np.int32(n_clusters), *rows, np.float32(near), proj.depth_ref, *size, np.float32(sx), np.float32(sy),
                   cluster_records)
     group = (np.int32(frame.tiles_x), frame.edges, frame.local_edges, frame.depth_planes, frame.bbox, frame.counts,
              frame.tile_counts, frame.large_masks)

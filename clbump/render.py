@@ -403,7 +403,7 @@ class Renderer:
         bound = {"light": light, "out": out}
         if not reuse:
             proj = P.projection(scene.camera, dm)
-            bound.update(m0=proj.m0, m1=proj.m1, m2=proj.m2, u_near=proj.u_near)
+            bound.update(proj._asdict())  # its rows "m0"-"m2", "depth_ref" and "u_near"
         key = self._plan_key(scene, target is None, frame.bin_capacity)
         kept = frame.light_plan if reuse else frame.full_plan
         if kept is not None and kept.key == key and kept.mesh is dm and kept.texture is tex:
@@ -469,7 +469,7 @@ class FramePlan(NamedTuple):
     key: tuple
     mesh: P.DeviceMesh
     texture: P.HeightTexture | None
-    plan: P.Plan  # the commands, "light", "out" (and setup's rows "m0"-"m2" and "u_near") in its slots
+    plan: P.Plan  # the commands, "light", "out" (and a full frame's P.Projection) in its slots
     passes: list
     frameless: int | None
 

@@ -12,7 +12,9 @@
  * per-sample test w_p >= near, which is exact clipping.
  *
  * Depth is compared as u = d / w - 1, d = max(the mesh centre's view depth, 1) in the mesh's
- * unit (DEPTH_REF): u is affine on the screen like 1/w (u = d (1/w) - 1), and interpolates
+ * unit (depth_ref, from pipeline.projection: there, d > 0 makes u decreasing in w > 0, and the
+ * centre's depth makes the corners' offsets small): u is affine on the screen like 1/w
+ * (u = d (1/w) - 1), and interpolates
  * as u = -(sum dw_i E_i) / det from the corners' depth offsets dw_i = w_i - d, which float32
  * holds to its full precision however far the eye is: 1/w itself, near 1 / d with the mesh's
  * depths within 1 of d, kept only about 1e-7 d of depth, and a camera 1e6 radii away (a
@@ -69,10 +71,6 @@ static inline uint depth_key(float u) {
     return as_uint(b ^ (~(b >> 31) & 0x7fffffff));
 }
 
-/* d, the view depth that depth offsets are measured from (the top): the mesh centre's, m2.w
- * (the centre is the origin of the mesh's positions), or 1 where that is less (the eye within
- * the mesh's unit of its centre, or past it): u = d / w - 1 is then decreasing in w > 0. */
-#define DEPTH_REF(m2) MAXF((m2).w, 1.0f)
 
 /* The coverage test's own rounding lets it take samples just outside the triangle's box
  * (the box of its projected corners): E_i is evaluated in float at samples up to
@@ -424,7 +422,8 @@ typedef struct {
  * (lanes from n on repeat t0). With prefetch, the lines that the drawing and the local edges'
  * stores will write are asked for as soon as the boxes are known. */
 ALWAYS_INLINE GroupLanes setup_lanes(__global const int4 *faces, __global const float4 *pos, float4 m0, float4 m1,
-                                     float4 m2, int t0, int n, float near, int width, int height, bool prefetch,
+                                     float4 m2, int t0, int n, float near, float depth_ref, int width, int height,
+                                     bool prefetch,
                                      float sx, float sy, __global const ulong *vis,
                                      __global const float4 *local_edges) {
     GroupLanes g;
@@ -438,7 +437,7 @@ ALWAYS_INLINE GroupLanes setup_lanes(__global const int4 *faces, __global const 
     Lanes3 v[3] = {project_lanes(p[0], m0, m1, m2), project_lanes(p[1], m0, m1, m2), project_lanes(p[2], m0, m1, m2)};
     /* the corners' depth offsets w_i - d, from their positions (not from w_i: its rounding at
      * the eye's distance is what they leave out) */
-    float off = m2.w - DEPTH_REF(m2);
+    float off = m2.w - depth_ref; /* (m2.w: the centre's view depth; 0 but near the eye) */
     float8 dw[3];
     for (int a = 0; a < 3; ++a) dw[a] = (m2.x * p[a].x + m2.y * p[a].y + m2.z * p[a].z) + off;
 
@@ -619,7 +618,8 @@ static inline float3 eye_of(float4 m0, float4 m1, float4 m2) {
  * bounds[3 c .. 3 c + 2]: the box's low and high corners, and the cone (unit axis a, cos of its
  * half-angle; -1 where the cluster may never be left out). */
 __kernel void cull_clusters(__global const float4 *bounds, int n_clusters, float4 m0, float4 m1, float4 m2,
-                            float near, int width, int height, float sx, float sy, __global int4 *records) {
+                            float near, float depth_ref, int width, int height, float sx, float sy,
+                            __global int4 *records) {
     int first = get_global_id(0) * 8;
     if (first >= n_clusters) return;
     int n = n_clusters - first < 8 ? n_clusters - first : 8;
@@ -665,7 +665,7 @@ __kernel void cull_clusters(__global const float4 *bounds, int n_clusters, float
          * margin of 2^-8 of d / w_min for the drawing's rounding: its depth planes come from the
          * corners in float, and are evaluated at samples inside their triangles, or outside by
          * the coverage test's rounding (~1e-6 pixels), where the facing bounds their slope. */
-        bound = (DEPTH_REF(m2) / w_min) * (1.0f + 0x1p-8f) - 1.0f;
+        bound = (depth_ref / w_min) * (1.0f + 0x1p-8f) - 1.0f;
         away &= (cols <= CLUSTER_MAX_SIDE) & (rows <= CLUSTER_MAX_SIDE) & (bound <= FLT_MAX);
     }
     int8 x = away ? RECORD_X(0xff, cols, rows) : 0;
@@ -681,12 +681,12 @@ __kernel void cull_clusters(__global const float4 *bounds, int n_clusters, float
  * EMBOSS_ARGS the same way) */
 #define SETUP_ARGS                                                                                  \
     __global const int4 *faces, __global const float4 *pos, float4 m0, float4 m1, float4 m2, int nf,  \
-        float near, int width, int height, int tiles_x, __global float4 *edges,                      \
+        float near, float depth_ref, int width, int height, int tiles_x, __global float4 *edges,     \
         __global float4 *local_edges, __global float4 *depth_planes, __global float4 *bbox,          \
         volatile __global int *counts, volatile __global int *tile_counts, __global uchar *large_masks
 #define SETUP_ARG_NAMES \
-    faces, pos, m0, m1, m2, nf, near, width, height, tiles_x, edges, local_edges, depth_planes, bbox, counts, \
-        tile_counts, large_masks
+    faces, pos, m0, m1, m2, nf, near, depth_ref, width, height, tiles_x, edges, local_edges, depth_planes, bbox, \
+        counts, tile_counts, large_masks
 
 /* Group `group` (triangles 8 group .. 8 group + 7) as setup_triangles takes it: setup_lanes, then
  * what the frame's later kernels read of it, its counts and first binning step, and, with
@@ -695,7 +695,7 @@ ALWAYS_INLINE void setup_group(SETUP_ARGS, int draw_small, float sx, float sy, f
                                __global ulong *vis, int defer_back, __global int4 *deferred, int group) {
     int t0 = group * 8;
     int n = nf - t0 < 8 ? nf - t0 : 8;
-    GroupLanes g = setup_lanes(faces, pos, m0, m1, m2, t0, n, near, width, height, draw_small, sx, sy, vis,
+    GroupLanes g = setup_lanes(faces, pos, m0, m1, m2, t0, n, near, depth_ref, width, height, draw_small, sx, sy, vis,
                                local_edges);
     Lanes4 box = g.box;
     /* bit k: triangle t0 + k is large (binning takes it): not culled and not small, which is
@@ -808,12 +808,13 @@ ALWAYS_INLINE bool record_keys_nearer(__global ulong *vis, int width, int4 recor
  * the group again (setup_lanes) and draws them, storing the local edges of those that were the
  * nearer at a sample. */
 ALWAYS_INLINE void draw_deferred_group(__global const int4 *faces, __global const float4 *pos, float4 m0, float4 m1,
-                                       float4 m2, int nf, float near, int width, int height,
+                                       float4 m2, int nf, float near, float depth_ref, int width, int height,
                                        __global float4 *local_edges, int4 record, float sx, float sy,
                                        float u_near, __global ulong *vis, int group) {
     if (!(record.x & 0xff) || record_keys_nearer(vis, width, record)) return;
     int t0 = group * 8, n = nf - t0 < 8 ? nf - t0 : 8;
-    GroupLanes g = setup_lanes(faces, pos, m0, m1, m2, t0, n, near, width, height, false, sx, sy, vis, local_edges);
+    GroupLanes g = setup_lanes(faces, pos, m0, m1, m2, t0, n, near, depth_ref, width, height, false, sx, sy, vis,
+                               local_edges);
     int8 c0, r0, cols, rows, area;
     small_box_sample_lanes(g.box, deferred_lanes(record), sx, sy, width, height, &c0, &r0, &cols, &rows, &area);
     int nearer = draw_small_lanes(g.e0, g.e1, g.e2, g.dq, g.ox, g.oy, c0, r0, cols, area, t0, width, sx, sy,
@@ -839,7 +840,8 @@ __kernel void draw_deferred_back(SETUP_ARGS, float sx, float sy, float u_near, _
         return;
     }
     for (int group = g0; group < g1; ++group)
-        draw_deferred_group(faces, pos, m0, m1, m2, nf, near, width, height, local_edges, deferred[group], sx, sy,
+        draw_deferred_group(faces, pos, m0, m1, m2, nf, near, depth_ref, width, height, local_edges, deferred[group],
+                            sx, sy,
                             u_near, vis, group);
 }
 #endif
