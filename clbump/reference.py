@@ -81,8 +81,19 @@ def visibility(mesh: Mesh, camera, points: np.ndarray, chunk: int = 128):
     # Ray directions in view coordinates (x, y, w), scaled to depth 1.
     d = np.stack([(pts[:, 0] - camera.width / 2) / fp, -(pts[:, 1] - camera.height / 2) / fp,
                   np.ones(len(pts))], axis=1)
-    Q = (mesh.positions - np.asarray(camera.eye, dtype=np.float64)) @ R.T  # view coords of vertices
-    near = NEAR_FRACTION * max(mesh.bounding_sphere()[1], 1e-30)
+    # View coordinates from the mesh's centre (Qc) and the eye's (eye_v); from the eye, Q = Qc - eye_v.
+    # (positions - eye, rounded in world coordinates, would move each vertex by up to half an
+    # ulp of the eye's distance: 2.4e-4 at 4e12 units.)
+    centre, radius = mesh.bounding_sphere()
+    Qc = (mesh.positions - centre) @ R.T
+    eye_v = (np.asarray(camera.eye, dtype=np.float64) - centre) @ R.T
+    Q = Qc - eye_v
+    # Depth is compared as w - D, D the centre's depth, from where the ray meets the plane w = D
+    # (g, whose w from the centre is 0): w itself rounds by half an ulp of D, 4 units at 4e16,
+    # where the sphere's front and back lie 2 apart.
+    D = -eye_v[2]
+    g = eye_v[None, :2] + D * d[:, :2]  # (P, 2)
+    near_from_centre = NEAR_FRACTION * max(radius, 1e-30) - D
     best_w = np.full(len(pts), np.inf)
     best_t = np.full(len(pts), -1, dtype=np.int64)
     best_b = np.zeros((len(pts), 3))
@@ -90,15 +101,23 @@ def visibility(mesh: Mesh, camera, points: np.ndarray, chunk: int = 128):
     for s in range(0, len(F), chunk):
         f = F[s : s + chunk]
         q0, q1, q2 = Q[f[:, 0]], Q[f[:, 1]], Q[f[:, 2]]
+        qc0, qc1, qc2 = Qc[f[:, 0]], Qc[f[:, 1]], Qc[f[:, 2]]
         # Signed volumes: d = sum_i c_i Q_i with c_i = det(Q_j, Q_k, d) / det(Q0, Q1, Q2).
-        det = np.einsum("ij,ij->i", q0, np.cross(q1, q2))
+        # det(Q0, Q1, Q2) = N . Q0 and sum_i det(Q_j, Q_k, d) = N . d, with N = (Q1 - Q0) x (Q2 - Q0)
+        # taken from the centred corners: as sums of the e_i, whose terms cancel where the eye is
+        # far, the depths had been 0.6 units off at 4e12 units, more than the sphere's front and
+        # back lie apart near its silhouette.
+        normal = np.cross(qc1 - qc0, qc2 - qc0)
+        det = np.einsum("ij,ij->i", normal, q0)
         e = np.stack([np.cross(q1, q2), np.cross(q2, q0), np.cross(q0, q1)], axis=1)  # (n, 3, 3)
+        nd = d @ normal.T  # (P, n)
         with np.errstate(divide="ignore", invalid="ignore"):
             c = np.einsum("nij,pj->pni", e, d) / det[None, :, None]  # (P, n, 3)
-            total = c.sum(axis=2)
-            inside = np.all(c >= 0, axis=2) & (total > 0) & (det != 0)[None, :]
-            w = 1.0 / total  # depth of the hit: the ray point t d with t = 1 / sum c has w = t
-        hit = inside & (w >= near)
+            inside = np.all(c >= 0, axis=2) & (nd / det[None, :] > 0) & (det != 0)[None, :]
+            # the hit is the ray point t d, at depth w = t = N . Q0 / N . d; from the centre's depth,
+            # N . (Qc0 - (g, 0)) / N . d
+            w = (np.einsum("ij,ij->i", normal, qc0)[None, :] - g @ normal[:, :2].T) / nd
+        hit = inside & (w >= near_from_centre)
         w = np.where(hit, w, np.inf)
         j = np.argmin(w, axis=1)
         wj = w[np.arange(len(pts)), j]
