@@ -412,14 +412,17 @@ class Projection(NamedTuple):
     """The camera's pixel projection as a frame's kernels take it: its three rows, each a (4,)
     float32 array; ``depth_ref``, the d of raster.cl's depth u = d / w - 1 (the mesh centre's
     view depth m2.w, or 1 mesh unit where that is less: the eye within a unit of the centre, or
-    past it); and ``u_near``, where the near plane lies in u, float32 each. They are the only
-    arguments of a frame's commands that depend on where the camera is (Renderer._run_frame binds
-    them anew in a recorded frame, by identity)."""
+    past it); ``near``, the near plane's w; and ``u_near``, where the near plane lies in u,
+    float32 each. The rows, d and ``near`` are in units of a power of two near d (their w is
+    about 1 at the centre): see :func:`projection`. They are the only arguments of a frame's
+    commands that depend on where the camera is (Renderer._run_frame binds them anew in a
+    recorded frame, by identity)."""
 
     m0: np.ndarray
     m1: np.ndarray
     m2: np.ndarray
     depth_ref: np.float32
+    near: np.float32
     u_near: np.float32
 
     @property
@@ -429,10 +432,19 @@ class Projection(NamedTuple):
 
 def projection(camera, dm: DeviceMesh) -> Projection:
     """The camera's pixel projection of the mesh's centred positions in its unit
-    (camera.pixel_projection) as setup and rasterization take it."""
-    M = pixel_projection(camera, dm.centre, dm.unit).astype(np.float32)
-    d = max(float(M[2, 3]), 1.0)  # (of m2.w's float: where it is d, setup's offset w - d is 0 at the centre)
-    return Projection(M[0], M[1], M[2], np.float32(d), np.float32(d / near_plane(dm) - 1.0))
+    (camera.pixel_projection) as setup and rasterization take it.
+
+    The homogeneous coordinates (x, y, w) are divided by a power of two near the centre's depth,
+    and the near plane with them: exact, so every key and image has the same bits, but setup's
+    determinants (the cube of the corners' coordinates) no longer grow with the eye's distance.
+    Unscaled they left float32's range from about 2e12 mesh radii (a telephoto view, the field
+    of view as narrow as the eye is far), and setup culled the mesh."""
+    M = pixel_projection(camera, dm.centre, dm.unit)
+    scale = power_of_two_scale(max(float(M[2, 3]), 1.0))
+    M = (M / scale).astype(np.float32)
+    # (of m2.w's float: where it is d, setup's offset w - d is 0 at the centre)
+    d, near = max(float(M[2, 3]), 1.0 / scale), near_plane(dm) / scale
+    return Projection(M[0], M[1], M[2], np.float32(d), np.float32(near), np.float32(d / near - 1.0))
 
 
 # Whether setup, where it draws the small triangles, draws their back faces after the front
@@ -540,7 +552,6 @@ def setup(rt: Runtime, dm: DeviceMesh, proj: Projection, frame: Frame, ev: Event
     triangles, at the one sample offset, into a cleared visibility buffer: the back faces
     after the front ones, where they may show (``DEFER_BACK_FACES``), and clusters of them
     looked at only there (``CULL_BACK_CLUSTERS``)."""
-    near = near_plane(dm)
     ev.copy("setup", frame.counts, ZEROS4)  # not fill_buffer: PoCL compiles a kernel for it
     draw = frame.small_drawn_by_setup(samples)
     if draw:
@@ -549,7 +560,7 @@ def setup(rt: Runtime, dm: DeviceMesh, proj: Projection, frame: Frame, ev: Event
     (sx, sy), = sample_offsets(1)
     size = (np.int32(frame.width), np.int32(frame.height))
     rows = proj.rows
-    corners = (dm.faces, dm.pos, *rows, np.int32(dm.n_faces), np.float32(near), proj.depth_ref, *size)
+    corners = (dm.faces, dm.pos, *rows, np.int32(dm.n_faces), proj.near, proj.depth_ref, *size)
     at = (np.float32(sx), np.float32(sy), proj.u_near)
     # a record a group of triangles (raster.cl deferred_record), and one a cluster; without
     # defer (and culling) the kernels read none
@@ -562,7 +573,7 @@ def setup(rt: Runtime, dm: DeviceMesh, proj: Projection, frame: Frame, ev: Event
         bounds, n_clusters = back_clusters(rt, dm, per)
         cluster_records = frame.get(rt, "clusters", 16 * n_clusters)
         ev.launch("setup", rt.kernel("raster.cl", "cull_clusters", frame.raster_defines), -(-n_clusters // 8), bounds,
-                  np.int32(n_clusters), *rows, np.float32(near), proj.depth_ref, *size, np.float32(sx), np.float32(sy),
+                  np.int32(n_clusters), *rows, proj.near, proj.depth_ref, *size, np.float32(sx), np.float32(sy),
                   cluster_records)
     group = (np.int32(frame.tiles_x), frame.edges, frame.local_edges, frame.depth_planes, frame.bbox, frame.counts,
              frame.tile_counts, frame.large_masks)

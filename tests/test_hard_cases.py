@@ -454,20 +454,28 @@ def test_length_unit():
 
 # ---------------------------------------------------------------- camera
 
-@pytest.mark.parametrize("far", [1e5, 1e6, 1e8])
+def telephoto(scene, far: float):
+    """``scene`` seen from ``far`` times as far, through a field of view ``far`` times narrower:
+    nearly the same picture, which tends to the orthographic view as ``far`` grows."""
+    eye = np.array(scene.camera.eye)
+    return scene.with_(camera=dataclasses.replace(scene.camera, eye=tuple(eye * far), fov_y=scene.camera.fov_y / far))
+
+
+@pytest.mark.parametrize("far", [1e5, 1e6, 1e8, 1e12, 1e16, 1e30])
 @pytest.mark.parametrize("method", METHODS)
 def test_a_telephoto_view_keeps_the_depth_order(renderer, method, far):
-    """The sphere seen from ``far`` times as far, through a field of view ``far`` times narrower:
-    the pixels show the triangles the float64 reference finds (but for edges between two, on
-    0.5 % of them at most), and blinn's picture is the reference's within 0.05 everywhere. The
-    mesh's depths then lie within 1e-8 of the eye's distance from it: raster.cl compares depth as
-    u = d / w - 1, from each corner's depth offset; as float32 1/w, blinn's image had been 0.13
-    off at one pixel at 1e5, and 31 of 1,281 pixels had shown the far side at 1e6, 778 at 1e8."""
-    base = make_scene("sphere.obj", "bricks.png", size=(64, 64), method=method)
-    eye = np.array(base.camera.eye)
-    scene = base.with_(camera=dataclasses.replace(base.camera, eye=tuple(eye * far), fov_y=40.0 / far))
+    """A telephoto view of the sphere: no triangle is culled, the pixels show the triangles the
+    float64 reference finds (but for edges between two, on 0.5 % of them at most), and blinn's
+    picture is the reference's within 0.05 everywhere. The mesh's depths then lie within 1/far
+    of the eye's distance from it: raster.cl compares depth as u = d / w - 1, from each corner's
+    depth offset; as float32 1/w, blinn's image had been 0.13 off at one pixel at 1e5, and 31 of
+    1,281 pixels had shown the far side at 1e6, 778 at 1e8. From about 2e12 setup's determinants
+    had left float32's range, and it had culled the mesh, until pipeline.projection divided the
+    homogeneous coordinates by a power of two near the centre's depth."""
+    scene = telephoto(make_scene("sphere.obj", "bricks.png", size=(64, 64), method=method), far)
     img, report = renderer.render(scene)
     check_image(img, scene)
+    assert report.culled == 0 and report.drawn == report.triangles
     ids = renderer.triangle_ids(scene)
     mesh, h = clbump.load_mesh(scene.mesh_path), clbump.load_height_map(scene.bump.path)
     ref, tri, _ = reference.render_blinn(scene, mesh, h, return_hits=True)
@@ -477,6 +485,21 @@ def test_a_telephoto_view_keeps_the_depth_order(renderer, method, far):
     assert (covered & (ids != centre)).sum() <= COVERAGE * covered.sum()
     if method == "blinn":
         assert np.abs(img - ref).max() <= 0.05
+
+
+def test_the_reference_sees_a_far_telephoto_view_as_a_near_one():
+    """The float64 reference's triangle at every pixel centre of the sphere's telephoto views is
+    the same from 1e8 to 1e30 times as far (the views differ by under 1e-8 of a pixel). Its
+    depths had come from sums of cross products of corners 4 far units away that cancel, and from
+    positions - eye rounded at the eye's distance: 11 pixels had shown the far side at 1e12
+    (each checked in 200-bit arithmetic), 822 at 1e16 and 1e30."""
+    scene = make_scene("sphere.obj", None, size=(64, 64))
+    mesh = clbump.load_mesh(scene.mesh_path)
+    points = reference.sample_points(64, 64, 1)[0]
+    ids = [reference.visibility(mesh, telephoto(scene, far).camera, points)[0] for far in (1e8, 1e12, 1e16, 1e30)]
+    assert (ids[0] >= 0).sum() > 1000
+    for other in ids[1:]:
+        np.testing.assert_array_equal(other, ids[0])
 
 
 @pytest.mark.parametrize("method", METHODS)
