@@ -63,6 +63,24 @@ def view_basis(eye, target, up) -> np.ndarray:
     return np.array([r, u, f])
 
 
+def eye_in_view(R: np.ndarray, camera, origin=(0.0, 0.0, 0.0)) -> np.ndarray:
+    """The eye's view coordinates from ``origin``, R (eye - origin), (3,) float64; R is the
+    camera's ``view_basis``.
+
+    Computed as R (target - origin) - (0, 0, f . (target - eye)): the basis makes R (eye - target)
+    exactly that, but its product in float64 is not, by f's rounding (~1e-16) times the eye's
+    distance from the target in x and y, and that moved every ray. Seen obliquely 1e14 mesh radii
+    away (a telephoto view), the target had been 1.2 pixels from the image's centre, at 1e16 36
+    pixels. The basis's own rounding now turns the view about the target, by ~1e-16 radians."""
+    (tx, ty, tz), (ex, ey, ez) = camera.target, camera.eye
+    ox, oy, oz = (float(c) for c in origin)
+    a, b, c = tx - ox, ty - oy, tz - oz
+    (r0, r1, r2), (u0, u1, u2), (f0, f1, f2) = R.tolist()
+    along = f0 * (tx - ex) + f1 * (ty - ey) + f2 * (tz - ez)  # |target - eye|, to an ulp or two
+    # (Python's floats: numpy's products of three numbers took 5 us more a full frame)
+    return np.array([r0 * a + r1 * b + r2 * c, u0 * a + u1 * b + u2 * c, (f0 * a + f1 * b + f2 * c) - along])
+
+
 def focal_pixels(fov_y: float, height: int) -> float:
     """Focal length in pixels for a vertical field of view in degrees."""
     return (height / 2.0) / math.tan(math.radians(fov_y) / 2.0)
@@ -90,8 +108,8 @@ def pixel_projection(camera, origin=(0.0, 0.0, 0.0), unit: float = 1.0) -> np.nd
     R = view_basis(camera.eye, camera.target, camera.up)
     K = intrinsics(camera.fov_y, camera.width, camera.height)
     M = np.empty((3, 4))
-    M[:, :3] = KR = K @ R
-    M[:, 3] = KR @ (np.asarray(origin, dtype=np.float64) - np.asarray(camera.eye, dtype=np.float64)) / unit
+    M[:, :3] = K @ R
+    M[:, 3] = K @ -eye_in_view(R, camera, origin) / unit
     return M
 
 

@@ -106,6 +106,15 @@ def length_unit(radius: float) -> float:
 # whole image black at 1e38).
 MAX_BUMP_SCALE_RADII = 2.0 ** 20
 
+# The farthest an eye may be from the mesh's centre, in multiples of its bounding radius.
+# raster.cl's depth u = d / w - 1 is then about radius / distance, and its slopes a pixel below
+# that (projection's rows are divided by about the distance): from 2^126 (~1e38) they leave
+# float32's normal range, and a device that flushes subnormals to zero would see every depth
+# equal (PoCL here keeps them: a telephoto view of the sphere from 7e33 radii is still right,
+# from 2e60 its far side shows). A mesh 1e33 times smaller than its distance is an invisible
+# dot but through a field of view as narrow; such a camera is refused, not drawn wrong.
+MAX_EYE_DISTANCE_RADII = 2.0 ** 110
+
 
 def device_positions(positions: np.ndarray, centre: np.ndarray, unit: float, dtype=np.float32) -> np.ndarray:
     """Positions as the kernels read them: relative to ``centre``, in ``unit`` (``length_unit``),
@@ -444,6 +453,7 @@ def projection(camera, dm: DeviceMesh) -> Projection:
     M = (M / scale).astype(np.float32)
     # (of m2.w's float: where it is d, setup's offset w - d is 0 at the centre)
     d, near = max(float(M[2, 3]), 1.0 / scale), near_plane(dm) / scale
+    # (u_near is about 1e5 times the eye's distance in radii: in float32's range up to MAX_EYE_DISTANCE_RADII)
     return Projection(M[0], M[1], M[2], np.float32(d), np.float32(near), np.float32(d / near - 1.0))
 
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .camera import NEAR_FRACTION, focal_pixels, view_basis
+from .camera import NEAR_FRACTION, eye_in_view, focal_pixels, view_basis
 from .geometry import mean_derivative_lengths, mean_texel, triangle_derivatives
 from .mesh import Mesh
 
@@ -86,7 +86,7 @@ def visibility(mesh: Mesh, camera, points: np.ndarray, chunk: int = 128):
     # ulp of the eye's distance: 2.4e-4 at 4e12 units.)
     centre, radius = mesh.bounding_sphere()
     Qc = (mesh.positions - centre) @ R.T
-    eye_v = (np.asarray(camera.eye, dtype=np.float64) - centre) @ R.T
+    eye_v = eye_in_view(R, camera, centre)
     Q = Qc - eye_v
     # Depth is compared as w - D, D the centre's depth, from where the ray meets the plane w = D
     # (g, whose w from the centre is 0): w itself rounds by half an ulp of D, 4 units at 4e16,

@@ -13,6 +13,7 @@ import numpy as np
 
 from . import pipeline as P
 from .errors import InputError
+from .geometry import norm3
 from .memory import check_memory
 from .mesh import Mesh, load_mesh
 from .runtime import Runtime, get_runtime
@@ -359,7 +360,7 @@ class Renderer:
         ev = P.Events(self.rt)
         counts = np.empty(4, dtype=np.int32)
         while True:
-            proj = P.projection(scene.camera, dm)
+            proj = _projection(scene, dm)
             P.setup(self.rt, dm, proj, frame, ev)
             P.bin_triangles(self.rt, dm, frame, ev)
             P.rasterize(self.rt, dm, frame, proj, P.sample_offsets(1)[0], ev)
@@ -402,8 +403,8 @@ class Renderer:
         # out; the AMD EPYC).
         bound = {"light": light, "out": out}
         if not reuse:
-            proj = P.projection(scene.camera, dm)
-            bound.update(proj._asdict())  # its rows "m0"-"m2", "depth_ref" and "u_near"
+            proj = _projection(scene, dm)
+            bound.update(proj._asdict())  # its rows "m0"-"m2", "depth_ref", "near" and "u_near"
         key = self._plan_key(scene, target is None, frame.bin_capacity)
         kept = frame.light_plan if reuse else frame.full_plan
         if kept is not None and kept.key == key and kept.mesh is dm and kept.texture is tex:
@@ -454,6 +455,18 @@ class Renderer:
         passes, and the bins' capacity (Frame.grow_bins makes new bins)."""
         return (_SCENE_BUT_LIGHT_AND_CAMERA(scene), _LIGHT_BUT_WHERE(scene.light), self.fused, self.lanes,
                 image_copied, bin_capacity)
+
+
+def _projection(scene: Scene, dm: P.DeviceMesh) -> P.Projection:
+    """``P.projection`` of the scene's camera, once the eye is found near enough the mesh
+    (``P.MAX_EYE_DISTANCE_RADII``); :class:`InputError` naming the scene where it is not."""
+    (x, y, z), (cx, cy, cz) = scene.camera.eye, dm.centre.tolist()
+    # (its largest coordinate from the centre, not its norm: 6 us less a full frame)
+    if max(abs(x - cx), abs(y - cy), abs(z - cz)) > P.MAX_EYE_DISTANCE_RADII * dm.radius > 0:
+        far = norm3(np.subtract(scene.camera.eye, dm.centre)) / dm.radius
+        raise InputError(scene.source, f"camera.eye is {far:.3g} times the mesh's bounding radius from its centre, "
+                                       "more than 2^110 (about 1e33): too far to render in float32")
+    return P.projection(scene.camera, dm)
 
 
 # the fields of a frame's key (_plan_key), as tuples (attrgetter of two names or more)

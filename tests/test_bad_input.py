@@ -230,6 +230,9 @@ SCENE_CASES = {
     "shift 0": _scene_case("[render]\nshift = 0.0\n", "render.shift must be > 0"),
     "bump scale a million times the mesh": _scene_case(f'[mesh]\npath = "{CYLINDER}"\n[bump]\npath = "{BRICKS}"\n'
                                                        'scale = -3e7\n', "bump scale -3e+07", "float32"),
+    "eye 1e40 times as far as the mesh is large": _scene_case(f'[mesh]\npath = "{CYLINDER}"\n[camera]\n'
+                                                             'eye = [0.0, 1e40, 0.0]\nup = [0.0, 0.0, 1.0]\n',
+                                                             "camera.eye is", "too far"),
     "unknown wrap": _scene_case(f'[bump]\npath = "{BRICKS}"\nwrap = "mirror"\n', "bump.wrap"),
     "singular transform": _scene_case(f'[mesh]\npath = "{CYLINDER}"\ntransform = [1,0,0,0, 0,0,0,0, 0,0,1,0, '
                                       '0,0,0,1]\n', "mesh.transform", "invertible"),

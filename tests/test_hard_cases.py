@@ -17,7 +17,7 @@ import pytest
 from PIL import Image
 
 import clbump
-from clbump import pipeline, reference, shapes
+from clbump import camera, pipeline, reference, shapes
 from clbump.compare import compare_images
 from clbump.scene import Bump
 from conftest import compare_with_reference, load_hard_cases, make_scene, mesh_file
@@ -455,10 +455,30 @@ def test_length_unit():
 # ---------------------------------------------------------------- camera
 
 def telephoto(scene, far: float):
-    """``scene`` seen from ``far`` times as far, through a field of view ``far`` times narrower:
-    nearly the same picture, which tends to the orthographic view as ``far`` grows."""
-    eye = np.array(scene.camera.eye)
-    return scene.with_(camera=dataclasses.replace(scene.camera, eye=tuple(eye * far), fov_y=scene.camera.fov_y / far))
+    """``scene`` seen from ``far`` times as far from its target, through a field of view ``far``
+    times narrower: nearly the same picture, which tends to the orthographic view as ``far`` grows."""
+    cam = scene.camera
+    target = np.array(cam.target)
+    eye = target + (np.array(cam.eye) - target) * far
+    return scene.with_(camera=dataclasses.replace(cam, eye=tuple(eye), fov_y=cam.fov_y / far))
+
+
+# the sphere seen from an oblique direction, its target off the centre: no product of the view
+# basis is exact then
+OBLIQUE = {"eye": [4.0 / 14**0.5, 8.0 / 14**0.5, 12.0 / 14**0.5], "target": [0.05, -0.1, 0.02]}
+
+
+@pytest.mark.parametrize("far", [1.0, 1e8, 1e12, 1e14, 1e16, 1e30])
+def test_the_target_projects_to_the_image_centre(far):
+    """camera.pixel_projection takes the target to the image's centre however far the eye:
+    R (eye - target), whose product in float64 had moved every ray by f's rounding times the
+    eye's distance, is taken as exactly (0, 0, -|target - eye|) (camera.eye_in_view). The target
+    had been 2e-4 pixels off at 1e12, 1.2 at 1e14, 36 at 1e16."""
+    cam = telephoto(make_scene("sphere.obj", None, size=(64, 48), camera=OBLIQUE), far).camera
+    for origin in [(0.0, 0.0, 0.0), cam.target, (0.3, 0.2, -0.1)]:
+        M = camera.pixel_projection(cam, origin, 0.25)
+        v = M @ np.append((np.array(cam.target) - origin) / 0.25, 1.0)
+        np.testing.assert_allclose(v[:2] / v[2], [32.0, 24.0], rtol=0, atol=1e-9)
 
 
 @pytest.mark.parametrize("far", [1e5, 1e6, 1e8, 1e12, 1e16, 1e30])
@@ -487,19 +507,33 @@ def test_a_telephoto_view_keeps_the_depth_order(renderer, method, far):
         assert np.abs(img - ref).max() <= 0.05
 
 
-def test_the_reference_sees_a_far_telephoto_view_as_a_near_one():
+@pytest.mark.parametrize("view", [{}, OBLIQUE], ids=["along z", "oblique"])
+def test_the_reference_sees_a_far_telephoto_view_as_a_near_one(view):
     """The float64 reference's triangle at every pixel centre of the sphere's telephoto views is
     the same from 1e8 to 1e30 times as far (the views differ by under 1e-8 of a pixel). Its
     depths had come from sums of cross products of corners 4 far units away that cancel, and from
     positions - eye rounded at the eye's distance: 11 pixels had shown the far side at 1e12
-    (each checked in 200-bit arithmetic), 822 at 1e16 and 1e30."""
-    scene = make_scene("sphere.obj", None, size=(64, 64))
+    (each checked in 200-bit arithmetic), 822 at 1e16 and 1e30. Seen obliquely, the view had moved
+    with the eye's distance (test_the_target_projects_to_the_image_centre)."""
+    scene = make_scene("sphere.obj", None, size=(64, 64), camera=view)
     mesh = clbump.load_mesh(scene.mesh_path)
     points = reference.sample_points(64, 64, 1)[0]
-    ids = [reference.visibility(mesh, telephoto(scene, far).camera, points)[0] for far in (1e8, 1e12, 1e16, 1e30)]
+    ids = [reference.visibility(mesh, telephoto(scene, far).camera, points)[0]
+           for far in (1e8, 1e12, 1e14, 1e16, 1e30)]
     assert (ids[0] >= 0).sum() > 1000
     for other in ids[1:]:
         np.testing.assert_array_equal(other, ids[0])
+
+
+@pytest.mark.parametrize("far", [1e14, 1e30])
+def test_an_oblique_telephoto_view_matches_the_reference(renderer, far):
+    """The oblique telephoto view, blinn: every triangle drawn, the reference's triangles (but
+    for edges, on 0.5 % of the pixels at most) and its picture within 0.05."""
+    scene = telephoto(make_scene("sphere.obj", "bricks.png", size=(64, 64), camera=OBLIQUE), far)
+    img, ref, report, _, differ = compare_with_reference(renderer, scene)
+    assert report.culled == 0 and report.drawn == report.triangles
+    assert differ <= COVERAGE
+    assert np.abs(img - ref).max() <= 0.05
 
 
 @pytest.mark.parametrize("method", METHODS)
