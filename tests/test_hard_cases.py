@@ -511,7 +511,7 @@ def test_a_telephoto_view_keeps_the_depth_order(renderer, method, far):
 def test_the_reference_sees_a_far_telephoto_view_as_a_near_one(view):
     """The float64 reference's triangle at every pixel centre of the sphere's telephoto views is
     the same from 1e8 to 1e30 times as far (the views differ by under 1e-8 of a pixel). Its
-    depths had come from sums of cross products of corners 4 far units away that cancel, and from
+    depths had come from sums of cross products of the far corners, which cancel, and from
     positions - eye rounded at the eye's distance: 11 pixels had shown the far side at 1e12
     (each checked in 200-bit arithmetic), 822 at 1e16 and 1e30. Seen obliquely, the view had moved
     with the eye's distance (test_the_target_projects_to_the_image_centre)."""
