@@ -158,6 +158,17 @@ def interpolate(attr: np.ndarray, faces: np.ndarray, tri: np.ndarray, bary: np.n
     return np.einsum("...i,...ic->...c", bary, corners)
 
 
+def texture_coords(mesh: Mesh, tri: np.ndarray, bary: np.ndarray, wrap: str) -> np.ndarray:
+    """(u, v) interpolated at hits, as a height lookup with ``wrap`` sees them. Repeat does not
+    see an integer shift, so for it they are the mesh's less the integer part of their box's
+    centre (exact in float64), as the device's are: interpolated near u = 2^40 they would keep
+    only 2^-12 of their fraction, an eighth of a texel of a map 512 wide."""
+    uvs = mesh.uvs
+    if wrap == "repeat" and len(uvs):
+        uvs = uvs - np.floor((uvs.min(axis=0) + uvs.max(axis=0)) / 2)
+    return interpolate(uvs, mesh.faces, tri, bary)
+
+
 def blinn_normals(mesh: Mesh, tri, bary, h: np.ndarray | None, scale: float, wrap: str):
     """Blinn's perturbed unit normal n at each hit (front-face value)."""
     N = _unit(interpolate(mesh.normals, mesh.faces, tri, bary))
@@ -165,7 +176,7 @@ def blinn_normals(mesh: Mesh, tri, bary, h: np.ndarray | None, scale: float, wra
         return N
     pu, pv, degenerate = triangle_derivatives(mesh.positions, mesh.uvs, mesh.faces)
     Pu, Pv = pu[tri], pv[tri]
-    uv = interpolate(mesh.uvs, mesh.faces, tri, bary)
+    uv = texture_coords(mesh, tri, bary, wrap)
     dhdu, dhdv = height_gradient(h, uv[..., 0], uv[..., 1], wrap)
     Fu, Fv = (scale * dhdu)[..., None], (scale * dhdv)[..., None]
     C = np.cross(Pu, Pv)
@@ -294,7 +305,7 @@ def render_emboss(scene, mesh: Mesh, h: np.ndarray | None = None) -> np.ndarray:
         corner_Lz = Lt[:, 2][mesh.faces[t]]  # (..., 3)
         visible = (corner_Lz * side[..., None]) > 0
         corner_shift = np.where(visible[..., None], shift[mesh.faces[t]], 0.0)
-        st = interpolate(mesh.uvs, mesh.faces, t, bary)
+        st = texture_coords(mesh, t, bary, scene.bump.wrap)
         dst = np.einsum("...i,...ic->...c", bary, corner_shift)
         F1 = scene.bump.scale * sample_height(h, st[..., 0], st[..., 1], scene.bump.wrap)
         F2 = scene.bump.scale * sample_height(h, st[..., 0] + dst[..., 0], st[..., 1] + dst[..., 1], scene.bump.wrap)
@@ -318,7 +329,7 @@ def render_normalmap(scene, mesh: Mesh, h: np.ndarray | None = None) -> np.ndarr
     n[..., 2] = 1.0
     if h is not None:
         slopes = tangent_normals(h, mesh, scene.bump.scale, scene.bump.wrap)[..., :2]
-        st = interpolate(mesh.uvs, mesh.faces, t, bary)
+        st = texture_coords(mesh, t, bary, scene.bump.wrap)
         s = sample_height(slopes, st[..., 0], st[..., 1], scene.bump.wrap)
         fetched = _unit(np.concatenate([s, np.ones(s.shape[:-1] + (1,))], axis=-1))
         _, _, degenerate = triangle_derivatives(mesh.positions, mesh.uvs, mesh.faces)

@@ -278,12 +278,13 @@ def test_far_negative_uvs_repeat_like_the_original(renderer, method):
     assert np.abs(far - near).max() <= TOL
 
 
-@pytest.mark.parametrize("offset", [1000.0, -37.25])
+@pytest.mark.parametrize("offset", [1000.0, -37.25, 2.0**40 + 0.5, -1e12])
 @pytest.mark.parametrize("method", METHODS)
 def test_far_uvs_repeat_like_the_original_on_a_detailed_map(renderer, method, offset):
     """The same with a map of independent texels (the hardest to look up): within 1e-3 of the
     original. Uploaded as float32 at full size, UVs far from [0, 1] missed by 5e-3 (uv - 37.25)
-    to 0.3 (uv + 1000); pipeline.upload_mesh now shifts them by an integer in float64 first."""
+    to 0.3 (uv + 1000); pipeline.upload_mesh now shifts them by an integer in float64 first.
+    (The cylinder's UVs are multiples of 1/64: the offsets keep them exact in float64.)"""
     h = np.random.default_rng(1).random((256, 1024)).astype(np.float32)
     cyl = shapes.cylinder()
     scene = make_scene("cylinder.obj", "bricks.png", size=(64, 64), method=method, camera={"eye": [0.0, 0.3, 4.0]})
@@ -292,6 +293,22 @@ def test_far_uvs_repeat_like_the_original_on_a_detailed_map(renderer, method, of
     near, _ = renderer.render(scene, mesh=cyl, height_map=rolled(h, frac, frac))
     check_image(far, scene)
     assert np.abs(far - near).max() <= TOL
+
+
+@pytest.mark.parametrize("offset", [2.0**40 + 0.5, -1e12])
+def test_the_reference_repeats_far_uvs_like_the_original(offset):
+    """The float64 reference's blinn picture of the cylinder with its UVs moved by ``offset`` is
+    that of the original UVs with the map rolled, within 1e-9. Interpolated as they were, the
+    UVs near 2^40 had kept only 2^-12 of their fraction, and its picture had been 0.04-0.06 off
+    clbump's (reference.texture_coords)."""
+    h = np.random.default_rng(1).random((256, 1024)).astype(np.float32)
+    cyl = shapes.cylinder()
+    scene = make_scene("cylinder.obj", "bricks.png", size=(48, 48), camera={"eye": [0.0, 0.3, 4.0]})
+    far = reference.render_blinn(scene, hc.offset_uvs(cyl, offset), h)
+    frac = offset - np.floor(offset)
+    near = reference.render_blinn(scene, cyl, rolled(h, frac, frac))
+    assert np.isfinite(far).all() and far.max() > 0.1
+    assert np.abs(far - near).max() <= 1e-9
 
 
 @pytest.mark.parametrize("offset", [1000.0, -37.25])
