@@ -53,6 +53,16 @@ def normalize_rows(v: np.ndarray) -> np.ndarray:
     return np.where(length > 0, w / np.where(length > 0, length, 1.0), 0.0)
 
 
+def repeat_uv_shift(uvs: np.ndarray) -> np.ndarray:
+    """(2,) float64: the integer part of the centre of the UVs' box, (V, 2) ``uvs``. A repeat
+    lookup does not see an integer shift, and uvs less it, exact in float64, lie near [0, 1]:
+    interpolated (float32 on the device, float64 in the reference) far from it, they keep less
+    of their fraction (float32 ~6e-5 of it near u = 1000, float64 2^-12 near 2^40)."""
+    if not len(uvs):
+        return np.zeros(2)
+    return np.floor((uvs.min(axis=0) + uvs.max(axis=0)) / 2)
+
+
 def triangle_derivatives(positions: np.ndarray, uvs: np.ndarray, faces: np.ndarray):
     """Partial derivatives of position with respect to u and v, per triangle.
 

@@ -34,7 +34,8 @@ import math
 import numpy as np
 
 from .camera import NEAR_FRACTION, pixel_projection
-from .geometry import SQUARES_SAFE, mean_derivative_lengths, mean_texel, power_of_two_scale, triangle_derivatives
+from .geometry import (SQUARES_SAFE, mean_derivative_lengths, mean_texel, power_of_two_scale, repeat_uv_shift,
+                       triangle_derivatives)
 from .mesh import Mesh
 from .runtime import Runtime, event_ms
 
@@ -180,12 +181,11 @@ def upload_mesh(rt: Runtime, mesh: Mesh, need_derivatives: bool) -> DeviceMesh:
         unit=unit,
     )
     dm.degenerate_uv = int(degenerate.sum())
-    # Repeat does not see an integer shift of the UVs, so for it they go up less the integer
-    # part of their box's centre (float64 here): UVs near u = 1000 would keep only ~6e-5
-    # of their fraction in float32, before the kernels could reduce them. Clamp keeps the
-    # UVs as they are: far outside [0, 1] it clamps to the edge whatever the fraction.
+    # For repeat the UVs go up less an integer shift (float64 here: geometry.repeat_uv_shift),
+    # before the kernels could reduce them. Clamp keeps the UVs as they are: far outside
+    # [0, 1] it clamps to the edge whatever the fraction.
     if mesh.n_vertices:
-        k = np.floor((mesh.uvs.min(axis=0) + mesh.uvs.max(axis=0)) / 2)
+        k = repeat_uv_shift(mesh.uvs)
         dm.uvs_repeat = rt.buffer((mesh.uvs[order] - k).astype(np.float32), write=False) if k.any() else dm.uvs
     else:
         dm.uvs_repeat = dm.uvs

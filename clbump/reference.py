@@ -2,8 +2,9 @@
 
 Read next to the contract: each function is one of its paragraphs. It shares
 nothing with the OpenCL kernels but the camera conventions (``camera.py``) and
-the definition of P_u, P_v (``geometry.py``); visibility is found by casting
-the ray of each sample against every triangle, in float64.
+the definitions of P_u, P_v and of repeat's integer UV shift (``geometry.py``);
+visibility is found by casting the ray of each sample against every triangle,
+in float64.
 """
 
 from __future__ import annotations
@@ -11,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from .camera import NEAR_FRACTION, eye_in_view, focal_pixels, view_basis
-from .geometry import mean_derivative_lengths, mean_texel, triangle_derivatives
+from .geometry import mean_derivative_lengths, mean_texel, repeat_uv_shift, triangle_derivatives
 from .mesh import Mesh
 
 
@@ -159,13 +160,11 @@ def interpolate(attr: np.ndarray, faces: np.ndarray, tri: np.ndarray, bary: np.n
 
 
 def texture_coords(mesh: Mesh, tri: np.ndarray, bary: np.ndarray, wrap: str) -> np.ndarray:
-    """(u, v) interpolated at hits, as a height lookup with ``wrap`` sees them. Repeat does not
-    see an integer shift, so for it they are the mesh's less the integer part of their box's
-    centre (exact in float64), as the device's are: interpolated near u = 2^40 they would keep
-    only 2^-12 of their fraction, an eighth of a texel of a map 512 wide."""
-    uvs = mesh.uvs
-    if wrap == "repeat" and len(uvs):
-        uvs = uvs - np.floor((uvs.min(axis=0) + uvs.max(axis=0)) / 2)
+    """(u, v) interpolated at hits, as a height lookup with ``wrap`` sees them: for repeat the
+    mesh's less an integer shift (``geometry.repeat_uv_shift``), exact. Interpolated as they are
+    near u = 2^40 they had kept only 2^-12 of their fraction, an eighth of a texel of a map 512
+    wide."""
+    uvs = mesh.uvs - repeat_uv_shift(mesh.uvs) if wrap == "repeat" else mesh.uvs
     return interpolate(uvs, mesh.faces, tri, bary)
 
 
