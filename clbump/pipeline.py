@@ -446,7 +446,7 @@ def projection(camera, dm: DeviceMesh) -> Projection:
     The homogeneous coordinates (x, y, w) are divided by a power of two near the centre's depth,
     and the near plane with them: exact, so every key and image has the same bits, but setup's
     determinants (the cube of the corners' coordinates) no longer grow with the eye's distance.
-    Unscaled they left float32's range from about 2e12 mesh radii (a telephoto view, the field
+    Unscaled they left float32's range from a few 1e12 mesh radii (a telephoto view, the field
     of view as narrow as the eye is far), and setup culled the mesh."""
     M = pixel_projection(camera, dm.centre, dm.unit)
     scale = power_of_two_scale(max(float(M[2, 3]), 1.0))
