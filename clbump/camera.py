@@ -69,9 +69,10 @@ def eye_in_view(R: np.ndarray, camera, origin=(0.0, 0.0, 0.0)) -> np.ndarray:
 
     Computed as R (target - origin) - (0, 0, f . (target - eye)): the basis makes R (eye - target)
     exactly that, but its product in float64 is not, by f's rounding (~1e-16) times the eye's
-    distance from the target in x and y, and that moved every ray. Seen obliquely 1e14 mesh radii
-    away (a telephoto view), the target had been 1.2 pixels from the image's centre, at 1e16 36
-    pixels. The basis's own rounding now turns the view about the target, by ~1e-16 radians."""
+    distance from the target in x and y, and that moved every ray. Seen obliquely from 2e14 times
+    a mesh's radius (a telephoto view, 64 x 48), the target had been 0.4 pixels from the image's
+    centre, from 2e16 times 15 pixels. The basis's own rounding now turns the view about the
+    target, by ~1e-16 radians."""
     (tx, ty, tz), (ex, ey, ez) = camera.target, camera.eye
     ox, oy, oz = (float(c) for c in origin)
     a, b, c = tx - ox, ty - oy, tz - oz

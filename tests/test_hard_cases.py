@@ -490,7 +490,7 @@ def test_the_target_projects_to_the_image_centre(far):
     """camera.pixel_projection takes the target to the image's centre however far the eye:
     R (eye - target), whose product in float64 had moved every ray by f's rounding times the
     eye's distance, is taken as exactly (0, 0, -|target - eye|) (camera.eye_in_view). The target
-    had been 2e-4 pixels off at 1e12, 1.2 at 1e14, 36 at 1e16."""
+    had been 0.002 pixels off at far = 1e12, 0.4 at 1e14, 15 at 1e16."""
     cam = telephoto(make_scene("sphere.obj", None, size=(64, 48), camera=OBLIQUE), far).camera
     for origin in [(0.0, 0.0, 0.0), cam.target, (0.3, 0.2, -0.1)]:
         M = camera.pixel_projection(cam, origin, 0.25)
