@@ -17,7 +17,7 @@ import sys
 from dataclasses import replace
 
 from .errors import InputError
-from .scene import MAX_SIDE, METHODS
+from .scene import MAX_SIDE, METHODS, MIN_SHIFT
 
 PROG = "clbump"
 DEFAULT_OUTPUT = "clbump.png"
@@ -89,6 +89,14 @@ def _positive(text: str) -> float:
     return x
 
 
+def _shift(text: str) -> float:
+    x = _positive(text)
+    if x < MIN_SHIFT:
+        raise argparse.ArgumentTypeError(f"must be at least {MIN_SHIFT:g} texels (float32 cannot resolve a shorter "
+                                         f"one), got {text!r}")
+    return x
+
+
 def _vec3(text: str) -> tuple[float, float, float]:
     parts = text.split(",")
     if len(parts) != 3:
@@ -143,8 +151,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "not together with --width/--height")
     r.add_argument("--samples", type=_samples, metavar="K",
                    help=f"K x K samples per pixel, 1..{MAX_SAMPLES}")
-    r.add_argument("--shift", type=_positive, metavar="S",
-                   help="emboss shift length in texels, > 0")
+    r.add_argument("--shift", type=_shift, metavar="S",
+                   help=f"emboss shift length in texels, at least {MIN_SHIFT:g}")
     r.add_argument("--normalize", action=argparse.BooleanOptionalAction, default=None,
                    help="set the scene's render.normalize (clbump's emboss extension, see the README)")
     r.add_argument("--separate-passes", action="store_true",

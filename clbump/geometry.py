@@ -19,6 +19,9 @@ UV_DET_EPS = 1e-12
 #: the light's direction) scale it first (``power_of_two_scale``) only outside it.
 SQUARES_SAFE = 1e140
 
+#: float32's largest value: what the kernels take as a float must not exceed it.
+FLOAT32_MAX = float(np.finfo(np.float32).max)
+
 
 def power_of_two_scale(x: float) -> float:
     """2^e with ``x`` / 2^e in [0.5, 1) for a finite ``x`` > 0, else 1.
@@ -54,13 +57,15 @@ def normalize_rows(v: np.ndarray) -> np.ndarray:
 
 
 def repeat_uv_shift(uvs: np.ndarray) -> np.ndarray:
-    """(2,) float64: the integer part of the centre of the UVs' box, (V, 2) ``uvs``. A repeat
-    lookup does not see an integer shift, and uvs less it, exact in float64, lie near [0, 1]:
-    interpolated (float32 on the device, float64 in the reference) far from it, they keep less
-    of their fraction (float32 ~6e-5 of it near u = 1000, float64 2^-12 near 2^40)."""
+    """(2,) float64: the integer part of the median of (V, 2) ``uvs``. A repeat lookup does not
+    see an integer shift, and uvs less it, exact in float64, lie near [0, 1]: interpolated
+    (float32 on the device, float64 in the reference) far from it, they keep less of their
+    fraction (float32 ~6e-5 of it near u = 1000, float64 2^-12 near 2^40). The median, not the
+    centre of their box: one vertex at u = 1e300 (a corrupted file) would have moved the centre,
+    and every other UV with it to where float64 holds no fraction."""
     if not len(uvs):
         return np.zeros(2)
-    return np.floor((uvs.min(axis=0) + uvs.max(axis=0)) / 2)
+    return np.floor(np.median(uvs, axis=0))
 
 
 def triangle_derivatives(positions: np.ndarray, uvs: np.ndarray, faces: np.ndarray):
@@ -79,17 +84,23 @@ def triangle_derivatives(positions: np.ndarray, uvs: np.ndarray, faces: np.ndarr
     pu, pv : (F, 3) float64
         Zero on UV-degenerate triangles.
     degenerate : (F,) bool
-        True where |det| of the UV edge matrix is <= ``UV_DET_EPS``.
+        True where |det| of the UV edge matrix is <= ``UV_DET_EPS``, and where det, P_u or P_v
+        is not finite in float64 (UV edges near 1e300: no P_u, P_v to use either).
     """
     p0, p1, p2 = (positions[faces[:, i]] for i in range(3))
     t0, t1, t2 = (uvs[faces[:, i]] for i in range(3))
     dp1, dp2 = p1 - p0, p2 - p0
     d1, d2 = t1 - t0, t2 - t0
-    det = d1[:, 0] * d2[:, 1] - d2[:, 0] * d1[:, 1]
-    degenerate = ~(np.abs(det) > UV_DET_EPS)
-    inv = np.where(degenerate, 0.0, 1.0 / np.where(degenerate, 1.0, det))[:, None]
-    pu = (dp1 * d2[:, 1:2] - dp2 * d1[:, 1:2]) * inv
-    pv = (dp2 * d1[:, 0:1] - dp1 * d2[:, 0:1]) * inv
+    with np.errstate(over="ignore", invalid="ignore"):  # (UV edges past float64's square root)
+        det = d1[:, 0] * d2[:, 1] - d2[:, 0] * d1[:, 1]
+        degenerate = ~(np.abs(det) > UV_DET_EPS) | ~np.isfinite(det)
+        inv = np.where(degenerate, 0.0, 1.0 / np.where(degenerate, 1.0, det))[:, None]
+        pu = (dp1 * d2[:, 1:2] - dp2 * d1[:, 1:2]) * inv
+        pv = (dp2 * d1[:, 0:1] - dp1 * d2[:, 0:1]) * inv
+    unusable = ~(np.isfinite(pu).all(axis=1) & np.isfinite(pv).all(axis=1))
+    if unusable.any():
+        degenerate = degenerate | unusable
+        pu[unusable] = pv[unusable] = 0.0
     return pu, pv, degenerate
 
 

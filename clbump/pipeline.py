@@ -34,8 +34,8 @@ import math
 import numpy as np
 
 from .camera import NEAR_FRACTION, pixel_projection
-from .geometry import (SQUARES_SAFE, mean_derivative_lengths, mean_texel, power_of_two_scale, repeat_uv_shift,
-                       triangle_derivatives)
+from .geometry import (FLOAT32_MAX, SQUARES_SAFE, mean_derivative_lengths, mean_texel, power_of_two_scale,
+                       repeat_uv_shift, triangle_derivatives)
 from .mesh import Mesh
 from .runtime import Runtime, event_ms
 
@@ -107,6 +107,19 @@ def length_unit(radius: float) -> float:
 # whole image black at 1e38).
 MAX_BUMP_SCALE_RADII = 2.0 ** 20
 
+# The largest texture coordinate, and emboss shift, the device holds (clbump.h's UV_LIMIT).
+# From 2^24 float32 has no fraction left, so repeat reads a whole number whatever the value
+# and clamp an edge: these and larger values give the same lookups, and a coordinate held
+# to it stays finite through interpolation and shifting. Past float32's range (a mesh file's
+# u = 1e300, an emboss shift over a vertex's |P_u| as small as 1e-40) the lookup's index had
+# come from infinity or NaN, and a repeat fetch had read far outside the texture and crashed.
+UV_LIMIT = 2.0 ** 24
+
+
+def device_uvs(uvs: np.ndarray) -> np.ndarray:
+    """(V, 2) float32 of (V, 2) float64 ``uvs`` as the kernels read them, within +-UV_LIMIT."""
+    return np.clip(uvs, -UV_LIMIT, UV_LIMIT).astype(np.float32)
+
 # The farthest an eye may be from the mesh's centre, in multiples of its bounding radius.
 # raster.cl's depth u = d / w - 1 is then about radius / distance, and its slopes a pixel below
 # that (projection's rows are divided by about the distance): from 2^126 (~1e38) they leave
@@ -124,9 +137,10 @@ def device_positions(positions: np.ndarray, centre: np.ndarray, unit: float, dty
 
 
 def _f4(a3: np.ndarray, w=0.0) -> np.ndarray:
+    """(n, 4) float32 of (n, 3) ``a3`` and ``w``, held to float32's range (finite on the device)."""
     out = np.empty((len(a3), 4), dtype=np.float32)
-    out[:, :3] = a3
-    out[:, 3] = w
+    out[:, :3] = np.clip(a3, -FLOAT32_MAX, FLOAT32_MAX)
+    out[:, 3] = np.clip(w, -FLOAT32_MAX, FLOAT32_MAX)
     return out
 
 
@@ -174,7 +188,7 @@ def upload_mesh(rt: Runtime, mesh: Mesh, need_derivatives: bool) -> DeviceMesh:
         mesh, centre, radius,
         pos=rt.buffer(_f4(local[order]), write=False),
         normals=rt.buffer(_f4(mesh.normals[order]), write=False),
-        uvs=rt.buffer(mesh.uvs[order].astype(np.float32), write=False),
+        uvs=rt.buffer(device_uvs(mesh.uvs[order]), write=False),
         faces=rt.buffer(faces4, write=False),
         derivatives=(pu, pv, degenerate),
         vertex_order=order,
@@ -186,7 +200,7 @@ def upload_mesh(rt: Runtime, mesh: Mesh, need_derivatives: bool) -> DeviceMesh:
     # [0, 1] it clamps to the edge whatever the fraction.
     if mesh.n_vertices:
         k = repeat_uv_shift(mesh.uvs)
-        dm.uvs_repeat = rt.buffer((mesh.uvs[order] - k).astype(np.float32), write=False) if k.any() else dm.uvs
+        dm.uvs_repeat = rt.buffer(device_uvs(mesh.uvs[order] - k), write=False) if k.any() else dm.uvs
     else:
         dm.uvs_repeat = dm.uvs
     if need_derivatives:
@@ -198,7 +212,9 @@ def upload_derivatives(rt: Runtime, dm: DeviceMesh) -> DeviceMesh:
     """P_u, P_v per triangle on the device (blinn's perturbation), once per mesh, in its unit."""
     if dm.tri_derivs is None:
         pu, pv, degenerate = dm.derivatives
-        derivs = np.stack([_f4(pu), _f4(pv, np.linalg.norm(np.cross(pu, pv), axis=1))], axis=1)
+        with np.errstate(over="ignore"):  # (held to float32's range: UVs 1e300 apart, a corrupted file)
+            area = np.linalg.norm(np.cross(pu, pv), axis=1)
+        derivs = np.stack([_f4(pu), _f4(pv, area)], axis=1)
         dm.tri_derivs = rt.buffer(derivs, write=False)  # (the degenerate flag is faces.w)
     return dm
 
@@ -920,10 +936,12 @@ def cached_mean_texel(dm: DeviceMesh, tex: HeightTexture) -> float:
 
 def emboss_shift_length(scene, dm: DeviceMesh, tex: HeightTexture | None) -> float:
     """eps, the texture-coordinate shift of emboss (``shift`` mean texels, SCENE.md), in the
-    mesh's unit; 0 without a bump (no height map, or scale 0): then only the Gouraud pass runs."""
+    mesh's unit; 0 without a bump (no height map, or scale 0): then only the Gouraud pass runs.
+    At most float32's largest, as the kernels take it (a shift of 1e300 texels: the bump term
+    F / eps is 0 either way, and the shifts are held to UV_LIMIT)."""
     if tex is None or scene.bump.scale == 0.0:
         return 0.0
-    return scene.shift * cached_mean_texel(dm, tex)
+    return min(scene.shift * cached_mean_texel(dm, tex), FLOAT32_MAX)
 
 
 # From how many mesh vertices per image pixel the gathered shading of emboss and normalmap

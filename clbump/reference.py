@@ -24,10 +24,16 @@ def _wrap(i: np.ndarray, n: int, wrap: str) -> np.ndarray:
 
 def sample_height(h: np.ndarray, u: np.ndarray, v: np.ndarray, wrap: str = "repeat") -> np.ndarray:
     """Bilinear value of texture h (H, W) or (H, W, C) at (u, v); texel centres at
-    x = u W - 0.5, y = (1 - v) H - 0.5."""
+    x = u W - 0.5, y = (1 - v) H - 0.5. (Repeat first reduces u and v to [0, 1), clamp holds x
+    and y within a texel of the map: the same lookups, with an index that fits an integer
+    whatever the coordinate, such as an emboss shift of 1e300 texels.)"""
     H, W = h.shape[:2]
-    x = np.asarray(u, dtype=np.float64) * W - 0.5
-    y = (1.0 - np.asarray(v, dtype=np.float64)) * H - 0.5
+    u, v = np.asarray(u, dtype=np.float64), np.asarray(v, dtype=np.float64)
+    if wrap == "repeat":
+        u, v = u - np.floor(u), v - np.floor(v)
+    x, y = u * W - 0.5, (1.0 - v) * H - 0.5
+    if wrap == "clamp":
+        x, y = np.clip(x, -1.0, W), np.clip(y, -1.0, H)
     x0, y0 = np.floor(x), np.floor(y)
     fx, fy = x - x0, y - y0
     if h.ndim == 3:

@@ -15,10 +15,18 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from .errors import InputError
-from .geometry import norm3
+from .geometry import FLOAT32_MAX, norm3
 
 METHODS = ("blinn", "emboss", "normalmap")
 MAX_SIDE = 16384  # pixels; larger images are refused (memory, and int32 pixel indices)
+# The kernels take intensity, albedo and ambient as float32: past its largest (FLOAT32_MAX) one
+# became infinite, and infinity times a pixel's max(0, n . L) = 0 is NaN, which shading read
+# as 0: the unlit side black instead of albedo * ambient.
+# The shortest emboss shift, in texels. Shorter, float32 rounds away what the shifted lookup
+# should see: against the float64 recipe (reference.render_emboss), clbump's emboss on the
+# cylinder at 96 x 96 was 0.0018 off at 0.01 texels, 0.0097 at 0.001, 0.14 at 1e-4 and 0.70
+# at 1e-5, and black at 1e-40 (eps itself 0 in float32).
+MIN_SHIFT = 1e-3
 
 
 @dataclass(frozen=True)
@@ -200,15 +208,12 @@ def scene_from_dict(data: dict, path: str = "<scene>", base_dir: str | None = No
     to_light = get("light", "to_light")
     if ltype == "directional" and not any(to_light):
         raise InputError(path, "light.to_light is the zero vector: no light direction")
-    intensity = get("light", "intensity")
-    if intensity < 0:
-        raise InputError(path, f"light.intensity must be >= 0, got {intensity}")
-
-    albedo, ambient = get("material", "albedo"), get("material", "ambient")
-    if albedo < 0:
-        raise InputError(path, f"material.albedo must be >= 0, got {albedo}")
-    if ambient < 0:
-        raise InputError(path, f"material.ambient must be >= 0, got {ambient}")
+    intensity, albedo, ambient = get("light", "intensity"), get("material", "albedo"), get("material", "ambient")
+    for name, x in (("light.intensity", intensity), ("material.albedo", albedo), ("material.ambient", ambient)):
+        if x < 0:
+            raise InputError(path, f"{name} must be >= 0, got {x}")
+        if x > FLOAT32_MAX:
+            raise InputError(path, f"{name} must be at most {FLOAT32_MAX:.4g} (float32's largest), got {x:g}")
 
     method = get("render", "method")
     if method not in METHODS:
@@ -216,6 +221,9 @@ def scene_from_dict(data: dict, path: str = "<scene>", base_dir: str | None = No
     shift = get("render", "shift")
     if not shift > 0:
         raise InputError(path, f"render.shift must be > 0 texels, got {shift}")
+    if shift < MIN_SHIFT:
+        raise InputError(path, f"render.shift must be at least {MIN_SHIFT:g} texels (float32 cannot resolve a "
+                               f"shorter one), got {shift:g}")
     samples = get("render", "samples")
     if not 1 <= samples <= 16:
         raise InputError(path, f"render.samples must be between 1 and 16, got {samples}")

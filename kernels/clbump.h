@@ -763,11 +763,15 @@ ALWAYS_INLINE Lanes3 tangent_components_lanes(Lanes3 L, Lanes4 T, Lanes4 B, Lane
 }
 
 /* Emboss's per-vertex (ds, dt, L_z, 0) from the tangent-space light L and the vertex's mean
- * |P_u|, |P_v| (len): (ds, dt) = eps (L_x / |P_u|, L_y / |P_v|); no lengths, no shift. */
+ * |P_u|, |P_v| (len): (ds, dt) = eps (L_x / |P_u|, L_y / |P_v|); no lengths, no shift.
+ * Held to +-UV_LIMIT as the texture coordinates are (pipeline.UV_LIMIT: the same lookups, and
+ * finite: a |P_u| of 1e-40 beside the mesh's mean texel had made it infinite, and CLAMPF takes
+ * NaN to the limit too). */
+#define UV_LIMIT 0x1p24f
 ALWAYS_INLINE Lanes4 emboss_shift_lanes(Lanes3 L, Lanes4 len, float eps) {
     lanef ds = len.x > 0.0f ? eps * L.x / len.x : 0.0f;
     lanef dt = len.y > 0.0f ? eps * L.y / len.y : 0.0f;
-    Lanes4 r = {ds, dt, L.z, 0.0f};
+    Lanes4 r = {CLAMPF(ds, -UV_LIMIT, UV_LIMIT), CLAMPF(dt, -UV_LIMIT, UV_LIMIT), L.z, 0.0f};
     return r;
 }
 

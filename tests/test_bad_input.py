@@ -183,6 +183,8 @@ MESH_CASES = {
     "all UVs on one point, with a bump map": _all_uv_degenerate,
     "bump scale a million times the mesh": lambda t: ([CYLINDER, "--bump", BRICKS, "--scale", "1e9"],
                                                       (CYLINDER, "bump scale 1e+09", "bounding radius")),
+    "emboss shift below 0.001 texels": lambda t: ([CYLINDER, "--bump", BRICKS, "--shift", "1e-4"],
+                                                  ("--shift", "at least 0.001 texels", "1e-4")),
     "scene names a missing mesh": _scene_missing_mesh,
     "scene names a mesh without UVs": _scene_bad_mesh,
 }
@@ -228,6 +230,11 @@ SCENE_CASES = {
     "unknown method": _scene_case('[render]\nmethod = "phong"\n', "render.method", "phong"),
     "samples 0": _scene_case("[render]\nsamples = 0\n", "render.samples"),
     "shift 0": _scene_case("[render]\nshift = 0.0\n", "render.shift must be > 0"),
+    "shift 1e-4": _scene_case("[render]\nshift = 1e-4\n", "render.shift must be at least 0.001", "got 0.0001"),
+    "intensity past float32": _scene_case("[light]\nintensity = 1e300\n", "light.intensity must be at most",
+                                          "float32", "1e+300"),
+    "ambient past float32": _scene_case("[material]\nambient = 4e38\n", "material.ambient must be at most"),
+    "albedo past float32": _scene_case("[material]\nalbedo = 1e39\n", "material.albedo must be at most"),
     "bump scale a million times the mesh": _scene_case(f'[mesh]\npath = "{CYLINDER}"\n[bump]\npath = "{BRICKS}"\n'
                                                        'scale = -3e7\n', "bump scale -3e+07", "float32"),
     "eye 1e40 times as far as the mesh is large": _scene_case(f'[mesh]\npath = "{CYLINDER}"\n[camera]\n'

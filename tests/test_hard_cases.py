@@ -295,6 +295,59 @@ def test_far_uvs_repeat_like_the_original_on_a_detailed_map(renderer, method, of
     assert np.abs(far - near).max() <= TOL
 
 
+@pytest.mark.parametrize("wrap", ["repeat", "clamp"])
+@pytest.mark.parametrize("method", METHODS)
+def test_a_vertex_with_uvs_past_float32_leaves_the_rest_as_it_was(renderer, method, wrap):
+    """One vertex of the cylinder at u = 1e300 (a corrupted file): the image is finite, the
+    triangles at it whose P_u, P_v float64 cannot solve count as UV-degenerate (where both of
+    a triangle's u edges are 1e300), and away from them (no vertex shared with them)
+    blinn has the bits of the mesh without it, emboss and normalmap within 1e-3 (their mean
+    texel and mean |P_u|, |P_v| lose those triangles). The UV had reached the device as
+    infinity, a repeat fetch's index from it had read far outside the map and crashed the
+    process, and the repeat shift, the centre of the UVs' box, had moved every other UV to
+    5e299, where float64 keeps no fraction (pipeline.device_uvs, geometry.repeat_uv_shift)."""
+    cyl = shapes.cylinder()
+    far_vertex = int(np.argmax(cyl.positions[:, 2] - np.abs(cyl.positions[:, 1])))  # facing the eye
+    uvs = cyl.uvs.copy()
+    uvs[far_vertex, 0] = 1e300
+    broken = clbump.Mesh(cyl.positions, cyl.normals, uvs, cyl.faces, source="one vertex at u = 1e300")
+    scene = make_scene("cylinder.obj", "bricks.png", size=(64, 64), method=method, bump={"wrap": wrap},
+                       camera={"eye": [0.0, 0.3, 4.0]})
+    img, report = renderer.render(scene, mesh=broken)
+    check_image(img, scene)
+    touching = np.any(cyl.faces == far_vertex, axis=1)
+    assert 0 < report.degenerate_uv < touching.sum()
+    near, _ = renderer.render(scene, mesh=cyl)
+    ids = renderer.triangle_ids(scene, mesh=cyl)
+    ring = np.any(np.isin(cyl.faces, cyl.faces[touching]), axis=1)  # sharing a vertex with them
+    away = (ids >= 0) & ~ring[np.maximum(ids, 0)]
+    assert away.sum() > 1000 and (ring[ids[ids >= 0]]).any()  # (the vertex in view)
+    if method == "blinn":
+        np.testing.assert_array_equal(img[away], near[away])
+    else:
+        assert np.abs(img - near)[away].max() <= TOL
+
+
+@pytest.mark.filterwarnings("error::RuntimeWarning")
+@pytest.mark.parametrize("shift", [1e6, 1e300])
+def test_an_emboss_shift_far_past_the_map_is_the_recipes_limit(renderer, shift):
+    """Emboss shifts of 1e6 and 1e300 texels: the bump term (F(s, t) - F(s + ds, t + dt)) / eps
+    is 0 to float32, and the image is the float64 recipe's (reference.render_emboss) within 1e-3
+    on the pixels where both see one triangle. At 1e300 eps had been infinite in float32, the
+    shifts with it, and a fetch's index from them had crashed the process (the shifts are held
+    to pipeline.UV_LIMIT, eps to float32's largest)."""
+    scene = make_scene("cylinder.obj", "bricks.png", size=(64, 64), method="emboss", render={"shift": shift},
+                       camera={"eye": [0.0, 0.3, 4.0]})
+    img, _ = renderer.render(scene)
+    check_image(img, scene)
+    mesh, h = clbump.load_mesh(scene.mesh_path), clbump.load_height_map(scene.bump.path)
+    ref = reference.render_emboss(scene, mesh, h)
+    ids = renderer.triangle_ids(scene)
+    same = (ids >= 0) & (ids == reference.visibility(mesh, scene.camera, reference.sample_points(64, 64, 1)[0])[0])
+    assert same.sum() > 1000
+    assert np.abs(img - ref)[same].max() <= TOL
+
+
 @pytest.mark.parametrize("offset", [2.0**40 + 0.5, -1e12])
 def test_the_reference_repeats_far_uvs_like_the_original(offset):
     """The float64 reference's blinn picture of the cylinder with its UVs moved by ``offset`` is
