@@ -129,6 +129,14 @@ def device_uvs(uvs: np.ndarray) -> np.ndarray:
 # dot but through a field of view as narrow; such a camera is refused, not drawn wrong.
 MAX_EYE_DISTANCE_RADII = 2.0 ** 110
 
+# The most image pixels a mesh unit may span at the centre's depth (or at 1 unit from the eye,
+# where the centre is nearer): projection's rows over d (Projection.zoom). Setup's determinants
+# grow with its square; a field of view of 1e-15 degrees 4 units from the sphere (1.8e18) had
+# culled 4 of the 16 triangles in view, 1e-20 degrees all of them, where 3e-15 degrees (6e17)
+# drew every one. Narrower is refused, not drawn wrong: its pixels would be far finer than
+# float32 resolves the mesh's positions anyway (2^-24 of its unit).
+MAX_ZOOM = 2.0 ** 56
+
 
 def device_positions(positions: np.ndarray, centre: np.ndarray, unit: float, dtype=np.float32) -> np.ndarray:
     """Positions as the kernels read them: relative to ``centre``, in ``unit`` (``length_unit``),
@@ -453,6 +461,12 @@ class Projection(NamedTuple):
     @property
     def rows(self) -> tuple:
         return self.m0, self.m1, self.m2
+
+    @property
+    def zoom(self) -> float:
+        """Image pixels a mesh unit spans at the depth d (MAX_ZOOM): |m1.xyz| / d, the vertical
+        focal length in pixels over d, and near it in x."""
+        return math.hypot(*self.m1[:3].tolist()) / float(self.depth_ref)
 
 
 def projection(camera, dm: DeviceMesh) -> Projection:

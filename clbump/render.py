@@ -462,14 +462,21 @@ class Renderer:
 
 def _projection(scene: Scene, dm: P.DeviceMesh) -> P.Projection:
     """``P.projection`` of the scene's camera, once the eye is found near enough the mesh
-    (``P.MAX_EYE_DISTANCE_RADII``); :class:`InputError` naming the scene where it is not."""
+    (``P.MAX_EYE_DISTANCE_RADII``) and the view wide enough (``P.MAX_ZOOM``); :class:`InputError`
+    naming the scene where it is not."""
     (x, y, z), (cx, cy, cz) = scene.camera.eye, dm.centre.tolist()
     # (its largest coordinate from the centre, not its norm: 6 us less a full frame)
     if max(abs(x - cx), abs(y - cy), abs(z - cz)) > P.MAX_EYE_DISTANCE_RADII * dm.radius > 0:
         far = norm3(np.subtract(scene.camera.eye, dm.centre)) / dm.radius
         raise InputError(scene.source, f"camera.eye is {far:.3g} times the mesh's bounding radius from its centre, "
                                        "more than 2^110 (about 1e33): too far to render in float32")
-    return P.projection(scene.camera, dm)
+    proj = P.projection(scene.camera, dm)
+    if proj.zoom > P.MAX_ZOOM:
+        per_radius = dm.radius / dm.unit  # (the zoom is in pixels per mesh unit)
+        raise InputError(scene.source, f"camera.fov_y {scene.camera.fov_y:g} magnifies the mesh to "
+                                       f"{proj.zoom * per_radius:.3g} pixels per bounding radius at its centre, more "
+                                       f"than {P.MAX_ZOOM * per_radius:.2g}: too narrow to rasterize in float32")
+    return proj
 
 
 # the fields of a frame's key (_plan_key), as tuples (attrgetter of two names or more)

@@ -240,6 +240,8 @@ SCENE_CASES = {
     "eye 1e40 times as far as the mesh is large": _scene_case(f'[mesh]\npath = "{CYLINDER}"\n[camera]\n'
                                                              'eye = [0.0, 1e40, 0.0]\nup = [0.0, 0.0, 1.0]\n',
                                                              "camera.eye is", "too far"),
+    "field of view too narrow for float32": _scene_case(f'[mesh]\npath = "{CYLINDER}"\n[camera]\nfov_y = 1e-20\n',
+                                                        "camera.fov_y 1e-20", "too narrow"),
     "unknown wrap": _scene_case(f'[bump]\npath = "{BRICKS}"\nwrap = "mirror"\n', "bump.wrap"),
     "singular transform": _scene_case(f'[mesh]\npath = "{CYLINDER}"\ntransform = [1,0,0,0, 0,0,0,0, 0,0,1,0, '
                                       '0,0,0,1]\n', "mesh.transform", "invertible"),

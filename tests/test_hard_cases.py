@@ -606,6 +606,18 @@ def test_an_oblique_telephoto_view_matches_the_reference(renderer, far):
     assert np.abs(img - ref).max() <= 0.05
 
 
+@pytest.mark.parametrize("fov", [1e-6, 1e-13])
+def test_a_narrow_field_of_view_magnifies_the_centre(renderer, fov):
+    """The sphere's centre through fields of view of 1e-6 and 1e-13 degrees, 4 units away (a
+    pixel 1e-9 and 1e-16 units wide): every triangle in view drawn, the reference's triangles,
+    its picture within 0.05. Narrower, setup's determinants leave float32's range: 1e-15 degrees
+    had culled 4 of the 16 triangles in view, and pipeline.MAX_ZOOM refuses it (test_bad_input)."""
+    scene = make_scene("sphere.obj", "bricks.png", size=(64, 64), camera={"fov_y": fov})
+    img, ref, report, _, differ = compare_with_reference(renderer, scene)
+    assert report.drawn == 16 and differ <= COVERAGE
+    assert np.abs(img - ref).max() <= 0.05
+
+
 @pytest.mark.parametrize("method", METHODS)
 def test_triangles_crossing_the_near_plane_and_behind_the_eye(renderer, method, dimples):
     """A floor that runs under and behind the eye: triangles crossing the near plane are drawn
