@@ -120,6 +120,7 @@ def device_uvs(uvs: np.ndarray) -> np.ndarray:
     """(V, 2) float32 of (V, 2) float64 ``uvs`` as the kernels read them, within +-UV_LIMIT."""
     return np.clip(uvs, -UV_LIMIT, UV_LIMIT).astype(np.float32)
 
+
 # The farthest an eye may be from the mesh's centre, in multiples of its bounding radius.
 # raster.cl's depth u = d / w - 1 is then about radius / distance, and its slopes a pixel below
 # that (projection's rows are divided by about the distance): from 2^126 (~1e38) they leave
