@@ -795,6 +795,9 @@ def shading_defines(build, n_faces: int) -> dict:
 
 
 TEX_PAD = 3  # border texels on every side of a device texture (clbump.h)
+# The most texels a padded device texture may have: the kernels' tap index is an int. (A file's
+# height map stays below it: Pillow refuses images past 2 x 89.5 million pixels.)
+MAX_TEXTURE_TEXELS = 2**31 - 1
 
 
 class HeightTexture:

@@ -211,6 +211,10 @@ class Renderer:
         array. Comparing costs ~0.05 ms a frame for a 320 x 1024 map; hashing it, as
         before, took ~1.8 ms.
         """
+        shape = np.shape(h)
+        if len(shape) == 2 and (shape[0] + 2 * P.TEX_PAD) * (shape[1] + 2 * P.TEX_PAD) > P.MAX_TEXTURE_TEXELS:
+            raise ValueError(f"height_map of shape {shape} is too large: the kernels index a texture's texels, "
+                             f"its border included, in 32 bits (at most {P.MAX_TEXTURE_TEXELS})")
         a = np.ascontiguousarray(h, dtype=np.float32)
         for heights, tex in reversed(self._array_textures):
             if heights.shape == a.shape and np.array_equal(heights.view(np.uint32), a.view(np.uint32)):

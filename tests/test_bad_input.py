@@ -26,6 +26,7 @@ from clbump import memory, pipeline
 from clbump.cli import main
 from clbump.errors import InputError
 from clbump.mesh import Mesh
+from conftest import make_scene
 
 MESHES = os.path.dirname(clbump.default_scene_path())
 CYLINDER = os.path.join(MESHES, "cylinder.obj")
@@ -355,6 +356,17 @@ def test_mesh_arrays_are_checked():
         assert info.value.path == "<made here>"
     with pytest.raises(ValueError):  # InputError is a ValueError: API callers can catch either
         Mesh(p, n, uv, [[0, 1, 5]])
+
+
+def test_a_height_array_past_32_bit_indices_is_refused(renderer):
+    """A height array whose padded texels would pass the kernels' int index (46,341 squared, made
+    as a broadcast view: refused before it is copied) raises a ValueError that says so; one of
+    46,334 squared would fit (not rendered here: 8.6 GB)."""
+    scene = make_scene("cylinder.obj", "bricks.png", size=(16, 16))
+    huge = np.broadcast_to(np.float32(0.5), (46341, 46341))
+    with pytest.raises(ValueError, match="too large.*32 bits"):
+        renderer.render(scene, height_map=huge)
+    assert (46334 + 2 * pipeline.TEX_PAD) ** 2 <= pipeline.MAX_TEXTURE_TEXELS < (46335 + 2 * pipeline.TEX_PAD) ** 2
 
 
 @pytest.mark.parametrize("mode", ["L", "I;16", "RGB", "RGBA", "P", "LA", "1"])
