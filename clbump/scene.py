@@ -19,9 +19,6 @@ from .geometry import FLOAT32_MAX, norm3
 
 METHODS = ("blinn", "emboss", "normalmap")
 MAX_SIDE = 16384  # pixels; larger images are refused (memory, and int32 pixel indices)
-# The kernels take intensity, albedo and ambient as float32: past its largest (FLOAT32_MAX) one
-# became infinite, and infinity times a pixel's max(0, n . L) = 0 is NaN, which shading read
-# as 0: the unlit side black instead of albedo * ambient.
 # The shortest emboss shift, in texels. Shorter, float32 rounds away what the shifted lookup
 # should see: against the float64 recipe (reference.render_emboss), clbump's emboss on the
 # cylinder at 96 x 96 was 0.0018 off at 0.01 texels, 0.0097 at 0.001, 0.14 at 1e-4 and 0.70
@@ -208,6 +205,9 @@ def scene_from_dict(data: dict, path: str = "<scene>", base_dir: str | None = No
     to_light = get("light", "to_light")
     if ltype == "directional" and not any(to_light):
         raise InputError(path, "light.to_light is the zero vector: no light direction")
+    # The kernels take these as float32: past its largest one became infinite, and infinity times
+    # a pixel's max(0, n . L) = 0 is NaN, which shading read as 0 (the unlit side black, not
+    # albedo * ambient).
     intensity, albedo, ambient = get("light", "intensity"), get("material", "albedo"), get("material", "ambient")
     for name, x in (("light.intensity", intensity), ("material.albedo", albedo), ("material.ambient", ambient)):
         if x < 0:
