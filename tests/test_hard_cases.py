@@ -348,6 +348,25 @@ def test_an_emboss_shift_far_past_the_map_is_the_recipes_limit(renderer, shift):
     assert np.abs(img - ref)[same].max() <= TOL
 
 
+def test_shifts_computed_at_the_corners_stay_finite(renderer):
+    """The same far vertex and shift where the gathered shading computes emboss's shifts at its
+    corners (a torus of 2,145 vertices at 16 x 16: pipeline.light_at_corners): the image is
+    finite, and a shift of 1e300 texels gives the picture of 1e6 (the bump term 0 in both)."""
+    torus = shapes.torus(256, 128)
+    uvs = torus.uvs.copy()
+    uvs[int(np.argmax(torus.positions[:, 2])), 0] = 1e300
+    broken = clbump.Mesh(torus.positions, torus.normals, uvs, torus.faces, source="one vertex at u = 1e300")
+    images = []
+    for shift in (1e300, 1e6):
+        scene = make_scene("torus.obj", "bricks.png", size=(16, 16), method="emboss", render={"shift": shift})
+        img, _ = renderer.render(scene, mesh=broken)
+        check_image(img, scene)
+        images.append(img)
+    dm = renderer.device_mesh(broken, False)
+    assert pipeline.light_at_corners(renderer.frame_for(dm, 16, 16), dm, 1, "emboss", renderer.fused)
+    assert np.abs(images[0] - images[1]).max() <= TOL
+
+
 @pytest.mark.parametrize("offset", [2.0**40 + 0.5, -1e12])
 def test_the_reference_repeats_far_uvs_like_the_original(offset):
     """The float64 reference's blinn picture of the cylinder with its UVs moved by ``offset`` is
