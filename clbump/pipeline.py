@@ -146,10 +146,9 @@ def device_positions(positions: np.ndarray, centre: np.ndarray, unit: float, dty
 
 
 def _f4(a3: np.ndarray, w=0.0) -> np.ndarray:
-    """(n, 4) float32 of (n, 3) ``a3`` and ``w``, held to float32's range (finite on the device)."""
     out = np.empty((len(a3), 4), dtype=np.float32)
-    out[:, :3] = np.clip(a3, -FLOAT32_MAX, FLOAT32_MAX)
-    out[:, 3] = np.clip(w, -FLOAT32_MAX, FLOAT32_MAX)
+    out[:, :3] = a3
+    out[:, 3] = w
     return out
 
 
@@ -221,8 +220,11 @@ def upload_derivatives(rt: Runtime, dm: DeviceMesh) -> DeviceMesh:
     """P_u, P_v per triangle on the device (blinn's perturbation), once per mesh, in its unit."""
     if dm.tri_derivs is None:
         pu, pv, degenerate = dm.derivatives
-        with np.errstate(over="ignore"):  # (held to float32's range: UVs 1e300 apart, a corrupted file)
+        with np.errstate(over="ignore"):  # (UVs 1e300 apart, a corrupted file)
             area = np.linalg.norm(np.cross(pu, pv), axis=1)
+        # held to float32's range, finite on the device (the positions, within 1 unit of the
+        # centre, and the unit normals need no holding)
+        pu, pv, area = (np.clip(a, -FLOAT32_MAX, FLOAT32_MAX) for a in (pu, pv, area))
         derivs = np.stack([_f4(pu), _f4(pv, area)], axis=1)
         dm.tri_derivs = rt.buffer(derivs, write=False)  # (the degenerate flag is faces.w)
     return dm
