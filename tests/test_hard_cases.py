@@ -295,6 +295,13 @@ def test_far_uvs_repeat_like_the_original_on_a_detailed_map(renderer, method, of
     assert np.abs(far - near).max() <= TOL
 
 
+def with_u_at_1e300(mesh, vertex: int):
+    """The mesh with ``vertex``'s u at 1e300 (a corrupted file), the rest as it was."""
+    uvs = mesh.uvs.copy()
+    uvs[vertex, 0] = 1e300
+    return clbump.Mesh(mesh.positions, mesh.normals, uvs, mesh.faces, source="one vertex at u = 1e300")
+
+
 @pytest.mark.parametrize("wrap", ["repeat", "clamp"])
 @pytest.mark.parametrize("method", METHODS)
 def test_a_vertex_with_uvs_past_float32_leaves_the_rest_as_it_was(renderer, method, wrap):
@@ -308,9 +315,7 @@ def test_a_vertex_with_uvs_past_float32_leaves_the_rest_as_it_was(renderer, meth
     5e299, where float64 keeps no fraction (pipeline.device_uvs, geometry.repeat_uv_shift)."""
     cyl = shapes.cylinder()
     far_vertex = int(np.argmax(cyl.positions[:, 2] - np.abs(cyl.positions[:, 1])))  # facing the eye
-    uvs = cyl.uvs.copy()
-    uvs[far_vertex, 0] = 1e300
-    broken = clbump.Mesh(cyl.positions, cyl.normals, uvs, cyl.faces, source="one vertex at u = 1e300")
+    broken = with_u_at_1e300(cyl, far_vertex)
     scene = make_scene("cylinder.obj", "bricks.png", size=(64, 64), method=method, bump={"wrap": wrap},
                        camera={"eye": [0.0, 0.3, 4.0]})
     img, report = renderer.render(scene, mesh=broken)
@@ -353,9 +358,7 @@ def test_shifts_computed_at_the_corners_stay_finite(renderer):
     corners (a torus of 2,145 vertices at 16 x 16: pipeline.light_at_corners): the image is
     finite, and a shift of 1e300 texels gives the picture of 1e6 (the bump term 0 in both)."""
     torus = shapes.torus(256, 128)
-    uvs = torus.uvs.copy()
-    uvs[int(np.argmax(torus.positions[:, 2])), 0] = 1e300
-    broken = clbump.Mesh(torus.positions, torus.normals, uvs, torus.faces, source="one vertex at u = 1e300")
+    broken = with_u_at_1e300(torus, int(np.argmax(torus.positions[:, 2])))
     images = []
     for shift in (1e300, 1e6):
         scene = make_scene("torus.obj", "bricks.png", size=(16, 16), method="emboss", render={"shift": shift})
