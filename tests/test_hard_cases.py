@@ -357,7 +357,7 @@ def test_shifts_computed_at_the_corners_stay_finite(renderer):
     """The same far vertex and shift where the gathered shading computes emboss's shifts at its
     corners (a torus of 2,145 vertices at 16 x 16: pipeline.light_at_corners): the image is
     finite, and a shift of 1e300 texels gives the picture of 1e6 (the bump term 0 in both)."""
-    torus = shapes.torus(256, 128)
+    torus = shapes.torus()  # (64 x 32 segments: 2,145 vertices)
     broken = with_u_at_1e300(torus, int(np.argmax(torus.positions[:, 2])))
     images = []
     for shift in (1e300, 1e6):
