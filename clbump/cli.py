@@ -296,7 +296,7 @@ def _cmd_render(args) -> int:
 def _render(args, out_png: str, out_npy: str | None, helper) -> int:
     from . import default_scene_path
     from .images import npy_bytes, png_bytes, write_atomically
-    from .render import render
+    from .render import Renderer, default_renderer
 
     path = args.input if args.input is not None else default_scene_path()
     if path.lower().endswith(".toml"):
@@ -306,8 +306,10 @@ def _render(args, out_png: str, out_npy: str | None, helper) -> int:
         scene, mesh, info = _scene_from_mesh(args, path)
         what = f"mesh {path}"
     # Every input is read and checked before the render starts (and before any output is
-    # written): the mesh (with the scene's transform), the height map, and whether the
-    # render fits in memory.
+    # written): here the mesh (with the scene's transform), the height map, and whether the
+    # render fits in memory; then the render itself checks what needs the uploaded mesh (the
+    # bump's scale against its size, its UVs, the camera's view), and only then, once
+    # nothing is left to refuse, is the render announced.
     import numpy as np
 
     from .memory import check_memory
@@ -322,22 +324,19 @@ def _render(args, out_png: str, out_npy: str | None, helper) -> int:
     render_bytes = check_memory(scene, mesh.n_vertices, mesh.n_faces,
                                 None if height_map is None else height_map.shape)
 
-    cam = scene.camera
-    print(f"rendering {what} with method {scene.method}, {cam.width}x{cam.height}, "
-          f"samples {scene.samples} -> {out_png}" + (f" and {out_npy}" if out_npy else ""))
-    for line in info:
-        print(f"  {line}")
-    sys.stdout.flush()
+    def announce():  # once the render has checked what it alone can (the mesh's UVs, the view)
+        cam = scene.camera
+        print(f"rendering {what} with method {scene.method}, {cam.width}x{cam.height}, "
+              f"samples {scene.samples} -> {out_png}" + (f" and {out_npy}" if out_npy else ""))
+        for line in info:
+            print(f"  {line}")
+        sys.stdout.flush()
 
     if helper is not None:
         helper.send(scene, not args.separate_passes, mesh, height_map, render_bytes)
+    renderer = Renderer(fused=False) if args.separate_passes else default_renderer()
     try:
-        if args.separate_passes:
-            from .render import Renderer
-
-            image, report = Renderer(fused=False).render(scene, mesh=mesh, height_map=height_map)
-        else:
-            image, report = render(scene, mesh=mesh, height_map=height_map)
+        image, report = renderer.render(scene, mesh=mesh, height_map=height_map, announce=announce)
     except NotImplementedError as exc:
         raise InputError(scene.source, f"cannot be rendered: {exc}") from None
     if helper is not None:

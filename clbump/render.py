@@ -7,7 +7,7 @@ import time
 import weakref
 from dataclasses import dataclass, field, fields
 from operator import attrgetter
-from typing import NamedTuple
+from typing import Callable, NamedTuple
 
 import numpy as np
 
@@ -237,17 +237,24 @@ class Renderer:
         return fr
 
     # -- the render ---------------------------------------------------------
-    def render(self, scene: Scene, mesh: Mesh | None = None, height_map: np.ndarray | None = None):
-        """Render a scene; see :func:`clbump.render`."""
-        return self._render(scene, mesh, height_map, [])
+    def render(self, scene: Scene, mesh: Mesh | None = None, height_map: np.ndarray | None = None,
+               announce: Callable[[], None] | None = None):
+        """Render a scene; see :func:`clbump.render`. ``announce``, if given, is called once every
+        input is read, uploaded and checked (the camera's view too), before any kernel is built or
+        enqueued: whatever it says comes after every :class:`InputError` this render can raise."""
+        return self._render(scene, mesh, height_map, [], announce)
 
-    def _render(self, scene: Scene, mesh: Mesh | None, height_map: np.ndarray | None, assumed: list | None):
+    def _render(self, scene: Scene, mesh: Mesh | None, height_map: np.ndarray | None, assumed: list | None,
+                announce: Callable[[], None] | None = None):
         """``render``; ``assumed``, a list, takes the files uploaded before to be as they were,
         and looks at them once the frame is enqueued (``_upload_key``); None looks at them first."""
         host = {}
         t0 = time.perf_counter()
         dm, tex = self._inputs(scene, mesh, height_map, assumed)
         host["load"] = (time.perf_counter() - t0) * 1e3
+        if announce is not None:
+            _projection(scene, dm)  # the view's checks, which a frame makes once it records its setup
+            announce()
 
         build0 = self.rt.build_seconds
         t_frame = time.perf_counter()

@@ -273,6 +273,7 @@ def test_bad_input_is_one_clear_line_and_exit_2(case, existing, tmp_path, monkey
     captured = capsys.readouterr()
     assert rc == 2, (case, captured)
     assert_one_line_error(captured.err, *needles)
+    assert "rendering" not in captured.out  # refused before the render is announced, whichever check refused it
     if existing:
         assert png_out.read_bytes() == old and npy_out.read_bytes() == old
         assert sorted(p.name for p in out_dir.iterdir()) == ["out.npy", "out.png"]
