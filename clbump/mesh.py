@@ -32,7 +32,9 @@ class Mesh:
     positions : (V, 3) float64
         Vertex positions in model (world) space.
     normals : (V, 3) float64
-        Unit vertex normals (the shading normals N of the contract).
+        Unit vertex normals (the shading normals N of the contract). Rows given at another
+        length are scaled to unit length (the caller's array is left as it is); a zero row
+        stays zero, and the renderer gives that vertex a normal of its own.
     uvs : (V, 2) float64
         Texture coordinates, OBJ ``vt`` convention: (0, 0) is the bottom-left
         of the height image.
@@ -58,6 +60,17 @@ class Mesh:
         self.uvs = np.ascontiguousarray(self.uvs, dtype=np.float64).reshape(-1, 2)
         self.faces = np.ascontiguousarray(self.faces, dtype=np.int32).reshape(-1, 3)
         self.check()
+        # The contract's N is a unit normal, and the kernels take it as one: emboss's and
+        # normalmap's tangent frames, and blinn's interpolation weights. load_mesh's normals
+        # are unit already; a caller's own arrays may not be (normals of length 2 had put
+        # emboss's image 0.65 off its picture with unit normals). Rows within 2^-20 of unit
+        # length, under float32's resolution of a unit vector, are kept bit for bit.
+        sq = np.einsum("ij,ij->i", self.normals, self.normals)
+        off = ~(np.abs(sq - 1.0) <= 2.0**-20)  # (sq overflows to inf or underflows to 0 at extremes: off too)
+        if off.any():
+            normals = self.normals.copy()  # (not in place: it may be the caller's array)
+            normals[off] = normalize_rows(normals[off])
+            self.normals = normals
 
     def check(self) -> None:
         """Raise :class:`InputError` (a ValueError) naming ``source`` unless the arrays make a

@@ -534,6 +534,32 @@ def test_light_vectors_at_any_float64_size(renderer, method):
         assert np.abs(a - e).max() <= 1e-4, far
 
 
+@pytest.mark.parametrize("method", METHODS)
+def test_normals_at_any_length_are_the_unit_normals(renderer, method, bricks):
+    """A Mesh made from arrays whose normals are not of unit length (each row scaled by its own
+    factor, 1e-300 to 1e300) renders the picture of its unit normals, and so does the
+    reference; the caller's array is left as it was, and a zero normal stays zero (the
+    renderer's fallback). Before, normals of length 2 put emboss 0.65 off its picture."""
+    scene = make_scene("sphere.obj", "bricks.png", size=(48, 48), method=method)
+    unit = clbump.load_mesh(scene.mesh_path)
+    a, _ = renderer.render(scene, mesh=unit, height_map=bricks)
+    factors = np.array([2.0, 0.5, 3.0, 1e-300, 1e300, 1e-30, 7e20])[np.arange(unit.n_vertices) % 7]
+    given = unit.normals * factors[:, None]
+    kept = given.copy()
+    scaled = clbump.Mesh(unit.positions, given, unit.uvs, unit.faces)
+    assert np.array_equal(given, kept)
+    assert np.allclose(np.linalg.norm(scaled.normals, axis=1), 1.0, rtol=0, atol=1e-15)
+    assert np.allclose(scaled.normals, unit.normals, rtol=0, atol=1e-15)
+    b, _ = renderer.render(scene, mesh=scaled, height_map=bricks)
+    assert np.abs(a - b).max() <= 1e-6
+    render_ref = {"blinn": reference.render_blinn, "emboss": reference.render_emboss,
+                  "normalmap": reference.render_normalmap}[method]
+    assert np.abs(render_ref(scene, unit, bricks) - render_ref(scene, scaled, bricks)).max() <= 1e-12
+    zeroed = unit.normals.copy()
+    zeroed[0] = 0.0
+    assert np.array_equal(clbump.Mesh(unit.positions, zeroed, unit.uvs, unit.faces).normals[0], [0.0, 0.0, 0.0])
+
+
 def test_length_unit():
     """A power of two 2^e with radius / 2^e in [0.5, 1); 1 for a mesh of one point or a radius
     that is not finite."""
