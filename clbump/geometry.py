@@ -21,6 +21,8 @@ SQUARES_SAFE = 1e140
 
 #: float32's largest value: what the kernels take as a float must not exceed it.
 FLOAT32_MAX = float(np.finfo(np.float32).max)
+#: float32's smallest normal value, 2^-126.
+FLOAT32_TINY = float(np.finfo(np.float32).tiny)
 
 
 def power_of_two_scale(x: float) -> float:

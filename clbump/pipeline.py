@@ -222,6 +222,20 @@ def upload_derivatives(rt: Runtime, dm: DeviceMesh) -> DeviceMesh:
         pu, pv, degenerate = dm.derivatives
         with np.errstate(over="ignore"):  # (UVs 1e300 apart, a corrupted file)
             area = np.linalg.norm(np.cross(pu, pv), axis=1)
+        # Blinn's N' = |P_u x P_v| N^ + sigma (F_u (N^ x P_v) + F_v (P_u x N^)) is normalised:
+        # a triangle's P_u, P_v and |P_u x P_v| stored as c P_u, c P_v and c |P_u x P_v|, c > 0,
+        # give c N' and the same n. Where UVs are dense (the texture repeated 1e12 times across
+        # the mesh: |P_u x P_v| ~ 1e-24), N' . N' underflowed float32 and the picture went black;
+        # c = 2^k near |P_u x P_v|^-3/4 brings both terms of N' near 1 (|P_u x P_v|^(1/4) and
+        # F |P_u x P_v|^(-1/4)), whose squares float32 holds to 1e34 repeats. A power of two is
+        # exact, and c = 1 (the same bits) wherever |P_u x P_v| >= 2^-40.
+        dense = (area > 0) & (area < 2.0**-40)
+        if dense.any():
+            c = np.ldexp(1.0, -np.round(0.75 * np.frexp(area[dense])[1]).astype(np.int32))
+            pu, pv, area = pu.copy(), pv.copy(), area.copy()  # (dm.derivatives stay P_u, P_v)
+            pu[dense] *= c[:, None]
+            pv[dense] *= c[:, None]
+            area[dense] *= c
         # held to float32's range, finite on the device (the positions, within 1 unit of the
         # centre, and the unit normals need no holding)
         pu, pv, area = (np.clip(a, -FLOAT32_MAX, FLOAT32_MAX) for a in (pu, pv, area))
@@ -912,7 +926,9 @@ def tangent_frames(rt: Runtime, dm: DeviceMesh) -> TangentFrames:
     m = dm.mesh
     pu, pv, _ = dm.derivatives
     longest = float(max(np.linalg.norm(pu, axis=1).max(initial=0), np.linalg.norm(pv, axis=1).max(initial=0)))
-    len_scale = np.float32(FIXED_ONE / longest) if longest > 0 else np.float32(1.0)
+    # (at most 2^127, float32's largest power of two: a mesh whose UVs are 2^90 times as dense
+    # as its size, |P_u| < 2^-87, keeps fewer than 40 bits of its lengths, 17 at 2^-110)
+    len_scale = np.float32(min(FIXED_ONE / longest, 2.0**127)) if longest > 0 else np.float32(1.0)
     nv = dm.n_vertices
     acc = rt.buffer(np.zeros(9 * nv, dtype=np.int64))
     counts = rt.buffer(np.zeros(1, dtype=np.int32))

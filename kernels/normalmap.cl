@@ -19,6 +19,12 @@
  */
 #include "clbump.h"
 
+/* A slope held to +-2^60: the shading squares the normal (sx, sy, 1), and 2^121 + 1 is still a
+ * float32. Slopes past 1e19 come of UVs repeated that often across the mesh (mean |P_u| of
+ * 1e-20); there the normal is the tangent plane's to 2^-60, as it was, and no longer inf's
+ * square. Any realistic slope is far below it: the same bits. */
+#define SLOPE_CLAMP(s) CLAMPF((s), -0x1p60f, 0x1p60f)
+
 /* Blinn's N' in the tangent frame at padded texel i, and whether i is in the texture.
  * The padded layout is written directly: padded texel (px, py) holds the value of source
  * texel (wrap(px - TEX_PAD), wrap(py - TEX_PAD)), so the maps wrap or clamp like h. An
@@ -31,7 +37,7 @@ static inline bool tangent_normal_at(int i, __global const float *hmap, int hw, 
     int x = wrap_texel(i % stride - TEX_PAD, hw), y = wrap_texel(i / stride - TEX_PAD, hh);
     float Fu = (texel(hmap, hw, x + 1, y) - texel(hmap, hw, x - 1, y)) * (0.5f * (float)hw) * bump_scale;
     float Fv = (texel(hmap, hw, x, y - 1) - texel(hmap, hw, x, y + 1)) * (0.5f * (float)hh) * bump_scale;
-    *N = (float3)(-Fu / mean_pu, -Fv / mean_pv, 1.0f);
+    *N = (float3)(SLOPE_CLAMP(-Fu / mean_pu), SLOPE_CLAMP(-Fv / mean_pv), 1.0f);
     return true;
 }
 

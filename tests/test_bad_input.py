@@ -132,6 +132,14 @@ def _all_uv_degenerate(t):
     return [p, "--bump", BRICKS, "--method", "blinn", "--size", "16x16"], (p, "zero UV area")
 
 
+def _uvs_too_dense_for_emboss(t):
+    """A quad whose UVs repeat the map 1e40 times across it: emboss's shift of a mean texel
+    is below float32's range (blinn and normalmap render it)."""
+    p = obj(t, "dense.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\nv 1 1 0\nvt 0 0\nvt 1e40 0\nvt 0 1e40\nvt 1e40 1e40\n"
+                            "f 1/1 2/2 4/4\nf 1/1 4/4 3/3\n")
+    return [p, "--bump", BRICKS, "--method", "emboss", "--size", "16x16"], (p, "mean texel", "too short for float32")
+
+
 def _folder_scene(t):
     (t / "dir.toml").mkdir()
     return [str(t / "dir.toml")], ("dir.toml", "folder")
@@ -182,6 +190,7 @@ MESH_CASES = {
     "not an index": _mesh_case("badidx.obj", TRIANGLE + "f 1/1 2/2 3/3\nf a b c\n", "line 8",
                                "'a' is not a valid index"),
     "all UVs on one point, with a bump map": _all_uv_degenerate,
+    "UVs too dense for emboss's shift": _uvs_too_dense_for_emboss,
     "bump scale a million times the mesh": lambda t: ([CYLINDER, "--bump", BRICKS, "--scale", "1e9"],
                                                       (CYLINDER, "bump scale 1e+09", "bounding radius")),
     "emboss shift below 0.001 texels": lambda t: ([CYLINDER, "--bump", BRICKS, "--shift", "1e-4"],

@@ -405,6 +405,34 @@ def test_far_uvs_clamp_to_the_edge(renderer, method, offset, bricks):
     assert np.abs(img - plain).max() <= 1e-6
 
 
+def with_uvs_times(mesh, k: float):
+    """The mesh with its UVs k times as dense: the height map repeated k times as often."""
+    return clbump.Mesh(mesh.positions, mesh.normals, mesh.uvs * k, mesh.faces, source=f"<uvs x {k:g}>")
+
+
+@pytest.mark.parametrize("e", [40, 80, 110])
+@pytest.mark.parametrize("method", METHODS)
+def test_dense_uvs_keep_their_picture(renderer, method, e, bricks):
+    """UVs 2^40 to 2^110 times as dense as the cylinder's (clamped: the map's edge nearly
+    everywhere, so the picture is nearly the flat one): every method matches its float64
+    reference. Before, |P_u x P_v| below 1e-24 had underflowed blinn's N' . N' and normalmap's
+    slopes past 1e19 had overflowed its |n|^2 (black images from about 1e11 and 1e21 times)."""
+    scene = make_scene("cylinder.obj", "bricks.png", size=(48, 48), method=method, camera={"eye": [0.0, 0.3, 4.0]},
+                       bump={"wrap": "clamp"})
+    img, _ = assert_matches_reference(renderer, scene, with_uvs_times(shapes.cylinder(), 2.0**e), bricks)
+    assert img.max() > 0.3
+
+
+def test_emboss_refuses_uvs_too_dense_for_its_shift(renderer, bricks):
+    """UVs 2^130 times as dense: emboss's shift (the mean texel, 2^-130 of the cylinder's) is
+    below float32's normal range and its bump term 1/eps would overflow: refused, naming the mesh,
+    where the image had been black."""
+    scene = make_scene("cylinder.obj", "bricks.png", size=(48, 48), method="emboss", bump={"wrap": "clamp"})
+    with pytest.raises(clbump.InputError) as info:
+        renderer.render(scene, mesh=with_uvs_times(shapes.cylinder(), 2.0**130), height_map=bricks)
+    assert info.value.path == "<uvs x 1.36113e+39>" and "too short for float32" in info.value.problem
+
+
 # ---------------------------------------------------------------- scale and position extremes
 
 def scaled(s=1.0, offset=0.0):
