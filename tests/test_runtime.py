@@ -11,7 +11,7 @@ import sys
 import numpy as np
 import pytest
 
-from clbump import runtime
+from clbump import geometry, pipeline, runtime
 
 
 @pytest.fixture
@@ -215,6 +215,35 @@ def test_kernel_functions_are_static_but_one():
     assert external == [("shade.cl", "geometric_normal_lanes")]
     assert _NOT_STATIC.match("inline float dot3(float3 a, float3 b) { return 0.0f; }")
     assert _NOT_STATIC.match("float8 lanes_min(int8 v) {") and not _NOT_STATIC.match("float8 lanes_min(int8 v);")
+
+
+def _kernel_define(name: str, source: str) -> float:
+    """The value of ``#define name`` in kernels/``source``: a float literal (1e-12f, 0x1p24f) as
+    the float32 it is, an integer or a double as it reads."""
+    from clbump.resources import data_dir
+
+    (text,) = re.findall(rf"^#define {name} (\S+)", (data_dir("kernels") / source).read_text(), re.M)
+    single = text.endswith("f") and not re.fullmatch(r"0x[0-9a-fA-F]+", text)
+    digits = text[:-1] if single else text
+    value = float.fromhex(digits) if digits.startswith("0x") else float(digits)
+    return float(np.float32(value)) if single else value
+
+
+@pytest.mark.parametrize("name, source, host", [
+    ("TEX_PAD", "clbump.h", lambda: pipeline.TEX_PAD),
+    ("UV_LIMIT", "clbump.h", lambda: pipeline.UV_LIMIT),
+    ("LOCAL_EDGE_FLOAT4S", "clbump.h", lambda: pipeline.LOCAL_EDGE_FLOAT4S),
+    ("CORNER_RECORD_FLOAT4S", "shade.cl", lambda: pipeline.CORNER_RECORD_BYTES / 16),
+    ("CLEAR_KEYS", "raster.cl", lambda: pipeline.CLEAR_KEYS),
+    ("UV_DET_EPS", "tangent.cl", lambda: np.float32(geometry.UV_DET_EPS)),  # (a float32 there)
+    ("FIX_DIR", "tangent.cl", lambda: pipeline.FIXED_ONE),
+])
+def test_constants_written_twice_agree(name, source, host):
+    """The constants that both the host and a kernel source spell out (a -D option for each
+    would put them in every build's options, and in PoCL's cache keys): the same value in
+    both, as float32 where the kernel's is a float."""
+    assert _kernel_define(name, source) == float(host()), name
+
 
 # -- a target CPU for PoCL where its LLVM has no name for the host's ----------------------
 
