@@ -11,6 +11,7 @@ UV seams get the same normal.
 
 from __future__ import annotations
 
+import io
 import os
 import re
 import warnings
@@ -159,7 +160,8 @@ def _mtl_bump_path(obj_path: str) -> str | None:
     folder = os.path.dirname(os.path.abspath(obj_path))
     try:
         with open(obj_path, "r", errors="replace") as f:
-            mtllibs = [line.split(None, 1)[1].strip() for line in f if line.startswith("mtllib ")]
+            words = (line.lstrip("\ufeff").split(None, 1) for line in f)  # (after a byte-order mark, any blank)
+            mtllibs = [w[1].strip() for w in words if len(w) == 2 and w[0] == "mtllib"]
     except OSError:
         return None
     for lib in mtllibs:
@@ -168,7 +170,7 @@ def _mtl_bump_path(obj_path: str) -> str | None:
             continue
         with open(mtl, "r", errors="replace") as f:
             for line in f:
-                m = _MTL_BUMP.match(line)
+                m = _MTL_BUMP.match(line.lstrip("\ufeff"))
                 if not m:
                     continue
                 # Options such as "-bm 0.5" come before the file name; the name may hold spaces.
@@ -207,8 +209,9 @@ class _ObjText:
     """An OBJ file's bytes, split into lines by kind with numpy (no per-line Python work
     but slicing out the lines of one kind)."""
 
-    def __init__(self, path: str, data: bytes):
+    def __init__(self, path: str, data: bytes, rewritten: bool = False):
         self.path, self.data = path, data
+        self.rewritten = rewritten  # data is not the file's bytes (_plain_obj_bytes): trimesh reads data
         a = np.frombuffer(data, dtype=np.uint8)
         n = len(a)
         newlines = np.flatnonzero(a == 10)
@@ -284,8 +287,23 @@ class _ObjText:
                                                     f"{tok.decode(errors='replace')!r} is not a valid index")
 
 
+_UTF8_BOM = b"\xef\xbb\xbf"
+_TABS_AS_SPACES = bytes.maketrans(b"\t\v\f", b"   ")
+
+
+def _plain_obj_bytes(data: bytes) -> bytes:
+    """OBJ text in the form trimesh reads: no UTF-8 byte-order mark (some Windows tools write
+    one), and tabs, vertical tabs and form feeds as spaces. The format separates fields by any
+    whitespace, but trimesh 5 splits them on spaces alone: a tab-separated file gave no
+    triangles, and one starting with a mark lost its first line."""
+    if data.startswith(_UTF8_BOM):
+        data = data[len(_UTF8_BOM):]
+    return data.translate(_TABS_AS_SPACES) if any(c in data for c in b"\t\v\f") else data
+
+
 def _read_obj_text(path: str) -> _ObjText | None:
-    """The file as an :class:`_ObjText`, or InputError if it holds binary data; None if unreadable."""
+    """The file as an :class:`_ObjText` (in ``_plain_obj_bytes``' form), or InputError if it
+    holds binary data; None if unreadable."""
     try:
         with open(path, "rb") as f:
             data = f.read()
@@ -295,7 +313,8 @@ def _read_obj_text(path: str) -> _ObjText | None:
     if binary:
         raise InputError(path, f"is not a mesh: binary data (byte 0x{binary[0]:02x} at offset "
                                f"{data.find(binary[:1])}) in what should be a text OBJ file")
-    return _ObjText(path, data)
+    plain = _plain_obj_bytes(data)
+    return _ObjText(path, plain, rewritten=plain is not data)
 
 
 def _check_obj_faces(obj: _ObjText) -> int:
@@ -366,14 +385,19 @@ def _check_obj_faces(obj: _ObjText) -> int:
     return int((per_line - 2).sum())
 
 
-def _trimesh_parts(path: str) -> list:
-    """(positions, uvs or None, the file's own normals or None, faces) per geometry, by trimesh."""
+def _trimesh_parts(path: str, obj_text: bytes | None = None) -> list:
+    """(positions, uvs or None, the file's own normals or None, faces) per geometry, by trimesh;
+    ``obj_text``: the OBJ's text to read instead of the file's (its MTL still found beside it)."""
     import trimesh  # half a second to import: only for files the fast reader leaves
 
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            loaded = trimesh.load(path, process=False)
+            if obj_text is None:
+                loaded = trimesh.load(path, process=False)
+            else:
+                loaded = trimesh.load(io.BytesIO(obj_text), file_type="obj", process=False,
+                                      resolver=trimesh.resolvers.FilePathResolver(path))
     except Exception as exc:  # trimesh raises many kinds; all mean "not a mesh we can read"
         raise InputError(path, f"cannot be read as a mesh ({type(exc).__name__}: {exc})") from None
     geoms = list(loaded.geometry.values()) if isinstance(loaded, trimesh.Scene) else [loaded]
@@ -422,7 +446,7 @@ def load_mesh(path: str) -> Mesh:
         obj = _read_obj_text(path) if is_obj else None
         expected = _check_obj_faces(obj) if obj is not None else None
         try:
-            parts = _trimesh_parts(path)
+            parts = _trimesh_parts(path, obj.data if obj is not None and obj.rewritten else None)
         except InputError:
             if obj is not None:
                 obj.diagnose()  # a clearer message when it finds the line

@@ -64,3 +64,24 @@ def test_generated_meshes_round_trip(tmp_path):
     shapes.write_obj(str(path), mesh)
     v, uv, n, f = read_simple_obj(str(path))
     assert np.array_equal(f, mesh.faces) and np.allclose(v, mesh.positions, atol=1e-8)
+
+
+@pytest.mark.parametrize("variant", ["tabs", "byte-order mark", "both, CRLF"])
+def test_tabs_and_a_byte_order_mark_read_as_the_plain_file(tmp_path, variant):
+    """OBJ separates fields by any whitespace, and Windows tools may start a file with a UTF-8
+    byte-order mark: such a file gives the plain file's mesh, its normals, quads and MTL bump
+    map (trimesh 5 alone gave no triangles for tabs, and lost the first line after a mark)."""
+    from clbump.mesh import load_mesh
+
+    (tmp_path / "m.mtl").write_text("newmtl a\nmap_Bump\thm.png\n")
+    plain = ("mtllib m.mtl\nv 0 0 0\nv 1 0 0\nv 0 1 0\nv 1 1 0.5\nvt 0 0\nvt 1 0\nvt 0 1\nvt 1 1\n"
+             "vn 0 0 1\nvn 0 0 1\nvn 0 0 1\nvn 0 0.6 0.8\nusemtl a\nf 1/1/1 2/2/2 4/4/4 3/3/3\n")
+    text = {"tabs": plain.replace(" ", "\t"), "byte-order mark": "\ufeff" + plain,
+            "both, CRLF": "\ufeff" + plain.replace(" ", "\t").replace("\n", "\r\n")}[variant]
+    (tmp_path / "plain.obj").write_text(plain)
+    (tmp_path / "odd.obj").write_bytes(text.encode("utf-8"))
+    a, b = load_mesh(str(tmp_path / "plain.obj")), load_mesh(str(tmp_path / "odd.obj"))
+    assert a.n_faces == 2 and b.n_faces == 2
+    for x, y in ((a.positions, b.positions), (a.normals, b.normals), (a.uvs, b.uvs), (a.faces, b.faces)):
+        assert np.array_equal(x, y)
+    assert a.bump_path == os.path.join(str(tmp_path), "hm.png") == b.bump_path
