@@ -260,7 +260,10 @@ def load_scene(path: str) -> Scene:
     path = str(path)
     try:
         with open(path, "rb") as f:
-            data = tomllib.load(f)
+            raw = f.read()
+        # (a UTF-8 byte-order mark, which Windows editors may write, read as nothing: tomllib
+        # takes it for a statement, and its "line 1, column 1" shows the reader nothing wrong)
+        data = tomllib.loads(raw.removeprefix(b"\xef\xbb\xbf").decode("utf-8"))
     except FileNotFoundError:
         raise InputError(path, "no such file") from None
     except IsADirectoryError:

@@ -138,6 +138,25 @@ def test_render_scene_with_overrides(tmp_path, capsys):
     assert scene_path in out and "40x30" in out
 
 
+def test_a_scene_file_with_a_byte_order_mark_is_the_same_scene(tmp_path):
+    """Windows editors may start a UTF-8 file with a byte-order mark: the scene is the same
+    (tomllib alone had refused it, "Invalid statement (at line 1, column 1)")."""
+    import pathlib
+
+    default = pathlib.Path(clbump.default_scene_path())
+    text = default.read_text()
+    for name in ("cylinder.obj", "bricks.png"):  # (the scene's paths are relative to its file)
+        text = text.replace(f'"{name}"', f'"{default.parent / name}"')
+    plain, marked = tmp_path / "plain.toml", tmp_path / "marked.toml"
+    plain.write_text(text)
+    marked.write_bytes(b"\xef\xbb\xbf" + text.encode("utf-8"))
+    a, b = clbump.load_scene(str(plain)), clbump.load_scene(str(marked))
+    assert a.with_(source=b.source) == b
+    ia, _ = clbump.render(a.with_(width=24, height=24))
+    ib, _ = clbump.render(b.with_(width=24, height=24))
+    np.testing.assert_array_equal(ia, ib)
+
+
 def test_render_default_scene_with_blinn(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     rc = main(["render", "--method", "blinn", "--size", "32x32"])
