@@ -259,6 +259,8 @@ def _load_picture(path: str) -> np.ndarray:
         raise InputError(path, f"cannot be read as an image ({exc})") from None
     if a.ndim != 2 or a.size == 0:
         raise InputError(path, "image is empty")
+    if not np.all(np.isfinite(a)):  # (a float TIFF)
+        raise InputError(path, "holds NaN or Inf")
     return np.ascontiguousarray(a, dtype=np.float64)
 
 
@@ -276,9 +278,9 @@ def load_image(path) -> np.ndarray:
     (H, W) float64
         PNG: 8-bit values / 255, 16-bit / 65535, RGB(A) as Rec.709 luminance
         (as height maps are read, :func:`clbump.textures.image_to_height`),
-        so in [0, 1]. NPY: the stored values, unchanged (a contract float
-        image is in [0, 1]; nothing is clipped, so a comparison sees any
-        value outside it).
+        so in [0, 1]; a float TIFF as its values. NPY: the stored values,
+        unchanged (a contract float image is in [0, 1]; nothing is clipped,
+        so a comparison sees any value outside it).
 
     Raises
     ------

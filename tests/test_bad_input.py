@@ -66,6 +66,11 @@ def png(path, array, mode=None):
     return str(path)
 
 
+def tiff(path, array, mode):
+    Image.fromarray(array, mode=mode).save(path)
+    return str(path)
+
+
 def truncated_png(path):
     png(path, (np.arange(64 * 64) % 251).astype(np.uint8).reshape(64, 64))
     data = path.read_bytes()
@@ -205,6 +210,16 @@ BUMP_CASES = {
     "zero-byte PNG": _bump_case(lambda t: write(t / "empty.png", b""), "empty file"),
     "truncated PNG": _bump_case(lambda t: truncated_png(t / "cut.png"), "truncated"),
     "text file as PNG": _bump_case(lambda t: write(t / "text.png", "not an image"), "cannot be read as an image"),
+    "float heights past 1": _bump_case(lambda t: tiff(t / "metres.tif", np.linspace(0, 120, 64, dtype=np.float32)
+                                                      .reshape(8, 8), "F"), "heights run from 0 to 120",
+                                       "32-bit float", "[0, 1]"),
+    "negative float heights": _bump_case(lambda t: tiff(t / "neg.tif", np.linspace(-0.5, 0.5, 64, dtype=np.float32)
+                                                        .reshape(8, 8), "F"), "from -0.5 to 0.5", "[0, 1]"),
+    "32-bit heights past 16 bits": _bump_case(lambda t: tiff(t / "i32.tif", np.arange(64, dtype=np.int32)
+                                                             .reshape(8, 8) * 100000, "I"),
+                                              "32-bit integer", "value / 65535", "[0, 1]"),
+    "NaN in a float height map": _bump_case(lambda t: tiff(t / "nan.tif", np.full((8, 8), np.nan, np.float32), "F"),
+                                            "NaN or Inf"),
 }
 
 SCENE_CASES = {
@@ -397,6 +412,18 @@ def test_height_maps_of_every_mode_load(tmp_path, mode):
     assert np.all(np.isfinite(h)) and h.min() >= 0.0 and h.max() <= 1.0
     if mode in ("L", "I;16", "RGB", "RGBA", "LA"):  # grey: the same heights whatever the encoding
         np.testing.assert_allclose(h, g / 255.0, atol=1e-6)
+
+
+def test_float_and_32_bit_height_maps_in_range_load_as_they_are(tmp_path):
+    """A float TIFF with values in [0, 1] reads as those values, and a 32-bit integer one (what
+    Pillow makes of a 16-bit grey PNG) as value / 65535; outside [0, 1] each is refused (the
+    cases "float heights past 1" and "32-bit heights past 16 bits" above)."""
+    f = np.random.default_rng(4).random((6, 5)).astype(np.float32)
+    Image.fromarray(f, mode="F").save(tmp_path / "f.tif")
+    np.testing.assert_array_equal(clbump.load_height_map(str(tmp_path / "f.tif")), f)
+    i = np.random.default_rng(5).integers(0, 65536, (6, 5)).astype(np.int32)
+    Image.fromarray(i, mode="I").save(tmp_path / "i.tif")
+    np.testing.assert_array_equal(clbump.load_height_map(str(tmp_path / "i.tif")), (i / 65535.0).astype(np.float32))
 
 
 # ---------------------------------------------------------------- memory
