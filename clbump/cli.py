@@ -129,8 +129,8 @@ def build_parser() -> argparse.ArgumentParser:
         "render", help="render a scene file or a mesh to a PNG",
         description=(
             "Render INPUT to an 8-bit grey PNG (and optionally a float32 .npy). INPUT is a scene "
-            "file (*.toml, see SCENE.md) or any mesh file trimesh loads with texture coordinates "
-            "(anything not named *.toml). Without INPUT the bundled default scene is rendered. "
+            "file (*.toml, see SCENE.md) or any mesh file trimesh loads (anything not named *.toml; "
+            "a bump map needs its texture coordinates). Without INPUT the bundled default scene is rendered. "
             "For a mesh the camera looks down -z at its bounding sphere (eye on +z, up +y, "
             f"fov_y {MESH_FOV_Y:g}), the light is directional and the bump map is --bump, else the "
             "one its MTL names, else none (plain Lambert)."
@@ -228,10 +228,17 @@ def _scene_from_file(args, path: str):
 
 def _scene_from_mesh(args, path: str):
     from .camera import frame_sphere
-    from .mesh import load_mesh
+    from .mesh import NoTextureCoordinates, load_mesh
     from .scene import scene_from_dict
 
-    mesh = load_mesh(path)
+    try:
+        mesh = load_mesh(path)
+    except NoTextureCoordinates:
+        if args.bump is not None:
+            raise
+        mesh = load_mesh(path, need_uvs=False)  # plain Lambert needs none, unless its MTL names a map
+        if mesh.bump_path is not None:
+            raise
     centre, radius = mesh.bounding_sphere()
     if not radius > 0:
         raise InputError(path, "all vertices are at one point: nothing to frame")
@@ -317,7 +324,7 @@ def _render(args, out_png: str, out_npy: str | None, helper) -> int:
     from .textures import load_height_map
 
     if mesh is None:
-        mesh = load_mesh(scene.mesh_path)
+        mesh = load_mesh(scene.mesh_path, need_uvs=scene.bump is not None)
         if scene.transform is not None:
             mesh = mesh.transformed(np.array(scene.transform))
     height_map = load_height_map(scene.bump.path) if scene.bump is not None else None

@@ -415,13 +415,21 @@ def _trimesh_parts(path: str, obj_text: bytes | None = None) -> list:
     return parts
 
 
-def load_mesh(path: str) -> Mesh:
+class NoTextureCoordinates(InputError):
+    """The mesh file has no texture coordinates, and they were asked for (``load_mesh``)."""
+
+
+def load_mesh(path: str, need_uvs: bool = True) -> Mesh:
     """Load a mesh file with texture coordinates (any format trimesh loads).
 
     Parameters
     ----------
     path : str
         OBJ (or other trimesh format) with texture coordinates.
+    need_uvs : bool
+        False where the mesh is rendered without a bump map: a file with no texture
+        coordinates then loads with every UV (0, 0), and is shaded unbumped (its triangles
+        counted as UV-degenerate).
 
     Returns
     -------
@@ -430,8 +438,9 @@ def load_mesh(path: str) -> Mesh:
     Raises
     ------
     InputError
-        The file is missing, unreadable, not a mesh, empty, has no texture
-        coordinates, has non-finite values or out-of-range face indices.
+        The file is missing, unreadable, not a mesh, empty, has non-finite values or
+        out-of-range face indices; :class:`NoTextureCoordinates` (an InputError) where it has
+        no texture coordinates and ``need_uvs``.
     """
     if not os.path.exists(path):
         raise InputError(path, "no such file")
@@ -487,12 +496,12 @@ def load_mesh(path: str) -> Mesh:
         normals.append(n)
         faces.append(f + offset)
         offset += len(v)
-    if not any_uv:
+    if not any_uv and need_uvs:
         if obj is not None and getattr(obj, "vt_corners", 0):
-            raise InputError(path, f"only {obj.vt_corners} of {obj.corners} face corners have texture "
-                                   "coordinates, and faces with and without them share one object and "
-                                   "material (then no UVs can be kept); bump mapping needs UVs")
-        raise InputError(path, "mesh has no texture coordinates; bump mapping needs UVs")
+            raise NoTextureCoordinates(path, f"only {obj.vt_corners} of {obj.corners} face corners have texture "
+                                             "coordinates, and faces with and without them share one object and "
+                                             "material (then no UVs can be kept); bump mapping needs UVs")
+        raise NoTextureCoordinates(path, "mesh has no texture coordinates; bump mapping needs UVs")
 
     P = np.concatenate(positions)
     F = np.concatenate(faces)

@@ -171,7 +171,7 @@ class Renderer:
         key = _upload_key(self._meshes, scene.mesh_path, (scene.transform,), assumed)
         dm = self._meshes.get(key)
         if dm is None:
-            mesh = load_mesh(scene.mesh_path)
+            mesh = load_mesh(scene.mesh_path, need_uvs=scene.bump is not None)
             if scene.transform is not None:
                 mesh = mesh.transformed(np.array(scene.transform))
             _make_room(self._meshes, key)

@@ -84,10 +84,10 @@ def obj(tmp_path, name, text):
 
 # Each case: tmp_path -> (argv after "render", needles the error line must hold). The file
 # at fault is always among the needles (its path).
-def _mesh_case(name, text, *problem):
+def _mesh_case(name, text, *problem, bump=False):
     def make(t):
         p = obj(t, name, text)
-        return [p, "--method", "blinn", "--size", "16x16"], (p, *problem)
+        return [p, "--method", "blinn", "--size", "16x16"] + (["--bump", BRICKS] if bump else []), (p, *problem)
     return make
 
 
@@ -128,8 +128,14 @@ def _scene_missing_mesh(t):
 
 def _scene_bad_mesh(t):
     obj(t, "nouv.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
-    p = scene_file(t, '[camera]\nwidth = 16\nheight = 16\n', mesh="nouv.obj")
+    p = scene_file(t, f'[bump]\npath = "{BRICKS}"\n[camera]\nwidth = 16\nheight = 16\n', mesh="nouv.obj")
     return [p], ("nouv.obj", "mesh has no texture coordinates; bump mapping needs UVs")
+
+
+def _no_uvs_but_an_mtl_bump(t):
+    write(t / "m.mtl", f"newmtl a\nmap_Bump {BRICKS}\n")
+    p = obj(t, "nouv_mtl.obj", "mtllib m.mtl\nv 0 0 0\nv 1 0 0\nv 0 1 0\nusemtl a\nf 1 2 3\n")
+    return [p, "--size", "16x16"], (p, "mesh has no texture coordinates; bump mapping needs UVs")
 
 
 def _all_uv_degenerate(t):
@@ -163,10 +169,13 @@ MESH_CASES = {
     "text file .txt": _txt_mesh,
     "empty file": _mesh_case("empty.obj", "", "holds no triangles"),
     "vertices only": _mesh_case("points.obj", TRIANGLE, "holds no triangles"),
-    "no texture coordinates": _mesh_case("nouv.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n",
-                                         "mesh has no texture coordinates; bump mapping needs UVs"),
-    "some texture coordinates": _mesh_case("mixed.obj", TRIANGLE + "f 1/1 2/2 3/3\nf 1/1 3 2/2\n",
-                                           "only 5 of 6 face corners have texture coordinates"),
+    "no texture coordinates, with a bump map": _mesh_case("nouv.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n",
+                                                          "mesh has no texture coordinates; bump mapping needs UVs",
+                                                          bump=True),
+    "no texture coordinates, a bump map in its MTL": _no_uvs_but_an_mtl_bump,
+    "some texture coordinates, with a bump map": _mesh_case("mixed.obj", TRIANGLE + "f 1/1 2/2 3/3\nf 1/1 3 2/2\n",
+                                                            "only 5 of 6 face corners have texture coordinates",
+                                                            bump=True),
     "NaN coordinate": _mesh_case("nan.obj", TRIANGLE.replace("v 1 0 0", "v 1 nan 0") + "f 1/1 2/2 3/3\n",
                                  "NaN or Inf"),
     "Inf coordinate": _mesh_case("inf.obj", TRIANGLE.replace("v 1 0 0", "v 1 0 inf") + "f 1/1 2/2 3/3\n",
@@ -201,7 +210,7 @@ MESH_CASES = {
     "emboss shift below 0.001 texels": lambda t: ([CYLINDER, "--bump", BRICKS, "--shift", "1e-4"],
                                                   ("--shift", "at least 0.001 texels", "1e-4")),
     "scene names a missing mesh": _scene_missing_mesh,
-    "scene names a mesh without UVs": _scene_bad_mesh,
+    "scene with a bump names a mesh without UVs": _scene_bad_mesh,
 }
 
 BUMP_CASES = {
@@ -305,7 +314,8 @@ def test_bad_input_is_one_clear_line_and_exit_2(case, existing, tmp_path, monkey
         assert list(out_dir.iterdir()) == []  # nothing created, no temporary left behind
 
 
-@pytest.mark.parametrize("case", ["mesh: random bytes", "mesh: no texture coordinates", "bump: truncated PNG",
+@pytest.mark.parametrize("case", ["mesh: random bytes", "mesh: no texture coordinates, with a bump map",
+                                  "bump: truncated PNG",
                                   "scene: fov 180", "mesh: normal index out of range"])
 def test_bad_input_through_python_dash_m(case, tmp_path):
     work = tmp_path / "in"

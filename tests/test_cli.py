@@ -138,6 +138,37 @@ def test_render_scene_with_overrides(tmp_path, capsys):
     assert scene_path in out and "40x30" in out
 
 
+@pytest.mark.parametrize("fmt", ["obj", "stl", "ply"])
+def test_a_mesh_without_uvs_renders_unbumped_where_there_is_no_bump(tmp_path, capsys, fmt):
+    """Plain Lambert needs no texture coordinates: a mesh file without them (an STL, say) and no
+    bump map renders, its triangles counted as UV-degenerate, and matches the float64
+    reference; as a scene's mesh too. With a bump map it is refused (test_bad_input)."""
+    import trimesh
+
+    from clbump import reference
+
+    sphere = trimesh.creation.icosphere(subdivisions=2)
+    path = tmp_path / f"sphere.{fmt}"
+    sphere.export(path)
+    npy = tmp_path / "s.npy"
+    rc = main(["render", str(path), "--method", "blinn", "--size", "40x40", "-o", str(tmp_path / "s.png"),
+               "--float", str(npy)])
+    out = capsys.readouterr().out
+    assert rc == 0 and f"degenerate-UV {len(sphere.faces)}" in out
+    mesh = clbump.load_mesh(str(path), need_uvs=False)
+    assert not mesh.uvs.any()
+    with pytest.raises(clbump.InputError, match="no texture coordinates"):
+        clbump.load_mesh(str(path))
+    scene = clbump.scene_from_dict({"mesh": {"path": str(path)}, "camera": {"width": 40, "height": 40},
+                                    "render": {"method": "blinn"}}, str(tmp_path / "s.toml"))
+    image, report = clbump.render(scene)  # the scene's mesh, loaded by the renderer
+    ref = reference.render_blinn(scene, mesh)
+    assert report.degenerate_uv == len(sphere.faces) and (image > 0.1).sum() > 400
+    assert np.abs(image - ref).max() <= 1e-3
+    via_cli = np.load(npy)
+    assert via_cli.shape == (40, 40) and via_cli.max() > 0.1
+
+
 def test_a_scene_file_with_a_byte_order_mark_is_the_same_scene(tmp_path):
     """Windows editors may start a UTF-8 file with a byte-order mark: the scene is the same
     (tomllib alone had refused it, "Invalid statement (at line 1, column 1)")."""
