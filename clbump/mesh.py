@@ -155,15 +155,16 @@ def vertex_normals(positions: np.ndarray, faces: np.ndarray) -> np.ndarray:
 _MTL_BUMP = re.compile(r"^\s*(bump|map_bump)\s+(.*)$", re.IGNORECASE)
 
 
-def _mtl_bump_path(obj_path: str) -> str | None:
-    """The height map named in the OBJ's MTL (``bump`` / ``map_Bump``), or None."""
+def _mtl_bump_paths(obj_path: str) -> list[str]:
+    """Every height map the OBJ's MTLs name (``bump`` / ``map_Bump``), in order, each once."""
+    found = []
     folder = os.path.dirname(os.path.abspath(obj_path))
     try:
         with open(obj_path, "r", errors="replace") as f:
             words = (line.lstrip("\ufeff").split(None, 1) for line in f)  # (after a byte-order mark, any blank)
             mtllibs = [w[1].strip() for w in words if len(w) == 2 and w[0] == "mtllib"]
     except OSError:
-        return None
+        return found
     for lib in mtllibs:
         mtl = os.path.join(folder, lib)
         if not os.path.isfile(mtl):
@@ -177,9 +178,10 @@ def _mtl_bump_path(obj_path: str) -> str | None:
                 tokens = m.group(2).strip().split()
                 while tokens and tokens[0].startswith("-") and len(tokens) > 1:
                     tokens = tokens[2:]
-                if tokens:
-                    return os.path.join(os.path.dirname(mtl), " ".join(tokens))
-    return None
+                path = os.path.join(os.path.dirname(mtl), " ".join(tokens)) if tokens else None
+                if path is not None and path not in found:
+                    found.append(path)
+    return found
 
 
 # Control characters that never occur in a text OBJ (tab, newlines, form feed and DOS's EOF do).
@@ -523,4 +525,7 @@ def load_mesh(path: str, need_uvs: bool = True) -> Mesh:
     if not np.all(np.isfinite(N)):
         raise InputError(path, "vertex normals contain NaN or Inf")
     N = normalize_rows(N)
-    return Mesh(P, N, UV, F.astype(np.int32), _mtl_bump_path(path), path, notes)
+    bumps = _mtl_bump_paths(path)
+    if len(bumps) > 1:  # (a scene has one height map: SCENE.md)
+        notes.append(f"its MTL names {len(bumps)} bump maps; the first, {bumps[0]}, is used for every face")
+    return Mesh(P, N, UV, F.astype(np.int32), bumps[0] if bumps else None, path, notes)

@@ -226,9 +226,10 @@ def upload_derivatives(rt: Runtime, dm: DeviceMesh) -> DeviceMesh:
         # a triangle's P_u, P_v and |P_u x P_v| stored as c P_u, c P_v and c |P_u x P_v|, c > 0,
         # give c N' and the same n. Where UVs are dense (the texture repeated 1e12 times across
         # the mesh: |P_u x P_v| ~ 1e-24), N' . N' underflowed float32 and the picture went black;
-        # c = 2^k near |P_u x P_v|^-3/4 brings both terms of N' near 1 (|P_u x P_v|^(1/4) and
-        # F |P_u x P_v|^(-1/4)), whose squares float32 holds to 1e34 repeats. A power of two is
-        # exact, and c = 1 (the same bits) wherever |P_u x P_v| >= 2^-40.
+        # c = 2^k near |P_u x P_v|^-3/4 puts N''s two terms at |P_u x P_v|^(1/4) and
+        # F |P_u x P_v|^(-1/4), balanced about 1, and N' . N' in float32's range to about 1e33
+        # repeats (tested to 2^110). A power of two is exact, and c = 1 (the same bits) wherever
+        # |P_u x P_v| >= 2^-40.
         dense = (area > 0) & (area < 2.0**-40)
         if dense.any():
             c = np.ldexp(1.0, -np.round(0.75 * np.frexp(area[dense])[1]).astype(np.int32))

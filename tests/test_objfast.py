@@ -85,3 +85,20 @@ def test_tabs_and_a_byte_order_mark_read_as_the_plain_file(tmp_path, variant):
     for x, y in ((a.positions, b.positions), (a.normals, b.normals), (a.uvs, b.uvs), (a.faces, b.faces)):
         assert np.array_equal(x, y)
     assert a.bump_path == os.path.join(str(tmp_path), "hm.png") == b.bump_path
+
+
+def test_an_mtl_with_two_bump_maps_uses_the_first_and_says_so(tmp_path):
+    """A scene has one height map: of an MTL's two materials' bump maps the first is used for
+    every face, and the mesh's notes (printed with the render's report) say so."""
+    from clbump.mesh import load_mesh
+
+    (tmp_path / "m.mtl").write_text("newmtl a\nmap_Bump -bm 0.5 first.png\nnewmtl b\nbump second.png\n"
+                                    "newmtl c\nmap_Bump first.png\n")
+    (tmp_path / "two.obj").write_text("mtllib m.mtl\nv 0 0 0\nv 1 0 0\nv 0 1 0\nv 1 1 0\nvt 0 0\nvt 1 0\n"
+                                      "vt 0 1\nvt 1 1\nusemtl a\nf 1/1 2/2 3/3\nusemtl b\nf 2/2 4/4 3/3\n")
+    mesh = load_mesh(str(tmp_path / "two.obj"))
+    assert mesh.bump_path == str(tmp_path / "first.png")
+    assert mesh.notes == [f"its MTL names 2 bump maps; the first, {tmp_path / 'first.png'}, is used for every face"]
+    (tmp_path / "one.mtl").write_text("newmtl a\nmap_Bump first.png\n")
+    (tmp_path / "one.obj").write_text((tmp_path / "two.obj").read_text().replace("m.mtl", "one.mtl"))
+    assert load_mesh(str(tmp_path / "one.obj")).notes == []
