@@ -24,9 +24,25 @@ from .geometry import norm3, normalize_rows, power_of_two_scale
 from .objfast import read_simple_obj
 
 
-@dataclass
+def _own_frozen(a, dtype, width: int) -> np.ndarray:
+    """``a`` as a C-contiguous (n, width) array of ``dtype`` that no one else can write: a
+    read-only copy, unless ``a`` is another Mesh's array already (read-only, its own memory)."""
+    out = np.ascontiguousarray(a, dtype=dtype).reshape(-1, width)
+    theirs = isinstance(a, np.ndarray) and np.may_share_memory(out, a)
+    if theirs and not (not a.flags.writeable and a.flags.owndata):
+        out = out.copy()
+    out.flags.writeable = False
+    return out
+
+
+@dataclass(frozen=True, eq=False)
 class Mesh:
     """A triangle mesh with one (u, v) per vertex.
+
+    A Mesh does not change: its arrays are its own, read-only copies (the caller's arrays
+    stay the caller's to change), and its fields cannot be set. The renderer keeps a mesh's
+    upload for as long as the Mesh lives; a mesh changed in place would have been drawn as
+    it was when first uploaded. For another mesh, make another Mesh.
 
     Attributes
     ----------
@@ -56,10 +72,9 @@ class Mesh:
     notes: list[str] = field(default_factory=list)
 
     def __post_init__(self):
-        self.positions = np.ascontiguousarray(self.positions, dtype=np.float64).reshape(-1, 3)
-        self.normals = np.ascontiguousarray(self.normals, dtype=np.float64).reshape(-1, 3)
-        self.uvs = np.ascontiguousarray(self.uvs, dtype=np.float64).reshape(-1, 2)
-        self.faces = np.ascontiguousarray(self.faces, dtype=np.int32).reshape(-1, 3)
+        for name, dtype, width in (("positions", np.float64, 3), ("normals", np.float64, 3), ("uvs", np.float64, 2),
+                                   ("faces", np.int32, 3)):
+            object.__setattr__(self, name, _own_frozen(getattr(self, name), dtype, width))
         self.check()
         # The contract's N is a unit normal, and the kernels take it as one: emboss's and
         # normalmap's tangent frames, and blinn's interpolation weights. load_mesh's normals
@@ -69,9 +84,10 @@ class Mesh:
         sq = np.einsum("ij,ij->i", self.normals, self.normals)
         off = ~(np.abs(sq - 1.0) <= 2.0**-20)  # (sq overflows to inf or underflows to 0 at extremes: off too)
         if off.any():
-            normals = self.normals.copy()  # (not in place: it may be the caller's array)
+            normals = self.normals.copy()
             normals[off] = normalize_rows(normals[off])
-            self.normals = normals
+            normals.flags.writeable = False
+            object.__setattr__(self, "normals", normals)
 
     def check(self) -> None:
         """Raise :class:`InputError` (a ValueError) naming ``source`` unless the arrays make a

@@ -405,6 +405,29 @@ def test_far_uvs_clamp_to_the_edge(renderer, method, offset, bricks):
     assert np.abs(img - plain).max() <= 1e-6
 
 
+def test_a_mesh_is_a_snapshot_of_its_arrays(renderer, bricks):
+    """A renderer keeps a Mesh's upload while the Mesh lives, so a Mesh cannot change: its
+    arrays are read-only copies of the caller's, and its fields cannot be set. Changing the
+    caller's array afterwards changes neither the Mesh nor its picture, and a new Mesh of the
+    changed array gets its own picture. (An in-place change had been drawn as the old mesh.)"""
+    scene = make_scene("cylinder.obj", "bricks.png", size=(40, 40), method="emboss")
+    cyl = shapes.cylinder()
+    positions = np.array(cyl.positions)
+    mesh = clbump.Mesh(positions, cyl.normals, cyl.uvs, cyl.faces)
+    a, _ = renderer.render(scene, mesh=mesh, height_map=bricks)
+    with pytest.raises(ValueError, match="read-only"):
+        mesh.positions[:, 0] *= 0.5
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        mesh.positions = positions * 0.5
+    positions[:, 0] *= 0.5  # the caller's own array
+    b, _ = renderer.render(scene, mesh=mesh, height_map=bricks)
+    assert np.array_equal(a, b) and np.array_equal(mesh.positions, cyl.positions)
+    squashed = clbump.Mesh(positions, cyl.normals, cyl.uvs, cyl.faces)
+    c, _ = renderer.render(scene, mesh=squashed, height_map=bricks)
+    fresh, _ = clbump.Renderer().render(scene, mesh=squashed, height_map=bricks)
+    assert np.array_equal(c, fresh) and not np.array_equal(a, c)
+
+
 def with_uvs_times(mesh, k: float):
     """The mesh with its UVs k times as dense: the height map repeated k times as often."""
     return clbump.Mesh(mesh.positions, mesh.normals, mesh.uvs * k, mesh.faces, source=f"<uvs x {k:g}>")
@@ -728,9 +751,8 @@ def huge_planes():
     # A mesh whose UVs span hundreds of periods keeps float32's fraction only near its centre
     # (the upload shifts the whole mesh by one integer), which is not what this test is about;
     # the huge span still does (the barycentrics' own rounding).
-    for m in (big, fine):
-        m.uvs[:] = (m.uvs - 0.5) * 400.0
-    return big, fine
+    return tuple(clbump.Mesh(m.positions, m.normals, (m.uvs - 0.5) * 400.0, m.faces, source=m.source)
+                 for m in (big, fine))
 
 
 @pytest.mark.parametrize("method", METHODS)
