@@ -907,7 +907,7 @@ class TangentFrames:
     tangents: object    # (nv, 4) float32: T, w = handedness sign
     bitangents: object  # (nv, 4) float32: B = sign (N x T)
     lengths: object     # (nv, 2) float32: mean |P_u|, |P_v| of the vertex's triangles, in the mesh's unit
-    frameless: int      # vertices given a frame from their normal alone
+    frameless: int | None  # vertices given a frame from their normal alone (None: no frames built, emboss_frames)
 
 
 FIXED_ONE = 2.0 ** 40  # fixed-point unit of tangent.cl
@@ -946,6 +946,21 @@ def tangent_frames(rt: Runtime, dm: DeviceMesh) -> TangentFrames:
     frames.frameless = int(n[0])
     dm.extras["frames"] = frames
     return frames
+
+
+def emboss_frames(rt: Runtime, scene, dm: DeviceMesh, tex: HeightTexture | None) -> TangentFrames:
+    """The frames emboss reads: the mesh's tangent frames (``tangent_frames``) where it bumps.
+    Unbumped (no height map, or scale 0) it runs the Gouraud pass alone, which reads of each
+    vertex's tangent-space light only L_z = N . L (``tangent_components_lanes``): T, B and the
+    lengths do not enter the image, so no frames are built (two kernels and 40 bytes a vertex
+    that the scene does not use). The normals stand in for T and B, zero lengths (no shift)
+    for the lengths; frameless is None (no frames to count)."""
+    if emboss_shift_length(scene, dm, tex) > 0:
+        return tangent_frames(rt, dm)
+    zeros = dm.extras.get("zero_lengths")
+    if zeros is None:
+        zeros = dm.extras["zero_lengths"] = rt.buffer(np.zeros((dm.n_vertices, 2), np.float32), write=False)
+    return TangentFrames(dm.normals, dm.normals, zeros, None)
 
 
 def read_frames(rt: Runtime, dm: DeviceMesh):
@@ -1001,10 +1016,9 @@ def light_at_corners(frame: Frame, dm: DeviceMesh, samples: int, method: str, fu
             and dm.n_vertices >= LIGHT_AT_CORNERS_MIN_VERTICES_PER_PIXEL * frame.width * frame.height)
 
 
-def vertex_frame_args(rt, dm: DeviceMesh) -> tuple:
+def vertex_frame_args(dm: DeviceMesh, frames: TangentFrames) -> tuple:
     """What the shading kernels read of each corner with -DLIGHT_AT_CORNERS (passed in every
     build: one signature): positions, normals, tangents, bitangents."""
-    frames = tangent_frames(rt, dm)
     return dm.pos, dm.normals, frames.tangents, frames.bitangents
 
 
@@ -1018,7 +1032,7 @@ def shift_coords(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: Fr
     """Per frame (not per sample offset: they do not depend on it), emboss's (ds, dt, L_z) per
     vertex for ``light`` (``light_vector``), (nv, 4) float32, in the frame's buffer, for
     ``emboss_passes``."""
-    frames = tangent_frames(rt, dm)
+    frames = emboss_frames(rt, scene, dm, tex)
     shifts = frame.get(rt, "shifts", 16 * dm.n_vertices)
     k = rt.kernel("tangent.cl", "shift_coords", tangent_defines(rt))
     ev.launch("shift", k, vertex_groups(dm), dm.pos, dm.normals, frames.tangents, frames.bitangents, frames.lengths,
@@ -1076,6 +1090,7 @@ def emboss_passes(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: F
     eps = emboss_shift_length(scene, dm, tex)
     bumped = eps > 0
     normalize = bumped and scene.normalize
+    frames = emboss_frames(rt, scene, dm, tex)
     wh = (frame.width, frame.height)
     common = (frame.vis, frame.local_edges, dm.uvs_for(scene), np.int32(frame.width),
               np.int32(frame.height), np.float32(offset[0]), np.float32(offset[1]))
@@ -1097,7 +1112,7 @@ def emboss_passes(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame: F
         launch_shading(rt, frame, ev, "passes (fused)", "emboss.cl", "emboss_fused",
                        dict(defines, BUMP=bumped, NORMALIZE=normalize, LIGHT_AT_CORNERS=at_corners), *common,
                        dummy if at_corners else shifts, hmap, inverse_length, hw, hh, w, *shading,
-                       *vertex_frame_args(rt, dm), tangent_frames(rt, dm).lengths, light, np.float32(eps),
+                       *vertex_frame_args(dm, frames), frames.lengths, light, np.float32(eps),
                        gather_taps=gather_taps)
         return [p + " (fused)" for p in passes] + ["return (fused)"]
     acc = frame.get(rt, "accum", 4 * n)
@@ -1140,5 +1155,5 @@ def shade_normalmap(rt, scene, dm: DeviceMesh, tex: HeightTexture | None, frame:
                    np.int32(frame.width), np.int32(frame.height), np.float32(offset[0]), np.float32(offset[1]),
                    np.float32(scene.albedo), np.float32(scene.ambient), np.float32(scene.light.intensity),
                    np.float32(scene.background), np.float32(weight), out,
-                   *vertex_frame_args(rt, dm), light)
+                   *vertex_frame_args(dm, tangent_frames(rt, dm)), light)
     return ["normal map"]

@@ -51,7 +51,8 @@ class RenderReport:
     degenerate_uv : int
         Triangles with (near) zero UV area, shaded without bump.
     frameless_vertices : int or None
-        Vertices left with no tangent (emboss/normalmap), given a valid frame.
+        Vertices left with no tangent (emboss/normalmap), given a valid frame; None where no
+        frames were built (blinn, and emboss without a bump: its Gouraud pass needs none).
     width, height, samples : int
     device : str
     tile_pairs : int
@@ -457,7 +458,9 @@ class Renderer:
             else:
                 passes = P.shade_normalmap(rt, scene, dm, tex, frame, vertex_light, offset, out, 1.0 / (k * k), ev,
                                            light)
-        if scene.method != "blinn":
+        if scene.method == "emboss":
+            frameless = P.emboss_frames(rt, scene, dm, tex).frameless
+        elif scene.method == "normalmap":
             frameless = P.tangent_frames(rt, dm).frameless
         recorded = ev.plan(bound)
         plan = FramePlan(key, dm, tex, recorded, passes, frameless) if recorded is not None else None

@@ -77,9 +77,10 @@ def test_tangent_frames_of_real_meshes(shared_dir, renderer):
 
 def test_frameless_vertices_get_valid_frames_and_are_counted(renderer):
     # a quad whose UVs all sit on one point: every triangle UV-degenerate, every vertex frameless
+    # (normalmap: it builds frames without a bump too; unbumped emboss needs none)
     quad = shapes.plane(divisions=1)
     flat = clbump.Mesh(quad.positions, quad.normals, np.full_like(quad.uvs, 0.25), quad.faces)
-    scene = make_scene("plane.obj", None, size=(16, 16), method="emboss")
+    scene = make_scene("plane.obj", None, size=(16, 16), method="normalmap")
     img, report = renderer.render(scene, mesh=flat)
     assert report.frameless_vertices == 4
     assert report.degenerate_uv == 2
@@ -278,3 +279,28 @@ def test_switching_to_blinn_adds_derivatives_to_the_same_mesh(renderer):
     assert list(r._meshes.values()) == [dm] and dm.tri_derivs is not None and "frames" in dm.extras
     assert blinn.tobytes() == clbump.Renderer(renderer.rt).render(scene.with_(method="blinn"))[0].tobytes()
     assert emboss.tobytes() == r.render(scene)[0].tobytes()
+
+
+@pytest.mark.parametrize("corners", [False, True], ids=["per-vertex pass", "light at the corners"])
+def test_unbumped_emboss_builds_no_tangent_frames(monkeypatch, corners):
+    """Emboss without a bump runs its Gouraud pass alone, which reads only L_z = N . L of each
+    vertex: no tangent frames are built (neither of their kernels is asked for), the report
+    counts no frameless vertices, and the image is the same bits as with the frames built."""
+    if corners:  # the gathered build computing the light at the corners, as on a dense mesh
+        monkeypatch.setattr(pipeline, "LIGHT_AT_CORNERS_MIN_VERTICES_PER_PIXEL", 0)
+    lanes = "gather" if corners else None
+    scene = make_scene("torus.obj", None, size=(48, 40), method="emboss")
+    asked = []
+    r = clbump.Renderer(lanes=lanes)
+    kernel = r.rt.kernel
+    monkeypatch.setattr(r.rt, "kernel", lambda name, entry, defines=None: (asked.append(entry),
+                                                                           kernel(name, entry, defines))[1])
+    image, report = r.render(scene)
+    assert report.passes == ["Gouraud diffuse L_z [accum +] (fused)", "return (fused)"]
+    assert report.frameless_vertices is None
+    assert "triangle_tangents" not in asked and "vertex_frames" not in asked
+    assert ("shift_coords" in asked) != corners
+    monkeypatch.setattr(pipeline, "emboss_frames", lambda rt, scene, dm, tex: pipeline.tangent_frames(rt, dm))
+    framed, framed_report = clbump.Renderer(lanes=lanes).render(scene)
+    assert framed_report.frameless_vertices == 0
+    assert np.array_equal(image, framed) and image.max() > 0.3

@@ -153,7 +153,9 @@ def test_random_scenes_are_finite_and_repeatable(renderer, mesh, view, method, s
     assert a.tobytes() == b.tobytes() == c.tobytes()
     assert report.drawn + report.clipped + report.culled == report.triangles
     assert report.degenerate_uv == n_degenerate
-    if method != "blinn":
+    framed = method == "normalmap" or (method == "emboss" and scene.bump.scale != 0)  # (emboss_frames)
+    assert (report.frameless_vertices is not None) == framed
+    if framed:
         assert 0 <= report.frameless_vertices <= mesh.n_vertices
 
 
