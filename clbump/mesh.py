@@ -28,9 +28,10 @@ def _own_frozen(a, dtype, width: int) -> np.ndarray:
     """``a`` as a C-contiguous (n, width) array of ``dtype`` that no one else can write: a
     read-only copy, unless ``a`` is another Mesh's array already (read-only, its own memory)."""
     out = np.ascontiguousarray(a, dtype=dtype).reshape(-1, width)
-    theirs = isinstance(a, np.ndarray) and np.may_share_memory(out, a)
-    if theirs and not (not a.flags.writeable and a.flags.owndata):
-        out = out.copy()
+    if isinstance(a, np.ndarray) and np.may_share_memory(out, a):  # the caller's memory
+        another_meshs = not a.flags.writeable and a.flags.owndata
+        if not another_meshs:
+            out = out.copy()
     out.flags.writeable = False
     return out
 

@@ -20,9 +20,9 @@
 #include "clbump.h"
 
 /* A slope held to +-2^60: the shading squares the normal (sx, sy, 1), and 2^121 + 1 is still a
- * float32. Slopes past 1e19 come of UVs repeated that often across the mesh (mean |P_u| of
- * 1e-20); there the normal is the tangent plane's to 2^-60, as it was, and no longer inf's
- * square. Any realistic slope is far below it: the same bits. */
+ * float32. Slopes past 1e19 come of UVs repeated that often across the mesh (a mean |P_u| of
+ * 1e-20). Held, the normal still lies in the tangent plane to 2^-60; unheld, its square had
+ * overflowed and the pixel had gone black. Any realistic slope is far below it: the same bits. */
 #define SLOPE_CLAMP(s) CLAMPF((s), -0x1p60f, 0x1p60f)
 
 /* Blinn's N' in the tangent frame at padded texel i, and whether i is in the texture.
