@@ -130,14 +130,20 @@ class Mesh:
 
     def transformed(self, matrix: np.ndarray) -> "Mesh":
         """The mesh under a 4x4 model matrix (normals by the inverse transpose)."""
-        m = np.asarray(matrix, dtype=np.float64).reshape(4, 4)
-        p = self.positions @ m[:3, :3].T + m[:3, 3]
-        n = self.normals @ np.linalg.inv(m[:3, :3])
-        n = normalize_rows(n)
-        faces = self.faces
-        if np.linalg.det(m[:3, :3]) < 0:  # a mirroring matrix flips the winding
-            faces = faces[:, [0, 2, 1]]
-        return Mesh(p, n, self.uvs.copy(), faces, self.bump_path, self.source, list(self.notes))
+        p, n, faces = transform_arrays(self.positions, self.normals, self.faces, matrix)
+        return Mesh(p, n, self.uvs, faces, self.bump_path, self.source, list(self.notes))
+
+
+def transform_arrays(positions: np.ndarray, normals: np.ndarray | None, faces: np.ndarray, matrix):
+    """(V, 3) positions, (V, 3) unit normals or None and (F, 3) faces under a 4x4 model matrix:
+    the normals by the inverse transpose, and the winding reversed where it mirrors.
+    numpy.linalg.LinAlgError where the matrix's 3 x 3 part is singular."""
+    m = np.asarray(matrix, dtype=np.float64).reshape(4, 4)
+    p = positions @ m[:3, :3].T + m[:3, 3]
+    n = None if normals is None else normalize_rows(normals @ np.linalg.inv(m[:3, :3]))
+    if np.linalg.det(m[:3, :3]) < 0:  # a mirroring matrix flips the winding
+        faces = faces[:, [0, 2, 1]]
+    return p, n, faces
 
 
 def vertex_normals(positions: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -419,19 +425,39 @@ def _trimesh_parts(path: str, obj_text: bytes | None = None) -> list:
                                       resolver=trimesh.resolvers.FilePathResolver(path))
     except Exception as exc:  # trimesh raises many kinds; all mean "not a mesh we can read"
         raise InputError(path, f"cannot be read as a mesh ({type(exc).__name__}: {exc})") from None
-    geoms = list(loaded.geometry.values()) if isinstance(loaded, trimesh.Scene) else [loaded]
     parts = []
-    for g in geoms:
+    for g, node, matrix in _placed_geometries(loaded):
         if not isinstance(g, trimesh.Trimesh):
             continue
         uv = getattr(g.visual, "uv", None)
         # the file's own vn, kept by process=False, sit in the cache
         n = g._cache.cache.get("vertex_normals") if "vertex_normals" in g._cache.cache else None
-        parts.append((np.asarray(g.vertices, dtype=np.float64),
-                      None if uv is None else np.asarray(uv, dtype=np.float64),
-                      None if n is None else np.asarray(n, dtype=np.float64),
-                      np.asarray(g.faces, dtype=np.int64)))
+        v, n, f = (np.asarray(g.vertices, dtype=np.float64), None if n is None else np.asarray(n, dtype=np.float64),
+                   np.asarray(g.faces, dtype=np.int64))
+        if matrix is not None:
+            try:
+                v, n, f = transform_arrays(v, n, f, matrix)
+            except np.linalg.LinAlgError:
+                raise InputError(path, f"scene node {node!r} has a singular transform") from None
+        parts.append((v, None if uv is None else np.asarray(uv, dtype=np.float64), n, f))
     return parts
+
+
+def _placed_geometries(loaded):
+    """(geometry, node name, its 4x4 world transform or None) for each placement of a
+    geometry in what trimesh loaded. A scene (glTF, or an OBJ's objects) places each geometry
+    by the transforms of its nodes, and may place one geometry several times: drawn from the
+    geometry alone, a glTF's parts had all sat at the origin. Where every geometry is placed
+    once, untransformed (every OBJ), they come in trimesh's order with no transform."""
+    import trimesh
+
+    if not isinstance(loaded, trimesh.Scene):
+        return [(loaded, None, None)]
+    placed = [(node, *loaded.graph[node]) for node in loaded.graph.nodes_geometry]
+    names = [name for _, _, name in placed]
+    if sorted(names) == sorted(loaded.geometry) and all(np.array_equal(m, np.eye(4)) for _, m, _ in placed):
+        return [(g, None, None) for g in loaded.geometry.values()]
+    return [(loaded.geometry[name], node, np.asarray(m, dtype=np.float64)) for node, m, name in placed]
 
 
 class NoTextureCoordinates(InputError):

@@ -102,3 +102,38 @@ def test_an_mtl_with_two_bump_maps_uses_the_first_and_says_so(tmp_path):
     (tmp_path / "one.mtl").write_text("newmtl a\nmap_Bump first.png\n")
     (tmp_path / "one.obj").write_text((tmp_path / "two.obj").read_text().replace("m.mtl", "one.mtl"))
     assert load_mesh(str(tmp_path / "one.obj")).notes == []
+
+
+def test_a_gltf_scene_places_each_geometry_by_its_nodes(tmp_path):
+    """A glTF scene places its geometries by its nodes' transforms, one geometry perhaps at
+    several nodes: each placement is a part of the mesh, moved by its node's transform (the
+    normals by the inverse transpose, the winding reversed under a mirror). Drawn from the
+    geometry alone, both parts had sat at the origin."""
+    import trimesh
+
+    from clbump.mesh import load_mesh
+
+    torus = shapes.torus(segments=12, rings=6)
+    geom = trimesh.Trimesh(torus.positions, torus.faces, vertex_normals=torus.normals, process=False,
+                           visual=trimesh.visual.TextureVisuals(uv=torus.uvs))
+    moved = trimesh.transformations.translation_matrix([3.0, 0.0, 0.0])
+    turned = trimesh.transformations.translation_matrix([-3.0, 0.0, 0.0]) @ \
+        trimesh.transformations.rotation_matrix(np.pi / 2, [1.0, 0.0, 0.0]) @ np.diag([1.0, 1.0, -1.0, 1.0])
+    scene = trimesh.Scene()
+    scene.add_geometry(geom, geom_name="torus", node_name="moved", transform=moved)
+    scene.graph.update(frame_to="turned", frame_from=scene.graph.base_frame, geometry="torus", matrix=turned)
+    scene.export(tmp_path / "two.glb")
+    mesh = load_mesh(str(tmp_path / "two.glb"))
+    assert mesh.n_vertices == 2 * torus.n_vertices and mesh.n_faces == 2 * torus.n_faces
+    expected = {}
+    for matrix in (moved, turned):
+        expected[matrix[0, 3]] = torus.transformed(matrix)
+    nv, nf = torus.n_vertices, torus.n_faces
+    for k in range(2):
+        part = slice(k * nv, (k + 1) * nv)
+        want = expected[float(np.round(mesh.positions[part][:, 0].mean()))]
+        np.testing.assert_allclose(mesh.positions[part], want.positions, atol=1e-5)
+        np.testing.assert_allclose(mesh.normals[part], want.normals, atol=1e-5)
+        np.testing.assert_allclose(mesh.uvs[part], want.uvs, atol=1e-6)
+        assert np.array_equal(mesh.faces[k * nf:(k + 1) * nf] - k * nv, want.faces)  # (mirrored: reversed)
+    assert not np.array_equal(expected[-3.0].faces, torus.faces)
