@@ -143,6 +143,23 @@ def _all_uv_degenerate(t):
     return [p, "--bump", BRICKS, "--method", "blinn", "--size", "16x16"], (p, "zero UV area")
 
 
+def _gltf_node_flattened(t):
+    """A glTF whose one node scales its mesh to nothing along y: its normals have no inverse
+    transpose to follow (a scene file's singular mesh.transform is refused alike)."""
+    import trimesh
+
+    from clbump import shapes
+
+    torus = shapes.torus(segments=8, rings=4)
+    geom = trimesh.Trimesh(torus.positions, torus.faces, vertex_normals=torus.normals, process=False,
+                           visual=trimesh.visual.TextureVisuals(uv=torus.uvs))
+    scene = trimesh.Scene()
+    scene.add_geometry(geom, node_name="flat", transform=np.diag([1.0, 0.0, 1.0, 1.0]))
+    p = str(t / "flat.glb")
+    scene.export(p)
+    return [p, "--size", "16x16"], (p, "scene node 'flat' has a singular transform")
+
+
 def _uvs_too_dense_for_emboss(t):
     """A quad whose UVs repeat the map 1e40 times across it: emboss's shift of a mean texel
     is below float32's range (blinn and normalmap render it)."""
@@ -205,6 +222,7 @@ MESH_CASES = {
                                "'a' is not a valid index"),
     "all UVs on one point, with a bump map": _all_uv_degenerate,
     "UVs too dense for emboss's shift": _uvs_too_dense_for_emboss,
+    "a glTF node's singular transform": _gltf_node_flattened,
     "bump scale a million times the mesh": lambda t: ([CYLINDER, "--bump", BRICKS, "--scale", "1e9"],
                                                       (CYLINDER, "bump scale 1e+09", "bounding radius")),
     "emboss shift below 0.001 texels": lambda t: ([CYLINDER, "--bump", BRICKS, "--shift", "1e-4"],
