@@ -280,8 +280,13 @@ def _cmd_render(args) -> int:
     from .warmup import Helper, helper_wanted
 
     out_png, out_npy = args.output, args.float_output
-    if out_png.lower().endswith(".npy"):
-        raise _UsageError(f"argument -o/--output: writes a PNG, got {out_png!r} (use --float for a .npy)")
+    # Each output's name says what it holds: a PNG named x.jpg, or a .npy named y.txt, had
+    # been written as asked, under a name that misleads every program that opens it.
+    if not out_png.lower().endswith(".png"):
+        hint = "use --float for a .npy" if out_png.lower().endswith(".npy") else "name it *.png"
+        raise _UsageError(f"argument -o/--output: writes a PNG, got {out_png!r} ({hint})")
+    if out_npy is not None and not out_npy.lower().endswith(".npy"):
+        raise _UsageError(f"argument --float: writes a NumPy .npy file, got {out_npy!r} (name it *.npy)")
     if out_npy is not None and _same_file(out_png, out_npy):
         raise _UsageError("arguments -o/--output and --float name the same file")
     # Fail before the (possibly long) render if an output cannot be written at all.

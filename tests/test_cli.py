@@ -324,6 +324,22 @@ def test_render_errors(case, existing, tmp_path, monkeypatch, capsys):
     assert [p.name for p in tmp_path.iterdir() if p.name.endswith(".tmp")] == []
 
 
+@pytest.mark.parametrize("output, float_output, needles", [
+    ("x.jpg", None, ("-o/--output", "writes a PNG", "'x.jpg'", "name it *.png")),
+    ("x.npy", None, ("-o/--output", "use --float for a .npy")),
+    ("x", None, ("-o/--output", "'x'")),
+    ("x.PNG", "y.txt", ("--float", "'y.txt'", "name it *.npy")),
+])
+def test_outputs_must_be_named_for_what_they_hold(tmp_path, monkeypatch, capsys, output, float_output, needles):
+    """-o writes a PNG and --float a .npy: a name that says otherwise is a usage error, before
+    anything is rendered or written."""
+    monkeypatch.chdir(tmp_path)
+    argv = ["render", "--size", "8x8", "-o", output] + ([] if float_output is None else ["--float", float_output])
+    assert main(argv) == 2
+    assert_one_line_error(capsys.readouterr().err, *needles)
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_compare_shape_mismatch(tmp_path, capsys):
     save_npy(tmp_path / "a.npy", np.zeros((10, 12)))
     save_npy(tmp_path / "b.npy", np.zeros((12, 10)))
