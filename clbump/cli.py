@@ -17,7 +17,7 @@ import sys
 from dataclasses import replace
 
 from .errors import InputError
-from .scene import MAX_SIDE, METHODS, MIN_SHIFT
+from .scene import MAX_SIDE, METHODS, MIN_SHIFT, SHIFT_RULE
 
 PROG = "clbump"
 DEFAULT_OUTPUT = "clbump.png"
@@ -92,8 +92,7 @@ def _positive(text: str) -> float:
 def _shift(text: str) -> float:
     x = _positive(text)
     if x < MIN_SHIFT:
-        raise argparse.ArgumentTypeError(f"must be at least {MIN_SHIFT:g} texels (float32 cannot resolve a shorter "
-                                         f"one), got {text!r}")
+        raise argparse.ArgumentTypeError(f"{SHIFT_RULE}, got {text!r}")
     return x
 
 

@@ -24,6 +24,7 @@ MAX_SIDE = 16384  # pixels; larger images are refused (memory, and int32 pixel i
 # cylinder at 96 x 96 was 0.0018 off at 0.01 texels, 0.0097 at 0.001, 0.14 at 1e-4 and 0.70
 # at 1e-5, and black at 1e-40 (eps itself 0 in float32).
 MIN_SHIFT = 1e-3
+SHIFT_RULE = f"must be at least {MIN_SHIFT:g} texels (float32 cannot resolve a shorter one)"  # (every check's words)
 
 
 @dataclass(frozen=True)
@@ -222,8 +223,7 @@ def scene_from_dict(data: dict, path: str = "<scene>", base_dir: str | None = No
     if not shift > 0:
         raise InputError(path, f"render.shift must be > 0 texels, got {shift}")
     if shift < MIN_SHIFT:
-        raise InputError(path, f"render.shift must be at least {MIN_SHIFT:g} texels (float32 cannot resolve a "
-                               f"shorter one), got {shift:g}")
+        raise InputError(path, f"render.shift {SHIFT_RULE}, got {shift:g}")
     samples = get("render", "samples")
     if not 1 <= samples <= 16:
         raise InputError(path, f"render.samples must be between 1 and 16, got {samples}")

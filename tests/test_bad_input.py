@@ -411,6 +411,20 @@ def test_mesh_arrays_are_checked():
         Mesh(p, n, uv, [[0, 1, 5]])
 
 
+def test_a_python_scene_with_too_short_a_shift_is_refused_in_the_scene_files_words(renderer):
+    """A Scene made in Python skips the file's checks: an emboss shift under 0.001 texels is
+    refused when it is rendered, naming the scene, in the words of the scene file's check and
+    --shift's; blinn, which has no shift, renders it."""
+    scene = make_scene("cylinder.obj", "bricks.png", size=(16, 16), method="emboss").with_(shift=1e-4)
+    with pytest.raises(InputError) as info:
+        renderer.render(scene)
+    assert info.value.path == scene.source
+    assert info.value.problem == "render.shift must be at least 0.001 texels (float32 cannot resolve a shorter one), " \
+                                 "got 0.0001"
+    image, _ = renderer.render(scene.with_(method="blinn"))
+    assert np.isfinite(image).all() and image.max() > 0
+
+
 def test_a_height_array_past_32_bit_indices_is_refused(renderer):
     """A height array whose padded texels would pass the kernels' int index (46,341 squared, made
     as a broadcast view: refused before it is copied) raises a ValueError that says so; one of
