@@ -222,6 +222,11 @@ class Renderer:
                 return tex
         if a.ndim != 2 or a.size == 0 or not np.isfinite(a).all():
             raise ValueError(f"height_map must be a finite, non-empty 2-D array, got shape {a.shape}")
+        if a.min() < 0.0 or a.max() > 1.0:
+            # (an 8-bit image's array as it is, 0-255, had drawn bumps 255 times as high, without a word)
+            raise ValueError(f"height_map values must lie in [0, 1] (SCENE.md), got {np.min(h):g} to {np.max(h):g}"
+                             + (f" in a {np.asarray(h).dtype} array: divide it by {np.iinfo(np.asarray(h).dtype).max}"
+                                if np.issubdtype(np.asarray(h).dtype, np.integer) else ""))
         tex = P.HeightTexture(self.rt, a.copy())
         self._array_textures = self._array_textures[-3:] + [(tex.data, tex)]  # the last few arrays' textures
         return tex
@@ -683,7 +688,7 @@ def render(scene: Scene, mesh: Mesh | None = None, height_map: np.ndarray | None
         ``scene.transform`` applies to the loaded file only; use ``Mesh.transformed``).
     height_map : (H, W) array_like, optional
         Use these heights in [0, 1] instead of loading ``scene.bump.path``
-        (``scene.bump`` still gives scale and wrap).
+        (``scene.bump`` still gives scale and wrap); ValueError outside [0, 1].
 
     Returns
     -------

@@ -425,6 +425,21 @@ def test_a_python_scene_with_too_short_a_shift_is_refused_in_the_scene_files_wor
     assert np.isfinite(image).all() and image.max() > 0
 
 
+def test_a_height_array_outside_0_1_is_refused(renderer):
+    """Heights are in [0, 1] (SCENE.md): an 8-bit image's array passed as it is (0-255) had drawn
+    bumps 255 times as high; it is refused, saying what to divide by, and so is a float array
+    past 1 or below 0. The same array divided is rendered."""
+    scene = make_scene("cylinder.obj", "bricks.png", size=(16, 16))
+    grey = np.arange(64, dtype=np.uint8).reshape(8, 8) * 4
+    with pytest.raises(ValueError, match=r"\[0, 1\].*0 to 252 in a uint8 array: divide it by 255"):
+        renderer.render(scene, height_map=grey)
+    for bad in (np.full((4, 4), 1.5), np.full((4, 4), -0.25)):
+        with pytest.raises(ValueError, match=r"must lie in \[0, 1\]"):
+            renderer.render(scene, height_map=bad)
+    image, _ = renderer.render(scene, height_map=grey / 255.0)
+    assert np.isfinite(image).all() and image.max() > 0
+
+
 def test_a_height_array_past_32_bit_indices_is_refused(renderer):
     """A height array whose padded texels would pass the kernels' int index (46,341 squared, made
     as a broadcast view: refused before it is copied) raises a ValueError that says so; one of
