@@ -8,6 +8,7 @@ the file and the key. Paths are resolved relative to the scene file.
 from __future__ import annotations
 
 import math
+import numbers
 import os
 import tomllib
 from dataclasses import dataclass, field, replace
@@ -106,24 +107,31 @@ def _typed(path: str, where: str, kind: str, value):
     def bad(expected):
         raise InputError(path, f"{where} must be {expected}, got {value!r}")
 
+    # A TOML file gives str, bool, int, float and list; a scene made in Python may give what
+    # Python and numpy would (a pathlib.Path for a path, a tuple or an array for a vector, numpy
+    # scalars), and means the same by them.
     if kind == "str":
+        if where.endswith(".path") and isinstance(value, os.PathLike):
+            value = os.fspath(value)
         return value if isinstance(value, str) else bad("a string")
     if kind == "bool":
-        return value if isinstance(value, bool) else bad("true or false")
+        return bool(value) if isinstance(value, (bool, np.bool_)) else bad("true or false")
     if kind == "int":
-        return value if isinstance(value, int) and not isinstance(value, bool) else bad("an integer")
+        return int(value) if isinstance(value, numbers.Integral) and not isinstance(value, bool) else bad("an integer")
     if kind == "float":
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
+        if isinstance(value, bool) or not isinstance(value, numbers.Real):
             bad("a number")
         if not math.isfinite(value):
             bad("a finite number")
         return float(value)
     if kind in ("vec3", "mat4"):
         n = 3 if kind == "vec3" else 16
-        if not isinstance(value, list) or not (len(value) == n or (kind == "mat4" and not value)):
+        if isinstance(value, np.ndarray) and value.size == n:
+            value = value.ravel().tolist()  # (a 4 x 4 matrix row by row, as the TOML lists it)
+        if not isinstance(value, (list, tuple)) or not (len(value) == n or (kind == "mat4" and not value)):
             bad(f"a list of {n} numbers" + (" (or [])" if kind == "mat4" else ""))
         for x in value:
-            if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x):
+            if isinstance(x, bool) or not isinstance(x, numbers.Real) or not math.isfinite(x):
                 bad(f"a list of {n} finite numbers")
         return [float(x) for x in value]
     raise AssertionError(kind)

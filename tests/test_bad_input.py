@@ -411,6 +411,29 @@ def test_mesh_arrays_are_checked():
         Mesh(p, n, uv, [[0, 1, 5]])
 
 
+def test_a_scene_from_python_and_numpy_values_is_the_scene_from_toml_values():
+    """scene_from_dict takes what Python code would pass (a pathlib.Path, tuples and arrays for
+    vectors, a 4 x 4 array for the transform, numpy scalars) as the TOML's str, lists and numbers;
+    bools stay no numbers, and a vector of the wrong length is refused as before."""
+    import pathlib
+
+    plain = {"mesh": {"path": CYLINDER, "transform": [2.0, 0, 0, 0, 0, 2.0, 0, 0, 0, 0, 2.0, 1.0, 0, 0, 0, 1]},
+             "camera": {"eye": [0.0, 1.0, 6.0], "width": 40, "height": 30, "fov_y": 35.0},
+             "light": {"to_light": [1.0, 2.0, 3.0], "intensity": 0.5}, "render": {"normalize": True}}
+    numpyish = {"mesh": {"path": pathlib.Path(CYLINDER), "transform": np.array(plain["mesh"]["transform"]).reshape(4, 4)},
+                "camera": {"eye": (0.0, 1.0, 6.0), "width": np.int64(40), "height": np.int32(30),
+                           "fov_y": np.float32(35.0)},
+                "light": {"to_light": np.array([1, 2, 3]), "intensity": np.float64(0.5)},
+                "render": {"normalize": np.True_}}
+    a, b = clbump.scene_from_dict(plain, "/s.toml"), clbump.scene_from_dict(numpyish, "/s.toml")
+    assert a == b and type(b.camera.width) is int and isinstance(b.mesh_path, str)
+    for bad, words in (({"camera": {"width": True}}, "camera.width must be an integer"),
+                       ({"camera": {"eye": np.array([0.0, 4.0])}}, "camera.eye must be a list of 3"),
+                       ({"light": {"intensity": np.True_}}, "light.intensity must be a number")):
+        with pytest.raises(InputError, match=words):
+            clbump.scene_from_dict({"mesh": {"path": CYLINDER}, **bad}, "/s.toml")
+
+
 def test_a_python_scene_with_too_short_a_shift_is_refused_in_the_scene_files_words(renderer):
     """A Scene made in Python skips the file's checks: an emboss shift under 0.001 texels is
     refused when it is rendered, naming the scene, in the words of the scene file's check and
