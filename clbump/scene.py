@@ -16,7 +16,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from .errors import InputError
-from .geometry import FLOAT32_MAX, norm3
+from .geometry import FLOAT32_MAX
 
 METHODS = ("blinn", "emboss", "normalmap")
 MAX_SIDE = 16384  # pixels; larger images are refused (memory, and int32 pixel indices)
@@ -77,16 +77,40 @@ class Scene:
     source: str = "<scene>"
 
     def with_(self, **changes) -> "Scene":
-        """A copy with some fields changed (camera/light fields by name too)."""
+        """A copy with some fields changed (camera/light fields by name too), checked as a
+        scene file's values are: InputError naming ``source`` where one breaks the contract.
+
+        A value may be spelled as in a scene file or as Python would (``scene_from_dict``):
+        ``with_(eye=np.array(...))`` is ``with_(eye=(...))``. ``mesh_path`` and ``bump.path``
+        are taken as they are given (make them absolute)."""
+        for name in list(changes):
+            where = _FIELD_KEYS.get(name)
+            if where is not None:
+                table_key = f"{where[0]}.{where[1]}"
+                value = changes[name]
+                if not (name == "transform" and value is None):
+                    value = _stored(name, _typed(self.source, table_key, _SCHEMA[where[0]][where[1]][0], value))
+                changes[name] = value
+        bump = changes.get("bump", self.bump)
+        if bump is not None and not isinstance(bump, Bump):
+            raise InputError(self.source, f"bump must be a Bump or None, got {bump!r}")
         cam = {k: changes.pop(k) for k in list(changes) if k in Camera.__dataclass_fields__}
         lig = {k: changes.pop(k) for k in list(changes) if k in Light.__dataclass_fields__}
-        s = replace(self, **changes)
         if cam:
-            s = replace(s, camera=replace(s.camera, **cam))
+            changes["camera"] = replace(changes.get("camera", self.camera), **cam)
         if lig:
-            s = replace(s, light=replace(s.light, **lig))
+            changes["light"] = replace(changes.get("light", self.light), **lig)
+        s = replace(self, **changes)
+        _check_scene(s)
         return s
 
+
+# A Scene's, Camera's or Light's field -> its (table, key) in a scene file (Scene.with_)
+_FIELD_KEYS = {"mesh_path": ("mesh", "path"), "transform": ("mesh", "transform"),
+               **{k: ("camera", k) for k in ("eye", "target", "up", "fov_y", "width", "height")},
+               **{k: ("light", k) for k in ("type", "to_light", "position", "intensity")},
+               "albedo": ("material", "albedo"), "ambient": ("material", "ambient"),
+               **{k: ("render", k) for k in ("method", "shift", "background", "samples", "normalize")}}
 
 # (table, key) -> (kind, default). Kinds: "str", "float", "int", "vec3", "mat4", "bool".
 _SCHEMA = {
@@ -128,6 +152,9 @@ def _typed(path: str, where: str, kind: str, value):
         n = 3 if kind == "vec3" else 16
         if isinstance(value, np.ndarray) and value.size == n:
             value = value.ravel().tolist()  # (a 4 x 4 matrix row by row, as the TOML lists it)
+        elif kind == "mat4" and isinstance(value, (list, tuple)) and len(value) == 4 and \
+                all(isinstance(row, (list, tuple)) and len(row) == 4 for row in value):
+            value = [x for row in value for x in row]  # (rows, as a Scene holds its transform)
         if not isinstance(value, (list, tuple)) or not (len(value) == n or (kind == "mat4" and not value)):
             bad(f"a list of {n} numbers" + (" (or [])" if kind == "mat4" else ""))
         for x in value:
@@ -171,81 +198,89 @@ def scene_from_dict(data: dict, path: str = "<scene>", base_dir: str | None = No
 
     if ("mesh", "path") not in v:
         raise InputError(path, "[mesh] path is required")
-    mesh_path = os.path.join(base_dir, get("mesh", "path"))
-
-    transform = get("mesh", "transform")
-    if transform:
-        m = np.array(transform).reshape(4, 4)
-        if not np.allclose(m[3], [0, 0, 0, 1]) or abs(np.linalg.det(m[:3, :3])) < 1e-300:
-            raise InputError(path, "mesh.transform must be an invertible affine matrix (last row 0 0 0 1)")
-        transform = tuple(map(tuple, m))
-    else:
-        transform = None
-
     bump = None
     if "bump" in data:
         if ("bump", "path") not in v:
             raise InputError(path, "[bump] needs a path")
-        wrap = get("bump", "wrap")
-        if wrap not in ("repeat", "clamp"):
-            raise InputError(path, f"bump.wrap must be \"repeat\" or \"clamp\", got {wrap!r}")
-        bump = Bump(os.path.join(base_dir, get("bump", "path")), get("bump", "scale"), wrap)
+        bump = Bump(os.path.join(base_dir, get("bump", "path")), get("bump", "scale"), get("bump", "wrap"))
+    scene = Scene(
+        mesh_path=os.path.join(base_dir, get("mesh", "path")), transform=_stored("transform", get("mesh", "transform")),
+        bump=bump,
+        camera=Camera(*(_stored(k, get("camera", k)) for k in ("eye", "target", "up", "fov_y", "width", "height"))),
+        light=Light(*(_stored(k, get("light", k)) for k in ("type", "to_light", "position", "intensity"))),
+        albedo=get("material", "albedo"), ambient=get("material", "ambient"), method=get("render", "method"),
+        shift=get("render", "shift"), background=get("render", "background"), samples=get("render", "samples"),
+        normalize=get("render", "normalize"), source=path,
+    )
+    _check_scene(scene)
+    return scene
 
-    fov = get("camera", "fov_y")
-    if not 0.0 < fov < 180.0:
-        raise InputError(path, f"camera.fov_y must be between 0 and 180 degrees (exclusive), got {fov}")
-    width, height = get("camera", "width"), get("camera", "height")
-    for name, side in (("width", width), ("height", height)):
+
+def _stored(name: str, value):
+    """A field's checked value as a Scene holds it: vectors as tuples, the transform as a (4, 4)
+    tuple of tuples, or None for none."""
+    if name == "transform":
+        return tuple(map(tuple, np.array(value).reshape(4, 4))) if len(value) else None
+    if name in ("eye", "target", "up", "to_light", "position"):
+        return tuple(np.array(value))
+    return value
+
+
+def _cross(a: tuple, b: tuple) -> tuple:
+    return a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]
+
+
+def _check_scene(scene: Scene) -> None:
+    """What a scene's values must be beyond their types (SCENE.md), InputError naming
+    ``scene.source`` where one is not: scene_from_dict's checks, and Scene.with_'s."""
+    path, cam, light = scene.source, scene.camera, scene.light
+    if scene.transform is not None:
+        m = np.array(scene.transform)
+        if not np.allclose(m[3], [0, 0, 0, 1]) or abs(np.linalg.det(m[:3, :3])) < 1e-300:
+            raise InputError(path, "mesh.transform must be an invertible affine matrix (last row 0 0 0 1)")
+    if scene.bump is not None and scene.bump.wrap not in ("repeat", "clamp"):
+        raise InputError(path, f"bump.wrap must be \"repeat\" or \"clamp\", got {scene.bump.wrap!r}")
+
+    if not 0.0 < cam.fov_y < 180.0:
+        raise InputError(path, f"camera.fov_y must be between 0 and 180 degrees (exclusive), got {cam.fov_y}")
+    for name, side in (("width", cam.width), ("height", cam.height)):
         if not 1 <= side <= MAX_SIDE:
             raise InputError(path, f"camera.{name} must be between 1 and {MAX_SIDE}, got {side}")
-    eye, target, up = (np.array(get("camera", k)) for k in ("eye", "target", "up"))
-    view = target - eye
+    # (in Python floats, float64 as numpy's: the checks of a light-only with_ took 0.1 ms in numpy)
+    view = tuple(t - e for t, e in zip(cam.target, cam.eye))
     # relative to the coordinates' size: a scene scaled by 1e-9 is still a scene
-    size = max(np.abs(eye).max(), np.abs(target).max())
-    view_length, up_length = norm3(view), norm3(up)
+    size = max(abs(x) for x in (*cam.eye, *cam.target))
+    view_length, up_length = math.hypot(*view), math.hypot(*cam.up)  # (hypot: no overflow in its squares)
     if view_length == 0 or view_length <= 1e-12 * size:
         raise InputError(path, "camera.eye equals camera.target: no view direction")
-    if up_length == 0 or norm3(np.cross(view / view_length, up / up_length)) < 1e-9:
+    if up_length == 0 or math.hypot(*_cross(tuple(x / view_length for x in view),
+                                            tuple(x / up_length for x in cam.up))) < 1e-9:
         raise InputError(path, "camera.up is zero or parallel to the view direction")
 
-    ltype = get("light", "type")
-    if ltype not in ("directional", "point"):
-        raise InputError(path, f"light.type must be \"directional\" or \"point\", got {ltype!r}")
-    to_light = get("light", "to_light")
-    if ltype == "directional" and not any(to_light):
+    if light.type not in ("directional", "point"):
+        raise InputError(path, f"light.type must be \"directional\" or \"point\", got {light.type!r}")
+    if light.type == "directional" and not any(light.to_light):
         raise InputError(path, "light.to_light is the zero vector: no light direction")
     # The kernels take these as float32: past its largest one became infinite, and infinity times
     # a pixel's max(0, n . L) = 0 is NaN, which shading read as 0 (the unlit side black, not
     # albedo * ambient).
-    intensity, albedo, ambient = get("light", "intensity"), get("material", "albedo"), get("material", "ambient")
-    for name, x in (("light.intensity", intensity), ("material.albedo", albedo), ("material.ambient", ambient)):
+    for name, x in (("light.intensity", light.intensity), ("material.albedo", scene.albedo),
+                    ("material.ambient", scene.ambient)):
         if x < 0:
             raise InputError(path, f"{name} must be >= 0, got {x}")
         if x > FLOAT32_MAX:
             raise InputError(path, f"{name} must be at most {FLOAT32_MAX:.4g} (float32's largest), got {x:g}")
 
-    method = get("render", "method")
-    if method not in METHODS:
-        raise InputError(path, f"render.method must be one of {', '.join(METHODS)}, got {method!r}")
-    shift = get("render", "shift")
-    if not shift > 0:
-        raise InputError(path, f"render.shift must be > 0 texels, got {shift}")
-    if shift < MIN_SHIFT:
-        raise InputError(path, f"render.shift {SHIFT_RULE}, got {shift:g}")
-    samples = get("render", "samples")
-    if not 1 <= samples <= 16:
-        raise InputError(path, f"render.samples must be between 1 and 16, got {samples}")
-    background = get("render", "background")
-    if not 0.0 <= background <= 1.0:
-        raise InputError(path, f"render.background must be between 0 and 1 (an image value), got {background}")
-
-    return Scene(
-        mesh_path=mesh_path, transform=transform, bump=bump,
-        camera=Camera(tuple(eye), tuple(target), tuple(up), fov, width, height),
-        light=Light(ltype, tuple(to_light), tuple(get("light", "position")), intensity),
-        albedo=albedo, ambient=ambient, method=method, shift=shift, background=background,
-        samples=samples, normalize=get("render", "normalize"), source=path,
-    )
+    if scene.method not in METHODS:
+        raise InputError(path, f"render.method must be one of {', '.join(METHODS)}, got {scene.method!r}")
+    if not scene.shift > 0:
+        raise InputError(path, f"render.shift must be > 0 texels, got {scene.shift}")
+    if scene.shift < MIN_SHIFT:
+        raise InputError(path, f"render.shift {SHIFT_RULE}, got {scene.shift:g}")
+    if not 1 <= scene.samples <= 16:
+        raise InputError(path, f"render.samples must be between 1 and 16, got {scene.samples}")
+    if not 0.0 <= scene.background <= 1.0:
+        raise InputError(path, f"render.background must be between 0 and 1 (an image value), got {scene.background}")
 
 
 def load_scene(path: str) -> Scene:

@@ -14,6 +14,7 @@ would scramble); raises IndexError for ``v`` indices out of range and odd errors
 from __future__ import annotations
 
 import os
+import re
 import subprocess
 import sys
 
@@ -434,17 +435,60 @@ def test_a_scene_from_python_and_numpy_values_is_the_scene_from_toml_values():
             clbump.scene_from_dict({"mesh": {"path": CYLINDER}, **bad}, "/s.toml")
 
 
-def test_a_python_scene_with_too_short_a_shift_is_refused_in_the_scene_files_words(renderer):
-    """A Scene made in Python skips the file's checks: an emboss shift under 0.001 texels is
-    refused when it is rendered, naming the scene, in the words of the scene file's check and
-    --shift's; blinn, which has no shift, renders it."""
-    scene = make_scene("cylinder.obj", "bricks.png", size=(16, 16), method="emboss").with_(shift=1e-4)
-    with pytest.raises(InputError) as info:
-        renderer.render(scene)
+@pytest.mark.parametrize("change, words", [
+    ({"fov_y": 0.0}, "camera.fov_y must be between 0 and 180"),
+    ({"width": 0}, "camera.width must be between 1 and 16384"),
+    ({"height": 2.5}, "camera.height must be an integer"),
+    ({"method": "phong"}, "render.method must be one of blinn, emboss, normalmap, got 'phong'"),
+    ({"eye": (0.0, 0.0, 0.0)}, "camera.eye equals camera.target"),
+    ({"to_light": [0, 0, 0]}, "light.to_light is the zero vector"),
+    ({"samples": 17}, "render.samples must be between 1 and 16"),
+    ({"albedo": float("nan")}, "material.albedo must be a finite number"),
+    ({"transform": np.zeros((4, 4))}, "mesh.transform must be an invertible affine matrix"),
+    ({"bump": "bricks.png"}, "bump must be a Bump or None"),
+])
+def test_scene_with_checks_what_it_changes(change, words):
+    """Scene.with_ checks the scene it makes as a scene file's values are checked: a field of
+    view of 0 had divided by zero in the render, a width of 0 had failed in OpenCL, and an
+    unknown method had been drawn as normalmap."""
+    scene = make_scene("cylinder.obj", "bricks.png", size=(16, 16))
+    with pytest.raises(InputError, match=re.escape(words)) as info:
+        scene.with_(**change)
     assert info.value.path == scene.source
-    assert info.value.problem == "render.shift must be at least 0.001 texels (float32 cannot resolve a shorter one), " \
-                                 "got 0.0001"
-    image, _ = renderer.render(scene.with_(method="blinn"))
+
+
+def test_scene_with_takes_pythons_spellings_as_a_scene_files(renderer):
+    """with_ takes a value as scene_from_dict does (an array for a vector, numpy scalars, the
+    transform's rows): the scene is the one a scene file with those values makes, and a
+    renderer draws it twice alike (an array eye had broken the second frame's comparison)."""
+    scene = make_scene("cylinder.obj", "bricks.png", size=(16, 16))
+    changed = scene.with_(eye=np.array([0.0, 1.0, 5.0]), width=np.int64(24), to_light=np.array([0, 1, 1]),
+                          transform=((1, 0, 0, 0), (0, 1, 0, 0), (0, 0, 1, 0.5), (0, 0, 0, 1)))
+    data = {"mesh": {"path": CYLINDER, "transform": [1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0.5, 0, 0, 0, 1]},
+            "bump": {"path": BRICKS}, "camera": {"eye": [0.0, 1.0, 5.0], "width": 24, "height": 16},
+            "light": {"to_light": [0.0, 1.0, 1.0]}, "render": {"method": "blinn"}}
+    assert changed == clbump.scene_from_dict(data, scene.source)
+    a, _ = renderer.render(changed)
+    b, _ = renderer.render(changed.with_(to_light=(0.0, 1.0, 1.0)))
+    assert np.array_equal(a, b) and a.max() > 0
+
+
+def test_a_python_scene_with_too_short_a_shift_is_refused_in_the_scene_files_words(renderer):
+    """An emboss shift under 0.001 texels is refused in the words of the scene file's check and
+    --shift's: by Scene.with_, and, for a Scene built without its checks (dataclasses.replace),
+    when it is rendered with emboss, naming the scene; blinn, which has no shift, renders that."""
+    import dataclasses
+
+    base = make_scene("cylinder.obj", "bricks.png", size=(16, 16), method="emboss")
+    words = "render.shift must be at least 0.001 texels (float32 cannot resolve a shorter one), got 0.0001"
+    with pytest.raises(InputError) as info:
+        base.with_(shift=1e-4)
+    assert info.value.path == base.source and info.value.problem == words
+    unchecked = dataclasses.replace(base, shift=1e-4)
+    with pytest.raises(InputError) as info:
+        renderer.render(unchecked)
+    assert info.value.path == base.source and info.value.problem == words
+    image, _ = renderer.render(dataclasses.replace(unchecked, method="blinn"))
     assert np.isfinite(image).all() and image.max() > 0
 
 
