@@ -238,8 +238,10 @@ def _check_scene(scene: Scene) -> None:
         m = np.array(scene.transform)
         if not np.allclose(m[3], [0, 0, 0, 1]) or abs(np.linalg.det(m[:3, :3])) < 1e-300:
             raise InputError(path, "mesh.transform must be an invertible affine matrix (last row 0 0 0 1)")
-    if scene.bump is not None and scene.bump.wrap not in ("repeat", "clamp"):
-        raise InputError(path, f"bump.wrap must be \"repeat\" or \"clamp\", got {scene.bump.wrap!r}")
+    if scene.bump is not None:
+        _typed(path, "bump.scale", "float", scene.bump.scale)  # (a Bump made in Python: a number, finite)
+        if scene.bump.wrap not in ("repeat", "clamp"):
+            raise InputError(path, f"bump.wrap must be \"repeat\" or \"clamp\", got {scene.bump.wrap!r}")
 
     if not 0.0 < cam.fov_y < 180.0:
         raise InputError(path, f"camera.fov_y must be between 0 and 180 degrees (exclusive), got {cam.fov_y}")

@@ -25,6 +25,7 @@ from PIL import Image
 import clbump
 from clbump import memory, pipeline
 from clbump.cli import main
+from clbump.scene import Bump
 from clbump.errors import InputError
 from clbump.mesh import Mesh
 from conftest import make_scene
@@ -446,6 +447,8 @@ def test_a_scene_from_python_and_numpy_values_is_the_scene_from_toml_values():
     ({"albedo": float("nan")}, "material.albedo must be a finite number"),
     ({"transform": np.zeros((4, 4))}, "mesh.transform must be an invertible affine matrix"),
     ({"bump": "bricks.png"}, "bump must be a Bump or None"),
+    ({"bump": Bump(BRICKS, float("inf"))}, "bump.scale must be a finite number"),
+    ({"bump": Bump(BRICKS, 0.1, "mirror")}, "bump.wrap must be"),
 ])
 def test_scene_with_checks_what_it_changes(change, words):
     """Scene.with_ checks the scene it makes as a scene file's values are checked: a field of
