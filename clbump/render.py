@@ -17,7 +17,7 @@ from .geometry import FLOAT32_TINY, norm3
 from .memory import check_memory
 from .mesh import Mesh, load_mesh
 from .runtime import Runtime, get_runtime
-from .scene import MIN_SHIFT, SHIFT_RULE, Light, Scene
+from .scene import Light, Scene
 from .textures import load_height_map
 
 
@@ -350,8 +350,6 @@ class Renderer:
         if tex is not None and abs(scene.bump.scale) > P.MAX_BUMP_SCALE_RADII * dm.radius > 0:
             raise InputError(scene.source, f"bump scale {scene.bump.scale:g} is more than 2^20 (about 1e6) times the "
                                            f"mesh's bounding radius {dm.radius:.6g}: too large to render in float32")
-        if tex is not None and scene.method == "emboss" and not scene.shift >= MIN_SHIFT:  # (a Scene made in Python)
-            raise InputError(scene.source, f"render.shift {SHIFT_RULE}, got {scene.shift:g}")
         if tex is not None and dm.n_faces and dm.degenerate_uv == dm.n_faces and scene.bump.scale != 0:
             raise InputError(dm.mesh.source, f"all {dm.n_faces} triangles have zero UV area (or UV edges past "
                                              "float64's range); bump mapping needs a UV parameterization")

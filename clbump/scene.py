@@ -76,6 +76,9 @@ class Scene:
     normalize: bool = False
     source: str = "<scene>"
 
+    def __post_init__(self):
+        _check_scene(self)  # every Scene, however made (scene_from_dict, with_, Scene(...), replace)
+
     def with_(self, **changes) -> "Scene":
         """A copy with some fields changed (camera/light fields by name too), checked as a
         scene file's values are: InputError naming ``source`` where one breaks the contract.
@@ -91,18 +94,13 @@ class Scene:
                 if not (name == "transform" and value is None):
                     value = _stored(name, _typed(self.source, table_key, _SCHEMA[where[0]][where[1]][0], value))
                 changes[name] = value
-        bump = changes.get("bump", self.bump)
-        if bump is not None and not isinstance(bump, Bump):
-            raise InputError(self.source, f"bump must be a Bump or None, got {bump!r}")
         cam = {k: changes.pop(k) for k in list(changes) if k in Camera.__dataclass_fields__}
         lig = {k: changes.pop(k) for k in list(changes) if k in Light.__dataclass_fields__}
         if cam:
             changes["camera"] = replace(changes.get("camera", self.camera), **cam)
         if lig:
             changes["light"] = replace(changes.get("light", self.light), **lig)
-        s = replace(self, **changes)
-        _check_scene(s)
-        return s
+        return replace(self, **changes)  # (checked by __post_init__)
 
 
 # A Scene's, Camera's or Light's field -> its (table, key) in a scene file (Scene.with_)
@@ -211,8 +209,7 @@ def scene_from_dict(data: dict, path: str = "<scene>", base_dir: str | None = No
         albedo=get("material", "albedo"), ambient=get("material", "ambient"), method=get("render", "method"),
         shift=get("render", "shift"), background=get("render", "background"), samples=get("render", "samples"),
         normalize=get("render", "normalize"), source=path,
-    )
-    _check_scene(scene)
+    )  # (checked by Scene.__post_init__)
     return scene
 
 
@@ -231,10 +228,39 @@ def _cross(a: tuple, b: tuple) -> tuple:
 
 
 def _check_scene(scene: Scene) -> None:
-    """What a scene's values must be beyond their types (SCENE.md), InputError naming
-    ``scene.source`` where one is not: scene_from_dict's checks, and Scene.with_'s."""
+    """What a Scene's values must be (SCENE.md), InputError naming ``scene.source`` where one
+    is not: their types as a Scene holds them (scene_from_dict and with_ convert other
+    spellings first), then the contract's ranges."""
     path, cam, light = scene.source, scene.camera, scene.light
+    if not isinstance(path, str):
+        raise InputError(str(path), f"source must be a string, got {path!r}")
+    for name, value, kind in (("camera", cam, Camera), ("light", light, Light)):
+        if not isinstance(value, kind):
+            raise InputError(path, f"{name} must be a {kind.__name__}, got {value!r}")
+    if scene.bump is not None and not isinstance(scene.bump, Bump):
+        raise InputError(path, f"bump must be a Bump or None, got {scene.bump!r}")
+    for where, value in (("camera.eye", cam.eye), ("camera.target", cam.target), ("camera.up", cam.up),
+                         ("light.to_light", light.to_light), ("light.position", light.position)):
+        if not isinstance(value, tuple):  # (a list or an array would not compare as one, frame to frame)
+            raise InputError(path, f"{where} must be a tuple of 3 numbers (with_ and scene_from_dict take "
+                                   f"other spellings), got {value!r}")
+        _typed(path, where, "vec3", value)
+    for where, value in (("mesh.path", scene.mesh_path), ("bump.path", None if scene.bump is None else scene.bump.path)):
+        if value is not None and not isinstance(value, str):  # (a Scene holds its paths as str)
+            raise InputError(path, f"{where} must be a string, got {value!r}")
+    for where, value, kind in (("camera.fov_y", cam.fov_y, "float"),
+                               ("camera.width", cam.width, "int"), ("camera.height", cam.height, "int"),
+                               ("light.type", light.type, "str"), ("light.intensity", light.intensity, "float"),
+                               ("material.albedo", scene.albedo, "float"),
+                               ("material.ambient", scene.ambient, "float"), ("render.method", scene.method, "str"),
+                               ("render.shift", scene.shift, "float"), ("render.background", scene.background, "float"),
+                               ("render.samples", scene.samples, "int"), ("render.normalize", scene.normalize, "bool")):
+        _typed(path, where, kind, value)
     if scene.transform is not None:
+        if not (isinstance(scene.transform, tuple) and len(scene.transform) == 4
+                and all(isinstance(row, tuple) and len(row) == 4 for row in scene.transform)):
+            raise InputError(path, f"mesh.transform must be a (4, 4) tuple of tuples or None, got {scene.transform!r}")
+        _typed(path, "mesh.transform", "mat4", scene.transform)
         m = np.array(scene.transform)
         if not np.allclose(m[3], [0, 0, 0, 1]) or abs(np.linalg.det(m[:3, :3])) < 1e-300:
             raise InputError(path, "mesh.transform must be an invertible affine matrix (last row 0 0 0 1)")

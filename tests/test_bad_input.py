@@ -476,23 +476,31 @@ def test_scene_with_takes_pythons_spellings_as_a_scene_files(renderer):
     assert np.array_equal(a, b) and a.max() > 0
 
 
-def test_a_python_scene_with_too_short_a_shift_is_refused_in_the_scene_files_words(renderer):
+def test_every_scene_is_checked_however_it_is_made():
     """An emboss shift under 0.001 texels is refused in the words of the scene file's check and
-    --shift's: by Scene.with_, and, for a Scene built without its checks (dataclasses.replace),
-    when it is rendered with emboss, naming the scene; blinn, which has no shift, renders that."""
+    --shift's, however the Scene is made: by with_, by dataclasses.replace, by Scene(...). A
+    Scene built directly holds its vectors as tuples (an array would not compare as one from
+    frame to frame), its numbers as numbers."""
     import dataclasses
+
+    from clbump.scene import Camera, Scene
 
     base = make_scene("cylinder.obj", "bricks.png", size=(16, 16), method="emboss")
     words = "render.shift must be at least 0.001 texels (float32 cannot resolve a shorter one), got 0.0001"
-    with pytest.raises(InputError) as info:
-        base.with_(shift=1e-4)
-    assert info.value.path == base.source and info.value.problem == words
-    unchecked = dataclasses.replace(base, shift=1e-4)
-    with pytest.raises(InputError) as info:
-        renderer.render(unchecked)
-    assert info.value.path == base.source and info.value.problem == words
-    image, _ = renderer.render(dataclasses.replace(unchecked, method="blinn"))
-    assert np.isfinite(image).all() and image.max() > 0
+    for make in (lambda: base.with_(shift=1e-4), lambda: dataclasses.replace(base, shift=1e-4),
+                 lambda: Scene(base.mesh_path, bump=base.bump, shift=1e-4, source=base.source)):
+        with pytest.raises(InputError) as info:
+            make()
+        assert info.value.path == base.source and info.value.problem == words
+    for camera, needle in ((Camera(eye=np.array([0.0, 0.0, 4.0])), "camera.eye must be a tuple of 3 numbers"),
+                           (Camera(eye=[0.0, 0.0, 4.0]), "camera.eye must be a tuple of 3 numbers"),
+                           (Camera(fov_y="wide"), "camera.fov_y must be a number"),
+                           (Camera(width=0), "camera.width must be between 1 and 16384")):
+        with pytest.raises(InputError, match=re.escape(needle)):
+            Scene(base.mesh_path, camera=camera, source=base.source)
+    with pytest.raises(InputError, match="render.method must be one of"):
+        Scene(base.mesh_path, method="phong")
+    assert Scene(base.mesh_path, camera=Camera(eye=(0, 0, 4)), source=base.source).camera.eye == (0, 0, 4)
 
 
 def test_a_height_array_outside_0_1_is_refused(renderer):
