@@ -442,6 +442,18 @@ def test_load_image_rejects_non_image(tmp_path):
         load_image(tmp_path / "x.png")
 
 
+def test_load_image_reads_a_float_tiff_as_its_values(tmp_path):
+    """compare reads a float TIFF as its values, as it reads a .npy: nothing clipped, so a
+    comparison sees a value outside [0, 1]; NaN in one is refused, naming the file."""
+    f = np.array([[0.0, 0.5], [1.25, -0.5]], dtype=np.float32)
+    Image.fromarray(f, mode="F").save(tmp_path / "f.tif")
+    np.testing.assert_array_equal(load_image(tmp_path / "f.tif"), f)
+    Image.fromarray(np.full((2, 2), np.nan, np.float32), mode="F").save(tmp_path / "nan.tif")
+    with pytest.raises(InputError, match="NaN or Inf") as info:
+        load_image(tmp_path / "nan.tif")
+    assert info.value.path == str(tmp_path / "nan.tif")
+
+
 def test_save_is_atomic(tmp_path, monkeypatch):
     target = tmp_path / "keep.png"
     target.write_bytes(b"old")
