@@ -353,12 +353,17 @@ class Renderer:
         if tex is not None and dm.n_faces and dm.degenerate_uv == dm.n_faces and scene.bump.scale != 0:
             raise InputError(dm.mesh.source, f"all {dm.n_faces} triangles have zero UV area (or UV edges past "
                                              "float64's range); bump mapping needs a UV parameterization")
-        if tex is not None and scene.method == "emboss" and 0 < P.emboss_shift_length(scene, dm, tex) < FLOAT32_TINY:
-            # emboss's bump term is (F(s, t) - F(s + ds, t + dt)) / eps in float32: 1/eps overflows
-            texel = P.cached_mean_texel(dm, tex) / (dm.radius / dm.unit)  # (in bounding radii)
-            raise InputError(dm.mesh.source, f"the mean texel is {texel:.3g} of the mesh's bounding radius (its UVs "
-                                             f"repeat the height map that densely): emboss's shift of {scene.shift:g} "
-                                             "texels is too short for float32 (blinn and normalmap render it)")
+        # (once per texture, shift and scale on this mesh, not every frame: it took 1.2 us of each)
+        if tex is not None and scene.method == "emboss" and \
+                dm.extras.get("shift_checked") != (tex, scene.shift, scene.bump.scale):
+            if 0 < P.emboss_shift_length(scene, dm, tex) < FLOAT32_TINY:
+                # emboss's bump term is (F(s, t) - F(s + ds, t + dt)) / eps in float32: 1/eps overflows
+                texel = P.cached_mean_texel(dm, tex) / (dm.radius / dm.unit)  # (in bounding radii)
+                raise InputError(dm.mesh.source, f"the mean texel is {texel:.3g} of the mesh's bounding radius (its "
+                                                 f"UVs repeat the height map that densely): emboss's shift of "
+                                                 f"{scene.shift:g} texels is too short for float32 (blinn and "
+                                                 "normalmap render it)")
+            dm.extras["shift_checked"] = (tex, scene.shift, scene.bump.scale)
         return dm, tex
 
     def record(self, scene: Scene, mesh: Mesh | None = None, height_map: np.ndarray | None = None) -> P.Events:

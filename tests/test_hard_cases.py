@@ -449,10 +449,14 @@ def test_dense_uvs_keep_their_picture(renderer, method, e, bricks):
 def test_emboss_refuses_uvs_too_dense_for_its_shift(renderer, bricks):
     """UVs 2^130 times as dense: emboss's shift (the mean texel, 2^-130 of the cylinder's) is
     below float32's normal range and its bump term 1/eps would overflow: refused, naming the mesh,
-    where the image had been black."""
+    where the image had been black. A shift a million texels long is in range there and renders,
+    and the mesh's shorter shift is refused after it (the check is kept per texture and shift)."""
     scene = make_scene("cylinder.obj", "bricks.png", size=(48, 48), method="emboss", bump={"wrap": "clamp"})
+    dense = with_uvs_times(shapes.cylinder(), 2.0**130)
+    long_shift, _ = renderer.render(scene.with_(shift=1e6), mesh=dense, height_map=bricks)
+    assert np.isfinite(long_shift).all() and long_shift.max() > 0.3
     with pytest.raises(clbump.InputError) as info:
-        renderer.render(scene, mesh=with_uvs_times(shapes.cylinder(), 2.0**130), height_map=bricks)
+        renderer.render(scene, mesh=dense, height_map=bricks)
     assert info.value.path == "<uvs x 1.36113e+39>" and "too short for float32" in info.value.problem
 
 
