@@ -36,6 +36,15 @@ def _own_frozen(a, dtype, width: int) -> np.ndarray:
     return out
 
 
+def _handed_over(*arrays: np.ndarray) -> tuple:
+    """Arrays made for a new Mesh and held by no one else, read-only: the Mesh takes them as
+    they are (``_own_frozen``), without a copy of its own (46 MB for the 1M torus)."""
+    for a in arrays:
+        if a.flags.owndata:  # (a view's base could still be written through)
+            a.flags.writeable = False
+    return arrays
+
+
 @dataclass(frozen=True, eq=False)
 class Mesh:
     """A triangle mesh with one (u, v) per vertex.
@@ -131,7 +140,7 @@ class Mesh:
     def transformed(self, matrix: np.ndarray) -> "Mesh":
         """The mesh under a 4x4 model matrix (normals by the inverse transpose)."""
         p, n, faces = transform_arrays(self.positions, self.normals, self.faces, matrix)
-        return Mesh(p, n, self.uvs, faces, self.bump_path, self.source, list(self.notes))
+        return Mesh(*_handed_over(p, n, self.uvs, faces), self.bump_path, self.source, list(self.notes))
 
 
 def transform_arrays(positions: np.ndarray, normals: np.ndarray | None, faces: np.ndarray, matrix):
@@ -573,4 +582,4 @@ def load_mesh(path: str, need_uvs: bool = True) -> Mesh:
     bumps = _mtl_bump_paths(path)
     if len(bumps) > 1:  # (a scene has one height map: SCENE.md)
         notes.append(f"its MTL names {len(bumps)} bump maps; the first, {bumps[0]}, is used for every face")
-    return Mesh(P, N, UV, F.astype(np.int32), bumps[0] if bumps else None, path, notes)
+    return Mesh(*_handed_over(P, N, UV, F.astype(np.int32)), bumps[0] if bumps else None, path, notes)
