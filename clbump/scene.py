@@ -25,7 +25,7 @@ MAX_SIDE = 16384  # pixels; larger images are refused (memory, and int32 pixel i
 # cylinder at 96 x 96 was 0.0018 off at 0.01 texels, 0.0097 at 0.001, 0.14 at 1e-4 and 0.70
 # at 1e-5, and black at 1e-40 (eps itself 0 in float32).
 MIN_SHIFT = 1e-3
-SHIFT_RULE = f"must be at least {MIN_SHIFT:g} texels (float32 cannot resolve a shorter one)"  # (every check's words)
+SHIFT_RULE = f"must be at least {MIN_SHIFT:g} texels (float32 cannot resolve a shorter one)"  # (the file's and --shift's words)
 
 
 @dataclass(frozen=True)
