@@ -21,7 +21,7 @@ import numpy as np
 
 from .errors import InputError
 from .geometry import norm3, normalize_rows, power_of_two_scale
-from .objfast import read_simple_obj
+from .objfast import ObjText, corner_fields_slow, read_obj_text, read_simple_obj
 
 
 def _own_frozen(a, dtype, width: int) -> np.ndarray:
@@ -187,18 +187,18 @@ def vertex_normals(positions: np.ndarray, faces: np.ndarray) -> np.ndarray:
 _MTL_BUMP = re.compile(r"^\s*(bump|map_bump)\s+(.*)$", re.IGNORECASE)
 
 
-def _mtl_bump_paths(obj_path: str) -> list[str]:
-    """Every height map the OBJ's MTLs name (``bump`` / ``map_Bump``), in order, each once."""
+def _mtl_bump_paths(obj: ObjText | None) -> list[str]:
+    """Every height map the OBJ's MTLs name (``bump`` / ``map_Bump``), in order, each once;
+    none for a file that is not an OBJ (None)."""
     found = []
-    folder = os.path.dirname(os.path.abspath(obj_path))
-    try:
-        with open(obj_path, "r", errors="replace") as f:
-            # (after a byte-order mark, any blank; split only the lines that can be one: splitting
-            # every line of a 120 MB file took 1.6 s, the prefix test 0.45)
-            words = (line.lstrip("\ufeff").split(None, 1) for line in f if line.startswith(("mtllib", "\ufeffmtllib")))
-            mtllibs = [w[1].strip() for w in words if len(w) == 2 and w[0] == "mtllib"]
-    except OSError:
+    if obj is None:
         return found
+    folder = os.path.dirname(os.path.abspath(obj.path))
+    # (split only the lines that can name one, from the text read already: reading a 120 MB
+    # file again for them took 0.45 s)
+    words = (line.decode(errors="replace").split(None, 1) for line in obj.lines(obj.other)
+             if line.startswith(b"mtllib"))
+    mtllibs = [w[1].strip() for w in words if len(w) == 2 and w[0] == "mtllib"]
     for lib in mtllibs:
         mtl = os.path.join(folder, lib)
         if not os.path.isfile(mtl):
@@ -218,142 +218,7 @@ def _mtl_bump_paths(obj_path: str) -> list[str]:
     return found
 
 
-# Control characters that never occur in a text OBJ (tab, newlines, form feed and DOS's EOF do).
-_BINARY_BYTES = bytes(c for c in range(32) if c not in (9, 10, 11, 12, 13, 26))
-_NOT_BINARY = bytes(c for c in range(256) if c not in _BINARY_BYTES)
-
-
-def _fields_slow(tokens: list[bytes]) -> np.ndarray:
-    """(n, 3) int64 of (v, vt, vn) per face corner, 0 where absent; -2**62 where unreadable."""
-    out = np.zeros((len(tokens), 3), dtype=np.int64)
-    for i, tok in enumerate(tokens):
-        parts = tok.split(b"/")
-        if len(parts) > 3:
-            out[i] = -(2**62)
-            continue
-        for j, part in enumerate(parts):
-            if part == b"" and j > 0:
-                continue
-            try:
-                out[i, j] = int(part)
-            except ValueError:
-                out[i, j] = -(2**62)
-    return out
-
-
-class _ObjText:
-    """An OBJ file's bytes, split into lines by kind with numpy (no per-line Python work
-    but slicing out the lines of one kind)."""
-
-    def __init__(self, path: str, data: bytes, rewritten: bool = False):
-        self.path, self.data = path, data
-        self.rewritten = rewritten  # data is not the file's bytes (_plain_obj_bytes): trimesh reads data
-        a = np.frombuffer(data, dtype=np.uint8)
-        n = len(a)
-        newlines = np.flatnonzero(a == 10)
-        starts = np.concatenate([[0], newlines + 1])
-        self.starts = starts[starts < n]
-        self.ends = np.concatenate([newlines, [n]])[: len(self.starts)]
-        # the first three bytes of every line (lines with leading blanks are left to trimesh)
-        padded = np.concatenate([a, np.zeros(3, dtype=np.uint8)])
-        c0, c1, c2 = padded[self.starts], padded[self.starts + 1], padded[self.starts + 2]
-        blank1, blank2 = (c1 == 32) | (c1 == 9), (c2 == 32) | (c2 == 9)
-        self.kinds = {"v": (c0 == 118) & blank1, "vt": (c0 == 118) & (c1 == 116) & blank2,
-                      "vn": (c0 == 118) & (c1 == 110) & blank2, "f": (c0 == 102) & blank1}
-        self.counts = {k: int(m.sum()) for k, m in self.kinds.items()}
-
-    def line_number(self, offset: int) -> int:
-        return self.data.count(b"\n", 0, offset) + 1
-
-    def body(self, kind: str):
-        """The text after the keyword of every line of this kind, comments cut, one per
-        line, and the lines' byte offsets."""
-        skip = len(kind) + 1
-        at = self.starts[self.kinds[kind]]
-        lines = [self.data[s + skip:e] for s, e in zip(at.tolist(), self.ends[self.kinds[kind]].tolist())]
-        text = b"\n".join(lines) + b"\n"
-        if b"#" in text:
-            text = b"\n".join(line.split(b"#", 1)[0] for line in lines) + b"\n"
-        return text, at
-
-    @staticmethod
-    def tokens(text: bytes):
-        """Start offset of every blank-separated token, and the number of tokens per line."""
-        b = np.frombuffer(text, dtype=np.uint8)
-        sep = b <= 32
-        first = ~sep
-        first[1:] &= sep[:-1]
-        pos = np.flatnonzero(first)
-        line = np.searchsorted(np.flatnonzero(b == 10), pos)
-        return pos, np.bincount(line, minlength=text.count(b"\n"))
-
-    def check_numbers(self, kind: str, need: int, what: str) -> None:
-        """Every line of this kind has at least ``need`` numbers, or InputError names it."""
-        if not self.counts[kind]:
-            return
-        text, at = self.body(kind)
-        _, per_line = self.tokens(text)
-        short = np.flatnonzero(per_line < need)
-        if short.size:
-            raise InputError(self.path, f"line {self.line_number(int(at[short[0]]))}: '{kind}' needs {need} "
-                                        f"numbers ({what}), got {int(per_line[short[0]])}")
-
-
-    def diagnose(self) -> None:
-        """After trimesh failed: name the first line whose numbers do not read (slow; the
-        error path only). Returns quietly if none is found."""
-        for kind in ("v", "vt", "vn"):
-            if not self.counts[kind]:
-                continue
-            text, at = self.body(kind)
-            for k, line in enumerate(text.split(b"\n")[:-1]):
-                for tok in line.split():
-                    try:
-                        float(tok)
-                    except ValueError:
-                        raise InputError(self.path, f"line {self.line_number(int(at[k]))}: '{kind}' value "
-                                                    f"{tok.decode(errors='replace')!r} is not a number") from None
-        if self.counts["f"]:
-            at = self.starts[self.kinds["f"]]
-            raw = [self.data[s + 2:e] for s, e in zip(at.tolist(), self.ends[self.kinds["f"]].tolist())]
-            for k, line in enumerate(raw):  # comments left in: trimesh does not read them there
-                for tok in line.split():
-                    if _fields_slow([tok]).min() == -(2**62):
-                        raise InputError(self.path, f"line {self.line_number(int(at[k]))}: face corner "
-                                                    f"{tok.decode(errors='replace')!r} is not a valid index")
-
-
-_UTF8_BOM = b"\xef\xbb\xbf"
-_TABS_AS_SPACES = bytes.maketrans(b"\t\v\f", b"   ")
-
-
-def _plain_obj_bytes(data: bytes) -> bytes:
-    """OBJ text in the form trimesh reads: no UTF-8 byte-order mark (some Windows tools write
-    one), and tabs, vertical tabs and form feeds as spaces. The format separates fields by any
-    whitespace, but trimesh 5 splits them on spaces alone: a tab-separated file gave no
-    triangles, and one starting with a mark lost its first line."""
-    if data.startswith(_UTF8_BOM):
-        data = data[len(_UTF8_BOM):]
-    return data.translate(_TABS_AS_SPACES) if any(c in data for c in b"\t\v\f") else data
-
-
-def _read_obj_text(path: str) -> _ObjText | None:
-    """The file as an :class:`_ObjText` (in ``_plain_obj_bytes``' form), or InputError if it
-    holds binary data; None if unreadable."""
-    try:
-        with open(path, "rb") as f:
-            data = f.read()
-    except OSError:
-        return None
-    binary = data.translate(None, _NOT_BINARY)
-    if binary:
-        raise InputError(path, f"is not a mesh: binary data (byte 0x{binary[0]:02x} at offset "
-                               f"{data.find(binary[:1])}) in what should be a text OBJ file")
-    plain = _plain_obj_bytes(data)
-    return _ObjText(path, plain, rewritten=plain is not data)
-
-
-def _check_obj_faces(obj: _ObjText) -> int:
+def _check_obj_faces(obj: ObjText) -> int:
     """Check an OBJ's faces for what trimesh drops or reads silently wrong.
 
     trimesh (``process=False``) silently accepts a face index 0, drops faces with fewer
@@ -401,7 +266,7 @@ def _check_obj_faces(obj: _ObjText) -> int:
             has = slashes >= j
             fields[has, j] = values[first[has] + j]
     else:  # empty fields ('1/'), junk: corner by corner
-        fields = _fields_slow(text.split())
+        fields = corner_fields_slow(text.split())
     corner_line = np.repeat(np.arange(len(per_line)), per_line)
     for j, (kind, name) in enumerate((("v", "vertex"), ("vt", "texture coordinate"), ("vn", "normal"))):
         idx, count = fields[:, j], obj.counts[kind]
@@ -502,13 +367,11 @@ def load_mesh(path: str, need_uvs: bool = True) -> Mesh:
         raise InputError(path, "no such file")
     if os.path.isdir(path):
         raise InputError(path, "is a folder, not a mesh file")
-    is_obj = str(path).lower().endswith(".obj")
-    simple = read_simple_obj(path) if is_obj else None
-    obj = None
+    obj = read_obj_text(path) if str(path).lower().endswith(".obj") else None
+    simple = read_simple_obj(obj) if obj is not None else None
     if simple is not None:
         parts = [simple]
     else:
-        obj = _read_obj_text(path) if is_obj else None
         expected = _check_obj_faces(obj) if obj is not None else None
         try:
             parts = _trimesh_parts(path, obj.data if obj is not None and obj.rewritten else None)
@@ -517,8 +380,8 @@ def load_mesh(path: str, need_uvs: bool = True) -> Mesh:
                 obj.diagnose()  # a clearer message when it finds the line
             raise
         got = sum(len(p[3]) for p in parts)
-        # fewer than the 'f' lines make: trimesh dropped some (more: lines this scan does not
-        # classify, such as indented ones, which trimesh reads)
+        # fewer triangles than the 'f' lines make: trimesh dropped some (none at all: the
+        # check below says so)
         if expected is not None and 0 < got < expected:
             raise InputError(path, f"its faces make {expected} triangles but only {got} could be read")
     if not parts or sum(len(p[3]) for p in parts) == 0:
@@ -579,7 +442,7 @@ def load_mesh(path: str, need_uvs: bool = True) -> Mesh:
     if not np.all(np.isfinite(N)):
         raise InputError(path, "vertex normals contain NaN or Inf")
     N = normalize_rows(N)
-    bumps = _mtl_bump_paths(path)
+    bumps = _mtl_bump_paths(obj)
     if len(bumps) > 1:  # (a scene has one height map: SCENE.md)
         notes.append(f"its MTL names {len(bumps)} bump maps; the first, {bumps[0]}, is used for every face")
     return Mesh(*_handed_over(P, N, UV, F.astype(np.int32)), bumps[0] if bumps else None, path, notes)

@@ -1,71 +1,262 @@
-"""A fast reader for plain OBJ files, giving exactly what trimesh gives them.
+"""OBJ text read with numpy, and a fast reader for plain OBJ files that gives exactly what
+trimesh gives them.
 
-Importing trimesh costs about half a second, more than a whole render of the
-default scene. Plain OBJ files (the ones ``meshes/generate.py`` writes: ``v``,
-``vt``, optional ``vn``, triangles whose corners use one index for all three,
-at most one material) are read here with numpy instead; anything else returns
-None and goes to trimesh. ``tests/test_objfast.py`` checks that both readers
-give the same arrays on every mesh they both read.
+:class:`ObjText` splits an OBJ's bytes into lines by kind with numpy: ``load_mesh`` checks
+every file's faces with it before trimesh reads them, and names the lines trimesh cannot read.
+
+Importing trimesh costs about half a second, more than a whole render of the default scene,
+and trimesh takes about 5 s to read a 120 MB, million-triangle OBJ. Plain OBJ files (the ones
+``meshes/generate.py`` and ``shapes.write_obj`` write: ``v``, ``vt``, optional ``vn``,
+triangles whose corners use one index for all three, at most one material) are read by
+:func:`read_simple_obj` with numpy instead; anything else gives None and goes to trimesh.
+``tests/test_objfast.py`` checks that both readers give the same arrays on every mesh they
+both read.
 """
 
 from __future__ import annotations
 
+import io
+import re
+
 import numpy as np
 
-_SKIPPED = {"o", "g", "s", "mtllib"}
+from .errors import InputError
+
+# Control characters that never occur in a text OBJ (tab, newlines, form feed and DOS's EOF do).
+_BINARY_BYTES = bytes(c for c in range(32) if c not in (9, 10, 11, 12, 13, 26))
+_NOT_BINARY = bytes(c for c in range(256) if c not in _BINARY_BYTES)
 
 
-def read_simple_obj(path: str):
+def corner_fields_slow(tokens: list[bytes]) -> np.ndarray:
+    """(n, 3) int64 of (v, vt, vn) per face corner, 0 where absent; -2**62 where unreadable."""
+    out = np.zeros((len(tokens), 3), dtype=np.int64)
+    for i, tok in enumerate(tokens):
+        parts = tok.split(b"/")
+        if len(parts) > 3:
+            out[i] = -(2**62)
+            continue
+        for j, part in enumerate(parts):
+            if part == b"" and j > 0:
+                continue
+            try:
+                out[i, j] = int(part)
+            except ValueError:
+                out[i, j] = -(2**62)
+    return out
+
+
+class ObjText:
+    """An OBJ file's bytes, split into lines by kind with numpy (no per-line Python work
+    but slicing out the lines of one kind)."""
+
+    def __init__(self, path: str, data: bytes, rewritten: bool = False):
+        self.path, self.data = path, data
+        self.rewritten = rewritten  # data is not the file's bytes (_plain_obj_bytes): trimesh reads data
+        a = np.frombuffer(data, dtype=np.uint8)
+        n = len(a)
+        newlines = np.flatnonzero(a == 10)
+        starts = np.concatenate([[0], newlines + 1])
+        self.starts = starts[starts < n]
+        self.ends = np.concatenate([newlines, [n]])[: len(self.starts)]
+        # the first three bytes of every line (_plain_obj_bytes has taken blanks before them)
+        padded = np.concatenate([a, np.zeros(3, dtype=np.uint8)])
+        c0, c1, c2 = padded[self.starts], padded[self.starts + 1], padded[self.starts + 2]
+        blank1, blank2 = (c1 == 32) | (c1 == 9), (c2 == 32) | (c2 == 9)
+        self.kinds = {"v": (c0 == 118) & blank1, "vt": (c0 == 118) & (c1 == 116) & blank2,
+                      "vn": (c0 == 118) & (c1 == 110) & blank2, "f": (c0 == 102) & blank1}
+        self.counts = {k: int(m.sum()) for k, m in self.kinds.items()}
+        self.other = ~(self.kinds["v"] | self.kinds["vt"] | self.kinds["vn"] | self.kinds["f"])
+
+    def lines(self, mask: np.ndarray) -> list[bytes]:
+        """The lines that ``mask`` (one bool per line) picks, each without its newline."""
+        return [self.data[s:e] for s, e in zip(self.starts[mask].tolist(), self.ends[mask].tolist())]
+
+    def block(self, kind: str) -> bytes:
+        """Every line of this kind, each ending in a newline, in file order. Sliced a run of
+        consecutive lines at a time (files write each kind's lines together): a few slices,
+        where :meth:`body` makes one per line."""
+        mask = np.concatenate([[False], self.kinds[kind], [False]])
+        edges = np.flatnonzero(mask[1:] != mask[:-1])  # run i: lines edges[2i] .. edges[2i+1]-1
+        text = b"".join([self.data[s:e + 1] for s, e in
+                         zip(self.starts[edges[::2]].tolist(), self.ends[edges[1::2] - 1].tolist())])
+        return text if text.endswith(b"\n") else text + b"\n"  # (the file's last line)
+
+    def line_number(self, offset: int) -> int:
+        return self.data.count(b"\n", 0, offset) + 1
+
+    def body(self, kind: str):
+        """The text after the keyword of every line of this kind, comments cut, one per
+        line, and the lines' byte offsets."""
+        skip = len(kind) + 1
+        at = self.starts[self.kinds[kind]]
+        lines = [self.data[s + skip:e] for s, e in zip(at.tolist(), self.ends[self.kinds[kind]].tolist())]
+        text = b"\n".join(lines) + b"\n"
+        if b"#" in text:
+            text = b"\n".join(line.split(b"#", 1)[0] for line in lines) + b"\n"
+        return text, at
+
+    @staticmethod
+    def tokens(text: bytes):
+        """Start offset of every blank-separated token, and the number of tokens per line."""
+        b = np.frombuffer(text, dtype=np.uint8)
+        sep = b <= 32
+        first = ~sep
+        first[1:] &= sep[:-1]
+        pos = np.flatnonzero(first)
+        line = np.searchsorted(np.flatnonzero(b == 10), pos)
+        return pos, np.bincount(line, minlength=text.count(b"\n"))
+
+    def check_numbers(self, kind: str, need: int, what: str) -> None:
+        """Every line of this kind has at least ``need`` numbers, or InputError names it."""
+        if not self.counts[kind]:
+            return
+        text, at = self.body(kind)
+        _, per_line = self.tokens(text)
+        short = np.flatnonzero(per_line < need)
+        if short.size:
+            raise InputError(self.path, f"line {self.line_number(int(at[short[0]]))}: '{kind}' needs {need} "
+                                        f"numbers ({what}), got {int(per_line[short[0]])}")
+
+
+    def diagnose(self) -> None:
+        """After trimesh failed: name the first line whose numbers do not read (slow; the
+        error path only). Returns quietly if none is found."""
+        for kind in ("v", "vt", "vn"):
+            if not self.counts[kind]:
+                continue
+            text, at = self.body(kind)
+            for k, line in enumerate(text.split(b"\n")[:-1]):
+                for tok in line.split():
+                    try:
+                        float(tok)
+                    except ValueError:
+                        raise InputError(self.path, f"line {self.line_number(int(at[k]))}: '{kind}' value "
+                                                    f"{tok.decode(errors='replace')!r} is not a number") from None
+        if self.counts["f"]:
+            at = self.starts[self.kinds["f"]]
+            raw = [self.data[s + 2:e] for s, e in zip(at.tolist(), self.ends[self.kinds["f"]].tolist())]
+            for k, line in enumerate(raw):  # comments left in: trimesh does not read them there
+                for tok in line.split():
+                    if corner_fields_slow([tok]).min() == -(2**62):
+                        raise InputError(self.path, f"line {self.line_number(int(at[k]))}: face corner "
+                                                    f"{tok.decode(errors='replace')!r} is not a valid index")
+
+
+_UTF8_BOM = b"\xef\xbb\xbf"
+_TABS_AS_SPACES = bytes.maketrans(b"\t\v\f", b"   ")
+_INDENT = re.compile(rb"^ +", re.MULTILINE)
+
+
+def _plain_obj_bytes(data: bytes) -> bytes:
+    """OBJ text in the form trimesh reads: no UTF-8 byte-order mark (some Windows tools write
+    one), tabs, vertical tabs and form feeds as spaces, and no blanks before a line's keyword.
+    The format separates fields by any whitespace, but trimesh 5 splits them on spaces alone: a
+    tab-separated file gave no triangles, one starting with a mark lost its first line, and it
+    reads no indented line (an indented 'v' made later faces' indices fail)."""
+    if data.startswith(_UTF8_BOM):
+        data = data[len(_UTF8_BOM):]
+    if any(c in data for c in b"\t\v\f"):
+        data = data.translate(_TABS_AS_SPACES)
+    if data.startswith(b" ") or b"\n " in data:
+        data = _INDENT.sub(b"", data)
+    return data
+
+
+def read_obj_text(path: str) -> ObjText | None:
+    """The file as an :class:`ObjText` (in ``_plain_obj_bytes``' form), or InputError if it
+    holds binary data; None if unreadable."""
+    try:
+        with open(path, "rb") as f:
+            data = f.read()
+    except OSError:
+        return None
+    binary = data.translate(None, _NOT_BINARY)
+    if binary:
+        raise InputError(path, f"is not a mesh: binary data (byte 0x{binary[0]:02x} at offset "
+                               f"{data.find(binary[:1])}) in what should be a text OBJ file")
+    plain = _plain_obj_bytes(data)
+    return ObjText(path, plain, rewritten=plain is not data)
+
+
+# the other lines a plain OBJ may hold: what trimesh reads of them is not geometry
+_SKIPPED = (b"o", b"g", b"s", b"mtllib")
+_KEYWORD_AND_SLASHES_AS_SPACES = bytes.maketrans(b"f/", b"  ")
+
+
+def _without_keyword(text: bytes, keyword: bytes) -> bytes:
+    """``text``'s lines (:meth:`ObjText.block`), their keyword blanked where it starts a line
+    (there it is followed by a blank, as :class:`ObjText` classifies them, and read_obj_text
+    has made every blank a space)."""
+    return (b"\n" + text).replace(b"\n" + keyword + b" ", b"\n" + b" " * (len(keyword) + 1))[1:]
+
+
+def _numbers(text: bytes, rows: int, columns: int, dtype) -> np.ndarray | None:
+    """``text``'s numbers as a (rows, columns) array, or None unless it is exactly that:
+    ``np.loadtxt`` refuses a line whose count differs from the first's, and anything not a
+    number (with ``comments=None``, a '#' too)."""
+    try:
+        a = np.loadtxt(io.BytesIO(text), dtype=dtype, comments=None, ndmin=2)
+    except ValueError:
+        return None
+    return a if a.shape == (rows, columns) else None
+
+
+def read_simple_obj(obj: ObjText):
     """Read a plain OBJ, or return None when it is not one.
+
+    Parameters
+    ----------
+    obj : ObjText
+        The file's text (:func:`read_obj_text`).
 
     Returns
     -------
     (positions (V, 3) float64, uvs (V, 2) float64, normals (V, 3) float64 or None,
     faces (F, 3) int64) or None
     """
-    try:
-        with open(path, "r", encoding="utf-8") as f:
-            lines = f.read().splitlines()
-    except (OSError, UnicodeDecodeError):
+    n = obj.counts
+    nv, nf = n["v"], n["f"]
+    if not nf or n["vt"] != nv or n["vn"] not in (0, nv):
         return None
-    groups = {"v": [], "vt": [], "vn": [], "f": []}
     materials = 0
-    for line in lines:
-        line = line.strip()
-        if not line or line[0] == "#":
+    for line in obj.lines(obj.other):
+        words = line.split(None, 1)
+        if not words or words[0].startswith(b"#"):
             continue
-        key, _, rest = line.partition(" ")
-        if key in groups:
-            groups[key].append(rest)
-        elif key == "usemtl":
+        if words[0] == b"usemtl":
             materials += 1
-        elif key not in _SKIPPED:
-            return None
-    if materials > 1 or not groups["f"] or not groups["vt"]:
+        elif words[0] not in _SKIPPED:
+            return None  # an element trimesh reads (l, p, vp, ...)
+    if materials > 1:
         return None
-    try:
-        v = np.array(" ".join(groups["v"]).split(), dtype=np.float64)
-        vt = np.array(" ".join(groups["vt"]).split(), dtype=np.float64)
-        vn = np.array(" ".join(groups["vn"]).split(), dtype=np.float64)
-    except ValueError:
+    width = 3 if n["vn"] else 2  # fields per face corner: v/vt or v/vt/vn
+    faces = obj.block("f")
+    if b"\r" in faces:
+        faces = faces.replace(b"\r\n", b"\n")
+    # Each face line must be exactly "f a/a/a b/b/b c/c/c" (or "f a/a b/b c/c"): its bytes
+    # other than digits are this pattern's, and np.loadtxt (below) then finds all 3 * width
+    # numbers of every line, so none is empty. So 'f' is only ever the keyword.
+    b = np.frombuffer(faces, dtype=np.uint8)
+    pattern = np.frombuffer(b"f " + b" ".join([b"/" * (width - 1)] * 3) + b"\n", dtype=np.uint8)
+    marks = b[(b < 48) | (b > 57)]
+    if marks.size != nf * pattern.size or np.any(marks.reshape(nf, -1) != pattern):
         return None
-    nv = len(groups["v"])
-    if v.size != 3 * nv or vt.size != 2 * len(groups["vt"]) or len(groups["vt"]) != nv:
+    idx = _numbers(faces.translate(_KEYWORD_AND_SLASHES_AS_SPACES), nf, 3 * width, np.int64)
+    if idx is None:
         return None
-    if groups["vn"] and (vn.size != 3 * nv or len(groups["vn"]) != nv):
+    idx = idx.reshape(nf, 3, width)
+    if np.any(idx != idx[:, :, :1]) or idx.min() < 1 or idx.max() > nv:
         return None
-    corners = " ".join(groups["f"]).split()
-    if len(corners) != 3 * len(groups["f"]):
-        return None  # polygons: trimesh fans them
-    width = 3 if groups["vn"] else 2
-    text = " ".join(corners)
-    if "//" in text or text.count("/") != (width - 1) * len(corners):
+    v = _numbers(_without_keyword(obj.block("v"), b"v"), nv, 3, np.float64)
+    vt = _numbers(_without_keyword(obj.block("vt"), b"vt"), nv, 2, np.float64) if v is not None else None
+    vn = (_numbers(_without_keyword(obj.block("vn"), b"vn"), nv, 3, np.float64)
+          if width == 3 and vt is not None else None)
+    if vt is None or (width == 3 and vn is None):
         return None
-    try:
-        idx = np.array(text.replace("/", " ").split(), dtype=np.int64).reshape(-1, width)
-    except ValueError:
-        return None
-    if np.any(idx != idx[:, :1]) or idx.min() < 1 or idx.max() > nv:
-        return None
-    return (v.reshape(-1, 3), vt.reshape(-1, 2), vn.reshape(-1, 3) if groups["vn"] else None,
-            idx[:, 0].reshape(-1, 3) - 1)
+    faces = idx[:, :, 0] - 1
+    used = np.zeros(nv, dtype=bool)
+    used[faces] = True
+    if not used.all():  # as trimesh does: only the vertices that faces use, in file order
+        v, vt, vn = v[used], vt[used], None if vn is None else vn[used]
+        faces = (np.cumsum(used) - 1)[faces]
+    return v, vt, vn, faces

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import glob
 import os
+import re
 import warnings
 
 import numpy as np
@@ -11,7 +12,7 @@ import pytest
 
 from clbump import shapes
 from clbump.mesh import _trimesh_parts
-from clbump.objfast import read_simple_obj
+from clbump.objfast import read_obj_text, read_simple_obj
 from conftest import MESHES, SHARED
 
 
@@ -23,7 +24,7 @@ def obj_files():
 
 @pytest.mark.parametrize("path", obj_files(), ids=os.path.basename)
 def test_fast_reader_agrees_with_trimesh(path):
-    fast = read_simple_obj(path)
+    fast = read_simple_obj(read_obj_text(path))
     if path.startswith(MESHES):
         assert fast is not None, "the project's own meshes are plain OBJ files"
     if fast is None:
@@ -47,22 +48,80 @@ def test_anything_unusual_goes_to_trimesh(tmp_path):
         "two-materials": base + "usemtl a\nf 1/1 2/2 3/3\nusemtl b\nf 1/1 3/3 2/2\n",
         "unknown-line": base + "l 1 2\nf 1/1 2/2 3/3\n",
         "bad-number": base.replace("v 1 0 0", "v 1 x 0") + "f 1/1 2/2 3/3\n",
+        # counts right in total, wrong line by line: read whole, these were wrong triangles
+        "v-counts": base.replace("v 0 0 0\nv 1 0 0", "v 0 0\nv 0 1 0 0") + "f 1/1 2/2 3/3\n",
+        "f-counts": base + "f 1/1 2/2\nf 3/3 1/1 2/2 3/3\n",
+        "f-fields": base + "f 1/1/1 2 3/3\n",
+        "huge-index": base + "f 1/1 2/2 99999999999999999999/99999999999999999999\n",
+        "comment-after": base + "f 1/1 2/2 3/3 # a triangle\n",
     }
     for name, text in cases.items():
         p = tmp_path / f"{name}.obj"
         p.write_text(text)
-        assert read_simple_obj(str(p)) is None, name
+        assert read_simple_obj(read_obj_text(str(p))) is None, name
     p = tmp_path / "plain.obj"
     p.write_text(base + "f 1/1 2/2 3/3\n")
-    v, uv, n, f = read_simple_obj(str(p))
+    v, uv, n, f = read_simple_obj(read_obj_text(str(p)))
     assert v.shape == (3, 3) and uv.shape == (3, 2) and n is None and f.tolist() == [[0, 1, 2]]
+
+
+@pytest.mark.parametrize("variant", ["unused vertex", "CRLF", "no last newline", "interleaved", "comments, groups",
+                                     "indented"])
+def test_plain_files_in_other_shapes_read_as_trimesh_reads_them(tmp_path, variant):
+    """Plain files as other tools write them give trimesh's arrays from the fast reader too:
+    trimesh keeps only the vertices that faces use (in file order), and the reader, which had
+    kept every vertex, now does the same. Indented lines, which trimesh does not read, come to
+    both readers without their indent."""
+    v = "v 0 0 0\nv 1 0 0\nv 0 1 0\nv 1 1 0\nv 2 2 2\n"
+    vt = "vt 0 0\nvt 1 0\nvt 0 1\nvt 1 1\nvt 0.5 0.5\n"
+    vn = "vn 0 0 1\nvn 0 0 1\nvn 0 0.6 0.8\nvn 0 0 1\nvn 1 0 0\n"
+    f = "f 1/1/1 2/2/2 5/5/5\nf 2/2/2 4/4/4 5/5/5\nf 3/3/3 1/1/1 5/5/5\nf 4/4/4 3/3/3 5/5/5\n"
+    text = {"unused vertex": v + vt + vn + "f 4/4/4 2/2/2 5/5/5\nf 3/3/3 4/4/4 2/2/2\n",
+            "CRLF": (v + vt + vn + f).replace("\n", "\r\n"),
+            "no last newline": (v + vt + vn + f)[:-1],
+            "interleaved": "".join(a + b + c for a, b, c in zip(*(s.splitlines(True) for s in (v, vt, vn)))) + f,
+            "comments, groups": "# made by hand\nmtllib none.mtl\no thing\n" + v + "\n" + vt + "g part\n"
+                                + vn + "usemtl a\ns 1\n" + f,
+            "indented": "".join("  " + line for line in (v + vt + vn + f).splitlines(True))}[variant]
+    path = tmp_path / "m.obj"
+    path.write_bytes(text.encode())
+    obj = read_obj_text(str(path))
+    fast = read_simple_obj(obj)
+    assert fast is not None
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        (ref,) = _trimesh_parts(str(path), obj.data if obj.rewritten else None)  # as load_mesh calls it
+    for a, b in zip(fast, ref):
+        assert a.shape == b.shape and a.dtype == b.dtype and np.array_equal(a, b)
+    if variant == "unused vertex":
+        assert len(fast[0]) == 4 and fast[3].tolist() == [[2, 0, 3], [1, 2, 0]]
+
+
+def test_lines_with_the_wrong_count_are_refused_naming_the_line(tmp_path):
+    """A file whose lines hold the wrong count of numbers, though the total is right, is
+    refused naming the line (the fast reader, reading the numbers whole, had drawn wrong
+    triangles from it); an index too large for 64 bits is refused too (it had raised
+    OverflowError)."""
+    from clbump.errors import InputError
+    from clbump.mesh import load_mesh
+
+    base = "v 0 0 0\nv 1 0 0\nv 0 1 0\nvt 0 0\nvt 1 0\nvt 0 1\n"
+    cases = {"v 0 0\nv 0 1 0 0\nv 0 1 0\nvt 0 0\nvt 1 0\nvt 0 1\nf 1/1 2/2 3/3\n":
+             "line 1: 'v' needs 3 numbers (x y z), got 2",
+             base + "f 1/1 2/2\nf 3/3 1/1 2/2 3/3\n": "line 7: a face needs at least 3 corners, got 2",
+             base + "f 1/1 2/2 99999999999999999999/1\n": "line 7: face vertex index"}
+    for i, (text, message) in enumerate(cases.items()):
+        path = tmp_path / f"m{i}.obj"
+        path.write_text(text)
+        with pytest.raises(InputError, match=re.escape(message)):
+            load_mesh(str(path))
 
 
 def test_generated_meshes_round_trip(tmp_path):
     mesh = shapes.torus(segments=12, rings=6)
     path = tmp_path / "t.obj"
     shapes.write_obj(str(path), mesh)
-    v, uv, n, f = read_simple_obj(str(path))
+    v, uv, n, f = read_simple_obj(read_obj_text(str(path)))
     assert np.array_equal(f, mesh.faces) and np.allclose(v, mesh.positions, atol=1e-8)
 
 
