@@ -181,6 +181,7 @@ def read_obj_text(path: str) -> ObjText | None:
 # the other lines a plain OBJ may hold: what trimesh reads of them is not geometry
 _SKIPPED = (b"o", b"g", b"s", b"mtllib")
 _KEYWORD_AND_SLASHES_AS_SPACES = bytes.maketrans(b"f/", b"  ")
+_BLANKS, _TRAILING_BLANKS = re.compile(rb" +"), re.compile(rb" \n")
 
 
 def _without_keyword(text: bytes, keyword: bytes) -> bytes:
@@ -190,19 +191,35 @@ def _without_keyword(text: bytes, keyword: bytes) -> bytes:
     return (b"\n" + text).replace(b"\n" + keyword + b" ", b"\n" + b" " * (len(keyword) + 1))[1:]
 
 
-def _numbers(text: bytes, rows: int, columns: int, dtype) -> np.ndarray | None:
-    """``text``'s numbers as a (rows, columns) array, or None unless it is exactly that:
+def _numbers(text: bytes, rows: int, columns: int, dtype, more: int = 0) -> np.ndarray | None:
+    """``text``'s numbers as a (rows, columns) array, or None unless it is exactly that (or,
+    with ``more``, ``columns + more`` on every line, whose first ``columns`` it returns):
     ``np.loadtxt`` refuses a line whose count differs from the first's, and anything not a
     number (with ``comments=None``, a '#' too)."""
     try:
         a = np.loadtxt(io.BytesIO(text), dtype=dtype, comments=None, ndmin=2)
     except ValueError:
         return None
-    return a if a.shape == (rows, columns) else None
+    return a[:, :columns] if a.shape[0] == rows and columns <= a.shape[1] <= columns + more else None
 
 
 def read_simple_obj(obj: ObjText):
     """Read a plain OBJ, or return None when it is not one.
+
+    Plain: triangles whose corners are all ``v/vt`` or all ``v/vt/vn`` (1-based, or negative
+    counting back from the end of the file, as trimesh counts them), at most one material,
+    named before the first face, and no elements but ``v``, ``vt``, ``vn``, ``f`` and the
+    lines trimesh takes no geometry from (``o``, ``g``, ``s``, ``mtllib``, ``usemtl``,
+    comments). Anything else, including every malformed line, gives None: trimesh reads the
+    file, and ``load_mesh``'s checks name what is wrong.
+
+    Where a corner's indices differ (a vertex on a UV seam), each distinct (v, vt, vn) is one
+    vertex, as trimesh makes them. Vertices come in the order of their (v, vt, vn) indices,
+    where trimesh orders them by v alone, leaving ties in no fixed order: the same mesh, its
+    vertices perhaps listed otherwise (``pipeline.upload_mesh`` reorders them by first use,
+    so no image changes). Where all three indices agree, the arrays are trimesh's exactly.
+    One more difference: a corner that names an element by a negative index and another that
+    names it by its positive one share a vertex here; trimesh makes two of it.
 
     Parameters
     ----------
@@ -215,48 +232,67 @@ def read_simple_obj(obj: ObjText):
     faces (F, 3) int64) or None
     """
     n = obj.counts
-    nv, nf = n["v"], n["f"]
-    if not nf or n["vt"] != nv or n["vn"] not in (0, nv):
+    nf = n["f"]
+    if not nf or not n["vt"]:
         return None
+    face_at = int(obj.starts[np.argmax(obj.kinds["f"])])
     materials = 0
-    for line in obj.lines(obj.other):
+    for line, at in zip(obj.lines(obj.other), obj.starts[obj.other].tolist()):
         words = line.split(None, 1)
         if not words or words[0].startswith(b"#"):
             continue
         if words[0] == b"usemtl":
-            materials += 1
+            # (a material named after faces makes trimesh split the mesh into parts)
+            materials += 1 if at < face_at else 2
         elif words[0] not in _SKIPPED:
             return None  # an element trimesh reads (l, p, vp, ...)
     if materials > 1:
         return None
-    width = 3 if n["vn"] else 2  # fields per face corner: v/vt or v/vt/vn
     faces = obj.block("f")
     if b"\r" in faces:
         faces = faces.replace(b"\r\n", b"\n")
-    # Each face line must be exactly "f a/a/a b/b/b c/c/c" (or "f a/a b/b c/c"): its bytes
-    # other than digits are this pattern's, and np.loadtxt (below) then finds all 3 * width
-    # numbers of every line, so none is empty. So 'f' is only ever the keyword.
+    if b"  " in faces or b" \n" in faces:  # corners apart by several blanks, or blanks at the end
+        faces = _TRAILING_BLANKS.sub(b"\n", _BLANKS.sub(b" ", faces))
+    width = {3: 2, 6: 3}.get(faces.count(b"/", 0, faces.index(b"\n")))  # v/vt or v/vt/vn
+    if width is None:
+        return None
+    # Each face line must be exactly "f a/b/c d/e/f g/h/i" (or "f a/b c/d e/f"): its bytes
+    # other than digits and minus signs are this pattern's, and np.loadtxt (below) then finds
+    # all 3 * width numbers of every line, so none is empty. So 'f' is only ever the keyword.
     b = np.frombuffer(faces, dtype=np.uint8)
     pattern = np.frombuffer(b"f " + b" ".join([b"/" * (width - 1)] * 3) + b"\n", dtype=np.uint8)
-    marks = b[(b < 48) | (b > 57)]
+    marks = b[((b < 48) | (b > 57)) & (b != 45)]
     if marks.size != nf * pattern.size or np.any(marks.reshape(nf, -1) != pattern):
         return None
     idx = _numbers(faces.translate(_KEYWORD_AND_SLASHES_AS_SPACES), nf, 3 * width, np.int64)
     if idx is None:
         return None
-    idx = idx.reshape(nf, 3, width)
-    if np.any(idx != idx[:, :, :1]) or idx.min() < 1 or idx.max() > nv:
+    counts = np.array([n["v"], n["vt"], n["vn"]][:width])
+    corners = idx.reshape(3 * nf, width)
+    corners = np.where(corners > 0, corners - 1, corners + counts)  # 0 and too far back: out of range
+    if corners.min() < 0 or np.any(corners.max(axis=0) >= counts):
         return None
-    v = _numbers(_without_keyword(obj.block("v"), b"v"), nv, 3, np.float64)
-    vt = _numbers(_without_keyword(obj.block("vt"), b"vt"), nv, 2, np.float64) if v is not None else None
-    vn = (_numbers(_without_keyword(obj.block("vn"), b"vn"), nv, 3, np.float64)
+    v = _numbers(_without_keyword(obj.block("v"), b"v"), n["v"], 3, np.float64)
+    vt = (_numbers(_without_keyword(obj.block("vt"), b"vt"), n["vt"], 2, np.float64, more=1)  # (u v, or u v w)
+          if v is not None else None)
+    vn = (_numbers(_without_keyword(obj.block("vn"), b"vn"), n["vn"], 3, np.float64)
           if width == 3 and vt is not None else None)
     if vt is None or (width == 3 and vn is None):
         return None
-    faces = idx[:, :, 0] - 1
-    used = np.zeros(nv, dtype=bool)
-    used[faces] = True
-    if not used.all():  # as trimesh does: only the vertices that faces use, in file order
-        v, vt, vn = v[used], vt[used], None if vn is None else vn[used]
-        faces = (np.cumsum(used) - 1)[faces]
-    return v, vt, vn, faces
+    if np.all(corners == corners[:, :1]):  # one index for all three: v[i], vt[i], vn[i] is vertex i
+        used = np.zeros(max(counts), dtype=bool)
+        used[corners[:, 0]] = True
+        keep = np.flatnonzero(used)  # as trimesh: only the vertices that faces use, in file order
+        faces = (np.cumsum(used) - 1)[corners[:, 0]]
+        picks = [keep] * width
+    else:  # a vertex per distinct (v, vt, vn)
+        if np.prod(counts.astype(float)) < 2.0**62:  # one int64 key per corner, ordered as (v, vt, vn)
+            key = corners[:, 0]
+            for j in range(1, width):
+                key = key * counts[j] + corners[:, j]
+            _, first, faces = np.unique(key, return_index=True, return_inverse=True)
+        else:
+            _, first, faces = np.unique(corners, axis=0, return_index=True, return_inverse=True)
+        picks = list(corners[first].T)
+    return (v[picks[0]], vt[picks[1]], None if vn is None else vn[picks[2]],
+            faces.reshape(nf, 3).astype(np.int64))

@@ -10,10 +10,11 @@ import warnings
 import numpy as np
 import pytest
 
+import clbump
 from clbump import shapes
 from clbump.mesh import _trimesh_parts
 from clbump.objfast import read_obj_text, read_simple_obj
-from conftest import MESHES, SHARED
+from conftest import MESHES, SHARED, make_scene
 
 
 def obj_files():
@@ -22,28 +23,48 @@ def obj_files():
     return files
 
 
+def assert_same_mesh(fast, ref, exact: bool):
+    """The fast reader's (positions, uvs, normals, faces) against trimesh's: the same faces in
+    the same order, the same values at every corner, as many vertices; with ``exact``, the same
+    arrays (where a file's corners use one index for all three, the vertices' order is fixed)."""
+    assert len(fast[0]) == len(ref[0]) and fast[3].shape == ref[3].shape and fast[3].dtype == ref[3].dtype
+    for a, b in zip(fast[:3], ref[:3]):
+        assert (a is None) == (b is None)
+        if a is not None:
+            assert a.dtype == b.dtype and np.array_equal(a[fast[3]], b[ref[3]])
+            if exact:
+                assert np.array_equal(a, b)
+    if exact:
+        assert np.array_equal(fast[3], ref[3])
+
+
+def trimesh_reads(path: str, obj) -> tuple:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        (ref,) = _trimesh_parts(path, obj.data if obj.rewritten else None)  # as load_mesh calls it
+    return ref
+
+
 @pytest.mark.parametrize("path", obj_files(), ids=os.path.basename)
 def test_fast_reader_agrees_with_trimesh(path):
-    fast = read_simple_obj(read_obj_text(path))
+    obj = read_obj_text(path)
+    fast = read_simple_obj(obj)
     if path.startswith(MESHES):
         assert fast is not None, "the project's own meshes are plain OBJ files"
     if fast is None:
         return  # trimesh reads it
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        (ref,) = _trimesh_parts(path)
-    for a, b in zip(fast, ref):
-        assert (a is None) == (b is None)
-        if a is not None:
-            assert a.shape == b.shape and np.array_equal(a, b)
+    assert_same_mesh(fast, trimesh_reads(path, obj), exact=path.startswith(MESHES))
 
 
 def test_anything_unusual_goes_to_trimesh(tmp_path):
     base = "v 0 0 0\nv 1 0 0\nv 0 1 0\nvt 0 0\nvt 1 0\nvt 0 1\n"
     cases = {
         "quad": base + "v 1 1 0\nvt 1 1\nf 1/1 2/2 4/4 3/3\n",
-        "split-index": base + "vt 0.5 0.5\nf 1/1 2/2 3/4\n",
-        "negative": base + "f -3/-3 -2/-2 -1/-1\n",
+        "corner-formats": base + "vn 0 0 1\nf 1/1 2/2 3/3\nf 1/1/1 2/2/1 3/3/1\n",
+        "no-vt-index": base + "vn 0 0 1\nf 1//1 2//1 3//1\n",
+        "index-0": base + "f 0/1 2/2 3/3\n",
+        "too-far-back": base + "f -4/-3 -2/-2 -1/-1\n",
+        "material-after-faces": base + "f 1/1 2/2 3/3\nusemtl a\nf 1/1 3/3 2/2\n",
         "no-vt": "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n",
         "two-materials": base + "usemtl a\nf 1/1 2/2 3/3\nusemtl b\nf 1/1 3/3 2/2\n",
         "unknown-line": base + "l 1 2\nf 1/1 2/2 3/3\n",
@@ -66,12 +87,13 @@ def test_anything_unusual_goes_to_trimesh(tmp_path):
 
 
 @pytest.mark.parametrize("variant", ["unused vertex", "CRLF", "no last newline", "interleaved", "comments, groups",
-                                     "indented"])
+                                     "indented", "split indices", "negative indices", "u v w", "blanks"])
 def test_plain_files_in_other_shapes_read_as_trimesh_reads_them(tmp_path, variant):
     """Plain files as other tools write them give trimesh's arrays from the fast reader too:
     trimesh keeps only the vertices that faces use (in file order), and the reader, which had
     kept every vertex, now does the same. Indented lines, which trimesh does not read, come to
-    both readers without their indent."""
+    both readers without their indent. Corners whose v, vt and vn differ make a vertex per
+    distinct triple, as trimesh makes them (listed in another order)."""
     v = "v 0 0 0\nv 1 0 0\nv 0 1 0\nv 1 1 0\nv 2 2 2\n"
     vt = "vt 0 0\nvt 1 0\nvt 0 1\nvt 1 1\nvt 0.5 0.5\n"
     vn = "vn 0 0 1\nvn 0 0 1\nvn 0 0.6 0.8\nvn 0 0 1\nvn 1 0 0\n"
@@ -82,17 +104,18 @@ def test_plain_files_in_other_shapes_read_as_trimesh_reads_them(tmp_path, varian
             "interleaved": "".join(a + b + c for a, b, c in zip(*(s.splitlines(True) for s in (v, vt, vn)))) + f,
             "comments, groups": "# made by hand\nmtllib none.mtl\no thing\n" + v + "\n" + vt + "g part\n"
                                 + vn + "usemtl a\ns 1\n" + f,
-            "indented": "".join("  " + line for line in (v + vt + vn + f).splitlines(True))}[variant]
+            "indented": "".join("  " + line for line in (v + vt + vn + f).splitlines(True)),
+            "split indices": v + vt + "vt 0.25 0.75\n" + vn + "f 1/6/1 2/2/2 5/5/5\nf 2/2/3 4/4/4 5/5/5\n"
+                             "f 3/3/3 1/1/5 5/5/5\nf 4/4/4 3/6/3 5/5/5\nf 4/4/4 2/2/3 5/1/5\n",
+            "negative indices": v + vt + vn + "f -5/-5/-5 -4/-4/-4 -1/-1/-1\nf -4/-3/-4 -2/-2/-2 -1/-1/-1\n",
+            "u v w": v + vt.replace("\n", " 0\n") + vn + f,
+            "blanks": v + vt + vn + f.replace(" ", "   ").replace("\n", "  \n")}[variant]
     path = tmp_path / "m.obj"
     path.write_bytes(text.encode())
     obj = read_obj_text(str(path))
     fast = read_simple_obj(obj)
     assert fast is not None
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        (ref,) = _trimesh_parts(str(path), obj.data if obj.rewritten else None)  # as load_mesh calls it
-    for a, b in zip(fast, ref):
-        assert a.shape == b.shape and a.dtype == b.dtype and np.array_equal(a, b)
+    assert_same_mesh(fast, trimesh_reads(str(path), obj), exact=variant not in ("split indices", "negative indices"))
     if variant == "unused vertex":
         assert len(fast[0]) == 4 and fast[3].tolist() == [[2, 0, 3], [1, 2, 0]]
 
@@ -196,3 +219,43 @@ def test_a_gltf_scene_places_each_geometry_by_its_nodes(tmp_path):
         np.testing.assert_allclose(mesh.uvs[part], want.uvs, atol=1e-6)
         assert np.array_equal(mesh.faces[k * nf:(k + 1) * nf] - k * nv, want.faces)  # (mirrored: reversed)
     assert not np.array_equal(expected[-3.0].faces, torus.faces)
+
+
+def write_split_obj(path, mesh: clbump.Mesh) -> None:
+    """``mesh`` as an OBJ that lists each distinct position, UV and normal once, as modelling
+    tools write them, so corners on a UV seam have differing v, vt and vn indices."""
+    tables, refs = [], []
+    for a in (mesh.positions, mesh.uvs, mesh.normals):
+        values, inverse = np.unique(a, axis=0, return_inverse=True)
+        tables.append(values)
+        refs.append(inverse.reshape(-1) + 1)
+    text = ["".join(f"{kind} " + " ".join(repr(float(x)) for x in row) + "\n" for row in table)
+            for kind, table in zip(("v", "vt", "vn"), tables)]
+    corners = ["/".join(str(int(r[i])) for r in refs) for i in range(mesh.n_vertices)]
+    text += [f"f {corners[a]} {corners[b]} {corners[c]}\n" for a, b, c in mesh.faces]
+    path.write_text("".join(text))
+
+
+def test_split_indices_read_fast_draw_trimesh_s_images(tmp_path, renderer, monkeypatch):
+    """A mesh whose corners' v, vt and vn indices differ, read by the fast reader, draws every
+    method's image bit for bit as read by trimesh: the readers list the vertices in other
+    orders, and nothing downstream depends on that order."""
+    from clbump import mesh as mesh_module
+
+    torus = shapes.torus(segments=24, rings=12)
+    path = tmp_path / "split.obj"
+    write_split_obj(path, torus)
+    obj = read_obj_text(str(path))
+    fast = read_simple_obj(obj)
+    assert fast is not None and len(fast[0]) == torus.n_vertices  # the seams' vertices split again
+    assert len(obj.lines(obj.kinds["v"])) < torus.n_vertices
+    by_fast = clbump.load_mesh(str(path))
+    monkeypatch.setattr(mesh_module, "read_simple_obj", lambda obj: None)
+    by_trimesh = clbump.load_mesh(str(path))
+    assert not np.array_equal(by_fast.uvs, by_trimesh.uvs)  # in other orders, else this tests nothing
+    for method in ("blinn", "emboss", "normalmap"):
+        scene = make_scene(str(path), size=(64, 64), method=method, camera={"eye": [0.5, 2.0, 2.5]})
+        a, _ = renderer.render(scene, mesh=by_fast)
+        b, _ = renderer.render(scene, mesh=by_trimesh)
+        assert np.all(np.isfinite(a)) and (a > 0).mean() > 0.2, method
+        assert np.array_equal(a, b), method
