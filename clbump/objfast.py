@@ -191,27 +191,30 @@ def _without_keyword(text: bytes, keyword: bytes) -> bytes:
     return (b"\n" + text).replace(b"\n" + keyword + b" ", b"\n" + b" " * (len(keyword) + 1))[1:]
 
 
-def _numbers(text: bytes, rows: int, columns: int, dtype, more: int = 0) -> np.ndarray | None:
-    """``text``'s numbers as a (rows, columns) array, or None unless it is exactly that (or,
-    with ``more``, ``columns + more`` on every line, whose first ``columns`` it returns):
+def _numbers(text: bytes, rows: int, columns: int, dtype, wider: tuple = ()) -> np.ndarray | None:
+    """``text``'s numbers as a (rows, columns) array, or None unless it is exactly that (or
+    has, on every line, one of the counts in ``wider``, whose first ``columns`` it returns):
     ``np.loadtxt`` refuses a line whose count differs from the first's, and anything not a
     number (with ``comments=None``, a '#' too)."""
     try:
         a = np.loadtxt(io.BytesIO(text), dtype=dtype, comments=None, ndmin=2)
     except ValueError:
         return None
-    return a[:, :columns] if a.shape[0] == rows and columns <= a.shape[1] <= columns + more else None
+    return a[:, :columns] if a.shape[0] == rows and a.shape[1] in (columns, *wider) else None
 
 
 def read_simple_obj(obj: ObjText):
     """Read a plain OBJ, or return None when it is not one.
 
-    Plain: triangles whose corners are all ``v/vt`` or all ``v/vt/vn`` (1-based, or negative
-    counting back from the end of the file, as trimesh counts them), at most one material,
-    named before the first face, and no elements but ``v``, ``vt``, ``vn``, ``f`` and the
-    lines trimesh takes no geometry from (``o``, ``g``, ``s``, ``mtllib``, ``usemtl``,
-    comments). Anything else, including every malformed line, gives None: trimesh reads the
-    file, and ``load_mesh``'s checks name what is wrong.
+    Plain: all triangles or all quads, every corner ``v/vt`` or every one ``v/vt/vn``
+    (1-based, or negative counting back from the end of the file, as trimesh counts them), at
+    most one material, named before the first face, and no elements but ``v``, ``vt``, ``vn``,
+    ``f`` and the lines trimesh takes no geometry from (``o``, ``g``, ``s``, ``mtllib``,
+    ``usemtl``, comments). Anything else, including every malformed line, gives None: trimesh
+    reads the file, and ``load_mesh``'s checks name what is wrong. Quads are split as trimesh
+    splits them (SCENE.md's fan from the first corner, its second triangle starting at corner
+    2, and every quad's first triangle before every second one), so the triangles are
+    trimesh's, in its order.
 
     Where a corner's indices differ (a vertex on a UV seam), each distinct (v, vt, vn) is one
     vertex, as trimesh makes them. Vertices come in the order of their (v, vt, vn) indices,
@@ -253,27 +256,30 @@ def read_simple_obj(obj: ObjText):
         faces = faces.replace(b"\r\n", b"\n")
     if b"  " in faces or b" \n" in faces:  # corners apart by several blanks, or blanks at the end
         faces = _TRAILING_BLANKS.sub(b"\n", _BLANKS.sub(b" ", faces))
-    width = {3: 2, 6: 3}.get(faces.count(b"/", 0, faces.index(b"\n")))  # v/vt or v/vt/vn
+    first = faces[:faces.index(b"\n")]
+    k = first.count(b" ")  # corners per face: 3 or 4 ("f a b c d": four blanks)
+    width = {k: 2, 2 * k: 3}.get(first.count(b"/")) if k in (3, 4) else None  # v/vt or v/vt/vn
     if width is None:
         return None
-    # Each face line must be exactly "f a/b/c d/e/f g/h/i" (or "f a/b c/d e/f"): its bytes
-    # other than digits and minus signs are this pattern's, and np.loadtxt (below) then finds
-    # all 3 * width numbers of every line, so none is empty. So 'f' is only ever the keyword.
+    # Each face line must be exactly "f a/b/c d/e/f g/h/i" (or with v/vt corners, or four
+    # corners): its bytes other than digits and minus signs are this pattern's, and np.loadtxt
+    # (below) then finds all k * width numbers of every line, so none is empty. So 'f' is only
+    # ever the keyword.
     b = np.frombuffer(faces, dtype=np.uint8)
-    pattern = np.frombuffer(b"f " + b" ".join([b"/" * (width - 1)] * 3) + b"\n", dtype=np.uint8)
+    pattern = np.frombuffer(b"f " + b" ".join([b"/" * (width - 1)] * k) + b"\n", dtype=np.uint8)
     marks = b[((b < 48) | (b > 57)) & (b != 45)]
     if marks.size != nf * pattern.size or np.any(marks.reshape(nf, -1) != pattern):
         return None
-    idx = _numbers(faces.translate(_KEYWORD_AND_SLASHES_AS_SPACES), nf, 3 * width, np.int64)
+    idx = _numbers(faces.translate(_KEYWORD_AND_SLASHES_AS_SPACES), nf, k * width, np.int64)
     if idx is None:
         return None
     counts = np.array([n["v"], n["vt"], n["vn"]][:width])
-    corners = idx.reshape(3 * nf, width)
+    corners = idx.reshape(k * nf, width)
     corners = np.where(corners > 0, corners - 1, corners + counts)  # 0 and too far back: out of range
     if corners.min() < 0 or np.any(corners.max(axis=0) >= counts):
         return None
-    v = _numbers(_without_keyword(obj.block("v"), b"v"), n["v"], 3, np.float64)
-    vt = (_numbers(_without_keyword(obj.block("vt"), b"vt"), n["vt"], 2, np.float64, more=1)  # (u v, or u v w)
+    v = _numbers(_without_keyword(obj.block("v"), b"v"), n["v"], 3, np.float64, wider=(6,))  # x y z (r g b)
+    vt = (_numbers(_without_keyword(obj.block("vt"), b"vt"), n["vt"], 2, np.float64, wider=(3,))  # u v (w)
           if v is not None else None)
     vn = (_numbers(_without_keyword(obj.block("vn"), b"vn"), n["vn"], 3, np.float64)
           if width == 3 and vt is not None else None)
@@ -294,5 +300,7 @@ def read_simple_obj(obj: ObjText):
         else:
             _, first, faces = np.unique(corners, axis=0, return_index=True, return_inverse=True)
         picks = list(corners[first].T)
-    return (v[picks[0]], vt[picks[1]], None if vn is None else vn[picks[2]],
-            faces.reshape(nf, 3).astype(np.int64))
+    faces = faces.reshape(nf, k).astype(np.int64)
+    if k == 4:  # as trimesh splits quads: every quad's (0, 1, 2), then every quad's (2, 3, 0)
+        faces = np.concatenate([faces[:, [0, 1, 2]], faces[:, [2, 3, 0]]])
+    return v[picks[0]], vt[picks[1]], None if vn is None else vn[picks[2]], faces
