@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import io
 import re
+import warnings
 
 import numpy as np
 
@@ -203,18 +204,80 @@ def _numbers(text: bytes, rows: int, columns: int, dtype, wider: tuple = ()) -> 
     return a[:, :columns] if a.shape[0] == rows and a.shape[1] in (columns, *wider) else None
 
 
+def _face_corners(text: bytes, lines: int):
+    """The corners of face lines: their indices, an int64 (corners, width) array (width 2 for
+    ``v/vt`` corners, 3 for ``v/vt/vn``, the same throughout), and each line's corner count;
+    or None unless every line is exactly ``f`` and 3 or more such corners, one blank apart.
+
+    ``text``: the lines (:meth:`ObjText.block`), blanks single, none at a line's end. Checked
+    with numpy on the bytes that are not numbers (digits and a leading minus): only ``f``,
+    blank, ``/`` and newline, and a number after every blank and slash, so each corner is
+    ``width`` numbers that ``np.fromstring`` reads.
+    """
+    b = np.frombuffer(text, dtype=np.uint8)
+    at = np.flatnonzero(((b < 48) | (b > 57)) & (b != 45))  # f, blank, slash, newline: nothing else
+    marks = b[at]
+    blank, slash, newline = marks == 32, marks == 47, marks == 10
+    keyword = np.flatnonzero(marks == 102)  # each line starts with one: so 'f' is nowhere else
+    if len(keyword) != lines or np.count_nonzero(blank | slash | newline) + lines != len(marks) \
+            or not np.all(blank[keyword + 1]):
+        return None
+    if np.any(np.diff(at)[(blank | slash)[:-1]] < 2):
+        return None  # an empty number
+    minus = np.flatnonzero(b == 45)
+    if minus.size and not (np.all((b[minus - 1] == 32) | (b[minus - 1] == 47))
+                           and np.all((b[minus + 1] >= 48) & (b[minus + 1] <= 57))):
+        return None
+    # a corner ends at a blank or newline, save the blank after 'f'
+    ends = np.flatnonzero(blank | newline)
+    ends = ends[marks[ends - 1] != 102]
+    per_corner = np.diff(np.concatenate([[0], np.cumsum(slash)[ends]]))  # its slashes
+    width = int(per_corner[0]) + 1
+    if width not in (2, 3) or np.any(per_corner != width - 1):
+        return None
+    sizes = np.diff(np.concatenate([[-1], np.flatnonzero(newline[ends])]))
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # (NumPy < 2.3 warns where >= 2.3 raises)
+            numbers = np.fromstring(text.translate(_KEYWORD_AND_SLASHES_AS_SPACES), dtype=np.int64, sep=" ")
+    except ValueError:
+        return None
+    if sizes.min() < 3 or numbers.size != width * len(ends):
+        return None
+    return numbers.reshape(-1, width), sizes
+
+
+def _fans(sizes: np.ndarray) -> np.ndarray | None:
+    """(triangles, 3) indices into the corner list, for faces of these corner counts, as
+    trimesh splits them (SCENE.md's fan from each face's first corner): all triangles as they
+    are; all quads into every (0, 1, 2), then every (2, 3, 0); faces of mixed sizes face by
+    face, a quad into (0, 1, 2), (2, 3, 0), a larger one into (0, i + 1, i + 2). None for
+    faces all of 5 or more corners (trimesh orders those otherwise)."""
+    first = np.cumsum(sizes) - sizes
+    if np.all(sizes == 3):
+        return first[:, None] + np.arange(3)
+    if np.all(sizes == 4):
+        return np.concatenate([first[:, None] + [0, 1, 2], first[:, None] + [2, 3, 0]])
+    if np.all(sizes == sizes[0]):
+        return None
+    count = sizes - 2
+    face = np.repeat(np.arange(len(sizes)), count)
+    j = np.arange(len(face)) - np.repeat(np.cumsum(count) - count, count)  # the triangle's place in its fan
+    local = np.stack([np.zeros_like(j), j + 1, j + 2], axis=1)
+    local[(sizes[face] == 4) & (j == 1)] = [2, 3, 0]
+    return first[face][:, None] + local
+
+
 def read_simple_obj(obj: ObjText):
     """Read a plain OBJ, or return None when it is not one.
 
-    Plain: all triangles or all quads, every corner ``v/vt`` or every one ``v/vt/vn``
-    (1-based, or negative counting back from the end of the file, as trimesh counts them), at
-    most one material, named before the first face, and no elements but ``v``, ``vt``, ``vn``,
-    ``f`` and the lines trimesh takes no geometry from (``o``, ``g``, ``s``, ``mtllib``,
-    ``usemtl``, comments). Anything else, including every malformed line, gives None: trimesh
-    reads the file, and ``load_mesh``'s checks name what is wrong. Quads are split as trimesh
-    splits them (SCENE.md's fan from the first corner, its second triangle starting at corner
-    2, and every quad's first triangle before every second one), so the triangles are
-    trimesh's, in its order.
+    Plain: faces of 3 or more corners (not all of 5 or more), every corner ``v/vt`` or every
+    one ``v/vt/vn`` (1-based, or negative counting back from the end of the file, as trimesh
+    counts them), at most one material, named before the first face, and no elements but
+    ``v``, ``vt``, ``vn``, ``f`` and the lines trimesh takes no geometry from (``o``, ``g``,
+    ``s``, ``mtllib``, ``usemtl``, comments). Anything else, including every malformed line,
+    gives None: trimesh reads the file, and ``load_mesh``'s checks name what is wrong. Faces
+    are split into trimesh's triangles, in its order (:func:`_fans`).
 
     Where a corner's indices differ (a vertex on a UV seam), each distinct (v, vt, vn) is one
     vertex, as trimesh makes them. Vertices come in the order of their (v, vt, vn) indices,
@@ -256,26 +319,16 @@ def read_simple_obj(obj: ObjText):
         faces = faces.replace(b"\r\n", b"\n")
     if b"  " in faces or b" \n" in faces:  # corners apart by several blanks, or blanks at the end
         faces = _TRAILING_BLANKS.sub(b"\n", _BLANKS.sub(b" ", faces))
-    first = faces[:faces.index(b"\n")]
-    k = first.count(b" ")  # corners per face: 3 or 4 ("f a b c d": four blanks)
-    width = {k: 2, 2 * k: 3}.get(first.count(b"/")) if k in (3, 4) else None  # v/vt or v/vt/vn
-    if width is None:
+    parsed = _face_corners(faces, nf)
+    if parsed is None:
         return None
-    # Each face line must be exactly "f a/b/c d/e/f g/h/i" (or with v/vt corners, or four
-    # corners): its bytes other than digits and minus signs are this pattern's, and np.loadtxt
-    # (below) then finds all k * width numbers of every line, so none is empty. So 'f' is only
-    # ever the keyword.
-    b = np.frombuffer(faces, dtype=np.uint8)
-    pattern = np.frombuffer(b"f " + b" ".join([b"/" * (width - 1)] * k) + b"\n", dtype=np.uint8)
-    marks = b[((b < 48) | (b > 57)) & (b != 45)]
-    if marks.size != nf * pattern.size or np.any(marks.reshape(nf, -1) != pattern):
+    idx, sizes = parsed
+    triangles = _fans(sizes)
+    if triangles is None:
         return None
-    idx = _numbers(faces.translate(_KEYWORD_AND_SLASHES_AS_SPACES), nf, k * width, np.int64)
-    if idx is None:
-        return None
+    width = idx.shape[1]
     counts = np.array([n["v"], n["vt"], n["vn"]][:width])
-    corners = idx.reshape(k * nf, width)
-    corners = np.where(corners > 0, corners - 1, corners + counts)  # 0 and too far back: out of range
+    corners = np.where(idx > 0, idx - 1, idx + counts)  # 0 and too far back: out of range
     if corners.min() < 0 or np.any(corners.max(axis=0) >= counts):
         return None
     v = _numbers(_without_keyword(obj.block("v"), b"v"), n["v"], 3, np.float64, wider=(6,))  # x y z (r g b)
@@ -300,7 +353,4 @@ def read_simple_obj(obj: ObjText):
         else:
             _, first, faces = np.unique(corners, axis=0, return_index=True, return_inverse=True)
         picks = list(corners[first].T)
-    faces = faces.reshape(nf, k).astype(np.int64)
-    if k == 4:  # as trimesh splits quads: every quad's (0, 1, 2), then every quad's (2, 3, 0)
-        faces = np.concatenate([faces[:, [0, 1, 2]], faces[:, [2, 3, 0]]])
-    return v[picks[0]], vt[picks[1]], None if vn is None else vn[picks[2]], faces
+    return v[picks[0]], vt[picks[1]], None if vn is None else vn[picks[2]], faces[triangles].astype(np.int64)

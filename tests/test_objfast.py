@@ -59,8 +59,9 @@ def test_fast_reader_agrees_with_trimesh(path):
 def test_anything_unusual_goes_to_trimesh(tmp_path):
     base = "v 0 0 0\nv 1 0 0\nv 0 1 0\nvt 0 0\nvt 1 0\nvt 0 1\n"
     cases = {
-        "triangles-and-quads": base + "v 1 1 0\nvt 1 1\nf 1/1 2/2 4/4 3/3\nf 1/1 2/2 3/3\n",
-        "pentagon": base + "v 1 1 0\nvt 1 1\nv 2 2 0\nvt 1 1\nf 1/1 2/2 4/4 5/5 3/3\n",
+        "pentagons": base + "v 1 1 0\nvt 1 1\nv 2 2 0\nvt 1 1\nf 1/1 2/2 4/4 5/5 3/3\n",  # (trimesh's order differs)
+        "two-corners": base + "f 1/1 2/2\nf 1/1 2/2 3/3\n",
+        "keyword-alone": base + "f 1/1 2/2 3/3\nf \n",
         "v-x-y-z-w": base.replace("v 1 0 0", "v 1 0 0 1") + "f 1/1 2/2 3/3\n",
         "corner-formats": base + "vn 0 0 1\nf 1/1 2/2 3/3\nf 1/1/1 2/2/1 3/3/1\n",
         "no-vt-index": base + "vn 0 0 1\nf 1//1 2//1 3//1\n",
@@ -90,7 +91,7 @@ def test_anything_unusual_goes_to_trimesh(tmp_path):
 
 @pytest.mark.parametrize("variant", ["unused vertex", "CRLF", "no last newline", "interleaved", "comments, groups",
                                      "indented", "split indices", "negative indices", "u v w", "blanks", "quads",
-                                     "split quads", "colours"])
+                                     "split quads", "colours", "mixed polygons", "split mixed polygons"])
 def test_plain_files_in_other_shapes_read_as_trimesh_reads_them(tmp_path, variant):
     """Plain files as other tools write them give trimesh's arrays from the fast reader too:
     trimesh keeps only the vertices that faces use (in file order), and the reader, which had
@@ -115,17 +116,21 @@ def test_plain_files_in_other_shapes_read_as_trimesh_reads_them(tmp_path, varian
             "blanks": v + vt + vn + f.replace(" ", "   ").replace("\n", "  \n"),
             "quads": v + vt + vn + "f 1/1/1 2/2/2 4/4/4 3/3/3\nf 2/2/2 4/4/4 5/5/5 1/1/1\n",
             "split quads": v + vt + "vt 0.25 0.75\n" + "f 1/6 2/2 4/4 3/3\nf 2/2 4/1 5/5 1/6\n",
-            "colours": v.replace("\n", " 0.5 0.25 1\n") + vt + vn + f}[variant]
+            "colours": v.replace("\n", " 0.5 0.25 1\n") + vt + vn + f,
+            "mixed polygons": v + vt + vn + "f 1/1/1 2/2/2 4/4/4 3/3/3\nf 2/2/2 4/4/4 5/5/5\nf 1/1/1 2/2/2 5/5/5 4/4/4 3/3/3\n",
+            "split mixed polygons": v + vt + "vt 0.25 0.75\n" + "f 1/6 2/2 4/4 3/3\nf 2/2 4/1 5/5\nf 1/1 2/6 5/5 4/4 3/3\n"}[variant]
     path = tmp_path / "m.obj"
     path.write_bytes(text.encode())
     obj = read_obj_text(str(path))
     fast = read_simple_obj(obj)
     assert fast is not None
-    assert_same_mesh(fast, trimesh_reads(str(path), obj), exact=variant not in ("split indices", "negative indices", "split quads"))
+    assert_same_mesh(fast, trimesh_reads(str(path), obj), exact="split" not in variant and variant != "negative indices")
     if variant == "unused vertex":
         assert len(fast[0]) == 4 and fast[3].tolist() == [[2, 0, 3], [1, 2, 0]]
     if variant == "quads":  # fans from corner 0; every quad's first triangle, then the second ones
         assert fast[3].tolist() == [[0, 1, 3], [1, 3, 4], [3, 2, 0], [4, 0, 1]]
+    if variant == "mixed polygons":  # face by face
+        assert fast[3].tolist() == [[0, 1, 3], [3, 2, 0], [1, 3, 4], [0, 1, 4], [0, 4, 3], [0, 3, 2]]
 
 
 def test_lines_with_the_wrong_count_are_refused_naming_the_line(tmp_path):
