@@ -1,16 +1,15 @@
-"""OBJ text read with numpy, and a fast reader for plain OBJ files that gives exactly what
-trimesh gives them.
+"""OBJ text read with numpy, and a fast reader that gives trimesh's mesh of most OBJ files.
 
 :class:`ObjText` splits an OBJ's bytes into lines by kind with numpy: ``load_mesh`` checks
 every file's faces with it before trimesh reads them, and names the lines trimesh cannot read.
 
-Importing trimesh costs about half a second, more than a whole render of the default scene,
-and trimesh takes about 5 s to read a 120 MB, million-triangle OBJ. Plain OBJ files (the ones
-``meshes/generate.py`` and ``shapes.write_obj`` write: ``v``, ``vt``, optional ``vn``,
-triangles whose corners use one index for all three, at most one material) are read by
-:func:`read_simple_obj` with numpy instead; anything else gives None and goes to trimesh.
-``tests/test_objfast.py`` checks that both readers give the same arrays on every mesh they
-both read.
+Importing trimesh costs about 0.6 s, more than a whole warm render of the default scene, and
+trimesh takes 5 s or more to read a 120 MB, million-triangle OBJ. :func:`read_simple_obj`
+reads the OBJs whose faces all have corners of one layout (``v/vt`` or ``v/vt/vn``) and that
+name at most one material (17 of the 20 shared OBJs, and every one ``shapes.write_obj``
+writes) with numpy instead, a kind of line at a time; anything else gives None and goes to
+trimesh. ``tests/test_objfast.py`` checks that both readers give the same mesh of every file
+they both read.
 """
 
 from __future__ import annotations
