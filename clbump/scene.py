@@ -28,6 +28,19 @@ MIN_SHIFT = 1e-3
 SHIFT_RULE = f"must be at least {MIN_SHIFT:g} texels (float32 cannot resolve a shorter one)"  # (the file's and --shift's words)
 
 
+def _hold_as_given_in_python(obj, vectors: tuple = (), paths: tuple = ()) -> None:
+    """A frozen Camera's, Light's, Bump's or Scene's fields given as Python spells them, held
+    as a Scene holds them: a list or an array as a tuple (an array would not compare as one,
+    frame to frame), a path-like as a str. What is still wrong then, ``_check_scene`` names."""
+    for name in vectors:
+        value = getattr(obj, name)
+        if isinstance(value, (list, np.ndarray)):
+            object.__setattr__(obj, name, tuple(value.tolist() if isinstance(value, np.ndarray) else value))
+    for name in paths:
+        if isinstance(getattr(obj, name), os.PathLike):
+            object.__setattr__(obj, name, os.fspath(getattr(obj, name)))
+
+
 @dataclass(frozen=True)
 class Camera:
     eye: tuple[float, float, float] = (0.0, 0.0, 4.0)
@@ -37,6 +50,9 @@ class Camera:
     width: int = 512
     height: int = 512
 
+    def __post_init__(self):
+        _hold_as_given_in_python(self, vectors=("eye", "target", "up"))
+
 
 @dataclass(frozen=True)
 class Light:
@@ -45,12 +61,18 @@ class Light:
     position: tuple[float, float, float] = (0.0, 0.0, 10.0)
     intensity: float = 1.0
 
+    def __post_init__(self):
+        _hold_as_given_in_python(self, vectors=("to_light", "position"))
+
 
 @dataclass(frozen=True)
 class Bump:
     path: str
     scale: float = 0.02
     wrap: str = "repeat"
+
+    def __post_init__(self):
+        _hold_as_given_in_python(self, paths=("path",))
 
 
 @dataclass(frozen=True)
@@ -77,6 +99,7 @@ class Scene:
     source: str = "<scene>"
 
     def __post_init__(self):
+        _hold_as_given_in_python(self, paths=("mesh_path", "source"))
         _check_scene(self)  # every Scene, however made (scene_from_dict, with_, Scene(...), replace)
 
     def with_(self, **changes) -> "Scene":

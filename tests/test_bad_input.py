@@ -492,8 +492,9 @@ def test_every_scene_is_checked_however_it_is_made():
         with pytest.raises(InputError) as info:
             make()
         assert info.value.path == base.source and info.value.problem == words
-    for camera, needle in ((Camera(eye=np.array([0.0, 0.0, 4.0])), "camera.eye must be a tuple of 3 numbers"),
-                           (Camera(eye=[0.0, 0.0, 4.0]), "camera.eye must be a tuple of 3 numbers"),
+    for camera, needle in ((Camera(eye=np.array([[0.0], [0.0], [4.0]])), "camera.eye must be a list of 3 finite numbers"),
+                           (Camera(eye=[0.0, 4.0]), "camera.eye must be a list of 3 numbers"),
+                           (Camera(eye="0 0 4"), "camera.eye must be a tuple of 3 numbers"),
                            (Camera(fov_y="wide"), "camera.fov_y must be a number"),
                            (Camera(width=0), "camera.width must be between 1 and 16384")):
         with pytest.raises(InputError, match=re.escape(needle)):
@@ -501,6 +502,24 @@ def test_every_scene_is_checked_however_it_is_made():
     with pytest.raises(InputError, match="render.method must be one of"):
         Scene(base.mesh_path, method="phong")
     assert Scene(base.mesh_path, camera=Camera(eye=(0, 0, 4)), source=base.source).camera.eye == (0, 0, 4)
+
+
+def test_camera_light_bump_and_scene_take_python_s_spellings():
+    """A Camera, Light, Bump or Scene built directly takes a list or an array for a vector and a
+    pathlib.Path for a path, as scene_from_dict and with_ do, and holds them as a Scene from a
+    file does: the same scene, equal to it and of the same hash (both had been refused)."""
+    import pathlib
+
+    from clbump.scene import Camera, Light, Scene
+
+    base = make_scene("cylinder.obj", "bricks.png", size=(16, 16), method="emboss",
+                      camera={"eye": [0.0, 1.0, 4.0]}, light={"to_light": [1.0, 2.0, 3.0]})
+    made = Scene(pathlib.Path(base.mesh_path), bump=Bump(pathlib.Path(base.bump.path)),
+                 camera=Camera(eye=np.array([0.0, 1.0, 4.0]), target=[0, 0, 0], width=16, height=16),
+                 light=Light(to_light=np.array([1, 2, 3])), source=pathlib.Path(base.source))
+    assert made == base and hash(made) == hash(base)
+    assert isinstance(made.mesh_path, str) and isinstance(made.bump.path, str) and isinstance(made.source, str)
+    assert made.camera.eye == (0.0, 1.0, 4.0) and isinstance(made.camera.target, tuple)
 
 
 def test_a_height_array_outside_0_1_is_refused(renderer):
