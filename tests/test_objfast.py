@@ -249,6 +249,42 @@ def write_split_obj(path, mesh: clbump.Mesh) -> None:
     path.write_text("".join(text))
 
 
+def images_by_both_readers(renderer, monkeypatch, path: str, scene_of) -> list:
+    """(method, image from the fast reader's mesh, image from trimesh's) for every method."""
+    from clbump import mesh as mesh_module
+
+    by_fast = clbump.load_mesh(path)
+    with monkeypatch.context() as m:
+        m.setattr(mesh_module, "read_simple_obj", lambda obj: None)
+        by_trimesh = clbump.load_mesh(path)
+    out = []
+    for method in ("blinn", "emboss", "normalmap"):
+        scene = scene_of(by_fast, method)
+        out.append((method, renderer.render(scene, mesh=by_fast)[0], renderer.render(scene, mesh=by_trimesh)[0]))
+    return out
+
+
+@pytest.mark.parametrize("name", ["spot/spot_quadrangulated.obj", "blub/blub_control_mesh.obj", "bob/bob_tri.obj",
+                                  "cube_mcguire/cube.obj"])
+def test_shared_meshes_read_fast_draw_trimesh_s_images(shared_dir, renderer, monkeypatch, name):
+    """Quads, faces of mixed sizes, split indices and negative ones, read by the fast reader,
+    draw every method's image bit for bit as read by trimesh."""
+    from clbump.camera import frame_sphere
+
+    path = os.path.join(shared_dir, "meshes", name)
+    assert read_simple_obj(read_obj_text(path)) is not None
+
+    def scene_of(mesh, method):
+        c, r = mesh.bounding_sphere()
+        eye, target = frame_sphere(c, r, 40.0, 48, 48, direction=(0.3, 0.4, 1.0))
+        return make_scene(path, size=(48, 48), method=method, camera={"eye": list(eye), "target": list(target)},
+                          bump={"scale": 0.01 * r})
+
+    for method, a, b in images_by_both_readers(renderer, monkeypatch, path, scene_of):
+        assert np.all(np.isfinite(a)) and (a > 0).mean() > 0.05, method
+        assert np.array_equal(a, b), method
+
+
 def test_split_indices_read_fast_draw_trimesh_s_images(tmp_path, renderer, monkeypatch):
     """A mesh whose corners' v, vt and vn indices differ, read by the fast reader, draws every
     method's image bit for bit as read by trimesh: the readers list the vertices in other
@@ -262,13 +298,14 @@ def test_split_indices_read_fast_draw_trimesh_s_images(tmp_path, renderer, monke
     fast = read_simple_obj(obj)
     assert fast is not None and len(fast[0]) == torus.n_vertices  # the seams' vertices split again
     assert len(obj.lines(obj.kinds["v"])) < torus.n_vertices
-    by_fast = clbump.load_mesh(str(path))
-    monkeypatch.setattr(mesh_module, "read_simple_obj", lambda obj: None)
-    by_trimesh = clbump.load_mesh(str(path))
-    assert not np.array_equal(by_fast.uvs, by_trimesh.uvs)  # in other orders, else this tests nothing
-    for method in ("blinn", "emboss", "normalmap"):
-        scene = make_scene(str(path), size=(64, 64), method=method, camera={"eye": [0.5, 2.0, 2.5]})
-        a, _ = renderer.render(scene, mesh=by_fast)
-        b, _ = renderer.render(scene, mesh=by_trimesh)
+    with monkeypatch.context() as m:
+        m.setattr(mesh_module, "read_simple_obj", lambda obj: None)
+        by_trimesh = clbump.load_mesh(str(path))
+    assert not np.array_equal(clbump.load_mesh(str(path)).uvs, by_trimesh.uvs)  # other orders, else this tests nothing
+
+    def scene_of(mesh, method):
+        return make_scene(str(path), size=(64, 64), method=method, camera={"eye": [0.5, 2.0, 2.5]})
+
+    for method, a, b in images_by_both_readers(renderer, monkeypatch, str(path), scene_of):
         assert np.all(np.isfinite(a)) and (a > 0).mean() > 0.2, method
         assert np.array_equal(a, b), method
