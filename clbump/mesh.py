@@ -370,7 +370,7 @@ def load_mesh(path: str, need_uvs: bool = True) -> Mesh:
     obj = read_obj_text(path) if str(path).lower().endswith(".obj") else None
     simple = read_simple_obj(obj) if obj is not None else None
     if simple is not None:
-        parts = [simple]
+        parts = simple
     else:
         expected = _check_obj_faces(obj) if obj is not None else None
         try:

@@ -5,10 +5,9 @@ every file's faces with it before trimesh reads them, and names the lines trimes
 
 Importing trimesh costs about 0.6 s, more than a whole warm render of the default scene, and
 trimesh takes 5 s or more to read a 120 MB, million-triangle OBJ. :func:`read_simple_obj`
-reads the OBJs whose faces all have corners of one layout (``v/vt`` or ``v/vt/vn``) and that
-name at most one material (17 of the 20 shared OBJs, and every one ``shapes.write_obj``
-writes) with numpy instead, a kind of line at a time; anything else gives None and goes to
-trimesh. ``tests/test_objfast.py`` checks that both readers give the same mesh of every file
+reads the OBJs whose faces all have corners of one layout (``v/vt`` or ``v/vt/vn``; 19 of the
+20 shared OBJs, and every one ``shapes.write_obj`` writes) with numpy instead, a kind of line
+at a time, into trimesh's parts; anything else gives None and goes to trimesh. ``tests/test_objfast.py`` checks that both readers give the same mesh of every file
 they both read.
 """
 
@@ -179,7 +178,7 @@ def read_obj_text(path: str) -> ObjText | None:
 
 
 # the other lines a plain OBJ may hold: what trimesh reads of them is not geometry
-_SKIPPED = (b"o", b"g", b"s", b"mtllib")
+_SKIPPED = (b"o", b"g", b"s", b"mtllib", b"usemtl")
 _KEYWORD_AND_SLASHES_AS_SPACES = bytes.maketrans(b"f/", b"  ")
 _BLANKS, _TRAILING_BLANKS = re.compile(rb" +"), re.compile(rb" \n")
 
@@ -246,19 +245,16 @@ def _face_corners(text: bytes, lines: int):
     return numbers.reshape(-1, width), sizes
 
 
-def _fans(sizes: np.ndarray) -> np.ndarray | None:
+def _fans(sizes: np.ndarray) -> np.ndarray:
     """(triangles, 3) indices into the corner list, for faces of these corner counts, as
     trimesh splits them (SCENE.md's fan from each face's first corner): all triangles as they
-    are; all quads into every (0, 1, 2), then every (2, 3, 0); faces of mixed sizes face by
-    face, a quad into (0, 1, 2), (2, 3, 0), a larger one into (0, i + 1, i + 2). None for
-    faces all of 5 or more corners (trimesh orders those otherwise)."""
+    are; all quads into every (0, 1, 2), then every (2, 3, 0); other faces face by face, a
+    quad into (0, 1, 2), (2, 3, 0), a larger one into (0, i + 1, i + 2)."""
     first = np.cumsum(sizes) - sizes
     if np.all(sizes == 3):
         return first[:, None] + np.arange(3)
     if np.all(sizes == 4):
         return np.concatenate([first[:, None] + [0, 1, 2], first[:, None] + [2, 3, 0]])
-    if np.all(sizes == sizes[0]):
-        return None
     count = sizes - 2
     face = np.repeat(np.arange(len(sizes)), count)
     j = np.arange(len(face)) - np.repeat(np.cumsum(count) - count, count)  # the triangle's place in its fan
@@ -267,16 +263,58 @@ def _fans(sizes: np.ndarray) -> np.ndarray | None:
     return first[face][:, None] + local
 
 
-def read_simple_obj(obj: ObjText):
-    """Read a plain OBJ, or return None when it is not one.
+def _part(v, vt, vn, corners: np.ndarray, sizes: np.ndarray) -> tuple:
+    """One part's (positions, uvs, normals or None, faces) from its faces' corners (indices
+    into v, vt and vn, 0-based, one row per corner) and corner counts, as trimesh makes it:
+    a vertex per distinct (v, vt, vn), only the vertices that faces use."""
+    triangles = _fans(sizes)
+    width = corners.shape[1]
+    if np.all(corners == corners[:, :1]):  # one index for all three: v[i], vt[i], vn[i] is vertex i
+        used = np.zeros(len(v), dtype=bool)
+        used[corners[:, 0]] = True
+        keep = np.flatnonzero(used)  # as trimesh: only the vertices that faces use, in file order
+        faces = (np.cumsum(used) - 1)[corners[:, 0]]
+        picks = [keep] * width
+    else:  # a vertex per distinct (v, vt, vn)
+        counts = [len(v), len(vt), 0 if vn is None else len(vn)][:width]
+        if np.prod(np.array(counts, dtype=float)) < 2.0**62:  # one int64 key per corner, ordered as (v, vt, vn)
+            key = corners[:, 0]
+            for j in range(1, width):
+                key = key * counts[j] + corners[:, j]
+            _, first, faces = np.unique(key, return_index=True, return_inverse=True)
+        else:
+            _, first, faces = np.unique(corners, axis=0, return_index=True, return_inverse=True)
+        picks = list(corners[first].T)
+    return (v[picks[0]], vt[picks[1]], None if vn is None else vn[picks[2]],
+            faces.reshape(-1)[triangles].astype(np.int64))
 
-    Plain: faces of 3 or more corners (not all of 5 or more), every corner ``v/vt`` or every
-    one ``v/vt/vn`` (1-based, or negative counting back from the end of the file, as trimesh
-    counts them), at most one material, named before the first face, and no elements but
-    ``v``, ``vt``, ``vn``, ``f`` and the lines trimesh takes no geometry from (``o``, ``g``,
-    ``s``, ``mtllib``, ``usemtl``, comments). Anything else, including every malformed line,
-    gives None: trimesh reads the file, and ``load_mesh``'s checks name what is wrong. Faces
-    are split into trimesh's triangles, in its order (:func:`_fans`).
+
+def _material_of_faces(obj: ObjText, named: list) -> list | None:
+    """Each face line's part, as trimesh parts an OBJ: a part per material (``usemtl``), the
+    parts in the reverse order of their first faces. Returns a list of index arrays into the
+    face lines, one per part, in trimesh's order."""
+    nf = obj.counts["f"]
+    if not named:
+        return [np.arange(nf)]
+    face_at = obj.starts[obj.kinds["f"]]
+    names = [None] + [name for _, name in named]  # None: faces before any material
+    which = np.searchsorted(np.array([at for at, _ in named]), face_at)  # (0: before the first)
+    key = np.array([names.index(name) for name in names])[which]  # one id per distinct name
+    ids, first = np.unique(key, return_index=True)
+    return [np.flatnonzero(key == ids[i]) for i in np.argsort(first)[::-1]]
+
+
+def read_simple_obj(obj: ObjText) -> list | None:
+    """Read a plain OBJ into trimesh's parts, or return None when it is not one.
+
+    Plain: faces of 3 or more corners, every corner
+    ``v/vt`` or every one ``v/vt/vn`` (1-based, or negative counting back from the end of the
+    file, as trimesh counts them), and no elements but ``v``, ``vt``, ``vn``, ``f``,
+    ``usemtl`` and the lines trimesh takes no geometry from (``o``, ``g``, ``s``, ``mtllib``,
+    comments). Anything else, including every malformed line, gives None: trimesh reads the
+    file, and ``load_mesh``'s checks name what is wrong. A part is made of each material's
+    faces, as trimesh makes them, in its order, and faces are split into trimesh's
+    triangles, in its order (:func:`_fans`).
 
     Where a corner's indices differ (a vertex on a UV seam), each distinct (v, vt, vn) is one
     vertex, as trimesh makes them. Vertices come in the order of their (v, vt, vn) indices,
@@ -293,38 +331,29 @@ def read_simple_obj(obj: ObjText):
 
     Returns
     -------
-    (positions (V, 3) float64, uvs (V, 2) float64, normals (V, 3) float64 or None,
-    faces (F, 3) int64) or None
+    list of (positions (V, 3) float64, uvs (V, 2) float64, normals (V, 3) float64 or None,
+    faces (F, 3) int64), one per part, or None
     """
     n = obj.counts
-    nf = n["f"]
-    if not nf or not n["vt"]:
+    if not n["f"] or not n["vt"]:
         return None
-    face_at = int(obj.starts[np.argmax(obj.kinds["f"])])
-    materials = 0
+    named = []  # (offset, name) of each usemtl line that starts a part
     for line, at in zip(obj.lines(obj.other), obj.starts[obj.other].tolist()):
-        words = line.split(None, 1)
-        if not words or words[0].startswith(b"#"):
-            continue
-        if words[0] == b"usemtl":
-            # (a material named after faces makes trimesh split the mesh into parts)
-            materials += 1 if at < face_at else 2
-        elif words[0] not in _SKIPPED:
+        if line.startswith(b"usemtl "):  # (as trimesh reads them: "usemtl" alone starts no part)
+            named.append((at, line[7:].strip()))
+        elif b"usemtl " in line:
+            return None  # trimesh starts a part at 'usemtl ' anywhere, a comment's included
+        elif line.strip() and not line.startswith(b"#") and line.split(None, 1)[0] not in _SKIPPED:
             return None  # an element trimesh reads (l, p, vp, ...)
-    if materials > 1:
-        return None
     faces = obj.block("f")
     if b"\r" in faces:
         faces = faces.replace(b"\r\n", b"\n")
     if b"  " in faces or b" \n" in faces:  # corners apart by several blanks, or blanks at the end
         faces = _TRAILING_BLANKS.sub(b"\n", _BLANKS.sub(b" ", faces))
-    parsed = _face_corners(faces, nf)
+    parsed = _face_corners(faces, n["f"])
     if parsed is None:
         return None
     idx, sizes = parsed
-    triangles = _fans(sizes)
-    if triangles is None:
-        return None
     width = idx.shape[1]
     counts = np.array([n["v"], n["vt"], n["vn"]][:width])
     corners = np.where(idx > 0, idx - 1, idx + counts)  # 0 and too far back: out of range
@@ -333,23 +362,17 @@ def read_simple_obj(obj: ObjText):
     v = _numbers(_without_keyword(obj.block("v"), b"v"), n["v"], 3, np.float64, wider=(6,))  # x y z (r g b)
     vt = (_numbers(_without_keyword(obj.block("vt"), b"vt"), n["vt"], 2, np.float64, wider=(3,))  # u v (w)
           if v is not None else None)
+    # (vn lines that no corner names are read too: trimesh refuses a file where one does not read)
     vn = (_numbers(_without_keyword(obj.block("vn"), b"vn"), n["vn"], 3, np.float64)
-          if width == 3 and vt is not None else None)
-    if vt is None or (width == 3 and vn is None):
+          if n["vn"] and vt is not None else None)
+    if vt is None or (n["vn"] and vn is None):
         return None
-    if np.all(corners == corners[:, :1]):  # one index for all three: v[i], vt[i], vn[i] is vertex i
-        used = np.zeros(max(counts), dtype=bool)
-        used[corners[:, 0]] = True
-        keep = np.flatnonzero(used)  # as trimesh: only the vertices that faces use, in file order
-        faces = (np.cumsum(used) - 1)[corners[:, 0]]
-        picks = [keep] * width
-    else:  # a vertex per distinct (v, vt, vn)
-        if np.prod(counts.astype(float)) < 2.0**62:  # one int64 key per corner, ordered as (v, vt, vn)
-            key = corners[:, 0]
-            for j in range(1, width):
-                key = key * counts[j] + corners[:, j]
-            _, first, faces = np.unique(key, return_index=True, return_inverse=True)
-        else:
-            _, first, faces = np.unique(corners, axis=0, return_index=True, return_inverse=True)
-        picks = list(corners[first].T)
-    return v[picks[0]], vt[picks[1]], None if vn is None else vn[picks[2]], faces[triangles].astype(np.int64)
+    if width == 2:
+        vn = None
+    first_corner = np.cumsum(sizes) - sizes
+    parts = []
+    for lines in _material_of_faces(obj, named):
+        at = np.repeat(first_corner[lines], sizes[lines])  # the part's corners, face by face
+        at += np.arange(len(at)) - np.repeat(np.cumsum(sizes[lines]) - sizes[lines], sizes[lines])
+        parts.append(_part(v, vt, vn, corners[at], sizes[lines]))
+    return parts

@@ -23,26 +23,28 @@ def obj_files():
     return files
 
 
-def assert_same_mesh(fast, ref, exact: bool):
-    """The fast reader's (positions, uvs, normals, faces) against trimesh's: the same faces in
-    the same order, the same values at every corner, as many vertices; with ``exact``, the same
-    arrays (where a file's corners use one index for all three, the vertices' order is fixed)."""
-    assert len(fast[0]) == len(ref[0]) and fast[3].shape == ref[3].shape and fast[3].dtype == ref[3].dtype
-    for a, b in zip(fast[:3], ref[:3]):
-        assert (a is None) == (b is None)
-        if a is not None:
-            assert a.dtype == b.dtype and np.array_equal(a[fast[3]], b[ref[3]])
-            if exact:
-                assert np.array_equal(a, b)
-    if exact:
-        assert np.array_equal(fast[3], ref[3])
+def assert_same_mesh(fast: list, ref: list, exact: bool):
+    """The fast reader's parts, each (positions, uvs, normals, faces), against trimesh's: as
+    many parts, in the same order, each with the same faces in the same order, the same values
+    at every corner and as many vertices; with ``exact``, the same arrays (where a file's corners
+    use one index for all three, the vertices' order is fixed)."""
+    assert len(fast) == len(ref)
+    for f, r in zip(fast, ref):
+        assert len(f[0]) == len(r[0]) and f[3].shape == r[3].shape and f[3].dtype == r[3].dtype
+        for a, b in zip(f[:3], r[:3]):
+            assert (a is None) == (b is None)
+            if a is not None:
+                assert a.dtype == b.dtype and np.array_equal(a[f[3]], b[r[3]])
+                if exact:
+                    assert np.array_equal(a, b)
+        if exact:
+            assert np.array_equal(f[3], r[3])
 
 
-def trimesh_reads(path: str, obj) -> tuple:
+def trimesh_reads(path: str, obj) -> list:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        (ref,) = _trimesh_parts(path, obj.data if obj.rewritten else None)  # as load_mesh calls it
-    return ref
+        return _trimesh_parts(path, obj.data if obj.rewritten else None)  # as load_mesh calls it
 
 
 @pytest.mark.parametrize("path", obj_files(), ids=os.path.basename)
@@ -59,7 +61,6 @@ def test_fast_reader_agrees_with_trimesh(path):
 def test_anything_unusual_goes_to_trimesh(tmp_path):
     base = "v 0 0 0\nv 1 0 0\nv 0 1 0\nvt 0 0\nvt 1 0\nvt 0 1\n"
     cases = {
-        "pentagons": base + "v 1 1 0\nvt 1 1\nv 2 2 0\nvt 1 1\nf 1/1 2/2 4/4 5/5 3/3\n",  # (trimesh's order differs)
         "two-corners": base + "f 1/1 2/2\nf 1/1 2/2 3/3\n",
         "keyword-alone": base + "f 1/1 2/2 3/3\nf \n",
         "v-x-y-z-w": base.replace("v 1 0 0", "v 1 0 0 1") + "f 1/1 2/2 3/3\n",
@@ -67,11 +68,11 @@ def test_anything_unusual_goes_to_trimesh(tmp_path):
         "no-vt-index": base + "vn 0 0 1\nf 1//1 2//1 3//1\n",
         "index-0": base + "f 0/1 2/2 3/3\n",
         "too-far-back": base + "f -4/-3 -2/-2 -1/-1\n",
-        "material-after-faces": base + "f 1/1 2/2 3/3\nusemtl a\nf 1/1 3/3 2/2\n",
         "no-vt": "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n",
-        "two-materials": base + "usemtl a\nf 1/1 2/2 3/3\nusemtl b\nf 1/1 3/3 2/2\n",
+        "usemtl-in-a-comment": base + "f 1/1 2/2 3/3\n# usemtl b\nf 1/1 3/3 2/2\n",
         "unknown-line": base + "l 1 2\nf 1/1 2/2 3/3\n",
         "bad-number": base.replace("v 1 0 0", "v 1 x 0") + "f 1/1 2/2 3/3\n",
+        "bad-unused-vn": base + "vn e 0 1\nf 1/1 2/2 3/3\n",  # (trimesh refuses it)
         # counts right in total, wrong line by line: read whole, these were wrong triangles
         "v-counts": base.replace("v 0 0 0\nv 1 0 0", "v 0 0\nv 0 1 0 0") + "f 1/1 2/2 3/3\n",
         "f-counts": base + "f 1/1 2/2\nf 3/3 1/1 2/2 3/3\n",
@@ -85,13 +86,13 @@ def test_anything_unusual_goes_to_trimesh(tmp_path):
         assert read_simple_obj(read_obj_text(str(p))) is None, name
     p = tmp_path / "plain.obj"
     p.write_text(base + "f 1/1 2/2 3/3\n")
-    v, uv, n, f = read_simple_obj(read_obj_text(str(p)))
+    ((v, uv, n, f),) = read_simple_obj(read_obj_text(str(p)))
     assert v.shape == (3, 3) and uv.shape == (3, 2) and n is None and f.tolist() == [[0, 1, 2]]
 
 
 @pytest.mark.parametrize("variant", ["unused vertex", "CRLF", "no last newline", "interleaved", "comments, groups",
                                      "indented", "split indices", "negative indices", "u v w", "blanks", "quads",
-                                     "split quads", "colours", "mixed polygons", "split mixed polygons"])
+                                     "split quads", "colours", "mixed polygons", "split mixed polygons", "pentagons"])
 def test_plain_files_in_other_shapes_read_as_trimesh_reads_them(tmp_path, variant):
     """Plain files as other tools write them give trimesh's arrays from the fast reader too:
     trimesh keeps only the vertices that faces use (in file order), and the reader, which had
@@ -118,19 +119,52 @@ def test_plain_files_in_other_shapes_read_as_trimesh_reads_them(tmp_path, varian
             "split quads": v + vt + "vt 0.25 0.75\n" + "f 1/6 2/2 4/4 3/3\nf 2/2 4/1 5/5 1/6\n",
             "colours": v.replace("\n", " 0.5 0.25 1\n") + vt + vn + f,
             "mixed polygons": v + vt + vn + "f 1/1/1 2/2/2 4/4/4 3/3/3\nf 2/2/2 4/4/4 5/5/5\nf 1/1/1 2/2/2 5/5/5 4/4/4 3/3/3\n",
-            "split mixed polygons": v + vt + "vt 0.25 0.75\n" + "f 1/6 2/2 4/4 3/3\nf 2/2 4/1 5/5\nf 1/1 2/6 5/5 4/4 3/3\n"}[variant]
+            "split mixed polygons": v + vt + "vt 0.25 0.75\n" + "f 1/6 2/2 4/4 3/3\nf 2/2 4/1 5/5\nf 1/1 2/6 5/5 4/4 3/3\n",
+            "pentagons": v + vt + vn + "f 1/1/1 2/2/2 5/5/5 4/4/4 3/3/3\nf 2/2/2 4/4/4 5/5/5 1/1/1 3/3/3\n"}[variant]
     path = tmp_path / "m.obj"
     path.write_bytes(text.encode())
     obj = read_obj_text(str(path))
-    fast = read_simple_obj(obj)
-    assert fast is not None
-    assert_same_mesh(fast, trimesh_reads(str(path), obj), exact="split" not in variant and variant != "negative indices")
+    parts = read_simple_obj(obj)
+    assert parts is not None and len(parts) == 1
+    assert_same_mesh(parts, trimesh_reads(str(path), obj), exact="split" not in variant and variant != "negative indices")
+    fast = parts[0]
     if variant == "unused vertex":
         assert len(fast[0]) == 4 and fast[3].tolist() == [[2, 0, 3], [1, 2, 0]]
     if variant == "quads":  # fans from corner 0; every quad's first triangle, then the second ones
         assert fast[3].tolist() == [[0, 1, 3], [1, 3, 4], [3, 2, 0], [4, 0, 1]]
     if variant == "mixed polygons":  # face by face
         assert fast[3].tolist() == [[0, 1, 3], [3, 2, 0], [1, 3, 4], [0, 1, 4], [0, 4, 3], [0, 3, 2]]
+
+
+@pytest.mark.parametrize("variant", ["two", "faces before any", "one again later", "nameless", "on the first line",
+                                     "quads in one, mixed in another", "split"])
+def test_materials_make_trimesh_s_parts(tmp_path, variant):
+    """A file of several materials (``usemtl``) gives trimesh's parts from the fast reader: a
+    part per material name, the parts in the reverse order of their first faces, each split
+    into triangles as trimesh splits its faces. trimesh starts no part at a ``usemtl`` with
+    no blank after it, and a part named "" at one with only blanks after it; so does the reader."""
+    v = "v 0 0 0\nv 1 0 0\nv 0 1 0\nv 1 1 0\nv 2 2 2\n"
+    vt = "vt 0 0\nvt 1 0\nvt 0 1\nvt 1 1\nvt 0.5 0.5\n"
+    a, b, c = "f 1/1 2/2 5/5\n", "f 2/2 4/4 5/5\n", "f 3/3 1/1 5/5\nf 4/4 3/3 5/5\n"
+    text, parts = {
+        "two": (v + vt + "usemtl a\n" + a + c + "usemtl b\n" + b, 2),
+        "faces before any": (v + vt + a + "usemtl b\n" + b + c, 2),
+        "one again later": (v + vt + "usemtl a\n" + a + "usemtl b\n" + b + "usemtl a\n" + c, 2),
+        "nameless": (v + vt + "usemtl a\n" + a + "usemtl\n" + b + "usemtl c\n" + c + "usemtl  \n" + a, 3),
+        "on the first line": ("usemtl a\n" + v + vt + a + "usemtl b\n" + b + "usemtl a\n" + c, 2),
+        "quads in one, mixed in another": (v + vt + "usemtl a\nf 1/1 2/2 4/4 3/3\nf 2/2 4/4 5/5 1/1\nusemtl b\n"
+                                           "f 1/1 2/2 5/5 4/4 3/3\n" + b, 2),
+        "split": (v + vt + "vt 0.25 0.75\nusemtl a\nf 1/6 2/2 5/5\n" + b + "usemtl b\nf 3/3 1/1 5/5\nf 4/6 3/3 5/1\n",
+                  2),
+    }[variant]
+    path = tmp_path / "m.obj"
+    path.write_text(text)
+    obj = read_obj_text(str(path))
+    fast = read_simple_obj(obj)
+    assert fast is not None and len(fast) == parts
+    assert_same_mesh(fast, trimesh_reads(str(path), obj), exact=variant != "split")
+    if variant == "two":  # b's part first
+        assert [len(p[3]) for p in fast] == [1, 3]
 
 
 def test_lines_with_the_wrong_count_are_refused_naming_the_line(tmp_path):
@@ -157,7 +191,7 @@ def test_generated_meshes_round_trip(tmp_path):
     mesh = shapes.torus(segments=12, rings=6)
     path = tmp_path / "t.obj"
     shapes.write_obj(str(path), mesh)
-    v, uv, n, f = read_simple_obj(read_obj_text(str(path)))
+    ((v, uv, n, f),) = read_simple_obj(read_obj_text(str(path)))
     assert np.array_equal(f, mesh.faces) and np.allclose(v, mesh.positions, atol=1e-8)
 
 
@@ -265,10 +299,10 @@ def images_by_both_readers(renderer, monkeypatch, path: str, scene_of) -> list:
 
 
 @pytest.mark.parametrize("name", ["spot/spot_quadrangulated.obj", "blub/blub_control_mesh.obj", "bob/bob_tri.obj",
-                                  "cube_mcguire/cube.obj"])
+                                  "cube_mcguire/cube.obj", "teapot_mcguire/teapot.obj"])
 def test_shared_meshes_read_fast_draw_trimesh_s_images(shared_dir, renderer, monkeypatch, name):
-    """Quads, faces of mixed sizes, split indices and negative ones, read by the fast reader,
-    draw every method's image bit for bit as read by trimesh."""
+    """Quads, faces of mixed sizes, split indices and negative ones, several materials, read by
+    the fast reader, draw every method's image bit for bit as read by trimesh."""
     from clbump.camera import frame_sphere
 
     path = os.path.join(shared_dir, "meshes", name)
@@ -295,8 +329,8 @@ def test_split_indices_read_fast_draw_trimesh_s_images(tmp_path, renderer, monke
     path = tmp_path / "split.obj"
     write_split_obj(path, torus)
     obj = read_obj_text(str(path))
-    fast = read_simple_obj(obj)
-    assert fast is not None and len(fast[0]) == torus.n_vertices  # the seams' vertices split again
+    ((positions, *_),) = read_simple_obj(obj)
+    assert len(positions) == torus.n_vertices  # the seams' vertices split again
     assert len(obj.lines(obj.kinds["v"])) < torus.n_vertices
     with monkeypatch.context() as m:
         m.setattr(mesh_module, "read_simple_obj", lambda obj: None)
