@@ -289,32 +289,33 @@ def _part(v, vt, vn, corners: np.ndarray, sizes: np.ndarray) -> tuple:
             faces.reshape(-1)[triangles].astype(np.int64))
 
 
-def _material_of_faces(obj: ObjText, named: list) -> list | None:
-    """Each face line's part, as trimesh parts an OBJ: a part per material (``usemtl``), the
-    parts in the reverse order of their first faces. Returns a list of index arrays into the
-    face lines, one per part, in trimesh's order."""
-    nf = obj.counts["f"]
+def _parts_of_faces(obj: ObjText, named: list) -> list:
+    """The face lines of each part, as trimesh parts an OBJ: a part per material name
+    (``named``: the (offset, name) of each ``usemtl`` line that starts one), the faces before
+    any forming one too, the parts in the reverse order of their first faces. A list of index
+    arrays into the face lines, one per part, in trimesh's order."""
     if not named:
-        return [np.arange(nf)]
-    face_at = obj.starts[obj.kinds["f"]]
-    names = [None] + [name for _, name in named]  # None: faces before any material
-    which = np.searchsorted(np.array([at for at, _ in named]), face_at)  # (0: before the first)
-    key = np.array([names.index(name) for name in names])[which]  # one id per distinct name
-    ids, first = np.unique(key, return_index=True)
-    return [np.flatnonzero(key == ids[i]) for i in np.argsort(first)[::-1]]
+        return [np.arange(obj.counts["f"])]
+    ids = {None: 0}  # None: the faces before any material
+    name_id = np.array([0] + [ids.setdefault(name, len(ids)) for _, name in named])
+    which = np.searchsorted(np.array([at for at, _ in named]), obj.starts[obj.kinds["f"]])  # (0: before the first)
+    key = name_id[which]
+    faces_of = np.split(np.argsort(key, kind="stable"), np.cumsum(np.bincount(key))[:-1])  # by id, in file order
+    part, first = np.unique(key, return_index=True)
+    return [faces_of[part[i]] for i in np.argsort(first)[::-1]]
 
 
 def read_simple_obj(obj: ObjText) -> list | None:
     """Read a plain OBJ into trimesh's parts, or return None when it is not one.
 
-    Plain: faces of 3 or more corners, every corner
-    ``v/vt`` or every one ``v/vt/vn`` (1-based, or negative counting back from the end of the
-    file, as trimesh counts them), and no elements but ``v``, ``vt``, ``vn``, ``f``,
-    ``usemtl`` and the lines trimesh takes no geometry from (``o``, ``g``, ``s``, ``mtllib``,
-    comments). Anything else, including every malformed line, gives None: trimesh reads the
-    file, and ``load_mesh``'s checks name what is wrong. A part is made of each material's
-    faces, as trimesh makes them, in its order, and faces are split into trimesh's
-    triangles, in its order (:func:`_fans`).
+    Plain: faces of 3 or more corners, every corner ``v/vt`` or every one ``v/vt/vn``
+    (1-based, or negative counting back from the end of the file, as trimesh counts them), and
+    no elements but ``v``, ``vt``, ``vn``, ``f``, ``usemtl`` and the lines trimesh takes no
+    geometry from (``o``, ``g``, ``s``, ``mtllib``, comments). Anything else, including every
+    malformed line, gives None: trimesh reads the file, and ``load_mesh``'s checks name what
+    is wrong. Each material's faces make a part, as trimesh makes them, in its order
+    (:func:`_parts_of_faces`), and faces are split into trimesh's triangles, in its order
+    (:func:`_fans`).
 
     Where a corner's indices differ (a vertex on a UV seam), each distinct (v, vt, vn) is one
     vertex, as trimesh makes them. Vertices come in the order of their (v, vt, vn) indices,
@@ -371,7 +372,7 @@ def read_simple_obj(obj: ObjText) -> list | None:
         vn = None
     first_corner = np.cumsum(sizes) - sizes
     parts = []
-    for lines in _material_of_faces(obj, named):
+    for lines in _parts_of_faces(obj, named):
         at = np.repeat(first_corner[lines], sizes[lines])  # the part's corners, face by face
         at += np.arange(len(at)) - np.repeat(np.cumsum(sizes[lines]) - sizes[lines], sizes[lines])
         parts.append(_part(v, vt, vn, corners[at], sizes[lines]))
