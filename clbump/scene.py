@@ -149,6 +149,17 @@ _SCHEMA = {
 
 
 def _typed(path: str, where: str, kind: str, value):
+    # The types a Scene holds, first: every Scene is checked (a light-only with_ too, once a
+    # frame in an animation), and the general checks below took 2 us a value.
+    t = type(value)
+    if t is float and kind == "float" and math.isfinite(value):
+        return value
+    if t is int and kind == "int":
+        return value
+    if t is tuple and kind == "vec3" and len(value) == 3 and type(value[0]) is type(value[1]) is type(value[2]) is float \
+            and math.isfinite(value[0]) and math.isfinite(value[1]) and math.isfinite(value[2]):
+        return list(value)
+
     def bad(expected):
         raise InputError(path, f"{where} must be {expected}, got {value!r}")
 
@@ -242,7 +253,7 @@ def _stored(name: str, value):
     if name == "transform":
         return tuple(map(tuple, np.array(value).reshape(4, 4))) if len(value) else None
     if name in ("eye", "target", "up", "to_light", "position"):
-        return tuple(np.array(value))
+        return tuple(float(x) for x in value)
     return value
 
 
