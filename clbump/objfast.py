@@ -5,9 +5,9 @@ every file's faces with it before trimesh reads them, and names the lines trimes
 
 Importing trimesh costs about 0.6 s, more than a whole warm render of the default scene, and
 trimesh takes 5 s or more to read a 120 MB, million-triangle OBJ. :func:`read_simple_obj`
-reads the OBJs whose faces all have corners of one layout (``v/vt`` or ``v/vt/vn``; 19 of the
-20 shared OBJs, and every one ``shapes.write_obj`` writes) with numpy instead, a kind of line
-at a time, into trimesh's parts; anything else gives None and goes to trimesh. ``tests/test_objfast.py`` checks that both readers give the same mesh of every file
+reads the OBJs whose faces have corners of one layout in each material (``v``, ``v/vt`` or
+``v/vt/vn``: all 20 shared OBJs, and every one ``shapes.write_obj`` writes) with numpy instead,
+a kind of line at a time, into trimesh's parts; anything else gives None and goes to trimesh. ``tests/test_objfast.py`` checks that both readers give the same mesh of every file
 they both read.
 """
 
@@ -203,14 +203,15 @@ def _numbers(text: bytes, rows: int, columns: int, dtype, wider: tuple = ()) -> 
 
 
 def _face_corners(text: bytes, lines: int):
-    """The corners of face lines: their indices, an int64 (corners, width) array (width 2 for
-    ``v/vt`` corners, 3 for ``v/vt/vn``, the same throughout), and each line's corner count;
-    or None unless every line is exactly ``f`` and 3 or more such corners, one blank apart.
+    """The corners of face lines: their indices, an int64 (corners, 3) array of (v, vt, vn)
+    with 0 where a corner has none, each corner's count of them (1: ``v``, 2: ``v/vt``, 3:
+    ``v/vt/vn``), and each line's corner count; or None unless every line is exactly ``f``
+    and 3 or more such corners, one blank apart.
 
     ``text``: the lines (:meth:`ObjText.block`), blanks single, none at a line's end. Checked
     with numpy on the bytes that are not numbers (digits and a leading minus): only ``f``,
-    blank, ``/`` and newline, and a number after every blank and slash, so each corner is
-    ``width`` numbers that ``np.fromstring`` reads.
+    blank, ``/`` and newline, and a number after every blank and slash, so each corner is its
+    count of numbers, which ``np.fromstring`` reads.
     """
     b = np.frombuffer(text, dtype=np.uint8)
     at = np.flatnonzero(((b < 48) | (b > 57)) & (b != 45))  # f, blank, slash, newline: nothing else
@@ -221,7 +222,7 @@ def _face_corners(text: bytes, lines: int):
             or not np.all(blank[keyword + 1]):
         return None
     if np.any(np.diff(at)[(blank | slash)[:-1]] < 2):
-        return None  # an empty number
+        return None  # an empty number ('1//2' among them)
     minus = np.flatnonzero(b == 45)
     if minus.size and not (np.all((b[minus - 1] == 32) | (b[minus - 1] == 47))
                            and np.all((b[minus + 1] >= 48) & (b[minus + 1] <= 57))):
@@ -229,10 +230,7 @@ def _face_corners(text: bytes, lines: int):
     # a corner ends at a blank or newline, save the blank after 'f'
     ends = np.flatnonzero(blank | newline)
     ends = ends[marks[ends - 1] != 102]
-    per_corner = np.diff(np.concatenate([[0], np.cumsum(slash)[ends]]))  # its slashes
-    width = int(per_corner[0]) + 1
-    if width not in (2, 3) or np.any(per_corner != width - 1):
-        return None
+    widths = np.diff(np.concatenate([[0], np.cumsum(slash)[ends]])) + 1  # numbers: its slashes + 1
     sizes = np.diff(np.concatenate([[-1], np.flatnonzero(newline[ends])]))
     try:
         with warnings.catch_warnings():
@@ -240,9 +238,14 @@ def _face_corners(text: bytes, lines: int):
             numbers = np.fromstring(text.translate(_KEYWORD_AND_SLASHES_AS_SPACES), dtype=np.int64, sep=" ")
     except ValueError:
         return None
-    if sizes.min() < 3 or numbers.size != width * len(ends):
+    if widths.max() > 3 or sizes.min() < 3 or numbers.size != widths.sum():
         return None
-    return numbers.reshape(-1, width), sizes
+    fields = np.zeros((len(widths), 3), dtype=np.int64)
+    first = np.cumsum(widths) - widths
+    for j in range(3):
+        has = widths > j
+        fields[has, j] = numbers[first[has] + j]
+    return fields, widths, sizes
 
 
 def _fans(sizes: np.ndarray) -> np.ndarray:
@@ -264,12 +267,13 @@ def _fans(sizes: np.ndarray) -> np.ndarray:
 
 
 def _part(v, vt, vn, corners: np.ndarray, sizes: np.ndarray) -> tuple:
-    """One part's (positions, uvs, normals or None, faces) from its faces' corners (indices
-    into v, vt and vn, 0-based, one row per corner) and corner counts, as trimesh makes it:
-    a vertex per distinct (v, vt, vn), only the vertices that faces use."""
+    """One part's (positions, uvs or None, normals or None, faces) from its faces' corners
+    (indices into v, and vt and vn where it has them: 0-based, one row per corner, 1 to 3
+    columns) and corner counts, as trimesh makes it: a vertex per distinct (v, vt, vn), only
+    the vertices that faces use."""
     triangles = _fans(sizes)
     width = corners.shape[1]
-    if np.all(corners == corners[:, :1]):  # one index for all three: v[i], vt[i], vn[i] is vertex i
+    if np.all(corners == corners[:, :1]):  # one index for all: v[i] (vt[i], vn[i]) is vertex i
         used = np.zeros(len(v), dtype=bool)
         used[corners[:, 0]] = True
         keep = np.flatnonzero(used)  # as trimesh: only the vertices that faces use, in file order
@@ -285,7 +289,7 @@ def _part(v, vt, vn, corners: np.ndarray, sizes: np.ndarray) -> tuple:
         else:
             _, first, faces = np.unique(corners, axis=0, return_index=True, return_inverse=True)
         picks = list(corners[first].T)
-    return (v[picks[0]], vt[picks[1]], None if vn is None else vn[picks[2]],
+    return (v[picks[0]], vt[picks[1]] if width > 1 else None, vn[picks[2]] if width > 2 else None,
             faces.reshape(-1)[triangles].astype(np.int64))
 
 
@@ -308,8 +312,9 @@ def _parts_of_faces(obj: ObjText, named: list) -> list:
 def read_simple_obj(obj: ObjText) -> list | None:
     """Read a plain OBJ into trimesh's parts, or return None when it is not one.
 
-    Plain: faces of 3 or more corners, every corner ``v/vt`` or every one ``v/vt/vn``
-    (1-based, or negative counting back from the end of the file, as trimesh counts them), and
+    Plain: faces of 3 or more corners, in each material every corner ``v``, every one
+    ``v/vt`` or every one ``v/vt/vn`` (1-based, or negative counting back from the end of the
+    file, as trimesh counts them; a material whose corners mix them loses its UVs in trimesh), and
     no elements but ``v``, ``vt``, ``vn``, ``f``, ``usemtl`` and the lines trimesh takes no
     geometry from (``o``, ``g``, ``s``, ``mtllib``, comments). Anything else, including every
     malformed line, gives None: trimesh reads the file, and ``load_mesh``'s checks name what
@@ -336,7 +341,7 @@ def read_simple_obj(obj: ObjText) -> list | None:
     faces (F, 3) int64), one per part, or None
     """
     n = obj.counts
-    if not n["f"] or not n["vt"]:
+    if not n["f"]:
         return None
     named = []  # (offset, name) of each usemtl line that starts a part
     for line, at in zip(obj.lines(obj.other), obj.starts[obj.other].tolist()):
@@ -354,26 +359,27 @@ def read_simple_obj(obj: ObjText) -> list | None:
     parsed = _face_corners(faces, n["f"])
     if parsed is None:
         return None
-    idx, sizes = parsed
-    width = idx.shape[1]
-    counts = np.array([n["v"], n["vt"], n["vn"]][:width])
-    corners = np.where(idx > 0, idx - 1, idx + counts)  # 0 and too far back: out of range
-    if corners.min() < 0 or np.any(corners.max(axis=0) >= counts):
+    fields, widths, sizes = parsed
+    counts = np.array([n["v"], n["vt"], n["vn"]])
+    corners = np.where(fields > 0, fields - 1, fields + counts)  # 0 and too far back: out of range
+    present = np.arange(3) < widths[:, None]
+    if np.any(present & ((corners < 0) | (corners >= counts))):
         return None
     v = _numbers(_without_keyword(obj.block("v"), b"v"), n["v"], 3, np.float64, wider=(6,))  # x y z (r g b)
+    # (vt and vn lines that no corner names are read too: trimesh refuses a file where one does not read)
     vt = (_numbers(_without_keyword(obj.block("vt"), b"vt"), n["vt"], 2, np.float64, wider=(3,))  # u v (w)
-          if v is not None else None)
-    # (vn lines that no corner names are read too: trimesh refuses a file where one does not read)
+          if n["vt"] and v is not None else None)
     vn = (_numbers(_without_keyword(obj.block("vn"), b"vn"), n["vn"], 3, np.float64)
-          if n["vn"] and vt is not None else None)
-    if vt is None or (n["vn"] and vn is None):
+          if n["vn"] and v is not None else None)
+    if v is None or (n["vt"] and vt is None) or (n["vn"] and vn is None):
         return None
-    if width == 2:
-        vn = None
     first_corner = np.cumsum(sizes) - sizes
     parts = []
     for lines in _parts_of_faces(obj, named):
         at = np.repeat(first_corner[lines], sizes[lines])  # the part's corners, face by face
         at += np.arange(len(at)) - np.repeat(np.cumsum(sizes[lines]) - sizes[lines], sizes[lines])
-        parts.append(_part(v, vt, vn, corners[at], sizes[lines]))
+        width = int(widths[at[0]])
+        if np.any(widths[at] != width):
+            return None  # corners of several kinds in one part: trimesh keeps none of their vt
+        parts.append(_part(v, vt, vn, corners[at, :width], sizes[lines]))
     return parts

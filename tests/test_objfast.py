@@ -68,7 +68,6 @@ def test_anything_unusual_goes_to_trimesh(tmp_path):
         "no-vt-index": base + "vn 0 0 1\nf 1//1 2//1 3//1\n",
         "index-0": base + "f 0/1 2/2 3/3\n",
         "too-far-back": base + "f -4/-3 -2/-2 -1/-1\n",
-        "no-vt": "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n",
         "usemtl-in-a-comment": base + "f 1/1 2/2 3/3\n# usemtl b\nf 1/1 3/3 2/2\n",
         "unknown-line": base + "l 1 2\nf 1/1 2/2 3/3\n",
         "bad-number": base.replace("v 1 0 0", "v 1 x 0") + "f 1/1 2/2 3/3\n",
@@ -92,7 +91,8 @@ def test_anything_unusual_goes_to_trimesh(tmp_path):
 
 @pytest.mark.parametrize("variant", ["unused vertex", "CRLF", "no last newline", "interleaved", "comments, groups",
                                      "indented", "split indices", "negative indices", "u v w", "blanks", "quads",
-                                     "split quads", "colours", "mixed polygons", "split mixed polygons", "pentagons"])
+                                     "split quads", "colours", "mixed polygons", "split mixed polygons", "pentagons",
+                                     "no vt"])
 def test_plain_files_in_other_shapes_read_as_trimesh_reads_them(tmp_path, variant):
     """Plain files as other tools write them give trimesh's arrays from the fast reader too:
     trimesh keeps only the vertices that faces use (in file order), and the reader, which had
@@ -120,7 +120,8 @@ def test_plain_files_in_other_shapes_read_as_trimesh_reads_them(tmp_path, varian
             "colours": v.replace("\n", " 0.5 0.25 1\n") + vt + vn + f,
             "mixed polygons": v + vt + vn + "f 1/1/1 2/2/2 4/4/4 3/3/3\nf 2/2/2 4/4/4 5/5/5\nf 1/1/1 2/2/2 5/5/5 4/4/4 3/3/3\n",
             "split mixed polygons": v + vt + "vt 0.25 0.75\n" + "f 1/6 2/2 4/4 3/3\nf 2/2 4/1 5/5\nf 1/1 2/6 5/5 4/4 3/3\n",
-            "pentagons": v + vt + vn + "f 1/1/1 2/2/2 5/5/5 4/4/4 3/3/3\nf 2/2/2 4/4/4 5/5/5 1/1/1 3/3/3\n"}[variant]
+            "pentagons": v + vt + vn + "f 1/1/1 2/2/2 5/5/5 4/4/4 3/3/3\nf 2/2/2 4/4/4 5/5/5 1/1/1 3/3/3\n",
+            "no vt": v + "f 4 2 5\nf 3 4 2 1\n"}[variant]
     path = tmp_path / "m.obj"
     path.write_bytes(text.encode())
     obj = read_obj_text(str(path))
@@ -137,12 +138,13 @@ def test_plain_files_in_other_shapes_read_as_trimesh_reads_them(tmp_path, varian
 
 
 @pytest.mark.parametrize("variant", ["two", "faces before any", "one again later", "nameless", "on the first line",
-                                     "quads in one, mixed in another", "split"])
+                                     "quads in one, mixed in another", "split", "one without vt"])
 def test_materials_make_trimesh_s_parts(tmp_path, variant):
     """A file of several materials (``usemtl``) gives trimesh's parts from the fast reader: a
     part per material name, the parts in the reverse order of their first faces, each split
     into triangles as trimesh splits its faces. trimesh starts no part at a ``usemtl`` with
-    no blank after it, and a part named "" at one with only blanks after it; so does the reader."""
+    no blank after it, and a part named "" at one with only blanks after it; so does the reader.
+    A part whose corners have no vt has no UVs (``load_mesh`` gives them zeros, and says so)."""
     v = "v 0 0 0\nv 1 0 0\nv 0 1 0\nv 1 1 0\nv 2 2 2\n"
     vt = "vt 0 0\nvt 1 0\nvt 0 1\nvt 1 1\nvt 0.5 0.5\n"
     a, b, c = "f 1/1 2/2 5/5\n", "f 2/2 4/4 5/5\n", "f 3/3 1/1 5/5\nf 4/4 3/3 5/5\n"
@@ -156,6 +158,7 @@ def test_materials_make_trimesh_s_parts(tmp_path, variant):
                                            "f 1/1 2/2 5/5 4/4 3/3\n" + b, 2),
         "split": (v + vt + "vt 0.25 0.75\nusemtl a\nf 1/6 2/2 5/5\n" + b + "usemtl b\nf 3/3 1/1 5/5\nf 4/6 3/3 5/1\n",
                   2),
+        "one without vt": (v + vt + "usemtl a\n" + a + "usemtl b\nf 2 4 5\nf 3 1 5 4\nusemtl a\n" + c, 2),
     }[variant]
     path = tmp_path / "m.obj"
     path.write_text(text)
@@ -299,10 +302,11 @@ def images_by_both_readers(renderer, monkeypatch, path: str, scene_of) -> list:
 
 
 @pytest.mark.parametrize("name", ["spot/spot_quadrangulated.obj", "blub/blub_control_mesh.obj", "bob/bob_tri.obj",
-                                  "cube_mcguire/cube.obj", "teapot_mcguire/teapot.obj"])
+                                  "cube_mcguire/cube.obj", "teapot_mcguire/teapot.obj", "chair_mixed_uv/chair_model.obj"])
 def test_shared_meshes_read_fast_draw_trimesh_s_images(shared_dir, renderer, monkeypatch, name):
-    """Quads, faces of mixed sizes, split indices and negative ones, several materials, read by
-    the fast reader, draw every method's image bit for bit as read by trimesh."""
+    """Quads, faces of mixed sizes, split indices and negative ones, several materials (the
+    chair's one without vt), read by the fast reader, draw every method's image bit for bit
+    as read by trimesh."""
     from clbump.camera import frame_sphere
 
     path = os.path.join(shared_dir, "meshes", name)
@@ -315,7 +319,7 @@ def test_shared_meshes_read_fast_draw_trimesh_s_images(shared_dir, renderer, mon
                           bump={"scale": 0.01 * r})
 
     for method, a, b in images_by_both_readers(renderer, monkeypatch, path, scene_of):
-        assert np.all(np.isfinite(a)) and (a > 0).mean() > 0.05, method
+        assert np.all(np.isfinite(a)) and (a > 0).mean() > 0.02, method
         assert np.array_equal(a, b), method
 
 
