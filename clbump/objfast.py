@@ -241,10 +241,13 @@ def _face_corners(text: bytes, lines: int):
     if widths.max() > 3 or sizes.min() < 3 or numbers.size != widths.sum():
         return None
     fields = np.zeros((len(widths), 3), dtype=np.int64)
-    first = np.cumsum(widths) - widths
-    for j in range(3):
-        has = widths > j
-        fields[has, j] = numbers[first[has] + j]
+    if np.all(widths == widths[0]):  # (every corner alike: the usual file, a third of the time)
+        fields[:, :widths[0]] = numbers.reshape(len(widths), widths[0])
+    else:
+        first = np.cumsum(widths) - widths
+        for j in range(3):
+            has = widths > j
+            fields[has, j] = numbers[first[has] + j]
     return fields, widths, sizes
 
 
@@ -362,9 +365,11 @@ def read_simple_obj(obj: ObjText) -> list | None:
     fields, widths, sizes = parsed
     counts = np.array([n["v"], n["vt"], n["vn"]])
     corners = np.where(fields > 0, fields - 1, fields + counts)  # 0 and too far back: out of range
-    present = np.arange(3) < widths[:, None]
-    if np.any(present & ((corners < 0) | (corners >= counts))):
-        return None
+    for j in range(3):  # each field where corners have it (absent ones are 0: counts[j] here)
+        has = widths > j
+        col = corners[:, j] if has.all() else corners[has, j]
+        if col.size and (col.min() < 0 or col.max() >= counts[j]):
+            return None
     v = _numbers(_without_keyword(obj.block("v"), b"v"), n["v"], 3, np.float64, wider=(6,))  # x y z (r g b)
     # (vt and vn lines that no corner names are read too: trimesh refuses a file where one does not read)
     vt = (_numbers(_without_keyword(obj.block("vt"), b"vt"), n["vt"], 2, np.float64, wider=(3,))  # u v (w)
