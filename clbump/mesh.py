@@ -21,7 +21,7 @@ import numpy as np
 
 from .errors import InputError
 from .geometry import norm3, normalize_rows, power_of_two_scale
-from .objfast import ObjText, corner_fields_slow, read_obj_text, read_simple_obj
+from .objfast import ObjText, corner_fields, corner_fields_slow, read_integers, read_obj_text, read_simple_obj
 
 
 def _own_frozen(a, dtype, width: int) -> np.ndarray:
@@ -196,7 +196,7 @@ def _mtl_bump_paths(obj: ObjText | None) -> list[str]:
     folder = os.path.dirname(os.path.abspath(obj.path))
     # (split only the lines that can name one, from the text read already: reading a 120 MB
     # file again for them took 0.45 s)
-    words = (line.decode(errors="replace").split(None, 1) for line in obj.lines(obj.other)
+    words = (line.decode(errors="replace").split(None, 1) for _, line in obj.other_lines
              if line.startswith(b"mtllib"))
     mtllibs = [w[1].strip() for w in words if len(w) == 2 and w[0] == "mtllib"]
     for lib in mtllibs:
@@ -252,19 +252,9 @@ def _check_obj_faces(obj: ObjText) -> int:
     # (v, vt, vn) of every corner: 'a', 'a/b', 'a/b/c', 'a//c'
     b = np.frombuffer(text, dtype=np.uint8)
     slashes = np.bincount(np.searchsorted(pos, np.flatnonzero(b == 47), side="right") - 1, minlength=len(pos))
-    flat = text.replace(b"//", b"/0/").replace(b"/", b" ")
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            values = np.fromstring(flat, dtype=np.int64, sep=" ")
-    except ValueError:  # NumPy >= 2.3 raises on text that is not all integers
-        values = np.zeros(0, dtype=np.int64)
-    if slashes.max(initial=0) <= 2 and len(values) == int((slashes + 1).sum()):
-        fields = np.zeros((len(pos), 3), dtype=np.int64)
-        first = np.concatenate([[0], np.cumsum(slashes + 1)[:-1]])
-        for j in range(3):
-            has = slashes >= j
-            fields[has, j] = values[first[has] + j]
+    values = read_integers(text.replace(b"//", b"/0/").replace(b"/", b" "))
+    if values is not None and slashes.max(initial=0) <= 2 and len(values) == int((slashes + 1).sum()):
+        fields = corner_fields(values, slashes + 1)
     else:  # empty fields ('1/'), junk: corner by corner
         fields = corner_fields_slow(text.split())
     corner_line = np.repeat(np.arange(len(per_line)), per_line)

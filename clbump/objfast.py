@@ -26,6 +26,31 @@ _BINARY_BYTES = bytes(c for c in range(32) if c not in (9, 10, 11, 12, 13, 26))
 _NOT_BINARY = bytes(c for c in range(256) if c not in _BINARY_BYTES)
 
 
+def read_integers(text: bytes) -> np.ndarray | None:
+    """Every blank-separated integer of ``text`` (int64), or None where one is not an integer
+    (NumPy >= 2.3 raises there, older NumPy warns and stops: the count then falls short)."""
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            return np.fromstring(text, dtype=np.int64, sep=" ")
+    except ValueError:
+        return None
+
+
+def corner_fields(numbers: np.ndarray, widths: np.ndarray) -> np.ndarray:
+    """(corners, 3) int64 of (v, vt, vn) per face corner, 0 where absent, from the corners'
+    numbers one after another and each corner's count of them (1 to 3)."""
+    fields = np.zeros((len(widths), 3), dtype=np.int64)
+    if len(widths) and np.all(widths == widths[0]):  # (every corner alike: the usual file, a third of the time)
+        fields[:, :widths[0]] = numbers.reshape(len(widths), widths[0])
+    else:
+        first = np.cumsum(widths) - widths
+        for j in range(3):
+            has = widths > j
+            fields[has, j] = numbers[first[has] + j]
+    return fields
+
+
 def corner_fields_slow(tokens: list[bytes]) -> np.ndarray:
     """(n, 3) int64 of (v, vt, vn) per face corner, 0 where absent; -2**62 where unreadable."""
     out = np.zeros((len(tokens), 3), dtype=np.int64)
@@ -57,14 +82,17 @@ class ObjText:
         starts = np.concatenate([[0], newlines + 1])
         self.starts = starts[starts < n]
         self.ends = np.concatenate([newlines, [n]])[: len(self.starts)]
-        # the first three bytes of every line (_plain_obj_bytes has taken blanks before them)
+        # the first three bytes of every line (_plain_obj_bytes has taken blanks before them,
+        # and made every blank a space)
         padded = np.concatenate([a, np.zeros(3, dtype=np.uint8)])
         c0, c1, c2 = padded[self.starts], padded[self.starts + 1], padded[self.starts + 2]
-        blank1, blank2 = (c1 == 32) | (c1 == 9), (c2 == 32) | (c2 == 9)
-        self.kinds = {"v": (c0 == 118) & blank1, "vt": (c0 == 118) & (c1 == 116) & blank2,
-                      "vn": (c0 == 118) & (c1 == 110) & blank2, "f": (c0 == 102) & blank1}
+        self.kinds = {"v": (c0 == 118) & (c1 == 32), "vt": (c0 == 118) & (c1 == 116) & (c2 == 32),
+                      "vn": (c0 == 118) & (c1 == 110) & (c2 == 32), "f": (c0 == 102) & (c1 == 32)}
         self.counts = {k: int(m.sum()) for k, m in self.kinds.items()}
-        self.other = ~(self.kinds["v"] | self.kinds["vt"] | self.kinds["vn"] | self.kinds["f"])
+        other = ~(self.kinds["v"] | self.kinds["vt"] | self.kinds["vn"] | self.kinds["f"])
+        # (offset, line without its newline) of every line of no kind above: comments, o, g,
+        # usemtl, mtllib, ... (the fast reader and the MTL scan both read them)
+        self.other_lines = list(zip(self.starts[other].tolist(), self.lines(other)))
 
     def lines(self, mask: np.ndarray) -> list[bytes]:
         """The lines that ``mask`` (one bool per line) picks, each without its newline."""
@@ -185,8 +213,7 @@ _BLANKS, _TRAILING_BLANKS = re.compile(rb" +"), re.compile(rb" \n")
 
 def _without_keyword(text: bytes, keyword: bytes) -> bytes:
     """``text``'s lines (:meth:`ObjText.block`), their keyword blanked where it starts a line
-    (there it is followed by a blank, as :class:`ObjText` classifies them, and read_obj_text
-    has made every blank a space)."""
+    (there it is followed by a space, as :class:`ObjText` classifies them)."""
     return (b"\n" + text).replace(b"\n" + keyword + b" ", b"\n" + b" " * (len(keyword) + 1))[1:]
 
 
@@ -232,23 +259,10 @@ def _face_corners(text: bytes, lines: int):
     ends = ends[marks[ends - 1] != 102]
     widths = np.diff(np.concatenate([[0], np.cumsum(slash)[ends]])) + 1  # numbers: its slashes + 1
     sizes = np.diff(np.concatenate([[-1], np.flatnonzero(newline[ends])]))
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # (NumPy < 2.3 warns where >= 2.3 raises)
-            numbers = np.fromstring(text.translate(_KEYWORD_AND_SLASHES_AS_SPACES), dtype=np.int64, sep=" ")
-    except ValueError:
+    numbers = read_integers(text.translate(_KEYWORD_AND_SLASHES_AS_SPACES))
+    if numbers is None or widths.max() > 3 or sizes.min() < 3 or numbers.size != widths.sum():
         return None
-    if widths.max() > 3 or sizes.min() < 3 or numbers.size != widths.sum():
-        return None
-    fields = np.zeros((len(widths), 3), dtype=np.int64)
-    if np.all(widths == widths[0]):  # (every corner alike: the usual file, a third of the time)
-        fields[:, :widths[0]] = numbers.reshape(len(widths), widths[0])
-    else:
-        first = np.cumsum(widths) - widths
-        for j in range(3):
-            has = widths > j
-            fields[has, j] = numbers[first[has] + j]
-    return fields, widths, sizes
+    return corner_fields(numbers, widths), widths, sizes
 
 
 def _fans(sizes: np.ndarray) -> np.ndarray:
@@ -347,7 +361,7 @@ def read_simple_obj(obj: ObjText) -> list | None:
     if not n["f"]:
         return None
     named = []  # (offset, name) of each usemtl line that starts a part
-    for line, at in zip(obj.lines(obj.other), obj.starts[obj.other].tolist()):
+    for at, line in obj.other_lines:
         if line.startswith(b"usemtl "):  # (as trimesh reads them: "usemtl" alone starts no part)
             named.append((at, line[7:].strip()))
         elif b"usemtl " in line:
